@@ -6,8 +6,8 @@ import argparse
 from collections.abc import Callable
 from typing import Any
 
-from server.commands import plan_cmd
+from server.commands import plan_cmd, serve_cmd
 
 Registrar = Callable[["argparse._SubParsersAction[Any]"], None]
 
-COMMANDS: list[Registrar] = [plan_cmd.register]
+COMMANDS: list[Registrar] = [plan_cmd.register, serve_cmd.register]

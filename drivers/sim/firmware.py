@@ -1,0 +1,455 @@
+"""Controller side of the omniball serial protocol, as a pure, clock-free state machine.
+
+`FirmwareEmulator` never reads a clock: every call that can change state takes `now_s`
+(seconds on any monotonic time base chosen by the caller). Bytes from the host go into
+`receive`, time passes through `advance`, and bytes for the host come out of `take_output`.
+The physics live in a `Plant`; `NullPlant` is a trivial one for tests.
+
+Semantics (see docs/protocol.md for the wire format):
+
+- Power-on: DISARMED, no faults, duty zero, watchdog at the constructor's `watchdog_ms`.
+- HELLO (any state) -> ACK with version, motor_count, SCHEMA_HASH; it also restarts the
+  setpoint seq window (a new host session may start from any seq). It clears no fault.
+- ARM: DISARMED with no latched fault -> ARMED; latched fault -> NAK(LATCHED); any other
+  state -> NAK(BAD_STATE). The watchdog counts from the ARM.
+- DISARM: ARMED -> DISARMED with duty zero; in any other state it is an ACKed no-op (it
+  never leaves FAULT or ESTOP, only CLEAR_FAULT does).
+- CLEAR_FAULT: clears every latched fault (LINK, ESTOP, RESET and the injected ones) and goes
+  to DISARMED from any state, never straight to ARMED.
+- SET_WATCHDOG(ms): 20..5000 accepted in any state, else NAK(BAD_ARGUMENT).
+- ESTOP (any state): state ESTOP, Fault.ESTOP latched, duty zero.
+- SETPOINT: wrong motor count -> ignored and counted. A seq not newer than the last accepted
+  one (u16, newer = 1..32767 ahead) -> ignored and counted. Otherwise it is accepted, feeds the
+  watchdog, and sets the duty when ARMED and enable=1; any other accepted setpoint zeroes it.
+- Watchdog: ARMED and no accepted setpoint for watchdog_ms -> duty zero, state FAULT,
+  Fault.LINK latched (checked at the exact deadline on the caller's time base).
+- A COMMAND with the same (seq, code, arg) as the previous one is a retry: the cached reply
+  is sent again and the command is not executed again.
+- TELEMETRY every telemetry_period_s on a fixed schedule from boot (no drift).
+- reset_mid_frame(): half a telemetry frame goes out, then the controller reboots to the
+  power-on state with Fault.RESET latched; ARM is refused (LATCHED) until CLEAR_FAULT (not
+  HELLO: an unexpected reboot must be acknowledged, never resumed from automatically).
+  power_on() is the same reboot without the flag: a fresh power-up (construction, replug)
+  has no session to lose, and the host must reconnect and HELLO anyway.
+  Encoders and time_us count from the last boot.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Protocol
+
+from drivers.protocol import (
+    MAX_MOTORS,
+    PROTOCOL_VERSION,
+    SCHEMA_HASH,
+    Ack,
+    Command,
+    CommandCode,
+    ControllerState,
+    Fault,
+    FrameReader,
+    Message,
+    Nak,
+    NakReason,
+    Setpoint,
+    Telemetry,
+    counts_to_duty,
+    encode,
+    seq_newer,
+)
+from drivers.sim.faults import FaultCommands, FaultConfig, FaultCounters, FaultInjector
+
+WATCHDOG_MIN_MS = 20
+WATCHDOG_MAX_MS = 5000
+MAX_SUBSTEP_S = 0.001
+"""Longest single plant.step; advance() splits longer spans into equal sub-steps."""
+MAX_PENDING_FRAMES = 1024
+"""Output frames held before new ones are dropped (the controller's TX buffer)."""
+
+class Plant(Protocol):
+    """The physical system driven by the controller's duty outputs."""
+
+    @property
+    def motor_count(self) -> int: ...
+
+    def step(self, duty: Sequence[float], dt_s: float) -> None:
+        """Advance the physics by dt_s seconds with duty in [-1, 1] per motor."""
+        ...
+
+    def encoder_counts(self) -> tuple[int, ...]:
+        """Cumulative encoder counts per motor."""
+        ...
+
+
+class NullPlant:
+    """Integrates duty into fake encoder counts: full duty = counts_per_s_at_full_duty."""
+
+    def __init__(self, motor_count: int = 4, *, counts_per_s_at_full_duty: float = 10_000.0):
+        if not (isinstance(motor_count, int) and 1 <= motor_count <= MAX_MOTORS):
+            raise ValueError(f"motor_count={motor_count!r}: must be an int in 1..{MAX_MOTORS}")
+        if not (math.isfinite(counts_per_s_at_full_duty) and counts_per_s_at_full_duty > 0):
+            raise ValueError(
+                f"counts_per_s_at_full_duty={counts_per_s_at_full_duty!r}: must be > 0 and finite"
+            )
+        self._n = motor_count
+        self._cps = float(counts_per_s_at_full_duty)
+        self._pos = [0.0] * motor_count
+        self.elapsed_s = 0.0
+
+    @property
+    def motor_count(self) -> int:
+        return self._n
+
+    def step(self, duty: Sequence[float], dt_s: float) -> None:
+        for i, d in enumerate(duty):
+            self._pos[i] += d * self._cps * dt_s
+        self.elapsed_s += dt_s
+
+    def encoder_counts(self) -> tuple[int, ...]:
+        return tuple(round(p) for p in self._pos)
+
+
+@dataclass(frozen=True, slots=True)
+class FirmwareCounters:
+    """Event counts since construction (they survive reboots); `injected` = fault injection."""
+
+    frames_rx_ok: int
+    frames_rx_bad: int
+    rx_bytes_dropped: int
+    setpoints_accepted: int
+    setpoints_stale: int
+    setpoints_wrong_motor_count: int
+    commands_executed: int
+    commands_duplicate: int
+    messages_unexpected: int
+    telemetry_sent: int
+    watchdog_trips: int
+    resets: int
+    tx_frames_overflowed: int
+    injected: FaultCounters
+
+
+_TIME_EPS_S = 1e-9
+_DERIVED_COUNTERS = ("frames_rx_ok", "frames_rx_bad", "rx_bytes_dropped", "injected")
+
+
+def _wrap_i32(x: int) -> int:
+    return ((x + (1 << 31)) % (1 << 32)) - (1 << 31)
+
+
+class FirmwareEmulator(FaultCommands):
+    """The motor controller's protocol state machine; time is always passed in.
+
+    Thread-safe: every public method holds an internal lock, so a link thread can drive it
+    while another thread injects faults or reads state.
+    """
+
+    def __init__(
+        self,
+        plant: Plant,
+        *,
+        telemetry_period_s: float = 0.01,
+        watchdog_ms: int = 200,
+        faults: FaultConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        n = plant.motor_count
+        if not (isinstance(n, int) and 1 <= n <= MAX_MOTORS):
+            raise ValueError(f"plant.motor_count={n!r}: must be an int in 1..{MAX_MOTORS}")
+        p = telemetry_period_s
+        if not (isinstance(p, int | float) and math.isfinite(p) and 0.001 <= p <= 10.0):
+            raise ValueError(f"telemetry_period_s={p!r}: must be finite and in [0.001, 10]")
+        if not (isinstance(watchdog_ms, int) and WATCHDOG_MIN_MS <= watchdog_ms <= WATCHDOG_MAX_MS):
+            rule = f"must be an int in {WATCHDOG_MIN_MS}..{WATCHDOG_MAX_MS}"
+            raise ValueError(f"watchdog_ms={watchdog_ms!r}: {rule}")
+        self._lock = threading.RLock()
+        self._plant = plant
+        self._n = n
+        self._period_s = float(p)
+        self._default_watchdog_ms = watchdog_ms
+        self._injector = FaultInjector(faults, seed=seed)
+        self._now_s: float | None = None
+        self._out: deque[tuple[float, bytes]] = deque()
+        own = (f.name for f in fields(FirmwareCounters) if f.name not in _DERIVED_COUNTERS)
+        self._c: dict[str, int] = dict.fromkeys(own, 0)
+        self._reader = FrameReader()
+        # Per-boot state, (re)initialised by _reboot().
+        self._state: ControllerState
+        self._faults: Fault
+        self._duty_counts: tuple[int, ...]
+        self._duty_float: tuple[float, ...]
+        self._last_seq: int | None
+        self._wd_ref_s: float
+        self._watchdog_ms: int
+        self._last_cmd: tuple[int, int, int] | None
+        self._last_reply: bytes
+        self._boot_s: float
+        self._tel_index: int
+        self._encoder_offset: tuple[int, ...]
+        self._reboot(Fault.NONE)
+
+    # --- host-facing I/O -----------------------------------------------------------------
+    def receive(self, data: bytes, now_s: float) -> None:
+        """Handle bytes from the host at now_s (time is first advanced to now_s)."""
+        with self._lock:
+            self.advance(now_s)
+            for msg in self._reader.feed(self._injector.corrupt_rx(bytes(data))):
+                self._handle(msg)
+
+    def advance(self, now_s: float) -> None:
+        """Step the plant to now_s, firing watchdog and telemetry events in time order."""
+        with self._lock:
+            last = self._now_s
+            if not (isinstance(now_s, int | float) and math.isfinite(now_s)):
+                raise ValueError(f"now_s={now_s!r}: must be finite")
+            if last is None:
+                self._now_s = float(now_s)
+                self._boot_s = float(now_s)
+                return
+            if now_s < last:
+                raise ValueError(f"now_s={now_s!r}: must not be earlier than {last!r}")
+            while True:
+                t_tel = self._boot_s + self._tel_index * self._period_s
+                t_wd = self._watchdog_deadline_s()
+                t_evt = min(t_tel, t_wd)
+                # 1 ns slack: boot + k * period rounds differently from a caller's sum.
+                if t_evt > now_s + _TIME_EPS_S:
+                    break
+                self._step_plant_to(min(t_evt, now_s))
+                if t_wd <= t_evt and self._state is ControllerState.ARMED:
+                    self._trip_watchdog()
+                if t_tel <= t_evt:
+                    self._tel_index += 1
+                    self._c["telemetry_sent"] += 1
+                    self._enqueue(encode(self._telemetry()))
+            self._step_plant_to(float(now_s))
+
+    def take_output(self) -> bytes:
+        """Bytes due for the host by the current time, after drop/garble injection."""
+        with self._lock:
+            now = self._now_s if self._now_s is not None else -math.inf
+            chunks: list[bytes] = []
+            while self._out and self._out[0][0] <= now:
+                chunks.append(self._injector.corrupt_tx(self._out.popleft()[1]))
+            return b"".join(chunks)
+
+    # --- runtime fault commands (inject_garble & co. come from FaultCommands) ----------
+    def inject_fault(self, fault: Fault) -> None:
+        """Latch `fault` (e.g. OVERCURRENT) as if the hardware raised it: FAULT, duty zero."""
+        with self._lock:
+            if fault == Fault.NONE:
+                return
+            self._faults |= fault
+            if self._state is not ControllerState.ESTOP:
+                self._state = ControllerState.FAULT
+            self._zero_duty()
+
+    def reset_mid_frame(self) -> None:
+        """Send the first half of a telemetry frame, then reboot with Fault.RESET latched."""
+        with self._lock:
+            frame = encode(self._telemetry())
+            self._enqueue(frame[: len(frame) // 2])
+            self._c["resets"] += 1
+            self._reboot(Fault.RESET)
+
+    def power_on(self) -> None:
+        """Reboot to the power-on state without Fault.RESET; pending output is lost."""
+        with self._lock:
+            self._out.clear()
+            self._c["resets"] += 1
+            self._reboot(Fault.NONE)
+
+    # --- observable state ----------------------------------------------------------------
+    @property
+    def state(self) -> ControllerState:
+        return self._state
+
+    @property
+    def faults(self) -> Fault:
+        return self._faults
+
+    @property
+    def applied_duty(self) -> tuple[float, ...]:
+        """Duty driving the plant, in [-1, 1] per motor."""
+        return tuple(counts_to_duty(c) for c in self._duty_counts)
+
+    @property
+    def applied_duty_counts(self) -> tuple[int, ...]:
+        """Duty driving the plant, in int16 counts (±DUTY_FULL_SCALE = ±100 %)."""
+        return self._duty_counts
+
+    @property
+    def watchdog_ms(self) -> int:
+        return self._watchdog_ms
+
+    @property
+    def motor_count(self) -> int:
+        return self._n
+
+    @property
+    def last_seq(self) -> int | None:
+        """Seq of the newest accepted setpoint since boot/HELLO, None if there is none."""
+        return self._last_seq
+
+    @property
+    def now_s(self) -> float | None:
+        """The latest time passed in, None before the first call."""
+        return self._now_s
+
+    @property
+    def counters(self) -> FirmwareCounters:
+        with self._lock:
+            r = self._reader
+            return FirmwareCounters(
+                frames_rx_ok=r.frames_ok,
+                frames_rx_bad=r.frames_bad,
+                rx_bytes_dropped=r.bytes_dropped,
+                injected=self._injector.counters,
+                **self._c,
+            )
+
+    # --- internals -----------------------------------------------------------------------
+    def _reboot(self, faults: Fault) -> None:
+        self._reader.reset()  # a partial frame is lost; the reader's counters are kept
+        self._state = ControllerState.DISARMED
+        self._faults = faults
+        self._zero_duty()
+        self._last_seq = None
+        self._wd_ref_s = self._now()
+        self._watchdog_ms = self._default_watchdog_ms
+        self._last_cmd = None
+        self._last_reply = b""
+        self._boot_s = self._now()
+        self._tel_index = 1
+        self._encoder_offset = self._plant.encoder_counts()
+
+    def _now(self) -> float:
+        return self._now_s if self._now_s is not None else 0.0
+
+    def _watchdog_deadline_s(self) -> float:
+        if self._state is not ControllerState.ARMED:
+            return math.inf
+        return self._wd_ref_s + self._watchdog_ms / 1000.0
+
+    def _step_plant_to(self, t_s: float) -> None:
+        t0 = self._now()
+        span = t_s - t0
+        if span > 0.0:
+            steps = max(1, math.ceil(span / MAX_SUBSTEP_S - 1e-9))
+            dt = span / steps
+            for _ in range(steps):
+                self._plant.step(self._duty_float, dt)
+            self._now_s = t_s
+
+    def _set_duty(self, counts: tuple[int, ...]) -> None:
+        self._duty_counts = counts
+        self._duty_float = tuple(counts_to_duty(c) for c in counts)
+
+    def _zero_duty(self) -> None:
+        self._set_duty((0,) * self._n)
+
+    def _trip_watchdog(self) -> None:
+        self._zero_duty()
+        self._state = ControllerState.FAULT
+        self._faults |= Fault.LINK
+        self._c["watchdog_trips"] += 1
+
+    def _telemetry(self) -> Telemetry:
+        enc = self._plant.encoder_counts()
+        return Telemetry(
+            last_seq=self._last_seq if self._last_seq is not None else 0,
+            time_us=round((self._now() - self._boot_s) * 1e6) % (1 << 32),
+            encoders=tuple(_wrap_i32(e - o) for e, o in zip(enc, self._encoder_offset, strict=True)),
+            duty=self._duty_counts,
+            faults=self._faults,
+            state=self._state,
+        )
+
+    def _enqueue(self, frame: bytes) -> None:
+        if self._injector.silence(frame):
+            return
+        if len(self._out) >= MAX_PENDING_FRAMES:
+            self._c["tx_frames_overflowed"] += 1
+            return
+        self._out.append((self._now() + self._injector.config.reply_delay_s, frame))
+
+    def _handle(self, msg: Message) -> None:
+        if isinstance(msg, Setpoint):
+            self._handle_setpoint(msg)
+        elif isinstance(msg, Command):
+            key = (msg.seq, int(msg.code), msg.arg)
+            if key == self._last_cmd:
+                self._c["commands_duplicate"] += 1
+                self._enqueue(self._last_reply)
+                return
+            self._c["commands_executed"] += 1
+            reply = encode(self._execute(msg))
+            self._last_cmd = key
+            self._last_reply = reply
+            self._enqueue(reply)
+        else:
+            self._c["messages_unexpected"] += 1
+
+    def _handle_setpoint(self, sp: Setpoint) -> None:
+        if len(sp.duty) != self._n:
+            self._c["setpoints_wrong_motor_count"] += 1
+            return
+        if self._last_seq is not None and not seq_newer(sp.seq, self._last_seq):
+            self._c["setpoints_stale"] += 1
+            return
+        self._c["setpoints_accepted"] += 1
+        self._last_seq = sp.seq
+        self._wd_ref_s = self._now()
+        if self._state is ControllerState.ARMED and sp.enable:
+            self._set_duty(sp.duty)  # Setpoint already validated each to ±DUTY_FULL_SCALE
+        else:
+            self._zero_duty()
+
+    def _ack(self, cmd: Command) -> Ack:
+        return Ack(seq=cmd.seq, code=cmd.code, state=self._state, faults=self._faults)
+
+    def _execute(self, cmd: Command) -> Ack | Nak:
+        code = cmd.code
+        if code == CommandCode.HELLO:
+            self._last_seq = None
+            return Ack(
+                seq=cmd.seq, code=code, state=self._state, faults=self._faults,
+                version=PROTOCOL_VERSION, motor_count=self._n, schema_hash=SCHEMA_HASH,
+            )
+        if code == CommandCode.ARM:
+            if self._faults != Fault.NONE:
+                return Nak(seq=cmd.seq, code=code, reason=NakReason.LATCHED)
+            if self._state is not ControllerState.DISARMED:
+                return Nak(seq=cmd.seq, code=code, reason=NakReason.BAD_STATE)
+            self._state = ControllerState.ARMED
+            self._wd_ref_s = self._now()
+            self._zero_duty()
+            return self._ack(cmd)
+        if code == CommandCode.DISARM:
+            if self._state is ControllerState.ARMED:
+                self._state = ControllerState.DISARMED
+                self._zero_duty()
+            return self._ack(cmd)
+        if code == CommandCode.CLEAR_FAULT:
+            self._faults = Fault.NONE
+            self._state = ControllerState.DISARMED
+            self._zero_duty()
+            return self._ack(cmd)
+        if code == CommandCode.SET_WATCHDOG:
+            if not WATCHDOG_MIN_MS <= cmd.arg <= WATCHDOG_MAX_MS:
+                return Nak(seq=cmd.seq, code=code, reason=NakReason.BAD_ARGUMENT)
+            self._watchdog_ms = cmd.arg
+            return self._ack(cmd)
+        if code == CommandCode.ESTOP:
+            self._state = ControllerState.ESTOP
+            self._faults |= Fault.ESTOP
+            self._zero_duty()
+            return self._ack(cmd)
+        # Unreachable with protocol.FrameReader (it drops frames with an unknown code), kept
+        # so a future code without a handler is answered instead of ignored.
+        return Nak(seq=cmd.seq, code=code, reason=NakReason.UNKNOWN_COMMAND)

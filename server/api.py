@@ -1,0 +1,393 @@
+"""HTTP routes of the console (OpenAPI at /docs). State-changing routes need the control lease
+(header ``X-Client-Id`` names the client, default ``api``); e-stop never does."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+import orjson
+from fastapi import APIRouter, Header, HTTPException, Query, Request, Response
+from fastapi.responses import ORJSONResponse, PlainTextResponse
+
+from planner.errors import InvalidParameter
+from planner.params import MotionParams
+from planner.plan import WaypointMode
+from planner.waypoints import Waypoint
+from server.api_models import ParamSetIn, ParamsIn, PathIn, PlanRequest, RunRequest, TakeControl, WaypointIn
+from server.export import columns_dict, run_csv, run_mcap
+from server.plan_json import plan_summary
+from server.service import ConsoleService
+from server.storage import NotFound, StorageError
+from web.service import Busy, NotOwner, Rejected, ServiceError
+
+router = APIRouter(prefix="/api", default_response_class=ORJSONResponse)
+ClientId = Annotated[str, Header(alias="X-Client-Id", max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")]
+
+
+def _svc(request: Request) -> ConsoleService:
+    svc: ConsoleService = request.app.state.service
+    return svc
+
+
+def _field_error(field: str, msg: str, status: int = 422) -> HTTPException:
+    return HTTPException(
+        status,
+        detail=[
+            {
+                "loc": ["body", *field.replace("]", "").replace("[", ".").split(".")],
+                "msg": msg,
+                "type": "value_error",
+            }
+        ],
+    )
+
+
+def service_errors(exc: Exception) -> HTTPException:
+    if isinstance(exc, NotOwner):
+        return HTTPException(409, detail=str(exc))
+    if isinstance(exc, Busy):
+        return HTTPException(409, detail=str(exc))
+    if isinstance(exc, Rejected | InvalidParameter):
+        if isinstance(exc, InvalidParameter):
+            return _field_error(exc.field, str(exc))
+        return HTTPException(422, detail=str(exc))
+    if isinstance(exc, NotFound):
+        return HTTPException(404, detail=str(exc))
+    return HTTPException(400, detail=str(exc))
+
+
+def _waypoints(items: list[WaypointIn]) -> list[Waypoint]:
+    return [Waypoint(w.x_m, w.y_m, math.radians(w.heading_deg)) for w in items]
+
+
+def _params(p: ParamsIn) -> MotionParams:
+    try:
+        return MotionParams.from_json(p.model_dump())
+    except InvalidParameter as exc:
+        raise _field_error(f"params.{exc.field}", str(exc)) from None
+
+
+def _pose(p: Any) -> dict[str, float] | None:
+    if p is None:
+        return None
+    return {"x_m": p.x_m, "y_m": p.y_m, "heading_deg": math.degrees(p.heading_rad)}
+
+
+def status_dict(svc: ConsoleService) -> dict[str, Any]:
+    st = svc.status()
+    return {
+        "link": st.link,
+        "controller_state": st.controller,
+        "mode": st.mode,
+        "estopped": st.estopped,
+        "pose": _pose(st.pose),
+        "duty": list(st.duty),
+        "active_run": None
+        if st.run is None
+        else {
+            "id": st.run.run_id,
+            "kind": st.run.kind,
+            "elapsed_s": st.run.elapsed_s,
+            "planned_s": st.run.planned_s,
+            "planned_pose": _pose(st.run.planned_pose),
+        },
+        "owner": st.owner,
+        "link_stats": {
+            "rtt_ms": st.rtt_ms,
+            "crc_errors": st.crc_errors,
+            "frames_sent": st.frames_sent,
+            "frames_received": st.frames_received,
+        },
+        "last_run_id": st.last_run_id,
+        "message": st.message,
+    }
+
+
+@router.get("/status")
+def get_status(request: Request) -> dict[str, Any]:
+    """Link, controller state, mode, pose, active run and owner."""
+    return status_dict(_svc(request))
+
+
+@router.post("/plan")
+def post_plan(body: PlanRequest, request: Request) -> Response:
+    """Plan waypoints; returns the segment table of ``omniball plan --json`` plus sampled arrays."""
+    svc = _svc(request)
+    params = _params(body.params) if body.params else None
+    try:
+        plan = svc.plan(
+            _waypoints(body.waypoints), WaypointMode(body.mode), params=params, dt_s=body.dt_ms / 1000.0
+        )
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+    out: dict[str, Any] = plan_summary(plan)
+    if body.samples:
+        out["arrays"] = {
+            "t_s": plan.t,
+            "x_m": plan.x,
+            "y_m": plan.y,
+            "heading_deg": plan.theta * (180.0 / math.pi),
+            "vx_m_s": plan.vx,
+            "vy_m_s": plan.vy,
+            "wz_deg_s": plan.wz * (180.0 / math.pi),
+            "duty": plan.duty,
+            "saturated": plan.saturated,
+        }
+    return Response(orjson.dumps(out, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
+
+
+# -- paths --------------------------------------------------------------------------------------
+
+
+def _path_out(p: Any) -> dict[str, Any]:
+    return {
+        "id": p.path_id,
+        "version": p.version,
+        "name": p.name,
+        "waypoints": p.waypoints,
+        "created_at": p.created_at,
+    }
+
+
+@router.get("/paths")
+def list_paths(request: Request) -> list[dict[str, Any]]:
+    return [_path_out(p) for p in _svc(request).db.list_paths()]
+
+
+@router.post("/paths", status_code=201)
+def create_path(body: PathIn, request: Request, client: ClientId = "api") -> dict[str, Any]:
+    svc = _svc(request)
+    try:
+        info = svc.save_path(body.name, _waypoints(body.waypoints), client)
+        return _path_out(svc.db.get_path(info.path_id))
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+
+
+@router.get("/paths/{path_id}")
+def get_path(path_id: int, request: Request) -> dict[str, Any]:
+    try:
+        return _path_out(_svc(request).db.get_path(path_id))
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+
+
+@router.put("/paths/{path_id}")
+def put_path(path_id: int, body: PathIn, request: Request, client: ClientId = "api") -> dict[str, Any]:
+    svc = _svc(request)
+    try:
+        svc.db.get_path(path_id)
+        info = svc.save_path(body.name, _waypoints(body.waypoints), client, path_id=path_id)
+        return _path_out(svc.db.get_path(info.path_id))
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+
+
+@router.delete("/paths/{path_id}", status_code=204)
+def delete_path(path_id: int, request: Request, client: ClientId = "api") -> Response:
+    svc = _svc(request)
+    try:
+        svc._require_owner(client)
+        svc.db.delete_path(path_id)
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+    except StorageError as exc:
+        raise HTTPException(409, detail=str(exc)) from None
+    return Response(status_code=204)
+
+
+# -- parameter sets -----------------------------------------------------------------------------
+
+
+def _ps_out(p: Any) -> dict[str, Any]:
+    return {
+        "id": p.id,
+        "name": p.name,
+        "params": p.params,
+        "provenance": p.provenance.value,
+        "calibration_id": p.calibration_id,
+        "parent_id": p.parent_id,
+        "created_at": p.created_at,
+        "active": p.active,
+    }
+
+
+@router.get("/params")
+def list_params(request: Request) -> list[dict[str, Any]]:
+    return [_ps_out(p) for p in _svc(request).db.list_param_sets()]
+
+
+@router.post("/params", status_code=201)
+def create_params(body: ParamSetIn, request: Request, client: ClientId = "api") -> dict[str, Any]:
+    """Store a new immutable version (never an overwrite); optionally activate it."""
+    svc = _svc(request)
+    params = _params(body.params)
+    try:
+        info = svc.save_params(params, body.name, client)
+        if body.activate:
+            svc.activate_params(info.param_set_id, client)
+        return _ps_out(svc.db.get_param_set(info.param_set_id))
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+
+
+@router.post("/params/{param_set_id}/activate")
+def activate_params(param_set_id: int, request: Request, client: ClientId = "api") -> dict[str, Any]:
+    svc = _svc(request)
+    try:
+        svc.db.get_param_set(param_set_id)
+        svc.activate_params(param_set_id, client)
+        return _ps_out(svc.db.get_param_set(param_set_id))
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+
+
+# -- runs ---------------------------------------------------------------------------------------
+
+
+def _run_out(r: Any) -> dict[str, Any]:
+    return {
+        "id": r.id,
+        "kind": r.kind.value,
+        "status": r.status.value,
+        "started_at": r.started_at,
+        "ended_at": r.ended_at,
+        "path_id": r.path_id,
+        "path_version": r.path_version,
+        "param_set_id": r.param_set_id,
+        "geometry_id": r.geometry_id,
+        "metrics": r.metrics,
+        "meta": r.meta,
+    }
+
+
+@router.post("/runs", status_code=201)
+def create_run(body: RunRequest, request: Request, client: ClientId = "api") -> dict[str, Any]:
+    """Start a run from ``waypoints`` or a stored ``path_id``; 409 while another is running."""
+    if (body.waypoints is None) == (body.path_id is None):
+        raise _field_error("waypoints", "give exactly one of waypoints or path_id")
+    svc = _svc(request)
+    try:
+        rid = svc.start_run(
+            _waypoints(body.waypoints) if body.waypoints else [],
+            WaypointMode(body.mode),
+            client,
+            path_id=body.path_id,
+        )
+    except Rejected as exc:
+        if body.path_id is not None and "no such path" in str(exc):
+            raise HTTPException(404, detail=str(exc)) from None
+        raise service_errors(exc) from None
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+    return {"id": rid, "status": "running"}
+
+
+@router.get("/runs")
+def list_runs(
+    request: Request,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    kind: Annotated[str | None, Query(pattern="^(plan|jog|calibration|experiment)$")] = None,
+) -> list[dict[str, Any]]:
+    return [_run_out(r) for r in _svc(request).db.list_runs(limit=limit, kind=kind)]
+
+
+@router.get("/runs/{run_id}")
+def get_run(run_id: int, request: Request) -> dict[str, Any]:
+    try:
+        return _run_out(_svc(request).db.get_run(run_id))
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+
+
+@router.get("/runs/{run_id}/samples")
+def get_samples(run_id: int, request: Request) -> Response:
+    """Stored samples, column-major; NaN (no measurement) is null."""
+    try:
+        table = _svc(request).db.load_samples(run_id)
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+    return Response(orjson.dumps(columns_dict(table)), media_type="application/json")
+
+
+@router.post("/runs/{run_id}/abort")
+def abort_run(run_id: int, request: Request, client: ClientId = "api") -> dict[str, Any]:
+    svc = _svc(request)
+    try:
+        svc.db.get_run(run_id)
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+    active = svc.loop.snapshot().run_id
+    if active != run_id:
+        raise HTTPException(409, detail=f"run {run_id} is not in progress")
+    try:
+        svc.abort_run(client)
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+    return {"id": run_id, "status": "aborting"}
+
+
+@router.get("/runs/{run_id}/export", response_model=None)
+def export_run(
+    run_id: int, request: Request, format: Annotated[str, Query(pattern="^(csv|mcap)$")] = "csv"
+) -> Response:
+    """CSV, or MCAP with JSON-schema channels and run metadata (opens in Foxglove)."""
+    db = _svc(request).db
+    try:
+        run = db.get_run(run_id)
+        table = db.load_samples(run_id)
+    except NotFound as exc:
+        raise HTTPException(404, detail=str(exc)) from None
+    name = f"omniball-run-{run_id}.{format}"
+    headers = {"Content-Disposition": f'attachment; filename="{name}"'}
+    if format == "csv":
+        return PlainTextResponse(run_csv(table), media_type="text/csv", headers=headers)
+    return Response(run_mcap(db, run, table), media_type="application/octet-stream", headers=headers)
+
+
+# -- e-stop and control -------------------------------------------------------------------------
+
+
+@router.post("/estop")
+def estop(request: Request, client: ClientId = "api") -> dict[str, Any]:
+    """Zero duty and latched ESTOP to the controller; allowed for every client."""
+    _svc(request).estop(client)
+    return {"estopped": True}
+
+
+@router.post("/estop/clear")
+def estop_clear(request: Request, client: ClientId = "api") -> dict[str, Any]:
+    try:
+        _svc(request).clear_estop(client)
+    except ServiceError as exc:
+        raise service_errors(exc) from None
+    return {"estopped": False}
+
+
+@router.post("/control")
+def take_control(body: TakeControl, request: Request, client: ClientId = "api") -> dict[str, Any]:
+    """Acquire the control lease; with ``takeover`` take it from another client (logged)."""
+    svc = _svc(request)
+    if body.takeover:
+        svc.take_control(client)
+    else:
+        try:
+            svc._require_owner(client)
+        except ServiceError as exc:
+            raise service_errors(exc) from None
+    return {"owner": svc.owner()}
+
+
+@router.get("/events")
+def list_events(request: Request, limit: Annotated[int, Query(ge=1, le=10000)] = 200) -> list[dict[str, Any]]:
+    return [
+        {"id": e.id, "t": e.t, "kind": e.kind.value, "run_id": e.run_id, "detail": e.detail}
+        for e in _svc(request).db.list_events(limit=limit)
+    ]

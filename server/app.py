@@ -1,0 +1,106 @@
+"""The composition root: builds storage, hardware, service, API and the viser page.
+
+``create_app(settings)`` returns a FastAPI app whose lifespan starts everything in order and
+stops it in reverse; viser runs its own server thread beside uvicorn.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+from fastapi import FastAPI, Query
+from fastapi.responses import HTMLResponse
+
+from planner.geometry import preset
+from server.api import router
+from server.hardware import build_hardware
+from server.security import install, load_or_create_token
+from server.service import ConsoleService
+from server.settings import Settings
+from server.storage import open_database
+from server.ws import ws_router
+
+STATIC = Path(__file__).resolve().parent.parent / "web" / "static"
+
+
+def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
+    token: str | None = None
+    if not settings.is_loopback:
+        token, created = load_or_create_token(settings.token_path)
+        if created and announce:
+            print(f"access token (shown once, stored in {settings.token_path}): {token}", flush=True)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        db = open_database(settings.db)
+        hardware = None
+        page = None
+        service = None
+        try:
+            hardware = build_hardware(settings, preset(settings.geometry))
+            host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+            service = ConsoleService(settings, db, hardware, api_base=f"http://{host}:{settings.http_port}")
+            service.access_token = token
+            service.start()
+            app.state.service = service
+            if settings.viser:
+                from web.page import ConsolePage
+
+                page = ConsolePage(service, host=settings.host, port=settings.viser_port)
+                page.start()
+                app.state.page = page
+                app.state.origins |= {
+                    f"http://{h}:{page.port}" for h in ("127.0.0.1", "localhost", settings.host)
+                }
+            if announce:
+                viser_url = f"http://{host}:{page.port}/" if page else "(viser disabled)"
+                print(f"omniball console: {viser_url}", flush=True)
+                print(f"API docs:         http://{host}:{settings.http_port}/docs", flush=True)
+                print(f"robot:            {settings.robot.value} on {hardware.device}", flush=True)
+        except Exception as exc:
+            eprint(f"error: cannot start the console: {exc}")
+            _shutdown(page, service, hardware, db)
+            raise
+        try:
+            yield
+        finally:
+            _shutdown(page, service, hardware, db)
+
+    app = FastAPI(title="omniball console API", version="0.1.0", lifespan=lifespan)
+    install(app, settings, token)
+    app.include_router(router)
+    app.include_router(ws_router)
+
+    @app.get("/pad", response_class=HTMLResponse, include_in_schema=False)
+    def pad(client: str = Query("api", max_length=64), key: str = Query("", max_length=64)) -> HTMLResponse:
+        """The on-screen joystick page; it reads its socket parameters from its own URL."""
+        path = STATIC / "pad.html"
+        if not path.exists():
+            return HTMLResponse("<p>pad page missing</p>", status_code=404)
+        return HTMLResponse(path.read_text(encoding="utf-8"))
+
+    return app
+
+
+def _shutdown(page: object, service: ConsoleService | None, hardware: object, db: object) -> None:
+    """Stop in reverse order of start; each step runs even if an earlier one fails."""
+    steps = [
+        getattr(page, "stop", None),
+        getattr(service, "close", None),
+        getattr(hardware, "close", None),
+        getattr(db, "close", None),
+    ]
+    for step in steps:
+        if step is None:
+            continue
+        try:
+            step()
+        except Exception as exc:  # noqa: BLE001 - keep shutting the rest down
+            eprint(f"warning: during shutdown: {exc}")
+
+
+def eprint(msg: str) -> None:
+    print(msg, file=sys.stderr)

@@ -1,0 +1,86 @@
+"""``omniball serve``: the console on the simulated robot (default) or real hardware."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import Any
+
+from server.cli import UsageError
+from server.settings import SettingsError, load_settings
+
+
+def register(sub: argparse._SubParsersAction[Any]) -> None:
+    p = sub.add_parser("serve", help="start the console (API + 3D page)")
+    p.add_argument("--config", help="TOML settings file (also OMNIBALL_CONFIG)")
+    p.add_argument(
+        "--robot", choices=["sim", "serial"], help="sim (default): simulated robot on a pty; serial: hardware"
+    )
+    p.add_argument("--device", help="serial device or pyserial URL for --robot serial (e.g. /dev/ttyUSB0)")
+    p.add_argument("--baud", type=int, help="serial baud rate (default 115200)")
+    p.add_argument("--preset", help="simulated robot truth preset: atom (default) or ideal")
+    p.add_argument("--truth", help="simulated robot truth JSON file")
+    p.add_argument("--geometry", help="drive geometry preset (default diamond-4)")
+    p.add_argument("--db", help="SQLite file (default omniball.db)")
+    p.add_argument("--host", help="bind address (default 127.0.0.1; others need the access token)")
+    p.add_argument("--http-port", type=int, help="API port (default 8000)")
+    p.add_argument("--viser-port", type=int, help="3D page port (default 8080)")
+    p.add_argument("--no-viser", action="store_true", help="API only, no 3D page")
+    p.set_defaults(handler=run)
+
+
+def _port_free(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+class _NoTraceback(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        # Startup failures are printed as one line by the lifespan; keep tracebacks out.
+        return not str(record.getMessage()).startswith("Traceback")
+
+
+def _quiet_tracebacks() -> None:
+    logging.getLogger("uvicorn.error").addFilter(_NoTraceback())
+
+
+def run(args: argparse.Namespace) -> int:
+    flags = {
+        k: getattr(args, k)
+        for k in (
+            "robot",
+            "device",
+            "baud",
+            "preset",
+            "truth",
+            "geometry",
+            "db",
+            "host",
+            "http_port",
+            "viser_port",
+        )
+    }
+    if args.no_viser:
+        flags["viser"] = False
+    try:
+        settings = load_settings(flags, config=args.config)
+    except SettingsError as exc:
+        raise UsageError(str(exc)) from None
+    import uvicorn
+
+    from server.app import create_app
+
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.http_port, log_level="warning", ws="websockets-sansio"
+    )
+    server = uvicorn.Server(config)
+    server.run()
+    return 0 if server.started else 2

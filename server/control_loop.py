@@ -1,0 +1,398 @@
+"""The control loop: one thread at a fixed rate with absolute-deadline scheduling.
+
+Each tick it picks the command source (plan samples, jog limiter, abort ramp, or zero), sends
+the duty to the driver, reads the measured pose and telemetry, and records one sample row for
+the active run. E-stop is applied from the caller's thread at once (zero duty + ESTOP command)
+and then held by the loop, so it takes effect within one period whatever the loop is doing.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from drivers.motor_driver import LinkState, MotorDriver
+from drivers.pose_source import PoseSource
+from drivers.protocol import ControllerState
+from planner.geometry import DriveGeometry, mix
+from planner.limiter import limit_twist
+from planner.params import DofLimits, MotionParams
+from planner.plan import Plan
+from planner.state import Pose2D, Twist2D
+from server.metrics import RunRecorder
+
+
+class LoopMode(StrEnum):
+    IDLE = "idle"
+    RUN = "run"
+    JOG = "jog"
+    ABORTING = "aborting"
+
+
+class EndStatus(StrEnum):
+    COMPLETED = "completed"
+    ABORTED = "aborted"
+    ESTOPPED = "estopped"
+    FAULTED = "faulted"
+
+
+class LoopBusy(Exception):
+    """A run or jog is active, or the robot is e-stopped."""
+
+
+@dataclass(frozen=True, slots=True)
+class LoopSnapshot:
+    """What the loop is doing now. Times in s, poses in m and rad, duty in [-1, 1]."""
+
+    mode: LoopMode
+    estopped: bool
+    run_id: int | None
+    run_kind: str | None
+    elapsed_s: float
+    planned_s: float
+    planned_pose: Pose2D | None
+    measured_pose: Pose2D | None
+    command: Twist2D
+    duty: tuple[float, ...]
+    tick: int
+    last_fault: str | None
+
+
+FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder], None]
+
+JOG_DEADMAN_S = 0.25
+JOG_IDLE_END_S = 2.0
+SETTLE_S = 0.6
+
+
+class ControlLoop:
+    """Owns the duty stream to ``driver``. Thread-safe; every public method may be called from
+    any thread. ``on_finish`` runs on a separate bookkeeping thread, never on the loop."""
+
+    def __init__(
+        self,
+        driver: MotorDriver,
+        pose_source: PoseSource,
+        geometry: DriveGeometry,
+        jog_limits: MotionParams,
+        on_finish: FinishCallback,
+        *,
+        rate_hz: float = 100.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._driver = driver
+        self._pose = pose_source
+        self._geometry = geometry
+        self._jog_limits = jog_limits
+        self._on_finish = on_finish
+        self._period = 1.0 / rate_hz
+        self._clock = clock
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._mode = LoopMode.IDLE
+        self._estopped = False
+        self._run_id: int | None = None
+        self._run_kind: str | None = None
+        self._plan: Plan | None = None
+        self._params: MotionParams = jog_limits
+        self._t0 = 0.0
+        self._end_at: float | None = None
+        self._end_status = EndStatus.COMPLETED
+        self._cmd = Twist2D(0.0, 0.0, 0.0)
+        self._jog_target = Twist2D(0.0, 0.0, 0.0)
+        self._jog_last_msg = -math.inf
+        self._jog_zero_since: float | None = None
+        self._duty: tuple[float, ...] = (0.0,) * geometry.motor_count
+        self._planned_pose: Pose2D | None = None
+        self._measured: Pose2D | None = None
+        self._recorder: RunRecorder | None = None
+        self._tick = 0
+        self._last_fault: str | None = None
+        self._period_errors: list[float] = []
+        self._finisher = _Finisher()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run_loop, name="omniball-control", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        with self._lock:
+            if self._run_id is not None:
+                self._finish(EndStatus.ABORTED)
+        self._finisher.close()
+        try:
+            self._driver.stop()
+        except Exception:  # noqa: BLE001 - shutting down; the driver's close() zeroes again
+            pass
+
+    def set_geometry(self, geometry: DriveGeometry) -> None:
+        with self._lock:
+            if self._mode is not LoopMode.IDLE:
+                raise LoopBusy("cannot change the geometry while the robot is moving")
+            self._geometry = geometry
+            self._duty = (0.0,) * geometry.motor_count
+
+    def period_errors_s(self) -> list[float]:
+        """Absolute period errors of the recent ticks (s), for benchmarks."""
+        with self._lock:
+            return list(self._period_errors)
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def start_plan(self, plan: Plan, run_id: int, recorder: RunRecorder, kind: str = "plan") -> None:
+        with self._lock:
+            self._require_free()
+            self._plan = plan
+            self._params = plan.params
+            self._begin(run_id, kind, recorder, LoopMode.RUN)
+
+    def start_jog(self, run_id: int, recorder: RunRecorder, params: MotionParams) -> None:
+        with self._lock:
+            self._require_free()
+            self._plan = None
+            self._params = params
+            self._jog_zero_since = None
+            self._begin(run_id, "jog", recorder, LoopMode.JOG)
+            self._planned_pose = self._measured
+
+    def jog(self, vx: float, vy: float, wz: float) -> bool:
+        """Set the normalised jog input (each in [-1, 1]). False if no jog session is active."""
+        lim = self._jog_limits
+        n = math.hypot(vx, vy)
+        if n > 1.0:
+            vx, vy = vx / n, vy / n
+        wz = max(-1.0, min(1.0, wz))
+        with self._lock:
+            if self._mode is not LoopMode.JOG:
+                return False
+            self._jog_target = Twist2D(
+                vx * lim.linear.max_speed, vy * lim.linear.max_speed, wz * lim.angular.max_speed
+            )
+            self._jog_last_msg = self._clock()
+            return True
+
+    def jog_release(self) -> None:
+        """The jog socket closed: ramp to zero now."""
+        with self._lock:
+            self._jog_target = Twist2D(0.0, 0.0, 0.0)
+            self._jog_last_msg = -math.inf
+
+    def abort(self) -> bool:
+        with self._lock:
+            if self._mode in (LoopMode.RUN, LoopMode.JOG):
+                self._mode = LoopMode.ABORTING
+                self._end_status = EndStatus.ABORTED
+                return True
+            return False
+
+    def estop(self) -> None:
+        """Zero duty and latched ESTOP now, from the caller's thread."""
+        with self._lock:
+            self._estopped = True
+            self._duty = (0.0,) * self._geometry.motor_count
+            self._cmd = Twist2D(0.0, 0.0, 0.0)
+        self._driver.estop()
+        with self._lock:
+            if self._run_id is not None and self._end_at is None:
+                self._end_status = EndStatus.ESTOPPED
+                self._mode = LoopMode.ABORTING
+                self._end_at = self._clock() + SETTLE_S
+
+    def clear_estop(self) -> None:
+        self._driver.clear_fault()
+        with self._lock:
+            self._estopped = False
+
+    def snapshot(self) -> LoopSnapshot:
+        with self._lock:
+            now = self._clock()
+            elapsed = now - self._t0 if self._run_id is not None else 0.0
+            return LoopSnapshot(
+                mode=self._mode,
+                estopped=self._estopped,
+                run_id=self._run_id,
+                run_kind=self._run_kind,
+                elapsed_s=elapsed,
+                planned_s=self._plan.duration_s if self._plan is not None else 0.0,
+                planned_pose=self._planned_pose if self._run_id is not None else None,
+                measured_pose=self._measured,
+                command=self._cmd,
+                duty=self._duty,
+                tick=self._tick,
+                last_fault=self._last_fault,
+            )
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _require_free(self) -> None:
+        if self._estopped:
+            raise LoopBusy("the robot is e-stopped; clear the e-stop first")
+        if self._run_id is not None:
+            raise LoopBusy(f"run {self._run_id} ({self._run_kind}) is in progress")
+
+    def _begin(self, run_id: int, kind: str, recorder: RunRecorder, mode: LoopMode) -> None:
+        self._run_id, self._run_kind, self._recorder = run_id, kind, recorder
+        self._mode = mode
+        self._t0 = self._clock()
+        self._end_at = None
+        self._end_status = EndStatus.COMPLETED
+        self._cmd = Twist2D(0.0, 0.0, 0.0)
+        self._last_fault = None
+
+    def _run_loop(self) -> None:
+        next_t = self._clock()
+        while not self._stop.is_set():
+            next_t += self._period
+            delay = next_t - self._clock()
+            if delay > 0:
+                time.sleep(delay)
+            now = self._clock()
+            lateness = now - next_t
+            if lateness > 5 * self._period:
+                next_t = now  # fell far behind (suspend, debugger): resync rather than burst
+            try:
+                self._step(now, lateness)
+            except Exception as exc:  # noqa: BLE001 - the loop must survive to keep zeroing
+                with self._lock:
+                    self._last_fault = f"control loop error: {exc}"
+                    if self._run_id is not None:
+                        self._finish(EndStatus.FAULTED)
+                try:
+                    self._driver.stop()
+                except Exception:  # noqa: BLE001, S110
+                    pass
+
+    def _step(self, now: float, lateness: float) -> None:
+        with self._lock:
+            self._tick += 1
+            errs = self._period_errors
+            errs.append(abs(lateness))
+            if len(errs) > 20000:
+                del errs[:10000]
+            duty = self._compute_duty(now)
+            self._duty = duty
+        if self._estopped:
+            self._driver.stop()
+        else:
+            self._driver.send_duty(duty)
+        sample = self._pose.latest()
+        status = self._driver.status()
+        with self._lock:
+            self._measured = sample.pose if sample is not None else None
+            if self._run_id is None or self._recorder is None:
+                return
+            self._recorder.record(
+                now - self._t0, self._planned_pose, self._cmd, duty, sample, status, self._t0
+            )
+            self._check_link(now, status.link, status.state)
+            if self._end_at is not None and now >= self._end_at:
+                self._finish(self._end_status)
+
+    def _check_link(self, now: float, link: LinkState, state: ControllerState | None) -> None:
+        if self._end_at is not None and self._end_status is not EndStatus.COMPLETED:
+            return
+        if self._estopped or state is ControllerState.ESTOP:
+            self._last_fault = "controller reports ESTOP"
+            self._end_status, self._end_at = EndStatus.ESTOPPED, now
+        elif link in (LinkState.DISCONNECTED, LinkState.STALE) or state is ControllerState.FAULT:
+            self._last_fault = f"link {link.value}, controller {state.name if state else 'unknown'}"
+            self._end_status, self._end_at = EndStatus.FAULTED, now
+            self._duty = (0.0,) * self._geometry.motor_count
+
+    def _compute_duty(self, now: float) -> tuple[float, ...]:
+        zero = (0.0,) * self._geometry.motor_count
+        if self._estopped or self._run_id is None:
+            self._cmd = Twist2D(0.0, 0.0, 0.0)
+            return zero
+        dt = self._period
+        if self._mode is LoopMode.RUN and self._plan is not None:
+            plan = self._plan
+            elapsed = now - self._t0
+            k = min(int(elapsed / plan.dt_s + 1e-9), plan.sample_count - 1)
+            self._planned_pose = Pose2D(float(plan.x[k]), float(plan.y[k]), float(plan.theta[k]))
+            if elapsed >= plan.duration_s:
+                self._cmd = Twist2D(0.0, 0.0, 0.0)
+                if self._end_at is None:
+                    self._end_at = self._t0 + plan.duration_s + SETTLE_S
+                return zero
+            self._cmd = Twist2D(float(plan.vx[k]), float(plan.vy[k]), float(plan.wz[k]))
+            return tuple(float(d) for d in plan.duty[k])
+        if self._mode is LoopMode.JOG:
+            target = self._jog_target
+            if now - self._jog_last_msg > JOG_DEADMAN_S:
+                target = Twist2D(0.0, 0.0, 0.0)
+            self._cmd = limit_twist(self._cmd, target, self._jog_params(), dt)
+            self._integrate_planned(dt)
+            moving = any(abs(c) > 1e-9 for c in (self._cmd.vx_m_s, self._cmd.vy_m_s, self._cmd.wz_rad_s))
+            if moving or now - self._jog_last_msg <= JOG_DEADMAN_S:
+                self._jog_zero_since = None
+            elif self._jog_zero_since is None:
+                self._jog_zero_since = now
+            elif now - self._jog_zero_since > JOG_IDLE_END_S:
+                self._end_status, self._end_at = EndStatus.COMPLETED, now
+        elif self._mode is LoopMode.ABORTING:
+            self._cmd = limit_twist(self._cmd, Twist2D(0.0, 0.0, 0.0), self._params, dt)
+            if all(abs(c) < 1e-9 for c in (self._cmd.vx_m_s, self._cmd.vy_m_s, self._cmd.wz_rad_s)):
+                if self._end_at is None:
+                    self._end_at = now + SETTLE_S
+                return zero
+        c = self._cmd
+        m = mix(self._geometry, np.array([c.vx_m_s]), np.array([c.vy_m_s]), np.array([c.wz_rad_s]))
+        return tuple(float(d) for d in m.duty[0])
+
+    def _jog_params(self) -> MotionParams:
+        lim, p = self._jog_limits, self._params
+        return MotionParams(
+            linear=DofLimits(lim.linear.max_speed, p.linear.accel, p.linear.decel),
+            angular=DofLimits(lim.angular.max_speed, p.angular.accel, p.angular.decel),
+        )
+
+    def _integrate_planned(self, dt: float) -> None:
+        # A jog has no plan; its "planned" pose is the commanded twist integrated from the
+        # pose where the jog began, so operator runs compare like planned ones.
+        from planner.state import propagate
+
+        base = self._planned_pose or self._measured or Pose2D(0.0, 0.0, 0.0)
+        self._planned_pose = propagate(base, self._cmd, dt)
+
+    def _finish(self, status: EndStatus) -> None:
+        run_id, recorder = self._run_id, self._recorder
+        plan = self._plan
+        self._run_id = None
+        self._recorder = None
+        self._mode = LoopMode.IDLE
+        self._end_at = None
+        self._plan = None
+        self._cmd = Twist2D(0.0, 0.0, 0.0)
+        self._planned_pose = None
+        if run_id is None or recorder is None:
+            return
+        planned_s = plan.duration_s if plan is not None else None
+        self._finisher.submit(lambda: self._on_finish(run_id, status, recorder.metrics(planned_s), recorder))
+
+
+class _Finisher:
+    """One bookkeeping thread so database writes never run on the control loop."""
+
+    def __init__(self) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="omniball-finish")
+
+    def submit(self, fn: Callable[[], None]) -> None:
+        self._pool.submit(fn)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)

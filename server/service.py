@@ -1,0 +1,508 @@
+"""ConsoleService: the one robot service behind the HTTP API and the page (web.service.RobotService).
+
+It owns the storage, the hardware, the control loop and the control lease. Every method is
+thread-safe: FastAPI handlers and viser callbacks (a thread pool) call it concurrently.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import math
+import secrets
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+from drivers.motor_driver import LinkState
+from planner.errors import PlannerError
+from planner.geometry import PRESETS, DriveGeometry, preset
+from planner.params import ATOM_GEN2, DofLimits, MotionParams
+from planner.plan import Plan, WaypointMode, plan_path
+from planner.state import Pose2D
+from planner.waypoints import Waypoint, waypoints_from_json
+from server.control_loop import ControlLoop, EndStatus, LoopBusy
+from server.hardware import Hardware
+from server.metrics import RunRecorder
+from server.ownership import NotOwnerError, Ownership
+from server.settings import Settings
+from server.storage import Database, EventKind, NotFound, Provenance, RunKind, RunStatus, StorageError
+from web.service import (
+    Busy,
+    ConsoleStatus,
+    NotOwner,
+    ParamSetInfo,
+    PathInfo,
+    Rejected,
+    RunProgress,
+    RunSummary,
+    RunTrace,
+)
+
+_END_TO_STATUS = {
+    EndStatus.COMPLETED: RunStatus.COMPLETED,
+    EndStatus.ABORTED: RunStatus.ABORTED,
+    EndStatus.ESTOPPED: RunStatus.ESTOPPED,
+    EndStatus.FAULTED: RunStatus.FAULTED,
+}
+
+
+def _wp_json(waypoints: Sequence[Waypoint]) -> list[dict[str, float]]:
+    return [w.to_json() for w in waypoints]
+
+
+class ConsoleService:
+    """See module docstring. ``api_base`` is the HTTP base URL the browser can reach."""
+
+    def __init__(self, settings: Settings, db: Database, hardware: Hardware, *, api_base: str) -> None:
+        self.settings = settings
+        self.db = db
+        self.hardware = hardware
+        self._api_base = api_base.rstrip("/")
+        self._lock = threading.RLock()
+        self._secret = secrets.token_bytes(32)
+        #: The access token off loopback (None on loopback); added to page URLs.
+        self.access_token: str | None = None
+        self._geometry = preset(settings.geometry)
+        self._geometry_id = self._ensure_geometry(self._geometry)
+        self._ensure_factory_params()
+        self._last_run_id: int | None = None
+        self._message = ""
+        self._last_link: LinkState | None = None
+        self.ownership = Ownership(self._ownership_event)
+        lim = self.jog_limits()
+        self.loop = ControlLoop(
+            hardware.driver,
+            hardware.pose_source,
+            self._geometry,
+            lim,
+            self._run_finished,
+            rate_hz=settings.loop_hz,
+        )
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        interrupted = self.db.mark_interrupted_runs()
+        for rid in interrupted:
+            self.db.add_event(EventKind.RUN, {"status": "interrupted"}, run_id=rid)
+        self.loop.start()
+
+    def close(self) -> None:
+        self.loop.stop()
+        self.db.flush_samples()
+
+    # -- setup helpers -----------------------------------------------------------------------
+
+    def _ensure_geometry(self, geometry: DriveGeometry) -> int:
+        for g in self.db.list_geometries():
+            if g.geometry == geometry.to_json():
+                return g.id
+        return self.db.create_geometry(geometry.name, geometry.to_json()).id
+
+    def _ensure_factory_params(self) -> None:
+        if self.db.active_param_set() is None:
+            self.db.create_param_set(
+                "ATOM gen-2 (paper §VI)", ATOM_GEN2.to_json(), Provenance.FACTORY, activate=True
+            )
+
+    def _ownership_event(self, old: str | None, new: str | None, why: str) -> None:
+        self.db.add_event(EventKind.OWNERSHIP, {"from": old, "to": new, "why": why})
+
+    def _require_owner(self, client: str) -> None:
+        try:
+            self.ownership.require(client)
+        except NotOwnerError as exc:
+            raise NotOwner(str(exc)) from None
+
+    # -- status ------------------------------------------------------------------------------
+
+    def status(self) -> ConsoleStatus:
+        snap = self.loop.snapshot()
+        drv = self.hardware.driver.status()
+        if drv.link is not self._last_link:
+            if self._last_link is not None:
+                kind = EventKind.LINK_UP if drv.link is LinkState.CONNECTED else EventKind.LINK_DOWN
+                try:
+                    self.db.add_event(kind, {"link": drv.link.value})
+                except StorageError:
+                    pass
+            self._last_link = drv.link
+        run = None
+        if snap.run_id is not None:
+            run = RunProgress(
+                snap.run_id, snap.run_kind or "", snap.elapsed_s, snap.planned_s, snap.planned_pose
+            )
+        return ConsoleStatus(
+            link=drv.link.value,
+            controller=drv.state.name if drv.state is not None else None,
+            mode=snap.mode.value,
+            estopped=snap.estopped,
+            pose=snap.measured_pose,
+            run=run,
+            owner=self.ownership.owner(),
+            rtt_ms=drv.stats.rtt_ms_p50,
+            crc_errors=drv.stats.crc_errors,
+            frames_sent=drv.stats.frames_sent,
+            frames_received=drv.stats.frames_received,
+            duty=snap.duty,
+            last_run_id=self._last_run_id,
+            message=snap.last_fault or self._message,
+        )
+
+    # -- geometry and limits -----------------------------------------------------------------
+
+    def geometry(self) -> DriveGeometry:
+        with self._lock:
+            return self._geometry
+
+    def geometry_presets(self) -> Sequence[str]:
+        return sorted(PRESETS)
+
+    def set_geometry(self, name: str, client: str) -> None:
+        self._require_owner(client)
+        try:
+            g = preset(name)
+        except PlannerError as exc:
+            raise Rejected(str(exc)) from None
+        if g.motor_count != self._geometry.motor_count:
+            raise Rejected(f"geometry = {name!r}: the controller drives {self._geometry.motor_count} motors")
+        try:
+            self.loop.set_geometry(g)
+        except LoopBusy as exc:
+            raise Busy(str(exc)) from None
+        with self._lock:
+            self._geometry = g
+            self._geometry_id = self._ensure_geometry(g)
+
+    def arena_half_size_m(self) -> float:
+        return self.settings.arena_half_size_m
+
+    def jog_limits(self) -> MotionParams:
+        active = self.active_params().params
+        s = self.settings
+        return MotionParams(
+            linear=DofLimits(
+                min(s.jog_max_speed_m_s, active.linear.max_speed), active.linear.accel, active.linear.decel
+            ),
+            angular=DofLimits(
+                min(math.radians(s.jog_max_speed_deg_s), active.angular.max_speed),
+                active.angular.accel,
+                active.angular.decel,
+            ),
+        )
+
+    # -- planning and runs -------------------------------------------------------------------
+
+    def plan(
+        self,
+        waypoints: Sequence[Waypoint],
+        mode: WaypointMode,
+        params: MotionParams | None = None,
+        dt_s: float | None = None,
+    ) -> Plan:
+        p = params if params is not None else self.active_params().params
+        try:
+            return plan_path(
+                waypoints, p, self.geometry(), dt_s or 1.0 / self.settings.loop_hz, WaypointMode(mode)
+            )
+        except PlannerError as exc:
+            raise Rejected(str(exc)) from None
+
+    def _adhoc_path(self, waypoints: Sequence[Waypoint]) -> tuple[int, int]:
+        data = _wp_json(waypoints)
+        digest = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
+        name = f"unsaved {digest}"
+        for p in self.db.list_paths():
+            if p.name == name:
+                return p.path_id, p.version
+        pv = self.db.create_path(name, data)
+        return pv.path_id, pv.version
+
+    def start_run(
+        self,
+        waypoints: Sequence[Waypoint],
+        mode: WaypointMode,
+        client: str,
+        path_id: int | None = None,
+        kind: RunKind = RunKind.PLAN,
+    ) -> int:
+        self._require_owner(client)
+        if self.loop.snapshot().estopped:
+            raise Busy("the robot is e-stopped; clear the e-stop first")
+        if path_id is not None:
+            try:
+                pv = self.db.get_path(path_id)
+            except NotFound:
+                raise Rejected(f"path_id = {path_id}: no such path") from None
+            waypoints = waypoints_from_json({"waypoints": pv.waypoints})
+            path_version = pv.version
+        else:
+            path_id, path_version = self._adhoc_path(waypoints)
+        plan = self.plan(waypoints, mode)
+        self._arm()
+        active = self.db.active_param_set()
+        with self._lock:
+            try:
+                run = self.db.start_run(
+                    kind,
+                    sample_columns=RunRecorder(self._geometry.motor_count, lambda _r: None, None).columns,
+                    path_id=path_id,
+                    path_version=path_version,
+                    param_set_id=active.id if active else None,
+                    geometry_id=self._geometry_id,
+                    meta={
+                        "mode": plan.mode.value,
+                        "dt_s": plan.dt_s,
+                        "planned_duration_s": plan.duration_s,
+                        "waypoints": _wp_json(waypoints),
+                        "params": plan.params.to_json(),
+                    },
+                )
+            except StorageError as exc:
+                raise Busy(str(exc)) from None
+            recorder = RunRecorder(
+                self._geometry.motor_count, lambda row, rid=run.id: self.db.append_samples(rid, row), plan
+            )
+            try:
+                self.loop.start_plan(plan, run.id, recorder, kind=kind.value)
+            except LoopBusy as exc:
+                self.db.finish_run(run.id, RunStatus.ABORTED, {"error": 1.0})
+                raise Busy(str(exc)) from None
+        self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
+        return run.id
+
+    def _arm(self) -> None:
+        drv = self.hardware.driver
+        st = drv.status()
+        try:
+            if st.state is not None and st.state.name in ("FAULT", "ESTOP"):
+                drv.clear_fault()
+            if not st.armed_since_connect or (st.state is not None and st.state.name != "ARMED"):
+                drv.arm()
+        except Exception as exc:  # noqa: BLE001 - any driver failure is reported to the operator
+            raise Busy(f"cannot arm the controller: {exc}") from None
+
+    def _run_finished(
+        self, run_id: int, status: EndStatus, metrics: dict[str, float], _rec: RunRecorder
+    ) -> None:
+        clean = {k: v for k, v in metrics.items() if math.isfinite(v)}
+        try:
+            self.db.finish_run(run_id, _END_TO_STATUS[status], clean)
+            self.db.add_event(EventKind.RUN, {"status": status.value}, run_id=run_id)
+            if status is EndStatus.FAULTED:
+                self.db.add_event(EventKind.FAULT, {"detail": self.loop.snapshot().last_fault}, run_id=run_id)
+        finally:
+            with self._lock:
+                self._last_run_id = run_id
+
+    def abort_run(self, client: str) -> None:
+        self._require_owner(client)
+        if not self.loop.abort():
+            raise Rejected("no run is in progress")
+
+    def estop(self, client: str) -> None:
+        self.loop.estop()
+        self.db.add_event(EventKind.ESTOP, {"client": client})
+
+    def clear_estop(self, client: str) -> None:
+        self._require_owner(client)
+        try:
+            self.loop.clear_estop()
+        except Exception as exc:  # noqa: BLE001
+            raise Busy(f"cannot clear the e-stop: {exc}") from None
+        self.db.add_event(EventKind.ESTOP_CLEAR, {"client": client})
+
+    def jog(self, vx: float, vy: float, wz: float, client: str) -> None:
+        for name, v in (("vx", vx), ("vy", vy), ("wz", wz)):
+            if not (isinstance(v, int | float) and math.isfinite(v) and -1.0 <= v <= 1.0):
+                raise Rejected(f"{name} = {v!r}: must be a number in [-1, 1]")
+        self._require_owner(client)
+        if self.loop.jog(vx, vy, wz):
+            return
+        if vx == 0 and vy == 0 and wz == 0:
+            return
+        snap = self.loop.snapshot()
+        if snap.estopped:
+            raise Busy("the robot is e-stopped; clear the e-stop first")
+        if snap.run_id is not None:
+            raise Busy(f"run {snap.run_id} is in progress")
+        self._arm()
+        active = self.db.active_param_set()
+        with self._lock:
+            try:
+                run = self.db.start_run(
+                    RunKind.JOG,
+                    sample_columns=RunRecorder(self._geometry.motor_count, lambda _r: None, None).columns,
+                    param_set_id=active.id if active else None,
+                    geometry_id=self._geometry_id,
+                    meta={"client": client},
+                )
+            except StorageError as exc:
+                raise Busy(str(exc)) from None
+            recorder = RunRecorder(
+                self._geometry.motor_count, lambda row, rid=run.id: self.db.append_samples(rid, row), None
+            )
+            try:
+                self.loop.start_jog(run.id, recorder, self.active_params().params)
+            except LoopBusy as exc:
+                self.db.finish_run(run.id, RunStatus.ABORTED, {})
+                raise Busy(str(exc)) from None
+        self.loop.jog(vx, vy, wz)
+
+    def jog_release(self, client: str) -> None:
+        if self.ownership.is_owner(client):
+            self.loop.jog_release()
+
+    # -- ownership ---------------------------------------------------------------------------
+
+    def owner(self) -> str | None:
+        return self.ownership.owner()
+
+    def take_control(self, client: str) -> None:
+        self.ownership.take(client)
+
+    def release_control(self, client: str) -> None:
+        self.ownership.release(client)
+
+    def is_owner(self, client: str) -> bool:
+        return self.ownership.is_owner(client)
+
+    # -- runs --------------------------------------------------------------------------------
+
+    def list_runs(self, limit: int = 50) -> Sequence[RunSummary]:
+        names = {p.path_id: p.name for p in self.db.list_paths(include_deleted=True)}
+        out = []
+        for r in self.db.list_runs(limit=limit):
+            m = {k: float(v) for k, v in r.metrics.items() if isinstance(v, int | float)}
+            out.append(
+                RunSummary(
+                    run_id=r.id,
+                    kind=r.kind.value,
+                    status=r.status.value,
+                    started_at=r.started_at,
+                    ended_at=r.ended_at,
+                    path_name=names.get(r.path_id) if r.path_id else None,
+                    param_set_id=r.param_set_id,
+                    duration_s=m.get("duration_s"),
+                    planned_s=m.get("planned_duration_s"),
+                    metrics=m,
+                )
+            )
+        return out
+
+    def run_trace(self, run_id: int) -> RunTrace:
+        try:
+            table = self.db.load_samples(run_id)
+        except NotFound:
+            raise Rejected(f"run_id = {run_id}: no such run") from None
+        cols = {c: i for i, c in enumerate(table.columns)}
+        d = table.data
+
+        def col(name: str) -> Any:
+            return d[:, cols[name]] if name in cols and len(d) else d[:0, 0] if d.ndim == 2 else d
+
+        return RunTrace(
+            run_id=run_id,
+            t=col("t_s"),
+            planned_x=col("plan_x_m"),
+            planned_y=col("plan_y_m"),
+            planned_theta=col("plan_heading_rad"),
+            measured_x=col("meas_x_m"),
+            measured_y=col("meas_y_m"),
+            measured_theta=col("meas_heading_rad"),
+        )
+
+    # -- paths -------------------------------------------------------------------------------
+
+    def _path_info(self, pv: Any) -> PathInfo:
+        return PathInfo(pv.path_id, pv.version, pv.name, waypoints_from_json({"waypoints": pv.waypoints}))
+
+    def list_paths(self) -> Sequence[PathInfo]:
+        return [self._path_info(p) for p in self.db.list_paths() if not p.name.startswith("unsaved ")]
+
+    def save_path(
+        self, name: str, waypoints: Sequence[Waypoint], client: str, path_id: int | None = None
+    ) -> PathInfo:
+        self._require_owner(client)
+        try:
+            if path_id is None:
+                pv = self.db.create_path(name, _wp_json(waypoints))
+            else:
+                pv = self.db.update_path(path_id, name, _wp_json(waypoints))
+        except StorageError as exc:
+            raise Rejected(str(exc)) from None
+        return self._path_info(pv)
+
+    def load_path(self, path_id: int) -> PathInfo:
+        try:
+            return self._path_info(self.db.get_path(path_id))
+        except StorageError as exc:
+            raise Rejected(str(exc)) from None
+
+    # -- parameter sets ----------------------------------------------------------------------
+
+    def _param_info(self, ps: Any) -> ParamSetInfo:
+        return ParamSetInfo(
+            ps.id,
+            ps.name,
+            MotionParams.from_json(ps.params),
+            ps.provenance.value,
+            ps.parent_id,
+            ps.created_at,
+            ps.active,
+        )
+
+    def active_params(self) -> ParamSetInfo:
+        ps = self.db.active_param_set()
+        if ps is None:
+            raise Rejected("no active parameter set")
+        return self._param_info(ps)
+
+    def list_param_sets(self) -> Sequence[ParamSetInfo]:
+        return [self._param_info(p) for p in self.db.list_param_sets()]
+
+    def save_params(
+        self, params: MotionParams, name: str, client: str, provenance: Provenance = Provenance.MANUAL
+    ) -> ParamSetInfo:
+        self._require_owner(client)
+        parent = self.db.active_param_set()
+        try:
+            ps = self.db.create_param_set(
+                name, params.to_json(), provenance, parent_id=parent.id if parent else None
+            )
+        except StorageError as exc:
+            raise Rejected(str(exc)) from None
+        return self._param_info(ps)
+
+    def activate_params(self, param_set_id: int, client: str) -> None:
+        self._require_owner(client)
+        try:
+            self.db.activate_param_set(param_set_id)
+        except StorageError as exc:
+            raise Rejected(str(exc)) from None
+
+    # -- URLs --------------------------------------------------------------------------------
+
+    def client_key(self, client: str) -> str:
+        return hmac.new(self._secret, client.encode(), hashlib.sha256).hexdigest()[:32]
+
+    def check_client_key(self, client: str, key: str) -> bool:
+        return hmac.compare_digest(self.client_key(client), key)
+
+    def api_base_url(self) -> str:
+        return self._api_base
+
+    def jog_socket_url(self, client: str) -> str:
+        ws = self._api_base.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
+        return f"{ws}/api/jog?client={client}&key={self.client_key(client)}{self._token_q()}"
+
+    def pad_url(self, client: str) -> str:
+        return f"{self._api_base}/pad?client={client}&key={self.client_key(client)}{self._token_q()}"
+
+    def _token_q(self) -> str:
+        return f"&token={self.access_token}" if self.access_token else ""
+
+    def export_url(self, run_id: int, fmt: str) -> str:
+        return f"{self._api_base}/api/runs/{run_id}/export?format={fmt}{self._token_q()}"

@@ -1,0 +1,164 @@
+"""Console settings from flags, environment (``OMNIBALL_*``) and a TOML file, in that order of
+precedence. Every value is validated here; errors name the setting, the value and the rule."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+
+class SettingsError(ValueError):
+    """A setting is invalid; the message is one line."""
+
+
+class RobotKind(StrEnum):
+    SIM = "sim"
+    SERIAL = "serial"
+
+
+@dataclass(frozen=True, slots=True)
+class Settings:
+    """All console settings. Ports are TCP ports; ``loop_hz`` is the control-loop rate."""
+
+    robot: RobotKind = RobotKind.SIM
+    device: str = "/dev/ttyUSB0"
+    baud: int = 115200
+    preset: str = "atom"
+    truth: str | None = None
+    geometry: str = "diamond-4"
+    db: str = "omniball.db"
+    host: str = "127.0.0.1"
+    http_port: int = 8000
+    viser_port: int = 8080
+    loop_hz: float = 100.0
+    token_file: str | None = None
+    arena_half_size_m: float = 10.0
+    jog_max_speed_m_s: float = 0.5
+    jog_max_speed_deg_s: float = 60.0
+    seed: int = 0
+    viser: bool = True
+
+    def validated(self) -> Settings:
+        s = replace(self, robot=_enum("robot", self.robot, RobotKind))
+        _port("http_port", s.http_port)
+        _port("viser_port", s.viser_port)
+        if s.http_port != 0 and s.http_port == s.viser_port:
+            raise SettingsError(f"viser_port = {s.viser_port}: must differ from http_port")
+        if s.baud not in (
+            9600,
+            19200,
+            38400,
+            57600,
+            115200,
+            230400,
+            460800,
+            500000,
+            921600,
+            1000000,
+            2000000,
+        ):
+            raise SettingsError(f"baud = {s.baud}: not a standard rate (e.g. 115200 or 1000000)")
+        if not 10.0 <= s.loop_hz <= 1000.0:
+            raise SettingsError(f"loop_hz = {s.loop_hz}: must be within [10, 1000]")
+        try:
+            ipaddress.ip_address(s.host)
+        except ValueError:
+            if s.host != "localhost":
+                raise SettingsError(f"host = {s.host!r}: must be an IP address or 'localhost'") from None
+        for name in ("arena_half_size_m", "jog_max_speed_m_s", "jog_max_speed_deg_s"):
+            v = getattr(s, name)
+            if not (isinstance(v, int | float) and 0 < v < 1e4):
+                raise SettingsError(f"{name} = {v!r}: must be > 0 and < 10000")
+        if not s.db:
+            raise SettingsError("db = '': must be a file path")
+        return s
+
+    @property
+    def is_loopback(self) -> bool:
+        if self.host == "localhost":
+            return True
+        return ipaddress.ip_address(self.host).is_loopback
+
+    @property
+    def token_path(self) -> Path:
+        return Path(self.token_file) if self.token_file else Path(self.db).with_suffix(".token")
+
+
+def _port(name: str, v: int) -> None:
+    if not (isinstance(v, int) and 0 <= v <= 65535):
+        raise SettingsError(f"{name} = {v!r}: must be a TCP port in [0, 65535]")
+
+
+def _enum(name: str, v: object, enum: type[RobotKind]) -> RobotKind:
+    try:
+        return enum(v)
+    except ValueError:
+        raise SettingsError(f"{name} = {v!r}: must be one of {[e.value for e in enum]}") from None
+
+
+_FIELDS = {f.name: f for f in fields(Settings)}
+
+
+def _coerce(name: str, raw: object) -> object:
+    default = getattr(Settings(), name)
+    kind = type(default) if default is not None else str
+    if isinstance(default, bool):
+        if isinstance(raw, bool):
+            return raw
+        if isinstance(raw, str) and raw.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+            return raw.lower() in ("1", "true", "yes", "on")
+        raise SettingsError(f"{name} = {raw!r}: must be true or false")
+    if isinstance(default, StrEnum):
+        return str(raw)
+    try:
+        if kind is int:
+            if isinstance(raw, float) or isinstance(raw, bool):
+                raise ValueError
+            return int(str(raw), 10)
+        if kind is float:
+            value = float(str(raw)) if not isinstance(raw, int | float) else float(raw)
+            return value
+    except ValueError:
+        raise SettingsError(
+            f"{name} = {raw!r}: must be {'an integer' if kind is int else 'a number'}"
+        ) from None
+    return str(raw)
+
+
+def load_settings(
+    flags: Mapping[str, object], *, env: Mapping[str, str] | None = None, config: str | None = None
+) -> Settings:
+    """Merge TOML file < environment ``OMNIBALL_<NAME>`` < flags (non-None only)."""
+    env = os.environ if env is None else env
+    merged: dict[str, Any] = {}
+    config = config or env.get("OMNIBALL_CONFIG")
+    if config:
+        try:
+            data = tomllib.loads(Path(config).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise SettingsError(f"config = {config!r}: file not found") from None
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise SettingsError(f"config = {config!r}: {exc}") from None
+        table = data.get("omniball", data)
+        for k, v in table.items():
+            key = str(k).replace("-", "_")
+            if key not in _FIELDS:
+                raise SettingsError(f"config {config!r}: unknown setting {k!r}")
+            merged[key] = _coerce(key, v)
+    for name in _FIELDS:
+        raw = env.get(f"OMNIBALL_{name.upper()}")
+        if raw is not None:
+            merged[name] = _coerce(name, raw)
+    for name, v in flags.items():
+        if v is not None and name in _FIELDS:
+            merged[name] = _coerce(name, v)
+    try:
+        return Settings(**merged).validated()
+    except TypeError as exc:
+        raise SettingsError(str(exc)) from None

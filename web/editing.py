@@ -1,0 +1,225 @@
+"""Waypoint editing without a browser: ground picking, validation, the edit list with undo, presets.
+
+Everything here is pure Python (no viser), so the page logic is unit-tested directly. Units:
+x, y in m (world frame, REP-103), headings in degrees at the operator edge and radians inside
+:class:`~planner.waypoints.Waypoint`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from planner.waypoints import Waypoint
+
+#: A click within this distance (m) of a waypoint selects it instead of adding a new one.
+PICK_RADIUS_M = 0.15
+#: Undo depth; older edits are forgotten.
+MAX_UNDO = 200
+#: The editor refuses paths longer than this (the console is for hand-made paths).
+MAX_EDIT_WAYPOINTS = 200
+
+
+class EditRefused(Exception):
+    """An edit was refused; ``str(exc)`` names the field, the value and the rule."""
+
+
+@dataclass(frozen=True, slots=True)
+class GroundPoint:
+    """Where a ray meets the ground plane z = 0 (m, world frame)."""
+
+    x_m: float
+    y_m: float
+
+
+def ground_hit(origin: Sequence[float], direction: Sequence[float]) -> GroundPoint | None:
+    """Intersect the ray ``origin + t·direction`` (t > 0) with z = 0.
+
+    Returns None if the ray is parallel to the ground, points away from it, or is not finite.
+    """
+    if len(origin) != 3 or len(direction) != 3:
+        return None
+    ox, oy, oz = (float(v) for v in origin)
+    dx, dy, dz = (float(v) for v in direction)
+    if not all(math.isfinite(v) for v in (ox, oy, oz, dx, dy, dz)):
+        return None
+    if abs(dz) < 1e-9:
+        return None
+    t = -oz / dz
+    if t <= 0.0:
+        return None
+    return GroundPoint(ox + t * dx, oy + t * dy)
+
+
+def yaw_from_wxyz(wxyz: Sequence[float]) -> float:
+    """Heading (rad) of a rotation quaternion (w, x, y, z) about +z."""
+    w, x, y, z = (float(v) for v in wxyz)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def wxyz_from_yaw(yaw_rad: float) -> tuple[float, float, float, float]:
+    """Quaternion (w, x, y, z) of a rotation by ``yaw_rad`` about +z."""
+    return (math.cos(yaw_rad / 2.0), 0.0, 0.0, math.sin(yaw_rad / 2.0))
+
+
+def validate_waypoint(
+    x_m: float, y_m: float, heading_deg: float, half_size_m: float, *, where: str = "waypoint"
+) -> Waypoint:
+    """A :class:`Waypoint` from operator input, or :class:`EditRefused` naming the bad field."""
+    for name, value in (("x_m", x_m), ("y_m", y_m), ("heading_deg", heading_deg)):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise EditRefused(f"{where}.{name} = {value!r}: must be a number")
+        if not math.isfinite(value):
+            raise EditRefused(f"{where}.{name} = {value!r}: must be finite")
+    for name, value in (("x_m", x_m), ("y_m", y_m)):
+        if abs(value) > half_size_m:
+            raise EditRefused(
+                f"{where}.{name} = {value:.3f}: must be within ±{half_size_m:g} m (arena)"
+            )
+    if abs(heading_deg) > 36_000.0:
+        raise EditRefused(f"{where}.heading_deg = {heading_deg:g}: must be within ±36000°")
+    return Waypoint(float(x_m), float(y_m), math.radians(float(heading_deg)))
+
+
+def nearest_waypoint(
+    waypoints: Sequence[Waypoint], x_m: float, y_m: float, radius_m: float = PICK_RADIUS_M
+) -> int | None:
+    """Index of the waypoint closest to (x, y) if it is within ``radius_m``, else None."""
+    best: int | None = None
+    best_d = radius_m
+    for i, w in enumerate(waypoints):
+        d = math.hypot(w.x_m - x_m, w.y_m - y_m)
+        if d <= best_d:
+            best, best_d = i, d
+    return best
+
+
+class WaypointList:
+    """The path being edited, with an undo stack. Not thread-safe: the page holds a lock.
+
+    Every mutating method validates first and leaves the list unchanged if it refuses.
+    """
+
+    def __init__(self, half_size_m: float, waypoints: Sequence[Waypoint] = ()) -> None:
+        if not (math.isfinite(half_size_m) and half_size_m > 0.0):
+            raise EditRefused(f"half_size_m = {half_size_m!r}: must be > 0 and finite")
+        self._half = float(half_size_m)
+        self._items: list[Waypoint] = list(waypoints)
+        self._undo: list[tuple[Waypoint, ...]] = []
+
+    @property
+    def waypoints(self) -> tuple[Waypoint, ...]:
+        return tuple(self._items)
+
+    @property
+    def half_size_m(self) -> float:
+        return self._half
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    def checkpoint(self) -> None:
+        """Record the current list for :meth:`undo` (a drag records once, at its start)."""
+        self._undo.append(tuple(self._items))
+        del self._undo[:-MAX_UNDO]
+
+    def undo(self) -> bool:
+        """Restore the list before the last edit; False if there is nothing to undo."""
+        if not self._undo:
+            return False
+        self._items = list(self._undo.pop())
+        return True
+
+    def _index(self, index: int, *, allow_end: bool = False) -> int:
+        n = len(self._items) + (1 if allow_end else 0)
+        if not (isinstance(index, int) and 0 <= index < n):
+            raise EditRefused(f"index = {index!r}: must be in [0, {n - 1}]" if n else "the path is empty")
+        return index
+
+    def _check_room(self) -> None:
+        if len(self._items) >= MAX_EDIT_WAYPOINTS:
+            raise EditRefused(f"waypoints = {len(self._items)}: at most {MAX_EDIT_WAYPOINTS}")
+
+    def add(self, x_m: float, y_m: float, heading_deg: float | None = None) -> int:
+        """Append a waypoint; the heading defaults to the previous one's (0° for the first)."""
+        self._check_room()
+        if heading_deg is None:
+            heading_deg = math.degrees(self._items[-1].heading_rad) if self._items else 0.0
+        wp = validate_waypoint(x_m, y_m, heading_deg, self._half, where=f"waypoints[{len(self._items)}]")
+        self.checkpoint()
+        self._items.append(wp)
+        return len(self._items) - 1
+
+    def insert_after(self, index: int) -> int:
+        """Insert a waypoint halfway between ``index`` and the next (or 0.5 m beyond the last)."""
+        self._check_room()
+        i = self._index(index)
+        a = self._items[i]
+        if i + 1 < len(self._items):
+            b = self._items[i + 1]
+            x, y = (a.x_m + b.x_m) / 2.0, (a.y_m + b.y_m) / 2.0
+        else:
+            x = a.x_m + 0.5 * math.cos(a.heading_rad)
+            y = a.y_m + 0.5 * math.sin(a.heading_rad)
+            x = min(max(x, -self._half), self._half)
+            y = min(max(y, -self._half), self._half)
+        wp = validate_waypoint(x, y, math.degrees(a.heading_rad), self._half, where=f"waypoints[{i + 1}]")
+        self.checkpoint()
+        self._items.insert(i + 1, wp)
+        return i + 1
+
+    def delete(self, index: int) -> None:
+        i = self._index(index)
+        self.checkpoint()
+        del self._items[i]
+
+    def set(self, index: int, x_m: float, y_m: float, heading_deg: float, *, record: bool = True) -> None:
+        """Replace waypoint ``index``; ``record=False`` skips the undo checkpoint (mid-drag)."""
+        i = self._index(index)
+        wp = validate_waypoint(x_m, y_m, heading_deg, self._half, where=f"waypoints[{i}]")
+        if record:
+            self.checkpoint()
+        self._items[i] = wp
+
+    def move(self, index: int, offset: int) -> int:
+        """Swap waypoint ``index`` with its neighbour ``offset`` (±1) places away; new index."""
+        i = self._index(index)
+        j = i + offset
+        if offset not in (-1, 1) or not 0 <= j < len(self._items):
+            raise EditRefused(f"waypoints[{i}] cannot move {'up' if offset < 0 else 'down'}")
+        self.checkpoint()
+        self._items[i], self._items[j] = self._items[j], self._items[i]
+        return j
+
+    def replace_all(self, waypoints: Sequence[Waypoint]) -> None:
+        """Load a whole path (preset or saved); refused if any point is outside the arena."""
+        if len(waypoints) > MAX_EDIT_WAYPOINTS:
+            raise EditRefused(f"waypoints = {len(waypoints)}: at most {MAX_EDIT_WAYPOINTS}")
+        checked = [
+            validate_waypoint(w.x_m, w.y_m, math.degrees(w.heading_rad), self._half, where=f"waypoints[{k}]")
+            for k, w in enumerate(waypoints)
+        ]
+        self.checkpoint()
+        self._items = checked
+
+    def clear(self) -> None:
+        if self._items:
+            self.checkpoint()
+            self._items = []
+
+
+def _wp(x_m: float, y_m: float, heading_deg: float) -> Waypoint:
+    return Waypoint(x_m, y_m, math.radians(heading_deg))
+
+
+#: The paper's experiments (section VII), starting at the origin facing +x.
+PRESETS: dict[str, tuple[Waypoint, ...]] = {
+    "90° rotation in place": (_wp(0.0, 0.0, 0.0), _wp(0.0, 0.0, 90.0)),
+    "3 m line": (_wp(0.0, 0.0, 0.0), _wp(3.0, 0.0, 0.0)),
+    "3×3 m L path": (_wp(0.0, 0.0, 0.0), _wp(3.0, 0.0, 0.0), _wp(3.0, 0.0, 90.0), _wp(3.0, 3.0, 90.0)),
+}

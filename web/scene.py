@@ -1,0 +1,211 @@
+"""The 3D scene: ground grid and axes, robot and ghost models, path/trace lines, waypoint handles.
+
+World frame REP-103 (x forward, y left, z up), metres. Node names (the browser test reads them
+through ``window.__viserSceneTree``): ``/ground``, ``/world_axes``, ``/robot``, ``/ghost``,
+``/path/planned``, ``/path/measured``, ``/wp/<i>`` (gizmo) with ``/wp/<i>/ball`` and
+``/wp/<i>/label``. Replays use ``/replay/...`` in a client's own scene.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import numpy.typing as npt
+import viser
+
+from planner.geometry import DriveGeometry
+from planner.state import Pose2D
+from planner.waypoints import Waypoint
+from web.editing import wxyz_from_yaw
+
+FloatArray = npt.NDArray[np.float64]
+Rgb = tuple[int, int, int]
+
+ROBOT_COLOUR: Rgb = (70, 80, 95)
+GHOST_COLOUR: Rgb = (80, 160, 255)
+PLANNED_COLOUR: Rgb = (40, 110, 230)
+MEASURED_COLOUR: Rgb = (230, 90, 30)
+OVERLAY_COLOUR: Rgb = (150, 40, 180)
+WAYPOINT_COLOUR: Rgb = (250, 190, 20)
+SELECTED_COLOUR: Rgb = (230, 40, 40)
+BALL_COLOUR: Rgb = (200, 200, 210)
+#: Lines keep at most this many points (older trace points are thinned).
+MAX_LINE_POINTS = 2000
+
+
+def polyline_segments(xy: FloatArray, z_m: float) -> FloatArray:
+    """(N, 2) points → (N-1, 2, 3) segments at height ``z_m`` (an empty (0, 2, 3) if N < 2)."""
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if pts.shape[0] < 2:
+        return np.zeros((0, 2, 3))
+    p3 = np.column_stack([pts, np.full(pts.shape[0], z_m)])
+    return np.stack([p3[:-1], p3[1:]], axis=1)
+
+
+def thin(xy: FloatArray, max_points: int = MAX_LINE_POINTS) -> FloatArray:
+    """Every k-th point of an (N, 2) array so at most ``max_points`` remain (the last is kept)."""
+    n = xy.shape[0]
+    if n <= max_points:
+        return xy
+    idx = np.linspace(0, n - 1, max_points).round().astype(np.int64)
+    return xy[idx]
+
+
+def chassis_radius_m(geometry: DriveGeometry) -> float:
+    """Radius of the drawn chassis disc: the farthest ball plus a margin (m)."""
+    return max(math.hypot(b.px_m, b.py_m) for b in geometry.balls) + 0.06
+
+
+def add_robot(
+    scene: viser.SceneApi, name: str, geometry: DriveGeometry, colour: Rgb, opacity: float | None
+) -> viser.FrameHandle:
+    """A robot model under ``name``: chassis disc, one sphere per ball, a heading arrow."""
+    root = scene.add_frame(name, show_axes=False)
+    r = chassis_radius_m(geometry)
+    scene.add_cylinder(
+        f"{name}/chassis", radius=r, height=0.04, color=colour, opacity=opacity, position=(0.0, 0.0, 0.1)
+    )
+    for i, b in enumerate(geometry.balls):
+        scene.add_icosphere(
+            f"{name}/ball_{i}", radius=0.045, color=BALL_COLOUR, opacity=opacity,
+            position=(b.px_m, b.py_m, 0.045),
+        )
+    drive = np.array(
+        [[[b.px_m, b.py_m, 0.13], [b.px_m + 0.08 * b.dir_x, b.py_m + 0.08 * b.dir_y, 0.13]] for b in geometry.balls]
+    )
+    scene.add_arrows(f"{name}/drive_dirs", drive, (40, 200, 120), shaft_radius=0.006, head_radius=0.014,
+                     head_length=0.025)
+    scene.add_arrows(
+        f"{name}/heading", np.array([[[0.0, 0.0, 0.14], [r + 0.15, 0.0, 0.14]]]), (230, 50, 50),
+        shaft_radius=0.015, head_radius=0.04, head_length=0.08,
+    )
+    return root
+
+
+def set_pose(handle: viser.SceneNodeHandle, pose: Pose2D) -> None:
+    handle.position = (pose.x_m, pose.y_m, 0.0)
+    handle.wxyz = wxyz_from_yaw(pose.heading_rad)
+
+
+class SceneView:
+    """The shared scene of a :class:`viser.ViserServer` (every client sees the same nodes)."""
+
+    def __init__(self, scene: viser.SceneApi, geometry: DriveGeometry, half_size_m: float) -> None:
+        self._scene = scene
+        self._half = half_size_m
+        scene.set_up_direction("+z")
+        size = 2.0 * half_size_m
+        scene.add_grid(
+            "/ground", width=size, height=size, cell_size=0.5, section_size=1.0,
+            plane_color=(235, 238, 242), plane_opacity=0.6, section_color=(120, 120, 130),
+        )
+        scene.add_frame("/world_axes", axes_length=0.6, axes_radius=0.015)
+        for k in range(int(half_size_m) + 1):
+            if k == 0:
+                continue
+            scene.add_label(f"/ground/tick_x{k}", f"{k} m", position=(float(k), -0.15, 0.0))
+        h = half_size_m
+        border = np.array([[h, h], [-h, h], [-h, -h], [h, -h], [h, h]])
+        scene.add_line_segments("/arena", polyline_segments(border, 0.005), (160, 60, 60), thickness=0.02)
+        self.geometry = geometry
+        self.robot = add_robot(scene, "/robot", geometry, ROBOT_COLOUR, None)
+        self.ghost = add_robot(scene, "/ghost", geometry, GHOST_COLOUR, 0.35)
+        self.ghost.visible = False
+        self.planned = scene.add_line_segments(
+            "/path/planned", np.zeros((1, 2, 3)), PLANNED_COLOUR, thickness=3.0, thickness_units="screen"
+        )
+        self.planned.visible = False
+        self.measured = scene.add_line_segments(
+            "/path/measured", np.zeros((1, 2, 3)), MEASURED_COLOUR, thickness=3.0, thickness_units="screen"
+        )
+        self.measured.visible = False
+        self.handles: list[viser.TransformControlsHandle] = []
+        self._balls: list[viser.IcosphereHandle] = []
+        self._selected: int | None = None
+
+    def set_geometry(self, geometry: DriveGeometry) -> None:
+        """Redraw robot and ghost for another ball layout."""
+        self.geometry = geometry
+        pose_pos, pose_wxyz, ghost_visible = self.robot.position, self.robot.wxyz, self.ghost.visible
+        self.robot.remove()
+        self.ghost.remove()
+        self.robot = add_robot(self._scene, "/robot", geometry, ROBOT_COLOUR, None)
+        self.ghost = add_robot(self._scene, "/ghost", geometry, GHOST_COLOUR, 0.35)
+        self.robot.position, self.robot.wxyz = pose_pos, pose_wxyz
+        self.ghost.visible = ghost_visible
+
+    def show_robot(self, pose: Pose2D | None) -> None:
+        if pose is not None:
+            set_pose(self.robot, pose)
+
+    def show_ghost(self, pose: Pose2D | None) -> None:
+        if pose is None:
+            if self.ghost.visible:
+                self.ghost.visible = False
+            return
+        set_pose(self.ghost, pose)
+        if not self.ghost.visible:
+            self.ghost.visible = True
+
+    @staticmethod
+    def _set_line(handle: viser.LineSegmentsHandle, xy: FloatArray | None, z_m: float) -> None:
+        segs = polyline_segments(thin(xy), z_m) if xy is not None else np.zeros((0, 2, 3))
+        if segs.shape[0] == 0:
+            handle.visible = False
+            return
+        handle.points = segs.astype(np.float32)
+        handle.visible = True
+
+    def show_planned(self, xy: FloatArray | None) -> None:
+        """The planned path (N, 2) in m, or None to hide it."""
+        self._set_line(self.planned, xy, 0.01)
+
+    def show_measured(self, xy: FloatArray | None) -> None:
+        """The executed trace (N, 2) in m, or None to hide it."""
+        self._set_line(self.measured, xy, 0.015)
+
+    def rebuild_waypoints(
+        self,
+        waypoints: Sequence[Waypoint],
+        selected: int | None,
+        on_gizmo: Callable[[int, viser.TransformControlsEvent], None],
+        on_ball_click: Callable[[int, viser.SceneNodePointerEvent[viser.IcosphereHandle]], None],
+    ) -> None:
+        """Replace every waypoint node (gizmo, ball, index label, heading arrow)."""
+        for h in self.handles:
+            h.remove()
+        self.handles, self._balls = [], []
+        for i, w in enumerate(waypoints):
+            tc = self._scene.add_transform_controls(
+                f"/wp/{i}", scale=0.45, active_axes=(True, True, False), depth_test=False,
+                disable_sliders=False, position=(w.x_m, w.y_m, 0.0), wxyz=wxyz_from_yaw(w.heading_rad),
+                translation_limits=((-self._half, self._half), (-self._half, self._half), (0.0, 0.0)),
+            )
+            colour = SELECTED_COLOUR if i == selected else WAYPOINT_COLOUR
+            ball = self._scene.add_icosphere(f"/wp/{i}/ball", radius=0.06, color=colour, position=(0, 0, 0.06))
+            self._scene.add_label(f"/wp/{i}/label", f"{i}", position=(0.0, 0.0, 0.22), anchor="bottom-center")
+            self._scene.add_arrows(
+                f"/wp/{i}/heading", np.array([[[0.0, 0.0, 0.02], [0.25, 0.0, 0.02]]]), colour,
+                shaft_radius=0.01, head_radius=0.03, head_length=0.06,
+            )
+            tc.on_update(lambda ev, i=i: on_gizmo(i, ev))
+            ball.on_click(lambda ev, i=i: on_ball_click(i, ev))
+            self.handles.append(tc)
+            self._balls.append(ball)
+        self._selected = selected
+
+    def move_waypoint(self, index: int, waypoint: Waypoint) -> None:
+        """Move one handle (after a number-input edit or a refused drag)."""
+        if 0 <= index < len(self.handles):
+            self.handles[index].position = (waypoint.x_m, waypoint.y_m, 0.0)
+            self.handles[index].wxyz = wxyz_from_yaw(waypoint.heading_rad)
+
+    def select(self, index: int | None) -> None:
+        """Colour the selected waypoint's ball."""
+        for i, ball in enumerate(self._balls):
+            want = SELECTED_COLOUR if i == index else WAYPOINT_COLOUR
+            if tuple(ball.color) != want:
+                ball.color = want
+        self._selected = index

@@ -42,7 +42,7 @@ def _ingest(db: Database, data: npt.NDArray[np.float64], block: int) -> tuple[in
     writer = db.sample_writer()
     start = time.perf_counter()
     if block == 1:
-        rows = [list(r) for r in data]  # a producer hands over Python rows, one per tick
+        rows = data.tolist()  # a producer hands over Python rows, one per tick
         start = time.perf_counter()
         for row in rows:
             writer.append(run.id, row)

@@ -29,9 +29,10 @@ class LinkStats:
 
     crc_errors counts every rejected frame (CRC, COBS, length, type, version).
     rtt_ms_* is setpoint write → first telemetry echoing its seq, so it includes up to one
-    telemetry period of sampling delay. setpoints_lost is a lower-bound estimate: setpoints
-    still not applied one grace period (3 telemetry periods) after sending and superseded
-    before any telemetry echoed them.
+    telemetry period of sampling delay. setpoints_lost is an estimate (see EchoTracker):
+    setpoints the controller should have been applying at a telemetry sample one
+    telemetry period after sending, but was not. It counts lost setpoints and ones more
+    than a period late, and is a lower bound when setpoints outpace telemetry.
     """
 
     frames_sent: int = 0
@@ -57,7 +58,7 @@ class DriverStatus:
     telemetry_age_s: float | None
     armed_since_connect: bool
     stats: LinkStats
-    last_error: str | None = None
+    last_error: str | None = None  # most recent link failure, kept after recovery
 
 
 class MotorDriver(Protocol):
@@ -101,42 +102,65 @@ class MotorDriver(Protocol):
 
 
 class EchoTracker:
-    """RTT and loss estimate from telemetry echoes of setpoint seqs. Times in seconds."""
+    """RTT and loss estimate from telemetry echoes of setpoint seqs. Times in seconds.
+
+    Each telemetry sample is placed on the host clock: controller time_us plus the
+    smallest recent (arrival - controller time), which strips host-side queueing and
+    reader delays. At that sample time the controller should be applying the newest
+    setpoint sent at least grace_s earlier. If it echoes an older seq, that setpoint
+    counts as lost (or later than grace_s, which is as bad). Each setpoint is checked at
+    most once, and only setpoints that are the due one at some sample are checked. When
+    setpoints outpace telemetry, the count is therefore a lower bound.
+    """
 
     def __init__(self, grace_s: float, rtt_window: int, ring: int = 256) -> None:
         self.grace_s = grace_s
         self.rtts_ms: deque[float] = deque(maxlen=rtt_window)
         self.rtt_ms_last: float | None = None
         self.lost = 0
+        self.checked = 0
         self._ring = ring
-        self._sent: OrderedDict[int, float] = OrderedDict()
-        self._suspect: set[int] = set()
-        self._last_echo: int | None = None
+        self._sent: OrderedDict[int, float] = OrderedDict()  # seq -> send time, for RTT
+        self._due: deque[tuple[int, float]] = deque(maxlen=ring)  # not yet checked
+        self._offsets: deque[float] = deque(maxlen=64)  # arrival - controller time
+        self._prev_us: int | None = None
+        self._wraps = 0
 
     def clear(self) -> None:
+        """Forget everything except the counters (after a reconnect)."""
         self._sent.clear()
-        self._suspect.clear()
-        self._last_echo = None
+        self._due.clear()
+        self._offsets.clear()
+        self._prev_us = None
 
     def sent(self, seq: int, t_s: float) -> None:
         self._sent[seq] = t_s
-        if len(self._sent) > self._ring:  # no echoes at all: forget without counting
-            old, _ = self._sent.popitem(last=False)
-            self._suspect.discard(old)
+        self._due.append((seq, t_s))
+        if len(self._sent) > self._ring:
+            self._sent.popitem(last=False)
 
-    def echoed(self, seq: int, t_s: float) -> None:
-        if seq != self._last_echo:
-            sent_t = self._sent.pop(seq, None)
-            if sent_t is None:
-                return  # a seq we never sent (previous session, nothing applied yet)
-            self._last_echo = seq
-            self._suspect.discard(seq)
+    def _sample_time(self, t_s: float, time_us: int) -> float:
+        if self._prev_us is not None and time_us < self._prev_us:
+            if self._prev_us - time_us > 1 << 31:
+                self._wraps += 1  # u32 wrap (every 71.6 min)
+            else:
+                self._offsets.clear()  # controller rebooted: new time base
+        self._prev_us = time_us
+        ctrl_s = (time_us + (self._wraps << 32)) * 1e-6
+        self._offsets.append(t_s - ctrl_s)
+        return ctrl_s + min(self._offsets)
+
+    def echoed(self, seq: int, t_s: float, time_us: int) -> None:
+        """Telemetry echoing ``seq`` arrived at host time t_s, sampled at controller time_us."""
+        sent_t = self._sent.pop(seq, None)
+        if sent_t is not None:  # first echo of one of our seqs
             self.rtt_ms_last = (t_s - sent_t) * 1e3
             self.rtts_ms.append(self.rtt_ms_last)
-            for old in [s for s in self._sent if seq_newer(seq, s)]:
-                del self._sent[old]  # superseded: applied or lost, counted if overdue
-                if old in self._suspect:
-                    self._suspect.discard(old)
-                    self.lost += 1
-        # Everything left is newer than the echo; overdue ones are probably lost.
-        self._suspect.update(s for s, t in self._sent.items() if t_s - t > self.grace_s)
+        sample_t = self._sample_time(t_s, time_us)
+        due: int | None = None
+        while self._due and self._due[0][1] <= sample_t - self.grace_s:
+            due = self._due.popleft()[0]  # earlier ones were superseded before a sample
+        if due is not None:
+            self.checked += 1
+            if seq_newer(due, seq):
+                self.lost += 1

@@ -93,9 +93,7 @@ class SerialMotorDriver:
         write_timeout_s: float = 0.1,
         rtt_window: int = 100,
     ) -> None:
-        if isinstance(motor_count, bool) or not isinstance(motor_count, int) or not (
-            1 <= motor_count <= MAX_MOTORS
-        ):
+        if type(motor_count) is not int or not 1 <= motor_count <= MAX_MOTORS:
             raise InvalidField("motor_count", motor_count, f"must be an int in 1..{MAX_MOTORS}")
         for name, value in (
             ("telemetry_period_s", telemetry_period_s),
@@ -104,10 +102,9 @@ class SerialMotorDriver:
         ):
             if not (math.isfinite(value) and value > 0):
                 raise InvalidField(name, value, "must be > 0 and finite")
-        if command_retries < 0:
-            raise InvalidField("command_retries", command_retries, "must be >= 0")
-        if rtt_window < 1:
-            raise InvalidField("rtt_window", rtt_window, "must be >= 1")
+        for name, count, low in (("command_retries", command_retries, 0), ("rtt_window", rtt_window, 1)):
+            if count < low:
+                raise InvalidField(name, count, f"must be >= {low}")
         self.url = url
         self.motor_count = motor_count
         self._baudrate = baudrate
@@ -124,6 +121,7 @@ class SerialMotorDriver:
         self._closing = threading.Event()
         self._lost = threading.Event()
         self._closed = False
+        self._running = False
         self._threads: list[threading.Thread] = []
         self._port: _Port | None = None
         self._to_close: list[_Port] = []
@@ -141,7 +139,7 @@ class SerialMotorDriver:
         # Random starts so a new session never collides with a seq the controller remembers.
         self._cmd_seq = random.getrandbits(16)
         self._sp_seq = random.getrandbits(16)
-        self._tracker = EchoTracker(max(STALE_PERIODS * telemetry_period_s, 0.03), rtt_window)
+        self._tracker = EchoTracker(telemetry_period_s, rtt_window)
         self._frames_sent = 0
         self._retried = 0
         self._reconnects = 0
@@ -151,8 +149,8 @@ class SerialMotorDriver:
         """Open the port, start the reader, HELLO; a controller found ARMED is DISARMED."""
         if self._closed:
             raise LinkError("driver is closed")
-        if self._port is not None:
-            return
+        if self._port is not None or (self._running and self._reconnect):
+            return  # connected, or the supervisor is already reconnecting
         self._closing.clear()
         self._start_thread(self._reader_loop, "serial-reader")
         try:
@@ -160,6 +158,7 @@ class SerialMotorDriver:
         except DriverError:
             self._shutdown()
             raise
+        self._running = True
         if self._reconnect:
             self._start_thread(self._supervise, "serial-reconnect")
 
@@ -312,16 +311,26 @@ class SerialMotorDriver:
 
     def _write(self, data: bytes) -> None:
         with self._write_lock:
-            port = self._port
-            if port is None:
-                raise LinkError(f"not connected to {self.url}")
-            try:
-                port.write(data)
-            except (serial.SerialException, OSError) as exc:
-                self._link_lost(port, f"write failed: {exc}")
-                raise LinkError(f"write to {self.url} failed: {exc}") from exc
+            self._write_locked(data)
+
+    def _write_locked(self, data: bytes) -> None:
+        """Write one frame; the caller holds _write_lock. Raises LinkError."""
+        port = self._port
+        if port is None:
+            raise LinkError(f"not connected to {self.url}")
+        try:
+            port.write(data)
+        except serial.SerialTimeoutException as exc:
+            # Not a disconnect: pyserial raises this after a complete write too, when the
+            # thread was descheduled past write_timeout. Treat the frame as maybe lost.
             with self._lock:
-                self._frames_sent += 1
+                self._last_error = f"write timeout on {self.url}: {exc}"
+            return
+        except (serial.SerialException, OSError) as exc:
+            self._link_lost(port, f"write failed: {exc}")
+            raise LinkError(f"write to {self.url} failed: {exc}") from exc
+        with self._lock:
+            self._frames_sent += 1
 
     def _send_setpoint(self, counts: tuple[int, ...]) -> None:
         """Write one setpoint; enable and real duty only when armed. Never raises LinkError."""
@@ -332,7 +341,7 @@ class SerialMotorDriver:
                 self._sp_seq = (seq + 1) & 0xFFFF
             frame = encode(Setpoint(seq, enable, counts if enable else self._zeros()))
             try:
-                self._write(frame)
+                self._write_locked(frame)
             except LinkError:
                 return
             with self._lock:
@@ -360,6 +369,9 @@ class SerialMotorDriver:
                 self._last_error = f"cannot open {self.url}: {exc}"
             raise LinkError(f"cannot open {self.url}: {exc}") from exc
         with self._lock:
+            if self._closing.is_set():  # close() ran while we were opening
+                self._to_close.append(port)
+                raise LinkError("driver closed during connect")
             self._port = port
             self._armed = False
             self._epoch += 1
@@ -375,7 +387,6 @@ class SerialMotorDriver:
         with self._lock:
             if self._port is port:
                 self._link = LinkState.CONNECTED
-                self._last_error = None
 
     def _handshake(self) -> None:
         try:
@@ -420,22 +431,27 @@ class SerialMotorDriver:
         self._lost.set()
 
     def _supervise(self) -> None:
+        delay = BACKOFF_MIN_S
         while not self._closing.is_set():
-            if not self._lost.wait(POLL_S * 5):
+            with self._lock:
+                up = self._port is not None
+            if up:  # _lost only wakes us early; the port check is authoritative
+                delay = BACKOFF_MIN_S
+                self._lost.wait(POLL_S * 5)
+                self._lost.clear()
                 continue
-            delay = BACKOFF_MIN_S
-            self._lost.clear()
-            while not self._closing.wait(delay):
-                try:
-                    self._open_and_handshake()
-                except DriverError:
-                    delay = min(delay * 2, BACKOFF_MAX_S)
-                    continue
-                with self._lock:
-                    self._reconnects += 1
-                break
+            if self._closing.wait(delay):
+                return
+            try:
+                self._open_and_handshake()
+            except DriverError:
+                delay = min(delay * 2, BACKOFF_MAX_S)
+                continue
+            with self._lock:
+                self._reconnects += 1
 
     def _shutdown(self) -> None:
+        self._running = False
         self._closing.set()
         self._lost.set()
         with self._lock:
@@ -502,7 +518,7 @@ class SerialMotorDriver:
                     self._state, self._faults = msg.state, msg.faults
                     if msg.state is not ControllerState.ARMED:
                         self._armed = False  # watchdog trip, estop or reboot: re-arm needed
-                    self._tracker.echoed(msg.last_seq, now)
+                    self._tracker.echoed(msg.last_seq, now, msg.time_us)
             elif isinstance(msg, Ack | Nak):
                 self._on_reply(msg)
 

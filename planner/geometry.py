@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +20,9 @@ from planner.params import require_finite, require_positive_finite
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
+
+#: A sample counts as saturated when a motor would need more than this much duty.
+SATURATION_TOLERANCE = 1e-12
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,17 +39,23 @@ class Ball:
     deadband_duty: float = 0.0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise InvalidParameter("name", self.name, "must be a non-empty string")
         for f in ("px_m", "py_m", "dir_x", "dir_y"):
             require_finite(f"{self.name}.{f}", getattr(self, f))
         norm = math.hypot(self.dir_x, self.dir_y)
         if abs(norm - 1.0) > 1e-6:
             raise InvalidParameter(f"{self.name}.dir", (self.dir_x, self.dir_y), "must be a unit vector")
         require_positive_finite(f"{self.name}.gain_duty_per_m_s", self.gain_duty_per_m_s)
-        if self.sign not in (1, -1):
+        if isinstance(self.sign, bool) or not isinstance(self.sign, int) or self.sign not in (1, -1):
             raise InvalidParameter(f"{self.name}.sign", self.sign, "must be 1 or -1")
         db = require_finite(f"{self.name}.deadband_duty", self.deadband_duty)
         if not 0.0 <= db < 1.0:
             raise InvalidParameter(f"{self.name}.deadband_duty", db, "must be in [0, 1)")
+
+
+_BALL_FIELDS = tuple(f.name for f in fields(Ball))
+_BALL_REQUIRED = ("name", "px_m", "py_m", "dir_x", "dir_y")
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,8 +66,13 @@ class DriveGeometry:
     balls: tuple[Ball, ...]
 
     def __post_init__(self) -> None:
+        if not isinstance(self.balls, tuple) or not all(isinstance(b, Ball) for b in self.balls):
+            raise InvalidParameter("balls", self.balls, "must be a tuple of Ball")
         if len(self.balls) < 3:
             raise InvalidParameter("balls", len(self.balls), "needs at least 3 balls")
+        names = [b.name for b in self.balls]
+        if len(set(names)) != len(names):
+            raise InvalidParameter("balls", names, "ball names must be unique")
         if np.linalg.matrix_rank(self.kinematic_matrix()) < 3:
             raise InvalidParameter("balls", self.name, "cannot produce every body twist (rank < 3)")
 
@@ -93,20 +107,38 @@ class DriveGeometry:
 
     @staticmethod
     def from_json(data: object) -> DriveGeometry:
+        """Parse the edge form; errors name ``geometry.balls[i].field``."""
         if not isinstance(data, Mapping):
             raise InvalidParameter("geometry", data, "must be an object")
         balls_raw = data.get("balls")
-        if not isinstance(balls_raw, Sequence) or isinstance(balls_raw, str):
+        if not isinstance(balls_raw, Sequence) or isinstance(balls_raw, str | bytes):
             raise InvalidParameter("geometry.balls", balls_raw, "must be a list")
-        balls = []
-        for i, b in enumerate(balls_raw):
-            if not isinstance(b, Mapping):
-                raise InvalidParameter(f"geometry.balls[{i}]", b, "must be an object")
-            try:
-                balls.append(Ball(**{str(k): v for k, v in b.items()}))
-            except TypeError as exc:
-                raise InvalidParameter(f"geometry.balls[{i}]", b, str(exc)) from None
-        return DriveGeometry(name=str(data.get("name", "custom")), balls=tuple(balls))
+        balls = [_ball_from_json(b, f"geometry.balls[{i}]") for i, b in enumerate(balls_raw)]
+        name = data.get("name", "custom")
+        if not isinstance(name, str):
+            raise InvalidParameter("geometry.name", name, "must be a string")
+        try:
+            return DriveGeometry(name=name, balls=tuple(balls))
+        except InvalidParameter as exc:
+            raise InvalidParameter(f"geometry.{exc.field}", exc.value, exc.rule) from None
+
+
+def _ball_from_json(raw: object, where: str) -> Ball:
+    if not isinstance(raw, Mapping):
+        raise InvalidParameter(where, raw, "must be an object")
+    for key in raw:
+        if key not in _BALL_FIELDS:
+            raise InvalidParameter(f"{where}.{key}", raw[key], f"is not a ball field {list(_BALL_FIELDS)}")
+    for key in _BALL_REQUIRED:
+        if key not in raw:
+            raise InvalidParameter(f"{where}.{key}", None, "is required")
+    name = raw["name"]
+    try:
+        return Ball(**{str(k): v for k, v in raw.items()})
+    except InvalidParameter as exc:
+        # Ball names its fields "<name>.<field>"; the edge form names them by position.
+        suffix = exc.field[len(name) :] if isinstance(name, str) and exc.field.startswith(name) else ""
+        raise InvalidParameter(f"{where}{suffix or '.' + exc.field}", exc.value, exc.rule) from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,32 +151,104 @@ class MixResult:
     scale: FloatArray
 
 
+@dataclass(frozen=True, slots=True)
+class MixTable:
+    """Per-motor constants of :func:`mix`: duty per unit twist (n, 3), 1/(1 − deadband), deadband."""
+
+    duty_matrix: FloatArray
+    inv_headroom: FloatArray
+    deadband: FloatArray
+
+    @staticmethod
+    def of(geometry: DriveGeometry) -> MixTable:
+        gain = np.array([b.gain_duty_per_m_s * b.sign for b in geometry.balls], dtype=np.float64)
+        dead = np.array([b.deadband_duty for b in geometry.balls], dtype=np.float64)
+        return MixTable(geometry.kinematic_matrix() * gain[:, None], 1.0 / (1.0 - dead), dead)
+
+
 def surface_speeds(geometry: DriveGeometry, vx: FloatArray, vy: FloatArray, wz: FloatArray) -> FloatArray:
     """Surface speed (m/s) of each ball, shape (N, n), for body twists (m/s, m/s, rad/s)."""
-    twist = np.stack([np.asarray(vx, float), np.asarray(vy, float), np.asarray(wz, float)], axis=-1)
-    return np.atleast_2d(twist) @ geometry.kinematic_matrix().T
+    m = geometry.kinematic_matrix()
+    x, y, w = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (vx, vy, wz))
+    x, y, w = np.broadcast_arrays(x, y, w)
+    out = np.empty((x.shape[0], m.shape[0]), dtype=np.float64)
+    for i, row in enumerate(m):
+        out[:, i] = row[0] * x + row[1] * y + row[2] * w
+    return out
 
 
 def mix(geometry: DriveGeometry, vx: FloatArray, vy: FloatArray, wz: FloatArray) -> MixResult:
     """Body twist → duty. If any motor would exceed ±1, all linear parts are scaled by the same
     factor (direction of motion kept, ArduPilot-style) and the sample is flagged saturated."""
-    s = surface_speeds(geometry, vx, vy, wz)
-    gain = np.array([b.gain_duty_per_m_s * b.sign for b in geometry.balls])
-    dead = np.array([b.deadband_duty for b in geometry.balls])
-    lin = s * gain
-    absl = np.abs(lin)
-    # Column-wise maximum is much faster than max(axis=1) on a C-ordered (N, n) array.
-    need = absl[:, 0] / (1.0 - dead[0])
-    for i in range(1, lin.shape[1]):
-        need = np.maximum(need, absl[:, i] / (1.0 - dead[i]))
-    saturated = need > 1.0 + 1e-12
-    scale = 1.0 / np.maximum(need, 1.0)
-    lin *= scale[:, None]
-    if np.any(dead > 0.0):
-        duty = np.where(np.abs(lin) > 1e-9, lin + np.sign(lin) * dead, 0.0)
+    x, y, w = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (vx, vy, wz))
+    x, y, w = np.broadcast_arrays(x, y, w)
+    n = x.shape[0]
+    duty = np.empty((n, geometry.motor_count), dtype=np.float64)
+    saturated = np.empty(n, dtype=np.bool_)
+    scale = np.empty(n, dtype=np.float64)
+    mix_into(MixTable.of(geometry), x, y, w, duty, saturated, scale)
+    return MixResult(duty=duty, saturated=saturated, scale=scale)
+
+
+def mix_into(
+    table: MixTable,
+    vx: FloatArray,
+    vy: FloatArray,
+    wz: FloatArray,
+    duty: FloatArray,
+    saturated: BoolArray,
+    scale: FloatArray,
+) -> None:
+    """:func:`mix` writing into preallocated ``duty`` (m, n), ``saturated`` (m,) and ``scale`` (m,).
+
+    The plan calls this block by block so the temporaries stay in cache.
+    """
+    n_motors = table.duty_matrix.shape[0]
+    lin = np.empty((n_motors, vx.shape[0]), dtype=np.float64)
+    tmp = np.empty(vx.shape[0], dtype=np.float64)
+    need = scale  # |duty| each sample would need, before it becomes the scale factor
+    for i in range(n_motors):
+        row = lin[i]
+        first = True
+        for coef, src in zip(table.duty_matrix[i], (vx, vy, wz), strict=True):
+            if coef == 0.0:
+                continue  # diamond-4 has two zero terms per motor: skip them
+            if first:
+                np.multiply(src, coef, out=row)
+                first = False
+            else:
+                np.multiply(src, coef, out=tmp)
+                row += tmp
+        if first:
+            row.fill(0.0)
+        np.abs(row, out=tmp)
+        if table.inv_headroom[i] != 1.0:
+            tmp *= table.inv_headroom[i]
+        if i == 0:
+            need[:] = tmp
+        else:
+            np.maximum(need, tmp, out=need)
+    np.greater(need, 1.0 + SATURATION_TOLERANCE, out=saturated)
+    over = bool(need.max() > 1.0) if need.shape[0] else False
+    if over:
+        np.maximum(need, 1.0, out=need)
+        np.divide(1.0, need, out=scale)
+        lin *= scale
     else:
-        duty = lin
-    return MixResult(duty=np.clip(duty, -1.0, 1.0, out=duty), saturated=saturated, scale=scale)
+        scale.fill(1.0)
+    if np.any(table.deadband > 0.0):
+        for i in range(n_motors):
+            dead = table.deadband[i]
+            if dead > 0.0:
+                row = lin[i]
+                # A motor that should turn gets the static-friction offset; one at rest none.
+                moving = np.abs(row) > 1e-9
+                row += np.where(moving, np.copysign(dead, row), 0.0)
+                row[~moving] = 0.0
+    if over or np.any(table.deadband > 0.0):
+        # Scaled or offset duty may round a hair past ±1.
+        np.clip(lin, -1.0, 1.0, out=lin)
+    duty[...] = lin.T
 
 
 def unmix(geometry: DriveGeometry, duty: FloatArray) -> FloatArray:
@@ -163,6 +267,7 @@ def forward_kinematics(geometry: DriveGeometry, surface: FloatArray) -> FloatArr
 
 
 def _ring(name: str, radius_m: float, angles_deg: Sequence[float], names: Sequence[str]) -> DriveGeometry:
+    # Balls on a circle, each driving tangentially (counter-clockwise).
     balls = []
     for a, n in zip(angles_deg, names, strict=True):
         r = math.radians(a)
@@ -187,7 +292,8 @@ def _diamond(radius_m: float = 0.25) -> DriveGeometry:
 #: Geometry presets by name.
 PRESETS: dict[str, DriveGeometry] = {
     "diamond-4": _diamond(),
-    "triangle-3": _ring("triangle-3", 0.22, (90.0, 210.0, 330.0), ("front", "rear-left", "rear-right")),
+    # Angles from +x (forward), counter-clockwise: the front ball straight ahead.
+    "triangle-3": _ring("triangle-3", 0.22, (0.0, 120.0, 240.0), ("front", "rear-left", "rear-right")),
     "x-4": _ring(
         "x-4", 0.25, (45.0, 135.0, 225.0, 315.0), ("front-left", "rear-left", "rear-right", "front-right")
     ),

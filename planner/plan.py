@@ -11,26 +11,25 @@ carried through the waypoint and every segment's full displacement is still deli
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import StrEnum
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from planner.errors import InvalidParameter
-from planner.geometry import DriveGeometry, mix
+from planner.geometry import DriveGeometry, MixTable
 from planner.params import MotionParams
 from planner.profile import (
     ProfileArrays,
     ProfileCase,
-    evaluate,
     solve_min_time,
     stretch_rest_to_rest,
     time_grid,
 )
-from planner.state import world_to_body
+from planner.sampler import PathSegments, sample
 from planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
@@ -140,7 +139,8 @@ class Plan:
 def _wrap(a: FloatArray) -> FloatArray:
     w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
     # Keep +π (not -π) so a half turn goes counter-clockwise, matching heading_deg = 180.
-    return np.where(np.isclose(w, -np.pi, rtol=0.0, atol=1e-15) & (a > 0), np.pi, w)
+    w[(np.abs(w + np.pi) <= 1e-15) & (a > 0)] = np.pi
+    return w
 
 
 def _dof_rows(p: ProfileArrays) -> list[DofSegment]:
@@ -151,32 +151,51 @@ def _dof_rows(p: ProfileArrays) -> list[DofSegment]:
     ]
 
 
-def plan_path(
-    waypoints: Sequence[Waypoint],
-    params: MotionParams,
-    geometry: DriveGeometry,
-    dt_s: float = 0.01,
-    mode: WaypointMode = WaypointMode.STOP,
-) -> Plan:
-    """Plan ``waypoints`` under ``params`` and sample it every ``dt_s`` seconds (plus the end)."""
+_WAYPOINT_FIELDS = ("x_m", "y_m", "heading_rad")
+
+
+def _waypoint_array(waypoints: Sequence[Waypoint]) -> FloatArray:
     if len(waypoints) < 2:
         raise InvalidParameter("waypoints", len(waypoints), "needs at least 2 waypoints")
-    if not (isinstance(dt_s, int | float) and MIN_DT_S <= dt_s <= MAX_DT_S):
-        raise InvalidParameter("dt_s", dt_s, f"must be within [{MIN_DT_S}, {MAX_DT_S}] s")
-    mode = WaypointMode(mode)
-    wp = np.array([[w.x_m, w.y_m, w.heading_rad] for w in waypoints], dtype=np.float64)
+    try:
+        wp = np.array([(w.x_m, w.y_m, w.heading_rad) for w in waypoints], dtype=np.float64)
+    except (AttributeError, TypeError, ValueError):
+        raise InvalidParameter("waypoints", type(waypoints).__name__, "must hold Waypoint values") from None
+    bad = ~np.isfinite(wp)
+    if bad.any():
+        i, j = (int(v) for v in np.argwhere(bad)[0])
+        raise InvalidParameter(f"waypoints[{i}].{_WAYPOINT_FIELDS[j]}", float(wp[i, j]), "must be finite")
+    return wp
+
+
+def _check_dt(dt_s: object) -> float:
+    if isinstance(dt_s, bool) or not isinstance(dt_s, int | float) or not MIN_DT_S <= dt_s <= MAX_DT_S:
+        raise InvalidParameter("dt_s", dt_s, f"must be a number within [{MIN_DT_S}, {MAX_DT_S}] s")
+    return float(dt_s)
+
+
+def _check_mode(mode: object) -> WaypointMode:
+    try:
+        return WaypointMode(mode if isinstance(mode, str) else repr(mode))
+    except ValueError:
+        raise InvalidParameter("mode", mode, f"must be one of {[m.value for m in WaypointMode]}") from None
+
+
+def build_segments(wp: FloatArray, params: MotionParams, mode: WaypointMode) -> PathSegments:
+    """Profiles, time sync and start times of every segment of the waypoints ``wp`` (K+1, 3)."""
     dxy = np.diff(wp[:, :2], axis=0)
     length = np.hypot(dxy[:, 0], dxy[:, 1])
     with np.errstate(divide="ignore", invalid="ignore"):
         u = np.where(length[:, None] > 0.0, dxy / length[:, None], 0.0)
     dth = _wrap(np.diff(wp[:, 2]))
-    turn_sign = np.sign(dth)
+    angle = np.abs(dth)
     heading = np.concatenate([[wp[0, 2]], wp[0, 2] + np.cumsum(dth)])
     zeros = np.zeros_like(length)
 
     lim, ang = params.linear, params.angular
     lin_p = solve_min_time(length, zeros, zeros, lim.max_speed, lim.accel, lim.decel)
-    ang_p = solve_min_time(np.abs(dth), zeros, zeros, ang.max_speed, ang.accel, ang.decel)
+    ang_p = solve_min_time(angle, zeros, zeros, ang.max_speed, ang.accel, ang.decel)
+    # Time sync: the slower DOF sets the segment time, the faster one is stretched to it.
     seg_t = np.maximum(lin_p.duration, ang_p.duration)
     lin_p = stretch_rest_to_rest(lin_p, seg_t, lim.accel, lim.decel)
     ang_p = stretch_rest_to_rest(ang_p, seg_t, ang.accel, ang.decel)
@@ -184,139 +203,83 @@ def plan_path(
     if mode is WaypointMode.STOP:
         advance = seg_t
     else:
+        # Eq. 7 / Table II step 3.5: take the next waypoint once every DOF is inside its
+        # waypoint radius, i.e. when the last DOF begins to slow down.
         lin_go = np.where(lin_p.moving, lin_p.t1 + lin_p.t2, 0.0)
         ang_go = np.where(ang_p.moving, ang_p.t1 + ang_p.t2, 0.0)
         advance = np.maximum(lin_go, ang_go)
     starts = np.concatenate([[0.0], np.cumsum(advance)[:-1]])
-    ends = starts + seg_t
-    total = float(ends.max())
-    n_samples = int(total / dt_s) + 2
-    if n_samples > MAX_SAMPLES:
-        raise InvalidParameter("dt_s", dt_s, f"gives {n_samples} samples; at most {MAX_SAMPLES}")
-    t = time_grid(total, float(dt_s))
-    idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(starts) - 1)
+    wp_unwrapped = np.column_stack([wp[:, 0], wp[:, 1], heading])
+    return PathSegments(
+        wp=wp_unwrapped,
+        u=u,
+        turn=np.sign(dth),
+        length=length,
+        angle=angle,
+        cum_len=np.concatenate([[0.0], np.cumsum(length)]),
+        cum_ang=np.concatenate([[0.0], np.cumsum(angle)]),
+        starts=starts,
+        ends=starts + seg_t,
+        durations=seg_t,
+        lin=lin_p,
+        ang=ang_p,
+        blend=mode is WaypointMode.BLEND,
+    )
 
-    cum_len = np.concatenate([[0.0], np.cumsum(length)])
-    cum_ang = np.concatenate([[0.0], np.cumsum(np.abs(dth))])
-    out = _Accum(t.shape[0])
-    _add_segment(out, t, idx, starts, lin_p, ang_p, u, turn_sign, length, np.abs(dth), remaining=False)
-    out.x += wp[idx, 0]
-    out.y += wp[idx, 1]
-    out.th += heading[idx]
-    out.dist += cum_len[idx]
-    out.ang += cum_ang[idx]
-    back = 1
-    while mode is WaypointMode.BLEND:
-        prev = idx - back
-        live = (prev >= 0) & (t < ends[np.maximum(prev, 0)])
-        if not live.any():
-            break
-        sel = np.nonzero(live)[0]
-        part = _Accum(sel.shape[0])
-        _add_segment(
-            part, t[sel], prev[sel], starts, lin_p, ang_p, u, turn_sign, length, np.abs(dth), remaining=True
+
+def plan_path(
+    waypoints: Sequence[Waypoint],
+    params: MotionParams,
+    geometry: DriveGeometry,
+    dt_s: float = 0.01,
+    mode: WaypointMode = WaypointMode.STOP,
+) -> Plan:
+    """Plan ``waypoints`` under ``params`` and sample it every ``dt_s`` seconds (plus the end).
+
+    Raises InvalidParameter (naming the field) for fewer than 2 waypoints, a non-finite
+    waypoint value, ``dt_s`` outside [MIN_DT_S, MAX_DT_S], an unknown mode, or a plan that
+    would need more than MAX_SAMPLES samples.
+    """
+    wp = _waypoint_array(waypoints)
+    dt = _check_dt(dt_s)
+    mode = _check_mode(mode)
+    with np.errstate(over="ignore"):
+        # Absurdly small limits overflow durations to inf: refused just below, not warned.
+        path = build_segments(wp, params, mode)
+    total = path.total
+    if not math.isfinite(total) or total / dt + 2.0 > MAX_SAMPLES:
+        raise InvalidParameter(
+            "dt_s", dt_s, f"the plan lasts {total:.6g} s, which needs more than {MAX_SAMPLES} samples"
         )
-        out.add_at(sel, part)
-        back += 1
-
-    vx_b, vy_b = world_to_body(out.vx, out.vy, out.th)
-    mixed = mix(geometry, vx_b, vy_b, out.w)
-    table = SegmentTable(start_s=starts, duration_s=seg_t, linear=lin_p, angular=ang_p)
-    arrays: dict[str, Any] = {
-        "t": t,
-        "x": out.x,
-        "y": out.y,
-        "theta": out.th,
-        "vx": vx_b,
-        "vy": vy_b,
-        "wz": out.w,
-        "vx_world": out.vx,
-        "vy_world": out.vy,
-        "ax_world": out.ax,
-        "ay_world": out.ay,
-        "alpha": out.al,
-        "distance_m": out.dist,
-        "angle_rad": out.ang,
-        "duty": mixed.duty,
-        "saturated": mixed.saturated,
-        "segment_index": idx.astype(np.int64),
-    }
-    for a in arrays.values():
-        a.setflags(write=False)
+    t = time_grid(total, dt)
+    smp = sample(path, t, MixTable.of(geometry))
+    table = SegmentTable(start_s=path.starts, duration_s=path.durations, linear=path.lin, angular=path.ang)
+    for f in fields(smp):
+        getattr(smp, f.name).setflags(write=False)
+    t.setflags(write=False)
     return Plan(
-        dt_s=float(dt_s),
+        dt_s=dt,
         mode=mode,
         duration_s=total,
         waypoints=tuple(waypoints),
         params=params,
         geometry=geometry,
         table=table,
-        **arrays,
-    )
-
-
-class _Accum:
-    """Mutable per-sample sums used while building a plan."""
-
-    def __init__(self, n: int) -> None:
-        z = np.zeros
-        self.x, self.y, self.th = z(n), z(n), z(n)
-        self.vx, self.vy, self.w = z(n), z(n), z(n)
-        self.ax, self.ay, self.al = z(n), z(n), z(n)
-        self.dist, self.ang = z(n), z(n)
-
-    def add_at(self, sel: IntArray, other: _Accum) -> None:
-        for name in ("x", "y", "th", "vx", "vy", "w", "ax", "ay", "al", "dist", "ang"):
-            getattr(self, name)[sel] += getattr(other, name)
-
-
-def _add_segment(
-    out: _Accum,
-    t: FloatArray,
-    k: IntArray,
-    starts: FloatArray,
-    lin: ProfileArrays,
-    ang: ProfileArrays,
-    u: FloatArray,
-    turn: FloatArray,
-    length: FloatArray,
-    angle: FloatArray,
-    *,
-    remaining: bool,
-) -> None:
-    """Add segment ``k[i]``'s motion at time ``t[i]``. With ``remaining`` add only the part
-    still to come (negative), for segments the base waypoint already counts as finished."""
-    tau = t - starts[k]
-    s, v, a = _eval(lin, k, tau)
-    r, w, al = _eval(ang, k, tau)
-    if remaining:
-        s = s - length[k]
-        r = r - angle[k]
-    ux, uy = u[k, 0], u[k, 1]
-    out.x += ux * s
-    out.y += uy * s
-    out.vx += ux * v
-    out.vy += uy * v
-    out.ax += ux * a
-    out.ay += uy * a
-    out.dist += s
-    sg = turn[k]
-    out.th += sg * r
-    out.w += sg * w
-    out.al += sg * al
-    out.ang += r
-
-
-def _eval(p: ProfileArrays, k: IntArray, tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    return evaluate(
-        tau,
-        p.distance[k],
-        p.v0[k],
-        p.v_peak[k],
-        p.v_final[k],
-        p.a1[k],
-        p.a3[k],
-        p.t1[k],
-        p.t2[k],
-        p.t3[k],
+        t=t,
+        x=smp.x,
+        y=smp.y,
+        theta=smp.theta,
+        vx=smp.vx,
+        vy=smp.vy,
+        wz=smp.wz,
+        vx_world=smp.vx_world,
+        vy_world=smp.vy_world,
+        ax_world=smp.ax_world,
+        ay_world=smp.ay_world,
+        alpha=smp.alpha,
+        distance_m=smp.distance_m,
+        angle_rad=smp.angle_rad,
+        duty=smp.duty,
+        saturated=smp.saturated,
+        segment_index=smp.segment_index,
     )

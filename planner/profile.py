@@ -4,219 +4,56 @@ A profile moves a non-negative distance ``d`` in the direction of travel, starti
 ``v0 >= 0`` and ending at ``v_final >= 0``. It has three phases (Fig. 5/6):
 
 * phase 1, length ``t1``: speed changes from ``v0`` to the peak at ``a1`` (``+accel`` when
-  speeding up, ``-decel`` if ``v0`` is above the limit);
+  speeding up, ``-decel`` if ``v0`` is above the limit or a stretched profile must slow first);
 * phase 2, length ``t2``: cruise at the peak;
-* phase 3, length ``t3``: slow down from the peak to ``v_final`` at ``-decel``.
+* phase 3, length ``t3``: slow down from the peak to ``v_final`` at ``a3 = -decel`` (``+accel``
+  only when a stretched profile cruises below ``v_final``).
 
 Case I is the trapezoid (``t2 > 0``, eq. 4 with a cruise); case II the triangle (``t2 = 0``, the
-peak stays below ``max_speed``). ``docs/planner.md`` derives the formulas. The solver is
-vectorised: every function takes numpy arrays, one element per profile, so a 1000-segment path
-is solved in one pass. Units are whatever the limits use (m or rad), always SI.
+peak stays below ``max_speed``); ``brake`` when v0 is too high to reach ``v_final`` within ``d``
+(it then brakes all the way and arrives faster, reported and never hidden). This module is the
+scalar API; the vectorised solver the planner uses is :mod:`planner.profile_solver` (its names
+are re-exported here). ``docs/planner.md`` derives the formulas. Units are SI (m or rad).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
 
 from planner.errors import InfeasibleProfile, InvalidParameter
 from planner.params import DofLimits, require_finite
+from planner.profile_solver import (
+    EPS,
+    ProfileArrays,
+    ProfileCase,
+    evaluate,
+    solve_min_time,
+    stretch_rest_to_rest,
+    time_grid,
+)
+
+__all__ = [
+    "EPS",
+    "MAX_PROFILE_SAMPLES",
+    "Profile",
+    "ProfileArrays",
+    "ProfileCase",
+    "ProfileSamples",
+    "evaluate",
+    "plan_profile",
+    "sample_profile",
+    "solve_min_time",
+    "stretch_rest_to_rest",
+    "time_grid",
+]
 
 FloatArray = npt.NDArray[np.float64]
-BoolArray = npt.NDArray[np.bool_]
 
-#: Distances and speeds below this are treated as zero (1 nm, 1 nm/s; or nrad).
-EPS = 1e-12
-
-
-class ProfileCase(StrEnum):
-    """Shape of an executed profile."""
-
-    TRAPEZOID = "I"
-    TRIANGLE = "II"
-    NONE = "none"
-    BRAKE = "brake"
-
-
-@dataclass(frozen=True, slots=True)
-class ProfileArrays:
-    """Coefficients of many profiles, one array element per profile (SI units)."""
-
-    distance: FloatArray
-    v0: FloatArray
-    v_peak: FloatArray
-    v_final: FloatArray
-    a1: FloatArray
-    a3: FloatArray
-    t1: FloatArray
-    t2: FloatArray
-    t3: FloatArray
-    #: False where ``v_final`` could not be reached in ``distance`` (braking or short ramp).
-    final_speed_reached: BoolArray
-    moving: BoolArray
-
-    @property
-    def duration(self) -> FloatArray:
-        return self.t1 + self.t2 + self.t3
-
-    @property
-    def braked(self) -> BoolArray:
-        """True where v0 was too high to slow to the requested final speed within distance."""
-        return (~self.final_speed_reached) & (self.v0 > self.v_final)
-
-    def cases(self) -> list[ProfileCase]:
-        out: list[ProfileCase] = []
-        for moving, braked, t2 in zip(self.moving, self.braked, self.t2, strict=True):
-            if not moving:
-                out.append(ProfileCase.NONE)
-            elif braked:
-                out.append(ProfileCase.BRAKE)
-            elif t2 > 0.0:
-                out.append(ProfileCase.TRAPEZOID)
-            else:
-                out.append(ProfileCase.TRIANGLE)
-        return out
-
-    def waypoint_radius(self) -> FloatArray:
-        """Eq. 7: WR = |0.5 · a⁻ · t3²|, the distance covered while slowing in phase 3."""
-        return np.abs(0.5 * self.a3 * self.t3 * self.t3)
-
-
-def solve_min_time(
-    distance: FloatArray,
-    v0: FloatArray,
-    v_final: FloatArray,
-    max_speed: float,
-    accel: float,
-    decel: float,
-) -> ProfileArrays:
-    """Minimum-time profiles for arrays of distances and boundary speeds (all ``>= 0``)."""
-    d = np.asarray(distance, dtype=np.float64)
-    v0 = np.broadcast_to(np.asarray(v0, dtype=np.float64), d.shape)
-    vf = np.broadcast_to(np.asarray(v_final, dtype=np.float64), d.shape)
-    vmax, acc, dec = max_speed, accel, decel
-
-    moving = (d > EPS) | (v0 > EPS) | (vf > EPS)
-    brake = (v0 > vf) & ((v0 * v0 - vf * vf) / (2.0 * dec) > d)
-    short = (vf > v0) & ((vf * vf - v0 * v0) / (2.0 * acc) > d)
-    regular = ~(brake | short)
-
-    # Regular profiles: does the cruise at vmax fit (case I) or not (case II)?
-    above = v0 > vmax
-    a1_reg = np.where(above, -dec, acc)
-    d1 = np.abs(vmax * vmax - v0 * v0) / (2.0 * np.abs(a1_reg))
-    d3 = (vmax * vmax - vf * vf) / (2.0 * dec)
-    case1 = above | (d1 + d3 < d)
-    vp2 = np.sqrt(np.maximum((2.0 * acc * dec * d + dec * v0 * v0 + acc * vf * vf) / (acc + dec), 0.0))
-    vp_reg = np.where(case1, vmax, vp2)
-    a1_reg = np.where(case1, a1_reg, acc)
-    t1_reg = np.abs(vp_reg - v0) / np.abs(a1_reg)
-    t3_reg = np.maximum(vp_reg - vf, 0.0) / dec
-    t2_reg = np.where(case1, np.maximum(d - d1 - d3, 0.0) / vmax, 0.0)
-
-    v_brake = np.sqrt(np.maximum(v0 * v0 - 2.0 * dec * d, 0.0))
-    v_short = np.sqrt(v0 * v0 + 2.0 * acc * d)
-
-    v_peak = np.select([brake, short], [v0, v_short], vp_reg)
-    v_end = np.select([brake, short], [v_brake, v_short], vf)
-    t1 = np.select([brake, short], [np.zeros_like(d), (v_short - v0) / acc], t1_reg)
-    t2 = np.where(regular, t2_reg, 0.0)
-    t3 = np.select([brake, short], [(v0 - v_brake) / dec, np.zeros_like(d)], t3_reg)
-    a1 = np.where(short, acc, np.where(brake, 0.0, a1_reg))
-    zero = ~moving
-    return ProfileArrays(
-        distance=np.where(zero, 0.0, d),
-        v0=v0.copy(),
-        v_peak=np.where(zero, 0.0, v_peak),
-        v_final=v_end,
-        a1=np.where(zero, 0.0, a1),
-        a3=np.where(zero, 0.0, -dec * np.ones_like(d)),
-        t1=np.where(zero, 0.0, t1),
-        t2=np.where(zero, 0.0, t2),
-        t3=np.where(zero, 0.0, t3),
-        final_speed_reached=regular | zero,
-        moving=moving,
-    )
-
-
-def stretch_rest_to_rest(
-    profiles: ProfileArrays, duration: FloatArray, accel: float, decel: float
-) -> ProfileArrays:
-    """Slow rest-to-rest profiles to end exactly at ``duration`` by lowering the peak.
-
-    Only the peak changes; accel and decel stay at their limits, so nothing overshoots. With
-    A = (a⁺ + a⁻) / (2 a⁺ a⁻) the peak solves A·v² − T·v + d = 0 (smaller root).
-    Profiles already at or above ``duration`` and profiles that do not move are returned as is.
-    """
-    T = np.asarray(duration, dtype=np.float64)
-    d = profiles.distance
-    grow = profiles.moving & (profiles.duration * (1.0 + 1e-12) + EPS < T)
-    A = (accel + decel) / (2.0 * accel * decel)
-    disc = np.maximum(T * T - 4.0 * A * d, 0.0)
-    # Rationalised form of (T - sqrt(disc)) / 2A; stable when the root is small.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.where(grow, 2.0 * d / (T + np.sqrt(disc)), profiles.v_peak)
-    v = np.where(grow, np.minimum(v, profiles.v_peak), v)
-    t1 = np.where(grow, v / accel, profiles.t1)
-    t3 = np.where(grow, v / decel, profiles.t3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t2 = np.where(grow, np.maximum(d / np.where(grow, v, 1.0) - 0.5 * t1 - 0.5 * t3, 0.0), profiles.t2)
-    return ProfileArrays(
-        distance=d,
-        v0=profiles.v0,
-        v_peak=v,
-        v_final=profiles.v_final,
-        a1=np.where(grow, accel, profiles.a1),
-        a3=np.where(grow, -decel, profiles.a3),
-        t1=t1,
-        t2=t2,
-        t3=t3,
-        final_speed_reached=profiles.final_speed_reached,
-        moving=profiles.moving,
-    )
-
-
-def evaluate(
-    tau: FloatArray,
-    distance: FloatArray,
-    v0: FloatArray,
-    v_peak: FloatArray,
-    v_final: FloatArray,
-    a1: FloatArray,
-    a3: FloatArray,
-    t1: FloatArray,
-    t2: FloatArray,
-    t3: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Position, speed and acceleration at local times ``tau`` (arrays broadcast together).
-
-    Before the start the profile is at 0 at rest; after the end it continues at ``v_final``.
-    Phase 3 is evaluated backwards from the end so the last sample lands on ``distance`` exactly.
-    """
-    T = t1 + t2 + t3
-    tc = np.clip(tau, 0.0, T)
-    in1 = tc < t1
-    in3 = tc > t1 + t2
-    s1 = v0 * t1 + 0.5 * a1 * t1 * t1
-    tp1 = tc
-    tp2 = tc - t1
-    rem = T - tc
-    pos = np.where(
-        in1,
-        v0 * tp1 + 0.5 * a1 * tp1 * tp1,
-        np.where(in3, distance - (v_final * rem - 0.5 * a3 * rem * rem), s1 + v_peak * tp2),
-    )
-    vel = np.where(in1, v0 + a1 * tp1, np.where(in3, v_final - a3 * rem, v_peak))
-    acc = np.where(in1, a1, np.where(in3, a3, 0.0))
-    after = tau >= T
-    before = tau < 0.0
-    pos = np.where(after, distance + v_final * (tau - T), np.where(before, 0.0, pos))
-    vel = np.where(after, v_final, np.where(before, 0.0, vel))
-    acc = np.where(after | before, 0.0, acc)
-    return pos, vel, acc
+#: sample_profile refuses to produce more samples than this.
+MAX_PROFILE_SAMPLES = 20_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,7 +123,10 @@ def plan_profile(
         t_min = float(pa.duration[0])
         if t_min * (1.0 - 1e-12) - EPS > T:
             raise InfeasibleProfile(f"duration = {T!r} s: below the minimum {t_min:.6g} s")
-        if s0 > EPS or sf > EPS:
+        if not bool(pa.moving[0]):
+            # Nothing to move: the DOF waits at rest for the whole duration.
+            pa = _with_wait(pa, T)
+        elif s0 > EPS or sf > EPS:
             pa = _stretch_general(pa, T, limits)
         else:
             pa = stretch_rest_to_rest(pa, np.array([T]), limits.accel, limits.decel)
@@ -305,22 +145,75 @@ def plan_profile(
     )
 
 
+def _with_wait(pa: ProfileArrays, T: float) -> ProfileArrays:
+    return ProfileArrays(
+        distance=pa.distance,
+        v0=pa.v0,
+        v_peak=pa.v_peak,
+        v_final=pa.v_final,
+        a1=pa.a1,
+        a3=pa.a3,
+        t1=pa.t1,
+        t2=np.full(1, T),
+        t3=pa.t3,
+        final_speed_reached=pa.final_speed_reached,
+        moving=pa.moving,
+        braked=pa.braked,
+    )
+
+
 def _stretch_general(pa: ProfileArrays, T: float, limits: DofLimits) -> ProfileArrays:
-    """Stretch with non-zero boundary speeds: accelerate to v, cruise, slow to v_final."""
+    """Stretch a profile with non-zero boundary speeds to last exactly ``T``.
+
+    The shape is: change speed from v0 to a cruise speed v (speeding up at accel or slowing at
+    decel), cruise, change from v to v_final. With ``t1(v)``, ``t3(v)`` those ramp times, the
+    distance covered in ``T`` is ``D(v) = (v0+v)·t1/2 + (v+vf)·t3/2 + v·(T − t1 − t3)``, and
+    ``dD/dv = T − t1 − t3 = t2 ≥ 0``: D is monotone on the feasible speeds, so bisection finds
+    the unique v. Raises InfeasibleProfile if even the slowest feasible cruise covers more
+    than ``distance`` (the robot would have to reverse) or v0 cannot reach v_final at all.
+    """
     if float(pa.duration[0]) * (1.0 + 1e-12) + EPS >= T:
         return pa
-    acc, dec = limits.accel, limits.decel
-    d, s0, sf = float(pa.distance[0]), float(pa.v0[0]), float(pa.v_final[0])
-    A = (acc + dec) / (2.0 * acc * dec)
-    B = s0 / acc + sf / dec + T
-    C = d + s0 * s0 / (2.0 * acc) + sf * sf / (2.0 * dec)
-    disc = B * B - 4.0 * A * C
-    v = 2.0 * C / (B + np.sqrt(max(disc, 0.0)))
-    if disc < 0.0 or v < max(s0, sf) - 1e-12:
+    if not bool(pa.final_speed_reached[0]):
         raise InfeasibleProfile(
-            f"duration = {T!r} s: cannot stretch without slowing below the boundary speeds"
+            f"duration = {T!r} s: v0 cannot reach v_final within the distance, so no slower profile"
         )
-    t1, t3 = (v - s0) / acc, (v - sf) / dec
+    acc, dec, vmax = limits.accel, limits.decel, limits.max_speed
+    d, s0, sf = float(pa.distance[0]), float(pa.v0[0]), float(pa.v_final[0])
+
+    def ramp(v_from: float, v_to: float) -> tuple[float, float]:
+        if v_to >= v_from:
+            return (v_to - v_from) / acc, acc
+        return (v_from - v_to) / dec, -dec
+
+    def covered(v: float) -> float:
+        t1, t3 = ramp(s0, v)[0], ramp(v, sf)[0]
+        return 0.5 * (s0 + v) * t1 + 0.5 * (v + sf) * t3 + v * (T - t1 - t3)
+
+    # Feasible cruise speeds: 0 <= v <= vmax with t1(v) + t3(v) <= T (convex, piecewise linear).
+    v_hi = min(vmax, (T + s0 / acc + sf / dec) / (1.0 / acc + 1.0 / dec))
+    v_lo = max(0.0, (s0 / dec + sf / acc - T) / (1.0 / dec + 1.0 / acc))
+    tol = 1e-12 * (1.0 + d)
+    if v_lo > v_hi or covered(v_lo) > d + tol:
+        raise InfeasibleProfile(
+            f"duration = {T!r} s: too long to cover {d!r} from v0 = {s0!r} to v_final = {sf!r} "
+            "without reversing"
+        )
+    if covered(v_hi) <= d:
+        v = v_hi
+    else:
+        lo, hi = v_lo, v_hi
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if mid <= lo or mid >= hi:
+                break
+            if covered(mid) < d:
+                lo = mid
+            else:
+                hi = mid
+        v = lo if abs(covered(lo) - d) <= abs(covered(hi) - d) else hi
+    t1, a1 = ramp(s0, v)
+    t3, a3_up = ramp(v, sf)
     t2 = max(T - t1 - t3, 0.0)
     one = np.ones(1)
     return ProfileArrays(
@@ -328,13 +221,15 @@ def _stretch_general(pa: ProfileArrays, T: float, limits: DofLimits) -> ProfileA
         v0=pa.v0,
         v_peak=v * one,
         v_final=pa.v_final,
-        a1=acc * one,
-        a3=-dec * one,
+        a1=a1 * one,
+        # Phase 3 ends at v_final; it speeds up (+accel) only when the cruise is below v_final.
+        a3=-dec * one if a3_up < 0.0 else acc * one,
         t1=t1 * one,
         t2=t2 * one,
         t3=t3 * one,
         final_speed_reached=pa.final_speed_reached,
         moving=pa.moving,
+        braked=pa.braked,
     )
 
 
@@ -344,6 +239,10 @@ def sample_profile(profile: Profile, dt: float) -> ProfileSamples:
     if step <= 0.0:
         raise InvalidParameter("dt", dt, "must be > 0")
     T = profile.duration
+    if not np.isfinite(T) or T / step > MAX_PROFILE_SAMPLES:
+        raise InvalidParameter(
+            "dt", dt, f"the profile lasts {T:.6g} s: more than {MAX_PROFILE_SAMPLES} samples"
+        )
     t = time_grid(T, step)
     c = [
         np.float64(x)
@@ -361,17 +260,6 @@ def sample_profile(profile: Profile, dt: float) -> ProfileSamples:
     ]
     pos, vel, acc = evaluate(t, *c)  # type: ignore[arg-type]
     return ProfileSamples(t=t, position=pos, velocity=vel, acceleration=acc)
-
-
-def time_grid(duration: float, dt: float) -> FloatArray:
-    """``0, dt, 2dt, …`` below ``duration``, then ``duration`` itself (one sample if 0)."""
-    n = int(np.floor(duration / dt * (1.0 + 1e-12)))
-    t = np.arange(n + 1, dtype=np.float64) * dt
-    if duration - t[-1] > 1e-9 * dt:
-        t = np.append(t, duration)
-    else:
-        t[-1] = duration if n > 0 else 0.0
-    return t
 
 
 def _non_negative(field: str, value: float) -> float:

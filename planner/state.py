@@ -50,8 +50,10 @@ def propagate(pose: Pose2D, twist: Twist2D, dt_s: float) -> Pose2D:
         a = dt_s * (1.0 - dth * dth / 6.0)
         b = dt_s * (dth / 2.0)
     else:
+        # 1 − cos dθ = 2 sin²(dθ/2): the left form loses every digit once dθ < 1e-8.
+        half = math.sin(0.5 * dth)
         a = math.sin(dth) / w
-        b = (1.0 - math.cos(dth)) / w
+        b = 2.0 * half * half / w
     dx_body = a * vx - b * vy
     dy_body = b * vx + a * vy
     c, s = math.cos(th), math.sin(th)
@@ -72,7 +74,8 @@ def propagate_many(
     small = np.abs(dth) < 1e-9
     safe_w = np.where(small, 1.0, w)
     a = np.where(small, dt_s * (1.0 - dth * dth / 6.0), np.sin(dth) / safe_w)
-    b = np.where(small, dt_s * dth / 2.0, (1.0 - np.cos(dth)) / safe_w)
+    half = np.sin(0.5 * dth)
+    b = np.where(small, dt_s * dth / 2.0, 2.0 * half * half / safe_w)
     dxb = a * vx - b * vy
     dyb = b * vx + a * vy
     c, s = np.cos(th), np.sin(th)

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import orjson
 from fastapi import APIRouter, Header, HTTPException, Query, Request, Response
-from fastapi.responses import ORJSONResponse, PlainTextResponse
+from fastapi.responses import PlainTextResponse
 
 from planner.errors import InvalidParameter
 from planner.params import MotionParams
@@ -21,7 +21,7 @@ from server.service import ConsoleService
 from server.storage import NotFound, StorageError
 from web.service import Busy, NotOwner, Rejected, ServiceError
 
-router = APIRouter(prefix="/api", default_response_class=ORJSONResponse)
+router = APIRouter(prefix="/api")
 ClientId = Annotated[str, Header(alias="X-Client-Id", max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")]
 
 
@@ -76,7 +76,9 @@ def _pose(p: Any) -> dict[str, float] | None:
 
 def status_dict(svc: ConsoleService) -> dict[str, Any]:
     st = svc.status()
+    tel = svc.hardware.driver.status().telemetry
     return {
+        "applied_duty": [d / 32767.0 for d in tel.duty] if tel is not None else None,
         "link": st.link,
         "controller_state": st.controller,
         "mode": st.mode,

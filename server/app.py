@@ -7,12 +7,14 @@ stops it in reverse; viser runs its own server thread beside uvicorn.
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 
-from fastapi import FastAPI, Query
-from fastapi.responses import HTMLResponse
+from fastapi import FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
 
 from planner.geometry import preset
 from server.api import router
@@ -71,6 +73,22 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
 
     app = FastAPI(title="omniball console API", version="0.1.0", lifespan=lifespan)
     install(app, settings, token)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        # The default handler echoes the input, which may hold NaN (not JSON): name the field,
+        # the rule and a printable value instead.
+        detail = [
+            {
+                "loc": list(e.get("loc", ())),
+                "msg": e.get("msg", ""),
+                "type": e.get("type", ""),
+                "input": _printable(e.get("input")),
+            }
+            for e in exc.errors()
+        ]
+        return JSONResponse({"detail": detail}, status_code=422)
+
     app.include_router(router)
     app.include_router(ws_router)
 
@@ -98,8 +116,19 @@ def _shutdown(page: object, service: ConsoleService | None, hardware: object, db
             continue
         try:
             step()
-        except Exception as exc:  # noqa: BLE001 - keep shutting the rest down
+        except Exception as exc:
             eprint(f"warning: during shutdown: {exc}")
+
+
+def _printable(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, str | int | bool) or value is None:
+        return value if not isinstance(value, str) else value[:200]
+    if isinstance(value, float):
+        return value
+    text = repr(value)
+    return text if len(text) <= 200 else text[:200] + "…"
 
 
 def eprint(msg: str) -> None:

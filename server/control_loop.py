@@ -8,6 +8,7 @@ and then held by the loop, so it takes effect within one period whatever the loo
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -16,9 +17,9 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
+from drivers.pose_source import PoseSource
 
 from drivers.motor_driver import LinkState, MotorDriver
-from drivers.pose_source import PoseSource
 from drivers.protocol import ControllerState
 from planner.geometry import DriveGeometry, mix
 from planner.limiter import limit_twist
@@ -67,6 +68,9 @@ class LoopSnapshot:
 FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder], None]
 
 JOG_DEADMAN_S = 0.25
+#: Telemetry stale for longer than this (the firmware watchdog) counts as link loss mid-run;
+#: a shorter gap (3 missed periods is "stale") is tolerated on a loaded host.
+LINK_LOSS_S = 0.2
 JOG_IDLE_END_S = 2.0
 SETTLE_S = 0.6
 
@@ -115,6 +119,7 @@ class ControlLoop:
         self._recorder: RunRecorder | None = None
         self._tick = 0
         self._last_fault: str | None = None
+        self._stale_since: float | None = None
         self._period_errors: list[float] = []
         self._finisher = _Finisher()
 
@@ -132,10 +137,8 @@ class ControlLoop:
             if self._run_id is not None:
                 self._finish(EndStatus.ABORTED)
         self._finisher.close()
-        try:
+        with contextlib.suppress(Exception):
             self._driver.stop()
-        except Exception:  # noqa: BLE001 - shutting down; the driver's close() zeroes again
-            pass
 
     def set_geometry(self, geometry: DriveGeometry) -> None:
         with self._lock:
@@ -264,15 +267,13 @@ class ControlLoop:
                 next_t = now  # fell far behind (suspend, debugger): resync rather than burst
             try:
                 self._step(now, lateness)
-            except Exception as exc:  # noqa: BLE001 - the loop must survive to keep zeroing
+            except Exception as exc:
                 with self._lock:
                     self._last_fault = f"control loop error: {exc}"
                     if self._run_id is not None:
                         self._finish(EndStatus.FAULTED)
-                try:
+                with contextlib.suppress(Exception):
                     self._driver.stop()
-                except Exception:  # noqa: BLE001, S110
-                    pass
 
     def _step(self, now: float, lateness: float) -> None:
         with self._lock:
@@ -301,12 +302,18 @@ class ControlLoop:
                 self._finish(self._end_status)
 
     def _check_link(self, now: float, link: LinkState, state: ControllerState | None) -> None:
+        if link is LinkState.STALE:
+            if self._stale_since is None:
+                self._stale_since = now
+        else:
+            self._stale_since = None
         if self._end_at is not None and self._end_status is not EndStatus.COMPLETED:
-            return
+            return  # already ending for a reason of its own
+        stale_too_long = self._stale_since is not None and now - self._stale_since > LINK_LOSS_S
         if self._estopped or state is ControllerState.ESTOP:
             self._last_fault = "controller reports ESTOP"
             self._end_status, self._end_at = EndStatus.ESTOPPED, now
-        elif link in (LinkState.DISCONNECTED, LinkState.STALE) or state is ControllerState.FAULT:
+        elif link is LinkState.DISCONNECTED or stale_too_long or state is ControllerState.FAULT:
             self._last_fault = f"link {link.value}, controller {state.name if state else 'unknown'}"
             self._end_status, self._end_at = EndStatus.FAULTED, now
             self._duty = (0.0,) * self._geometry.motor_count

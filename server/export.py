@@ -132,7 +132,7 @@ def run_mcap(db: Database, run: Run, table: SampleTable) -> bytes:
                 "rtt_ms": _num(row[cols["rtt_ms"]]),
             },
         )
-    w.finish()
+    w.finish()  # type: ignore[no-untyped-call]
     return buf.getvalue()
 
 

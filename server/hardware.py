@@ -8,12 +8,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from drivers.motor_driver import MotorDriver
 from drivers.pose_source import PoseSample, PoseSource
-from drivers.serial_driver import SerialMotorDriver
 from drivers.sim.camera import SimulatedCamera
-from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
+
+from drivers.motor_driver import MotorDriver
+from drivers.serial_driver import SerialMotorDriver
+from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.pty_link import PtyFirmware
 from drivers.sim.truth import TruthParams, truth_preset
 from planner.geometry import DriveGeometry

@@ -6,21 +6,24 @@ thread-safe: FastAPI handlers and viser callbacks (a thread pool) call it concur
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
 import math
 import secrets
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
+
+import numpy as np
+import numpy.typing as npt
 
 from drivers.motor_driver import LinkState
 from planner.errors import PlannerError
 from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import Plan, WaypointMode, plan_path
-from planner.state import Pose2D
 from planner.waypoints import Waypoint, waypoints_from_json
 from server.control_loop import ControlLoop, EndStatus, LoopBusy
 from server.hardware import Hardware
@@ -124,10 +127,8 @@ class ConsoleService:
         if drv.link is not self._last_link:
             if self._last_link is not None:
                 kind = EventKind.LINK_UP if drv.link is LinkState.CONNECTED else EventKind.LINK_DOWN
-                try:
+                with contextlib.suppress(StorageError):
                     self.db.add_event(kind, {"link": drv.link.value})
-                except StorageError:
-                    pass
             self._last_link = drv.link
         run = None
         if snap.run_id is not None:
@@ -262,9 +263,7 @@ class ConsoleService:
                 )
             except StorageError as exc:
                 raise Busy(str(exc)) from None
-            recorder = RunRecorder(
-                self._geometry.motor_count, lambda row, rid=run.id: self.db.append_samples(rid, row), plan
-            )
+            recorder = RunRecorder(self._geometry.motor_count, self._sink(run.id), plan)
             try:
                 self.loop.start_plan(plan, run.id, recorder, kind=kind.value)
             except LoopBusy as exc:
@@ -272,6 +271,12 @@ class ConsoleService:
                 raise Busy(str(exc)) from None
         self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
         return run.id
+
+    def _sink(self, run_id: int) -> Callable[[npt.NDArray[np.float64]], None]:
+        def append(row: npt.NDArray[np.float64]) -> None:
+            self.db.append_samples(run_id, row)
+
+        return append
 
     def _arm(self) -> None:
         drv = self.hardware.driver
@@ -281,7 +286,7 @@ class ConsoleService:
                 drv.clear_fault()
             if not st.armed_since_connect or (st.state is not None and st.state.name != "ARMED"):
                 drv.arm()
-        except Exception as exc:  # noqa: BLE001 - any driver failure is reported to the operator
+        except Exception as exc:
             raise Busy(f"cannot arm the controller: {exc}") from None
 
     def _run_finished(
@@ -310,7 +315,7 @@ class ConsoleService:
         self._require_owner(client)
         try:
             self.loop.clear_estop()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             raise Busy(f"cannot clear the e-stop: {exc}") from None
         self.db.add_event(EventKind.ESTOP_CLEAR, {"client": client})
 
@@ -341,9 +346,7 @@ class ConsoleService:
                 )
             except StorageError as exc:
                 raise Busy(str(exc)) from None
-            recorder = RunRecorder(
-                self._geometry.motor_count, lambda row, rid=run.id: self.db.append_samples(rid, row), None
-            )
+            recorder = RunRecorder(self._geometry.motor_count, self._sink(run.id), None)
             try:
                 self.loop.start_jog(run.id, recorder, self.active_params().params)
             except LoopBusy as exc:

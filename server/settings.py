@@ -97,7 +97,7 @@ def _port(name: str, v: int) -> None:
 
 def _enum(name: str, v: object, enum: type[RobotKind]) -> RobotKind:
     try:
-        return enum(v)
+        return enum(str(v))
     except ValueError:
         raise SettingsError(f"{name} = {v!r}: must be one of {[e.value for e in enum]}") from None
 
@@ -118,7 +118,7 @@ def _coerce(name: str, raw: object) -> object:
         return str(raw)
     try:
         if kind is int:
-            if isinstance(raw, float) or isinstance(raw, bool):
+            if isinstance(raw, (float, bool)):
                 raise ValueError
             return int(str(raw), 10)
         if kind is float:

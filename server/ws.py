@@ -47,10 +47,9 @@ async def telemetry(ws: WebSocket) -> None:
 def _client_for(ws: WebSocket, svc: ConsoleService) -> str | None:
     client = ws.query_params.get("client", "api")
     key = ws.query_params.get("key")
-    if client.startswith("viser-"):
-        # A page client must prove it is that client: the key is bound to it by the server.
-        if key is None or not svc.check_client_key(client, key):
-            return None
+    # A page client must prove it is that client: the key is bound to it by the server.
+    if client.startswith("viser-") and (key is None or not svc.check_client_key(client, key)):
+        return None
     if len(client) > 64:
         return None
     return client

@@ -6,8 +6,9 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import pytest
@@ -466,7 +467,7 @@ class FirmwareMachine(RuleBasedStateMachine):
     @rule(
         enable=st.booleans(),
         duty=st.tuples(*[st.integers(-32767, 32767)] * 4),
-        step=st.sampled_from([1, 2, 0, 65535, 40000]),
+        step=st.sampled_from([1, 1, 2, 0, 65535, 40000]),  # 0 and back-steps are stale
     )
     def setpoint(self, enable: bool, duty: tuple[int, ...], step: int) -> None:
         seq = (self.h.sp_seq + step) & 0xFFFF
@@ -482,7 +483,7 @@ class FirmwareMachine(RuleBasedStateMachine):
                 assert self.h.emu.applied_duty_counts == duty
         assert self.h.emu.last_seq == self.accepted
 
-    @rule(dt_ms=st.integers(0, 300))
+    @rule(dt_ms=st.one_of(st.integers(0, 30), st.integers(0, 300)))
     def advance(self, dt_ms: int) -> None:
         self.h.tick(dt_ms / 1000)
 
@@ -744,6 +745,25 @@ def test_main_prints_path_and_exits_0_on_ctrl_c(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------- end to end via the driver
+def run_bounded(body: Callable[[], None], timeout_s: float) -> None:
+    """Run body in a daemon thread so a deadlocked driver fails the test instead of hanging."""
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            body()
+        except BaseException as e:
+            errors.append(e)
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        pytest.fail(f"driver calls did not finish within {timeout_s} s (deadlock?)")
+    if errors:
+        raise errors[0]
+
+
 def test_serial_driver_end_to_end(link: PtyFirmware) -> None:
     from drivers.motor_driver import LinkState
     from drivers.serial_driver import SerialMotorDriver
@@ -751,22 +771,28 @@ def test_serial_driver_end_to_end(link: PtyFirmware) -> None:
     duty = (0.25, -0.5, 0.75, -1.0)
     counts = tuple(round(d * 32767) for d in duty)
     drv = SerialMotorDriver(link.device_path, motor_count=4)
-    try:
-        drv.connect()
-        drv.arm()
-        assert link.emulator.state is S.ARMED
-        for _ in range(30):
-            drv.send_duty(duty)
-            time.sleep(0.01)
-        st_ = drv.status()
-        assert st_.link is LinkState.CONNECTED and st_.state is S.ARMED
-        assert st_.telemetry is not None and st_.telemetry.duty == counts
-        assert link.emulator.applied_duty_counts == counts
-        assert st_.stats.crc_errors == 0 and st_.stats.rtt_ms_p50 is not None
-        print(f"driver e2e: RTT p50 {st_.stats.rtt_ms_p50:.2f} ms")
-    finally:
-        drv.close()
-    assert link.emulator.state is S.DISARMED and link.emulator.applied_duty_counts == (0,) * 4
+
+    def body() -> None:
+        try:
+            drv.connect()
+            drv.arm()
+            assert link.emulator.state is S.ARMED
+            for _ in range(30):
+                drv.send_duty(duty)
+                time.sleep(0.01)
+            st_ = drv.status()
+            assert st_.link is LinkState.CONNECTED and st_.state is S.ARMED
+            assert st_.telemetry is not None and st_.telemetry.duty == counts
+            assert link.emulator.applied_duty_counts == counts
+            # At most the one partial frame the port was opened in the middle of.
+            assert st_.stats.crc_errors <= 1 and st_.stats.rtt_ms_p50 is not None
+            print(f"driver e2e: RTT p50 {st_.stats.rtt_ms_p50:.2f} ms")
+        finally:
+            drv.close()
+        assert link.emulator.state is S.DISARMED
+        assert link.emulator.applied_duty_counts == (0,) * 4
+
+    run_bounded(body, 10.0)
 
 
 def test_serial_driver_reconnects_after_replug(link: PtyFirmware) -> None:
@@ -774,25 +800,29 @@ def test_serial_driver_reconnects_after_replug(link: PtyFirmware) -> None:
     from drivers.serial_driver import SerialMotorDriver
 
     drv = SerialMotorDriver(link.device_path, motor_count=4)
-    try:
-        drv.connect()
-        drv.arm()
-        drv.send_duty((0.1, 0.1, 0.1, 0.1))
-        link.unplug()
-        deadline = time.monotonic() + 1.0
-        while drv.status().link is not LinkState.DISCONNECTED:
-            assert time.monotonic() < deadline, "driver did not notice the unplug"
+
+    def wait_link(want: LinkState, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while drv.status().link is not want:
+            assert time.monotonic() < deadline, f"driver never reached {want.name}"
             time.sleep(0.005)
-        link.replug()
-        deadline = time.monotonic() + 3.0
-        while drv.status().link is not LinkState.CONNECTED:
-            assert time.monotonic() < deadline, "driver did not reconnect via the symlink"
-            time.sleep(0.01)
-        st_ = drv.status()
-        assert st_.stats.reconnects == 1 and not st_.armed_since_connect
-        drv.send_duty((0.5, 0.5, 0.5, 0.5))  # not armed since the reconnect: sends zeros
-        time.sleep(0.05)
-        assert link.emulator.state is S.DISARMED
-        assert link.emulator.applied_duty_counts == (0,) * 4
-    finally:
-        drv.close()
+
+    def body() -> None:
+        try:
+            drv.connect()
+            drv.arm()
+            drv.send_duty((0.1, 0.1, 0.1, 0.1))
+            link.unplug()
+            wait_link(LinkState.DISCONNECTED, 1.0)
+            link.replug()
+            wait_link(LinkState.CONNECTED, 3.0)  # reopened through the same symlink
+            st_ = drv.status()
+            assert st_.stats.reconnects == 1 and not st_.armed_since_connect
+            drv.send_duty((0.5, 0.5, 0.5, 0.5))  # not armed since the reconnect: zeros
+            time.sleep(0.05)
+            assert link.emulator.state is S.DISARMED
+            assert link.emulator.applied_duty_counts == (0,) * 4
+        finally:
+            drv.close()
+
+    run_bounded(body, 15.0)

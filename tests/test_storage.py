@@ -295,13 +295,15 @@ def test_mark_interrupted_runs_keeps_samples(tmp_path: Path) -> None:
 def test_sample_round_trip_bit_exact(tmp_path: Path) -> None:
     db = open_database(tmp_path / "samples.db")
     writer = SampleWriter(db, flush_interval_s=5.0, chunk_rows=7)
-    finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+    any_float = st.floats(width=64)  # NaN (missing), inf, -0.0, subnormals in data columns
 
     @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
     @given(st.integers(1, 6).flatmap(lambda c: st.lists(
-        hnp.arrays(np.float64, st.tuples(st.integers(0, 25), st.just(c)), elements=finite),
+        hnp.arrays(np.float64, st.tuples(st.integers(0, 25), st.just(c)), elements=any_float),
         min_size=1, max_size=5)), st.booleans())
     def check(blocks: list[np.ndarray], as_rows: bool) -> None:
+        for block in blocks:  # the time column must be finite
+            block[:, 0] = np.where(np.isfinite(block[:, 0]), block[:, 0], 1.5)
         ncols = blocks[0].shape[1]
         run = db.start_run("experiment", sample_columns=[f"c{i}" for i in range(ncols)])
         for block in blocks:
@@ -326,27 +328,45 @@ def test_chunking_and_chunk_index(db: Database) -> None:
     run = db.start_run("experiment", sample_columns=["t_s", "x_m"])
     data = np.column_stack([np.arange(2500) * 0.01, np.arange(2500.0)])
     writer.append(run.id, data)
-    for row in data[:1500]:
+    for row in data[:1700]:  # one row per append (the writer's fast path)
         writer.append(run.id, row)
     writer.flush()
     chunks = db.sample_chunks(run.id)
-    assert [c.n for c in chunks] == [1000, 1000, 1000, 1000, 500]
-    assert [c.t0 for c in chunks] == [0.0, 10.0, 20.0, 0.0, 10.0]
-    assert db.load_samples(run.id).column("x_m")[2500:].tolist() == data[:1500, 1].tolist()
+    assert [c.n for c in chunks] == [1000, 1000, 1000, 1000, 200]
+    assert [c.t0 for c in chunks] == [0.0, 10.0, 20.0, 5.0, 15.0]
+    assert db.load_samples(run.id).column("x_m")[2500:].tolist() == data[:1700, 1].tolist()
+    db.finish_run(run.id, "completed")
     assert db.load_samples(db.start_run("jog", sample_columns=["t"]).id).data.shape == (0, 1)
 
 
 def test_writer_commits_within_interval_without_flush(db: Database) -> None:
     run = db.start_run("jog", sample_columns=["t_s", "v_m_s"])
     appended_at = time.monotonic()
-    db.append_samples(run.id, np.zeros((250, 2)))
+    db.append_samples(run.id, np.column_stack([np.arange(250.0), np.full(250, np.nan)]))
     with open_database(db.path) as other:
         if time.monotonic() - appended_at < 0.4:
             assert other.sample_count(run.id) == 0  # still buffered: the timer commits
         time.sleep(0.6 - (time.monotonic() - appended_at))
         assert other.sample_count(run.id) == 250
+        assert np.isnan(other.load_samples(run.id).column("v_m_s")).all()  # NaN = missing
     with pytest.raises(Conflict):
         SampleWriter(db)  # one writer per database
+
+
+def test_writer_commit_failure_reaches_the_caller(db: Database) -> None:
+    run = db.start_run("jog", sample_columns=["t_s", "v"])
+    writer = SampleWriter(db, flush_interval_s=5.0)
+    db._wconn.execute("CREATE TEMP TRIGGER full BEFORE INSERT ON samples"
+                      " BEGIN SELECT RAISE(ABORT, 'disk full'); END")
+    writer.append(run.id, [0.0, 1.0])
+    with pytest.raises(StorageError, match="disk full"):
+        writer.flush()
+    db._wconn.execute("DROP TRIGGER full")
+    writer.append(run.id, [1.0, 2.0])  # the thread survived; the failed rows were dropped
+    writer.flush()
+    assert db.load_samples(run.id).data.tolist() == [[1.0, 2.0]]
+    with pytest.raises(InvalidRecord, match="flush_interval_s"):
+        SampleWriter(db, flush_interval_s=0)
 
 
 def test_concurrent_readers_during_ingest(db: Database) -> None:
@@ -402,15 +422,23 @@ while True:
 def test_sigkill_loses_at_most_the_last_interval(tmp_path: Path) -> None:
     path = tmp_path / "killed.db"
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE)
+    lags: list[float] = []
     try:
         assert proc.stdout is not None
         run_id = int(proc.stdout.readline())
-        time.sleep(1.5)
+        ready_at = time.monotonic()
+        with open_database(path) as watcher:  # a second connection, as the UI would have
+            time.sleep(0.6)
+            while time.monotonic() - ready_at < 1.5:
+                data = watcher.load_samples(run_id).data
+                lags.append(time.time() - data[-1, 0])
+                time.sleep(0.05)
         killed_at = time.time()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
         proc.kill()
+    assert max(lags) <= 0.6, lags  # committed rows never lag more than the interval (+ margin)
     with open_database(path) as db:
         assert db.mark_interrupted_runs() == [run_id]
         assert db.get_run(run_id).status is RunStatus.INTERRUPTED
@@ -426,10 +454,10 @@ NAN = float("nan")
 INVALID: list[tuple[str, Callable[[Database, int], Any]]] = [
     ("name", lambda db, r: db.create_param_set("", {}, "manual")),
     ("name", lambda db, r: db.create_geometry("x" * 201, {})),
-    ("params", lambda db, r: db.create_param_set("p", [1.0], "manual")),
+    ("params", lambda db, r: db.create_param_set("p", [1.0], "manual")),  # type: ignore[arg-type]
     ("params.lin.accel_m_s2", lambda db, r: db.create_param_set(
         "p", {"lin": {"accel_m_s2": NAN}}, "manual")),
-    ("params.1", lambda db, r: db.create_param_set("p", {1: 2}, "manual")),
+    ("params.1", lambda db, r: db.create_param_set("p", {1: 2}, "manual")),  # type: ignore[dict-item]
     ("params.f", lambda db, r: db.create_param_set("p", {"f": object()}, "manual")),
     ("provenance", lambda db, r: db.create_param_set("p", {}, "guessed")),
     ("calibration_id", lambda db, r: db.create_param_set("p", {}, "calibration")),
@@ -445,7 +473,8 @@ INVALID: list[tuple[str, Callable[[Database, int], Any]]] = [
     ("t", lambda db, r: db.add_event("fault", t=NAN)),
     ("limit", lambda db, r: db.list_runs(limit=0)),
     ("rows", lambda db, r: db.append_samples(r, np.zeros((3, 3)))),
-    ("rows", lambda db, r: db.append_samples(r, [1.0, NAN])),
+    ("rows", lambda db, r: db.append_samples(r, [NAN, 1.0])),  # time column
+    ("rows", lambda db, r: db.append_samples(r, np.array([[0.0, 1.0], [float("inf"), 0.0]]))),
     ("rows", lambda db, r: db.append_samples(r, ["a", "b"])),
     ("run_id", lambda db, r: db.append_samples(-1, [1.0, 2.0])),
     ("status", lambda db, r: db.create_calibration_session({}, status="done")),
@@ -483,3 +512,5 @@ def test_closed_database_refuses_calls(tmp_path: Path) -> None:
         db.list_runs()
     with pytest.raises(InvalidRecord):
         open_database(":memory:")
+    with pytest.raises(StorageError, match="cannot open"):
+        open_database(tmp_path / "missing-dir" / "x.db")

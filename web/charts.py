@@ -9,7 +9,7 @@ red points only, so they stand out on the duty chart.
 from __future__ import annotations
 
 import math
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -102,11 +102,9 @@ class PreviewCharts:
         gui: viser.GuiApi,
         container: AbstractContextManager[Any],
         motor_names: tuple[str, ...],
-        order: float,
     ) -> None:
         self._gui = gui
         self._container = container
-        self._order = order
         data = empty_preview(motor_names)
         scales_twist = {**_x_scale(), "y": uplot.Scale(auto=True), "right": uplot.Scale(auto=True)}
         self.twist = gui.add_uplot(
@@ -121,7 +119,6 @@ class PreviewCharts:
             scales=scales_twist,
             axes=_axes("m/s", "°/s"),
             aspect=1.9,
-            order=order,
         )
         self.displacement = gui.add_uplot(
             data=(data.t, data.distance_m, data.angle_deg),
@@ -134,14 +131,13 @@ class PreviewCharts:
             scales={**_x_scale(), "y": uplot.Scale(auto=True), "right": uplot.Scale(auto=True)},
             axes=_axes("m", "°"),
             aspect=1.9,
-            order=order + 0.01,
         )
         self._motor_names = motor_names
-        self.duty = self._add_duty(data)
+        self.duty = self._add_duty(data, None, rebuild=False)
         #: The data shown last (tests and the page read it back).
         self.last: PreviewData = data
 
-    def _add_duty(self, data: PreviewData) -> viser.GuiUplotHandle:
+    def _add_duty(self, data: PreviewData, order: float | None, *, rebuild: bool) -> viser.GuiUplotHandle:
         series = [uplot.Series(label="t s")]
         for i, name in enumerate(data.motor_names):
             series.append(uplot.Series(label=name, stroke=MOTOR_COLOURS[i % len(MOTOR_COLOURS)], width=1.5))
@@ -153,7 +149,8 @@ class PreviewCharts:
                 points=uplot.Series_Points(show=True, size=5, fill="#e74c3c", stroke="#e74c3c"),
             )
         )
-        with self._container:
+        # At build time the container is already entered (and may not be entered twice).
+        with self._container if rebuild else nullcontext():
             return self._gui.add_uplot(
                 data=(data.t, *data.duty, data.saturated_duty),
                 series=tuple(series),
@@ -161,7 +158,7 @@ class PreviewCharts:
                 scales={**_x_scale(), "y": uplot.Scale(auto=False, range=(-1.05, 1.05))},
                 axes=_axes("duty"),
                 aspect=1.9,
-                order=self._order + 0.02,
+                order=order,
             )
 
     def show(self, data: PreviewData) -> None:
@@ -170,8 +167,9 @@ class PreviewCharts:
         self.twist.data = (data.t, data.vx_m_s, data.vy_m_s, data.wz_deg_s)
         self.displacement.data = (data.t, data.distance_m, data.angle_deg)
         if data.motor_names != self._motor_names:
+            order = self.duty.order
             self.duty.remove()
             self._motor_names = data.motor_names
-            self.duty = self._add_duty(data)
+            self.duty = self._add_duty(data, order, rebuild=True)
         else:
             self.duty.data = (data.t, *data.duty, data.saturated_duty)

@@ -8,7 +8,7 @@ x, y in m (world frame, REP-103), headings in degrees at the operator edge and r
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from planner.waypoints import Waypoint
@@ -52,7 +52,7 @@ def ground_hit(origin: Sequence[float], direction: Sequence[float]) -> GroundPoi
     return GroundPoint(ox + t * dx, oy + t * dy)
 
 
-def yaw_from_wxyz(wxyz: Sequence[float]) -> float:
+def yaw_from_wxyz(wxyz: Iterable[float]) -> float:
     """Heading (rad) of a rotation quaternion (w, x, y, z) about +z."""
     w, x, y, z = (float(v) for v in wxyz)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))

@@ -73,7 +73,10 @@ def add_robot(
             position=(b.px_m, b.py_m, 0.045),
         )
     drive = np.array(
-        [[[b.px_m, b.py_m, 0.13], [b.px_m + 0.08 * b.dir_x, b.py_m + 0.08 * b.dir_y, 0.13]] for b in geometry.balls]
+        [
+            [[b.px_m, b.py_m, 0.13], [b.px_m + 0.08 * b.dir_x, b.py_m + 0.08 * b.dir_y, 0.13]]
+            for b in geometry.balls
+        ]
     )
     scene.add_arrows(f"{name}/drive_dirs", drive, (40, 200, 120), shaft_radius=0.006, head_radius=0.014,
                      head_length=0.025)
@@ -82,6 +85,26 @@ def add_robot(
         shaft_radius=0.015, head_radius=0.04, head_length=0.08,
     )
     return root
+
+
+GizmoCallback = Callable[[int, viser.TransformControlsEvent], None]
+BallClickCallback = Callable[[int, viser.SceneNodePointerEvent[viser.IcosphereHandle]], None]
+
+
+def _bind_gizmo(cb: GizmoCallback, index: int) -> Callable[[viser.TransformControlsEvent], None]:
+    def handler(ev: viser.TransformControlsEvent) -> None:
+        cb(index, ev)
+
+    return handler
+
+
+def _bind_click(
+    cb: BallClickCallback, index: int
+) -> Callable[[viser.SceneNodePointerEvent[viser.IcosphereHandle]], None]:
+    def handler(ev: viser.SceneNodePointerEvent[viser.IcosphereHandle]) -> None:
+        cb(index, ev)
+
+    return handler
 
 
 def set_pose(handle: viser.SceneNodeHandle, pose: Pose2D) -> None:
@@ -96,6 +119,10 @@ class SceneView:
         self._scene = scene
         self._half = half_size_m
         scene.set_up_direction("+z")
+        # The HDRI environment map and shadow maps cost ~20× frame rate under software WebGL
+        # (measured 1.3 → 33 fps in headless Chromium); plain lights look the same here.
+        scene.configure_environment_map(None)
+        scene.configure_default_lights(True, cast_shadow=False)
         size = 2.0 * half_size_m
         scene.add_grid(
             "/ground", width=size, height=size, cell_size=0.5, section_size=1.0,
@@ -170,8 +197,8 @@ class SceneView:
         self,
         waypoints: Sequence[Waypoint],
         selected: int | None,
-        on_gizmo: Callable[[int, viser.TransformControlsEvent], None],
-        on_ball_click: Callable[[int, viser.SceneNodePointerEvent[viser.IcosphereHandle]], None],
+        on_gizmo: GizmoCallback,
+        on_ball_click: BallClickCallback,
     ) -> None:
         """Replace every waypoint node (gizmo, ball, index label, heading arrow)."""
         for h in self.handles:
@@ -184,14 +211,16 @@ class SceneView:
                 translation_limits=((-self._half, self._half), (-self._half, self._half), (0.0, 0.0)),
             )
             colour = SELECTED_COLOUR if i == selected else WAYPOINT_COLOUR
-            ball = self._scene.add_icosphere(f"/wp/{i}/ball", radius=0.06, color=colour, position=(0, 0, 0.06))
+            ball = self._scene.add_icosphere(
+                f"/wp/{i}/ball", radius=0.06, color=colour, position=(0.0, 0.0, 0.06)
+            )
             self._scene.add_label(f"/wp/{i}/label", f"{i}", position=(0.0, 0.0, 0.22), anchor="bottom-center")
             self._scene.add_arrows(
                 f"/wp/{i}/heading", np.array([[[0.0, 0.0, 0.02], [0.25, 0.0, 0.02]]]), colour,
                 shaft_radius=0.01, head_radius=0.03, head_length=0.06,
             )
-            tc.on_update(lambda ev, i=i: on_gizmo(i, ev))
-            ball.on_click(lambda ev, i=i: on_ball_click(i, ev))
+            tc.on_update(_bind_gizmo(on_gizmo, i))
+            ball.on_click(_bind_click(on_ball_click, i))
             self.handles.append(tc)
             self._balls.append(ball)
         self._selected = selected

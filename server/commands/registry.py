@@ -6,8 +6,9 @@ import argparse
 from collections.abc import Callable
 from typing import Any
 
-from server.commands import plan_cmd, serve_cmd
+from server.commands import plan_cmd, runs_cmd, serve_cmd, sim_firmware_cmd, simulate_cmd
 
 Registrar = Callable[["argparse._SubParsersAction[Any]"], None]
 
-COMMANDS: list[Registrar] = [plan_cmd.register, serve_cmd.register]
+COMMANDS: list[Registrar] = [plan_cmd.register, serve_cmd.register, runs_cmd.register]
+COMMANDS += [simulate_cmd.register, sim_firmware_cmd.register]

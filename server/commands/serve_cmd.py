@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 from typing import Any
 
 from server.cli import UsageError
@@ -82,5 +81,8 @@ def run(args: argparse.Namespace) -> int:
         app, host=settings.host, port=settings.http_port, log_level="warning", ws="websockets-sansio"
     )
     server = uvicorn.Server(config)
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:
+        pass  # Ctrl-C is the normal way to stop the console
     return 0 if server.started else 2

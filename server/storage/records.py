@@ -104,7 +104,8 @@ class PathVersion:
 class Run:
     """One run. ``ended_at`` is None while running and for interrupted runs (end time unknown).
 
-    ``sample_columns`` are fixed at start; the first column is the sample time axis by convention.
+    ``sample_columns`` are fixed at start; the first column is the sample time axis (finite);
+    the others may hold NaN for a missing value.
     """
 
     id: int

@@ -21,8 +21,7 @@ from server.storage.validate import (
 
 _GEOM = "SELECT id, name, geometry_json, created_at FROM geometries"
 _CAL = (
-    "SELECT id, created_at, status, config_json, result_param_set_id, report_json"
-    " FROM calibration_sessions"
+    "SELECT id, created_at, status, config_json, result_param_set_id, report_json FROM calibration_sessions"
 )
 _EVENT = "SELECT id, t, kind, run_id, detail_json FROM events"
 
@@ -98,8 +97,7 @@ class MiscRepo(DatabaseCore):
         st = require_enum("status", status, CalibrationStatus)
         with self._write() as conn:
             cur = conn.execute(
-                "INSERT INTO calibration_sessions (created_at, status, config_json)"
-                " VALUES (?, ?, ?)",
+                "INSERT INTO calibration_sessions (created_at, status, config_json) VALUES (?, ?, ?)",
                 (self.now(), st.value, text),
             )
             row = conn.execute(_CAL + " WHERE id = ?", (cur.lastrowid,)).fetchone()
@@ -144,9 +142,7 @@ class MiscRepo(DatabaseCore):
         """The ``limit`` most recent sessions, newest first."""
         limit = require_limit("limit", limit)
         with self._read() as conn:
-            rows = conn.execute(
-                _CAL + " ORDER BY created_at DESC, id DESC LIMIT ?", (limit,)
-            ).fetchall()
+            rows = conn.execute(_CAL + " ORDER BY created_at DESC, id DESC LIMIT ?", (limit,)).fetchall()
         return [_calibration(r) for r in rows]
 
     def delete_calibration_session(self, id: int) -> None:

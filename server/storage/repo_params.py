@@ -74,9 +74,7 @@ class ParamSetRepo(DatabaseCore):
                 " created_at, active) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (name, text, prov.value, cal, parent, self.now(), int(make_active)),
             )
-            row = conn.execute(
-                f"SELECT {_COLS} FROM param_sets WHERE id = ?", (cur.lastrowid,)
-            ).fetchone()
+            row = conn.execute(f"SELECT {_COLS} FROM param_sets WHERE id = ?", (cur.lastrowid,)).fetchone()
         return _param_set(row)
 
     def get_param_set(self, id: int) -> ParamSet:

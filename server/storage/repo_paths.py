@@ -15,10 +15,7 @@ _SELECT = (
     "SELECT v.path_id, v.version, v.name, v.waypoints_json, v.created_at, p.deleted"
     " FROM path_versions v JOIN paths p ON p.id = v.path_id"
 )
-_LATEST = (
-    _SELECT
-    + " WHERE v.version = (SELECT MAX(version) FROM path_versions WHERE path_id = v.path_id)"
-)
+_LATEST = _SELECT + " WHERE v.version = (SELECT MAX(version) FROM path_versions WHERE path_id = v.path_id)"
 
 
 def _path_version(row: Sequence[Any]) -> PathVersion:
@@ -99,9 +96,7 @@ class PathRepo(DatabaseCore):
         """Every version of one path, oldest first (also for deleted paths)."""
         path_id = require_id("path_id", path_id)
         with self._read() as conn:
-            rows = conn.execute(
-                _SELECT + " WHERE v.path_id = ? ORDER BY v.version", (path_id,)
-            ).fetchall()
+            rows = conn.execute(_SELECT + " WHERE v.path_id = ? ORDER BY v.version", (path_id,)).fetchall()
         if not rows:
             raise NotFound("path", path_id)
         return [_path_version(r) for r in rows]

@@ -172,8 +172,7 @@ class RunRepo(DatabaseCore):
             else:
                 k = require_enum("kind", kind, RunKind)
                 rows = conn.execute(
-                    f"SELECT {_COLS} FROM runs WHERE kind = ?"
-                    " ORDER BY started_at DESC, id DESC LIMIT ?",
+                    f"SELECT {_COLS} FROM runs WHERE kind = ? ORDER BY started_at DESC, id DESC LIMIT ?",
                     (k.value, limit),
                 ).fetchall()
         return [_run(r) for r in rows]
@@ -189,8 +188,7 @@ class RunRepo(DatabaseCore):
         ``interrupted`` with ``ended_at`` left None; its samples are kept. Returns the run ids."""
         with self._write() as conn:
             ids = [
-                int(r[0])
-                for r in conn.execute("SELECT id FROM runs WHERE status = 'running' ORDER BY id")
+                int(r[0]) for r in conn.execute("SELECT id FROM runs WHERE status = 'running' ORDER BY id")
             ]
             conn.execute("UPDATE runs SET status = 'interrupted' WHERE status = 'running'")
         return ids
@@ -246,9 +244,7 @@ class RunRepo(DatabaseCore):
     def _sample_columns(self, run_id: int) -> tuple[str, ...]:
         """The fixed sample column names of a run; NotFound if the run does not exist."""
         with self._read() as conn:
-            row = conn.execute(
-                "SELECT sample_columns_json FROM runs WHERE id = ?", (run_id,)
-            ).fetchone()
+            row = conn.execute("SELECT sample_columns_json FROM runs WHERE id = ?", (run_id,)).fetchone()
         if row is None:
             raise NotFound("run", run_id)
         return tuple(str(c) for c in load_json(str(row[0])))

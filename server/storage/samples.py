@@ -1,8 +1,9 @@
 """Chunked float64 BLOB codec for run samples.
 
-A chunk is the raw bytes of a C-contiguous little-endian float64 array (n, ncols) (``tobytes()``);
-a run's samples are the row-wise concatenation of its chunks in ``chunk_index`` order, copied
-into one preallocated array (about 50x faster than a row per sample, see notes-perf section 3).
+A chunk is the raw bytes of a C-contiguous little-endian float64 array (n, ncols)
+(``tobytes()``), so values round-trip bit-exactly (NaN payloads and -0.0 included). A run's
+samples are the row-wise concatenation of its chunks in ``chunk_index`` order, copied into one
+preallocated array (about 50x faster than a row per sample, see notes-perf section 3).
 """
 
 from __future__ import annotations
@@ -20,30 +21,27 @@ SAMPLE_DTYPE = np.dtype("<f8")
 Block = npt.NDArray[np.float64]
 
 
-# One row as queued by the writer's fast path: finite real numbers, not yet converted to float64.
-Row = tuple[Any, ...]
+# One row as queued by the writer's fast path: Python/numpy floats, not yet stacked.
+Row = tuple[float, ...]
+_FAST_TYPES = frozenset({float, np.float64})
 
 
 def as_sample_row(value: object, ncols: int) -> Row | None:
-    """Fast path for one row (list, tuple or 1-D array of ncols finite numbers): a tuple copy.
+    """Fast path for one row (list/tuple of floats or 1-D float array of ncols): a tuple copy.
 
-    Returns None when ``value`` is anything else (or invalid); the caller then uses
-    ``as_sample_block``, which gives the precise error. About 4x cheaper than a numpy copy for
-    a 20-column row, which matters when a producer appends one row per control tick.
+    Returns None when ``value`` is anything else or its time value is not finite; the caller
+    then uses ``as_sample_block``, which gives the precise error. About 4x cheaper than a numpy
+    copy for a 20-column row, which matters when a producer appends one row per control tick.
     """
     if isinstance(value, np.ndarray):
-        if value.ndim != 1 or value.dtype.kind not in "fiu":
+        if value.ndim != 1 or value.dtype.kind != "f":
             return None
         value = value.tolist()
     if type(value) is not list and type(value) is not tuple:
         return None
-    if len(value) != ncols:
+    if len(value) != ncols or not set(map(type, value)) <= _FAST_TYPES:
         return None
-    try:
-        finite = all(map(math.isfinite, value))
-    except (TypeError, ValueError, OverflowError):
-        return None
-    if not finite or bool in map(type, value):
+    if not math.isfinite(value[0]):
         return None
     return tuple(value)
 
@@ -54,8 +52,11 @@ def rows_to_block(rows: Sequence[Row]) -> Block:
 
 
 def as_sample_block(field: str, value: object, ncols: int) -> Block:
-    """Validate one row (ncols,) or a block (n, ncols) of finite numbers; return a private copy.
+    """Validate one row (ncols,) or a block (n, ncols) of real numbers; return a private copy.
 
+    The first column is the time axis and must be finite (it indexes the chunks). Other columns
+    may hold any float64, NaN included: producers mark missing values (no pose yet, no
+    telemetry) with NaN, and a storage error must not stop a run over a diagnostic value.
     The copy is C-contiguous ``<f8`` of shape (n, ncols), so the caller may reuse its buffer.
     """
     if isinstance(value, np.ndarray):
@@ -76,8 +77,8 @@ def as_sample_block(field: str, value: object, ncols: int) -> Block:
     if arr.shape[0] == 0:
         raise InvalidRecord(field, value, "must hold at least one row")
     block = np.array(arr, dtype=SAMPLE_DTYPE, order="C", copy=True)
-    if not np.isfinite(block).all():
-        raise InvalidRecord(field, value, "must be finite (no NaN or inf)")
+    if not np.isfinite(block[:, 0]).all():
+        raise InvalidRecord(field, value, "the first (time) column must be finite")
     return block
 
 
@@ -121,9 +122,7 @@ def assemble_chunks(chunks: Iterable[Sequence[Any]], total_rows: int, ncols: int
     for i, (n, blob) in enumerate(chunks):
         size = int(n) * ncols
         if len(blob) != size * SAMPLE_DTYPE.itemsize or offset + size > flat.size:
-            raise StorageError(
-                f"sample chunk {i}: {len(blob)} bytes, expected {n} rows x {ncols} float64"
-            )
+            raise StorageError(f"sample chunk {i}: {len(blob)} bytes, expected {n} rows x {ncols} float64")
         flat[offset : offset + size] = np.frombuffer(blob, dtype=SAMPLE_DTYPE)
         offset += size
     if offset != flat.size:

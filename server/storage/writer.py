@@ -93,17 +93,15 @@ class SampleWriter:
         chunk_rows: int = 1000,
         max_pending_chunks: int = 64,
     ) -> None:
-        for field, value in (
-            ("flush_interval_s", flush_interval_s),
-            ("chunk_rows", chunk_rows),
-            ("max_pending_chunks", max_pending_chunks),
+        if (
+            isinstance(flush_interval_s, bool)
+            or not isinstance(flush_interval_s, int | float)
+            or not 0.0 < flush_interval_s <= 60.0
         ):
-            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-                raise InvalidRecord(field, value, "must be a number > 0")
-        if not isinstance(chunk_rows, int) or not isinstance(max_pending_chunks, int):
-            raise InvalidRecord("chunk_rows", chunk_rows, "must be an integer")
-        if flush_interval_s > 60.0:
-            raise InvalidRecord("flush_interval_s", flush_interval_s, "must be at most 60 s")
+            raise InvalidRecord("flush_interval_s", flush_interval_s, "must be in (0, 60] s")
+        for field, value in (("chunk_rows", chunk_rows), ("max_pending_chunks", max_pending_chunks)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InvalidRecord(field, value, "must be an integer >= 1")
         self._db = db
         self.flush_interval_s = float(flush_interval_s)
         self.chunk_rows = chunk_rows
@@ -127,7 +125,7 @@ class SampleWriter:
     def append(self, run_id: int, rows: npt.ArrayLike) -> None:
         """Queue one row (ncols,) or a block (n, ncols) for ``run_id``; returns without I/O.
 
-        Raises InvalidRecord (shape, non-finite values), NotFound (run), StorageError (writer
+        Raises InvalidRecord (shape, dtype, non-finite time column), NotFound (run), StorageError (writer
         closed or an earlier commit failed).
         """
         self._raise_pending()
@@ -189,12 +187,17 @@ class SampleWriter:
                     buf = runs[rid] = _RunBuffer()
                 buf.add(payload)
                 if deadline is None:
-                    deadline = enqueued_at + self.flush_interval_s
+                    # Under a backlog enqueued_at is old; the floor keeps commits >= 1/10
+                    # interval apart instead of one commit per queued item.
+                    floor = time.monotonic() + self.flush_interval_s / 10
+                    deadline = max(enqueued_at + self.flush_interval_s, floor)
                 if buf.count >= self.chunk_rows:
                     ready.extend((rid, c) for c in buf.cut(self.chunk_rows, keep_partial=True))
                 if len(ready) >= self.max_pending_chunks:
                     self._commit(ready, next_index)
-                continue
+                # A backlog keeps get() from ever timing out, so check the deadline here too.
+                if time.monotonic() < deadline:
+                    continue
             # Timer expired, flush or close: commit everything, partial tails included.
             for rid, buf in runs.items():
                 ready.extend((rid, c) for c in buf.cut(self.chunk_rows, keep_partial=False))
@@ -224,4 +227,3 @@ class SampleWriter:
             self._error = exc if isinstance(exc, StorageError) else StorageError(str(exc))
         finally:
             ready.clear()
-

@@ -1,0 +1,435 @@
+"""The simulated "true robot": duty → ball surface speed → body twist → pose, plus encoders.
+
+Model (the paper's, §V, with the truth's values instead of the planner's):
+
+1. Duty → surface speed per ball: ``|duty|`` is clipped at ``duty_saturation``; below the
+   ball's deadband nothing moves, above it ``s = sign · sgn(duty) · (|duty| − deadband) / gain``
+   (the exact inverse of ``planner.geometry.mix`` with the true gain, sign and deadband).
+2. Commanded body twist = least-squares twist of those surface speeds (pseudo-inverse of the
+   true kinematic matrix), clipped to the true max speeds.
+3. The robot's velocity follows the commanded one at the true rate limits of the two DOFs the
+   planner uses. Linear: the velocity vector, limited in the world frame, because the limit
+   stands for the traction force the ground can give (§IV: "a single resultant force
+   vector"); a robot that spins while it translates needs no force for that, and one driving
+   a curve at constant wheel speeds does. Angular: ω. Per DOF, ``accel`` while the speed
+   grows and ``decel`` while it shrinks; a linear command on the far side of zero first brakes
+   straight towards the point of the path closest to zero, then speeds up; an angular one
+   brakes to zero, then speeds up. Max speeds cap |v| and |ω| of the command.
+4. Ground slip (truth ``slip_sigma``): Gauss-Markov noise, updated every 10 ms, scales the
+   speed, turns the direction of travel and scales the yaw rate of the body's motion.
+5. Pose: position integrates the world velocity, heading the yaw rate (for a piece without
+   turning this is exactly ``planner.state.propagate``). Encoders count the balls' surface
+   travel under the pre-slip body twist (they see the ball, not the ground).
+
+Integration is event-driven and exact where the maths allows it, so that the robot runs many
+hundred times faster than real time in pure Python. ``step`` only accumulates time; the work
+is done when the duty changes or something is observed. While the robot does not turn, each
+DOF's speed is linear in time up to the moment it reaches its target, then constant, and a
+piece of any length is integrated exactly from its mean velocity. While it turns and
+translates, the commanded world velocity turns with the heading; pieces are then cut so that
+the error of following it piecewise, about ``|c|·ω²·h³/12`` (chord for arc) while the robot
+keeps up and ``|c|·ω·(ω + a/(|c| + 0.5 m/s))·h³/12`` while it is still catching up, stays
+below ``LOCAL_ERROR_TOL_M``: 0.6 ms at full speed and full yaw rate, 3 ms for the slight
+drift of the atom robot turning in place, up to 10 ms (``MAX_TURNING_PIECE_S``) for the slight
+yaw of a straight line. Measured: a 3 s spiral from rest (0.53 m/s at 1.07 rad/s) lands within
+0.1 mm of a 10 µs brute-force integration, the paper's three experiments within 2 µm of a
+run with 1000× finer pieces; straight moves and turns in place are exact to round-off.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Sequence
+
+import numpy as np
+
+from drivers.sim.truth import TruthParams
+from planner.errors import InvalidParameter
+from planner.state import Pose2D, Twist2D
+
+LOCAL_ERROR_TOL_M = 1e-10
+"""Target position error per turning-and-translating piece (m); sets their length."""
+NOISE_INTERVAL_S = 0.01
+"""Slip noise is held constant for this long (s) between updates."""
+_ZERO = 1e-12  # m/s or rad/s: a commanded speed below this is round-off
+_SLIVER_S = 1e-12
+_V_REF = 0.5  # m/s: below it a chase's error shrinks with the commanded speed
+MAX_TURNING_PIECE_S = 0.01
+"""Longest piece while the robot both turns and translates (s)."""
+
+
+class SimulatedRobot:
+    """The true robot; implements the firmware emulator's ``Plant`` protocol.
+
+    ``motor_count``, if given, must equal the truth geometry's (the emulator's ``--motors``).
+    ``seed`` overrides ``truth.seed`` for the slip noise. Time only advances through ``step``.
+    """
+
+    def __init__(
+        self,
+        truth: TruthParams,
+        motor_count: int | None = None,
+        *,
+        seed: int | None = None,
+        pose: Pose2D | None = None,
+    ) -> None:
+        if not isinstance(truth, TruthParams):
+            raise InvalidParameter("truth", truth, "must be TruthParams")
+        n = truth.geometry.motor_count
+        if motor_count is not None and motor_count != n:
+            raise InvalidParameter("motor_count", motor_count, f"the truth robot has {n} motors")
+        self._truth = truth
+        self._n = n
+        kin = truth.geometry.kinematic_matrix()
+        pinv = np.linalg.pinv(kin)
+        # Round-off in the pseudo-inverse (1e-17) would turn "straight ahead" into a yaw of
+        # 1e-16 rad/s, and with it every piece into a coupled one.
+        pinv[np.abs(pinv) < 1e-12] = 0.0
+        k = truth.encoder_counts_per_m
+        # Per ball: signed inverse gain, deadband, its pseudo-inverse column (twist per m/s of
+        # surface speed), and its encoder row (counts per metre of body travel per DOF).
+        self._ball_table = tuple(
+            (
+                b.sign / b.gain_duty_per_m_s,
+                b.deadband_duty,
+                float(pinv[0, i]),
+                float(pinv[1, i]),
+                float(pinv[2, i]),
+            )
+            for i, b in enumerate(truth.geometry.balls)
+        )
+        self._enc_rows = tuple(
+            (b.sign * k * float(kin[i, 0]), b.sign * k * float(kin[i, 1]), b.sign * k * float(kin[i, 2]))
+            for i, b in enumerate(truth.geometry.balls)
+        )
+        lim = truth.limits
+        self._v_max, self._a_lin, self._d_lin = lim.linear.max_speed, lim.linear.accel, lim.linear.decel
+        self._w_max, self._a_ang, self._d_ang = lim.angular.max_speed, lim.angular.accel, lim.angular.decel
+        self._sat = truth.duty_saturation
+        self._sigma = truth.slip_sigma
+        phi = math.exp(-NOISE_INTERVAL_S / truth.slip_tau_s)
+        self._noise_phi = phi
+        self._noise_q = truth.slip_sigma * math.sqrt(1.0 - phi * phi)
+        self._rng = random.Random(truth.seed if seed is None else seed)
+        start = Pose2D(0.0, 0.0, 0.0) if pose is None else pose
+        self._x, self._y, self._th = start.x_m, start.y_m, start.heading_rad
+        self._t = 0.0
+        self._pending = 0.0
+        self._vx = self._vy = self._w = 0.0  # pre-slip velocity: world frame, and yaw rate
+        self._cx = self._cy = self._cw = 0.0  # commanded body twist
+        self._ex = self._ey = self._ew = 0.0  # ∫ pre-slip body twist dt (encoder travel)
+        self._duty_ref: object = None
+        self._duty: tuple[float, ...] = (0.0,) * n
+        sigma = self._sigma
+        gauss = self._rng.gauss
+        # Start the slip noise in its stationary distribution, so every run is alike.
+        self._ns, self._nr, self._nw = gauss(0.0, sigma), gauss(0.0, sigma), gauss(0.0, sigma)
+        self._noise_index = 1
+        self._next_noise_s = NOISE_INTERVAL_S
+
+    # --- Plant protocol -------------------------------------------------------------------
+    @property
+    def motor_count(self) -> int:
+        return self._n
+
+    def step(self, duty: Sequence[float], dt_s: float) -> None:
+        """Hold ``duty`` (one value in [-1, 1] per motor) for ``dt_s`` seconds."""
+        # Same tuple object as last time (the emulator re-sends its own): nothing to check.
+        if duty is not self._duty_ref:
+            self._set_duty(duty)
+        if not 0.0 <= dt_s < math.inf:
+            raise InvalidParameter("dt_s", dt_s, "must be >= 0 and finite")
+        self._pending += dt_s
+
+    def encoder_counts(self) -> tuple[int, ...]:
+        """Cumulative counts per motor: ``sign · counts_per_m ·`` ball surface travel (m)."""
+        self._flush()
+        ex, ey, ew = self._ex, self._ey, self._ew
+        return tuple([round(a * ex + b * ey + c * ew) for a, b, c in self._enc_rows])
+
+    # --- observation ----------------------------------------------------------------------
+    @property
+    def elapsed_s(self) -> float:
+        """Simulated time since construction (s)."""
+        return self._t + self._pending
+
+    @property
+    def truth(self) -> TruthParams:
+        return self._truth
+
+    def true_pose(self) -> Pose2D:
+        """World pose now (m, m, rad unwrapped)."""
+        self._flush()
+        return Pose2D(self._x, self._y, self._th)
+
+    def true_twist(self) -> Twist2D:
+        """Body twist now, slip included (m/s, m/s, rad/s)."""
+        self._flush()
+        g, nr = 1.0 + self._ns, self._nr
+        vx, vy = self._vx, self._vy
+        bx, by = _to_body(g * vx - nr * vy, g * vy + nr * vx, self._th)
+        return Twist2D(bx, by, (1.0 + self._nw) * self._w)
+
+    def drive_twist(self) -> Twist2D:
+        """Body twist before ground slip (the balls' motion, what the encoders see)."""
+        self._flush()
+        bx, by = _to_body(self._vx, self._vy, self._th)
+        return Twist2D(bx, by, self._w)
+
+    def commanded_twist(self) -> Twist2D:
+        """Twist the current duty asks for on this robot (after deadband and saturation)."""
+        return Twist2D(self._cx, self._cy, self._cw)
+
+    def reset(self, pose: Pose2D | None = None) -> None:
+        """Put the robot down at ``pose`` (default the origin), at rest. Encoders keep counting
+        from where they are, as real ones would; the duty in force still applies."""
+        self._flush()
+        start = Pose2D(0.0, 0.0, 0.0) if pose is None else pose
+        self._x, self._y, self._th = start.x_m, start.y_m, start.heading_rad
+        self._vx = self._vy = self._w = 0.0
+
+    # --- internals ------------------------------------------------------------------------
+    def _set_duty(self, duty: Sequence[float]) -> None:
+        try:
+            vals = tuple(map(float, duty))
+        except (TypeError, ValueError):
+            raise InvalidParameter("duty", duty, "must be a sequence of numbers") from None
+        if vals != self._duty:
+            if len(vals) != self._n:
+                raise InvalidParameter("duty", duty, f"needs {self._n} values, one per motor")
+            total = sum(vals)
+            if total - total != 0.0:  # some value is inf or nan (or they overflow): name it
+                for i, d in enumerate(vals):
+                    if not math.isfinite(d) or abs(d) > 1e300:
+                        raise InvalidParameter(f"duty[{i}]", d, "must be finite")
+            self._command(vals)
+        # Only a valid, immutable tuple may be recognised by identity next time.
+        self._duty_ref = duty if type(duty) is tuple else None
+
+    def _command(self, vals: tuple[float, ...]) -> None:
+        self._flush()
+        self._duty = vals
+        sat = self._sat
+        cx = cy = cw = 0.0
+        # Lengths were checked above; strict=True would cost a third of this loop.
+        for d, (k, dead, p0, p1, p2) in zip(vals, self._ball_table, strict=False):
+            if d > dead:
+                s = ((d if d < sat else sat) - dead) * k
+            elif d < -dead:
+                s = ((d if d > -sat else -sat) + dead) * k
+            else:
+                continue
+            cx += p0 * s
+            cy += p1 * s
+            cw += p2 * s
+        # Round-off of a twist that cancels (left and right balls equal): exactly zero.
+        if -_ZERO < cx < _ZERO:
+            cx = 0.0
+        if -_ZERO < cy < _ZERO:
+            cy = 0.0
+        if -_ZERO < cw < _ZERO:
+            cw = 0.0
+        vm, wm = self._v_max, self._w_max
+        if cx * cx + cy * cy > vm * vm:
+            f = vm / math.hypot(cx, cy)
+            cx *= f
+            cy *= f
+        self._cx, self._cy = cx, cy
+        self._cw = cw if -wm <= cw <= wm else math.copysign(wm, cw)
+
+    def _update_noise(self) -> None:
+        phi, q, gauss = self._noise_phi, self._noise_q, self._rng.gauss
+        self._ns = phi * self._ns + q * gauss(0.0, 1.0)
+        self._nr = phi * self._nr + q * gauss(0.0, 1.0)
+        self._nw = phi * self._nw + q * gauss(0.0, 1.0)
+
+    def _coast(self, h: float) -> None:
+        """No slip, no turning, at the commanded velocity: ``h`` seconds in one exact step."""
+        vx, vy = self._vx, self._vy
+        self._t += h
+        if vx != 0.0 or vy != 0.0:
+            bx, by = _to_body(vx, vy, self._th)
+            self._ex += bx * h
+            self._ey += by * h
+            self._x += vx * h
+            self._y += vy * h
+
+    def _flush(self) -> None:
+        """Integrate the time accumulated by ``step`` (see the module docstring)."""
+        remaining = self._pending
+        if remaining <= 0.0:
+            return
+        self._pending = 0.0
+        vx, vy, w = self._vx, self._vy, self._w  # world-frame linear velocity, yaw rate
+        cbx, cby, cw = self._cx, self._cy, self._cw  # commanded body twist
+        th = self._th
+        cos_th, sin_th = math.cos(th), math.sin(th)
+        noisy = self._sigma > 0.0
+        if (
+            not noisy
+            and w == 0.0
+            and cw == 0.0
+            and vx == cos_th * cbx - sin_th * cby
+            and vy == sin_th * cbx + cos_th * cby
+        ):
+            self._coast(remaining)
+            return
+        t = self._t
+        x, y = self._x, self._y
+        ex, ey, ew = self._ex, self._ey, self._ew
+        a_lin, d_lin, a_ang, d_ang = self._a_lin, self._d_lin, self._a_ang, self._d_ang
+        c_abs = math.hypot(cbx, cby)
+        a_big = a_lin if a_lin > d_lin else d_lin
+        while remaining > 0.0:
+            h = remaining
+            if noisy:
+                # Updates are due on a fixed 10 ms grid; one that is due within 1 µs is taken
+                # now rather than cutting a sliver of a piece (callers step on the same grid).
+                if self._next_noise_s - t <= 1e-6:
+                    self._update_noise()
+                    self._noise_index += 1
+                    self._next_noise_s = self._noise_index * NOISE_INTERVAL_S
+                if self._next_noise_s - t < h:
+                    h = self._next_noise_s - t
+            ang, pw, h_ang = 0.0, cw, math.inf
+            if w != cw:
+                ang, pw = _ramp_angular(w, cw, a_ang, d_ang)
+                h_ang = abs(pw - w) / ang
+                if pw != cw and h_ang < h:
+                    h = h_ang  # braked to zero: speeding up the other way is a new piece
+            turning = c_abs > 0.0 and (w != 0.0 or cw != 0.0)
+            if turning:
+                # The target velocity turns with the heading, moving at |c|·ω in velocity
+                # space: keep the chase's error (in proportion to that) in bound.
+                w_big = abs(w) if abs(w) > abs(cw) else abs(cw)
+                k = c_abs * w_big * w_big  # chord for arc, while it keeps up with the target
+                if vx != cos_th * cbx - sin_th * cby or vy != sin_th * cbx + cos_th * cby:
+                    k += c_abs * w_big * a_big / (c_abs + _V_REF)  # still chasing it
+                h_turn = (12.0 * LOCAL_ERROR_TOL_M / k) ** (1.0 / 3.0)
+                if h_turn > MAX_TURNING_PIECE_S:
+                    h_turn = MAX_TURNING_PIECE_S
+                if h_turn < h:
+                    h = h_turn
+            if remaining - h < _SLIVER_S:
+                # Do not leave a sliver of round-off for a piece of its own: overshooting an
+                # event by < 1 ps is far below any effect, a piece costs microseconds.
+                h = remaining
+            nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+            dth = (1.0 + self._nw) * mw * h
+            c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
+            # Linear DOF: chase the commanded velocity turned to the current heading. While
+            # turning, the target moves during the piece: reaching it is judged against its
+            # end-of-piece value, a chase that does not reach it heads for its mid-piece value
+            # (the mean direction, so that no velocity error of O(h²) builds up per piece).
+            tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
+            nvx, nvy, mx, my = vx, vy, vx, vy
+            if vx != tx or vy != ty:
+                lin, px, py, dist = _ramp_linear(vx, vy, tx, ty, a_lin, d_lin)
+                h_lin = dist / lin
+                braking = px != tx or py != ty
+                if braking and h_lin < h:
+                    # Braking to the point closest to zero, then speeding up: two pieces.
+                    h = h_lin
+                    nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+                    dth = (1.0 + self._nw) * mw * h
+                    c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
+                if h >= h_lin:
+                    # Ramp for h_lin, then hold the target, which keeps turning with the heading.
+                    nvx, nvy = px, py
+                    rx, ry = px, py
+                    if turning and not braking:
+                        a_q = th + dth * h_lin / h
+                        cq, sq = math.cos(a_q), math.sin(a_q)
+                        rx, ry = cq * cbx - sq * cby, sq * cbx + cq * cby
+                    f = 0.5 * h_lin / h
+                    mx = (vx + rx) * f + (rx + px) * (0.5 - f)
+                    my = (vy + ry) * f + (ry + py) * (0.5 - f)
+                elif not turning:
+                    f = lin * h / dist
+                    nvx, nvy = vx + (px - vx) * f, vy + (py - vy) * f
+                    mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
+                else:
+                    # Still catching up with a turning target: take the direction from the
+                    # mid-piece velocity to the mid-piece target (a midpoint step, second order).
+                    cm, sm = _bisector(cos_th, sin_th, c1, s1)
+                    qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
+                    lin, px, py, dist = _ramp_linear(vx, vy, qx, qy, a_lin, d_lin)
+                    f = min(1.0, 0.5 * lin * h / dist) if dist > 0.0 else 0.0
+                    hx, hy = vx + (px - vx) * f, vy + (py - vy) * f
+                    lin, px, py, dist = _ramp_linear(hx, hy, qx, qy, a_lin, d_lin)
+                    f = lin * h / dist if dist > 0.0 else 0.0
+                    nvx, nvy = vx + (px - hx) * f, vy + (py - hy) * f
+                    mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
+            if mx != 0.0 or my != 0.0:
+                g, nr = 1.0 + self._ns, self._nr
+                x += (g * mx - nr * my) * h
+                y += (g * my + nr * mx) * h
+                cm, sm = _bisector(cos_th, sin_th, c1, s1) if dth != 0.0 else (cos_th, sin_th)
+                ex += (cm * mx + sm * my) * h
+                ey += (cm * my - sm * mx) * h
+            ew += mw * h
+            th += dth
+            cos_th, sin_th = c1, s1
+            vx, vy, w = nvx, nvy, nw
+            t += h
+            remaining -= h
+        self._t = t
+        self._x, self._y, self._th = x, y, th
+        self._ex, self._ey, self._ew = ex, ey, ew
+        self._vx, self._vy, self._w = vx, vy, w
+
+
+def _angular_piece(w: float, pw: float, rate: float, h_reach: float, h: float) -> tuple[float, float]:
+    """Yaw rate at the end of a piece of ``h`` s and its mean over the piece (exact): ramp
+    from ``w`` towards ``pw`` at ``rate`` for ``h_reach`` s, then hold."""
+    if rate == 0.0:
+        return w, w
+    if h >= h_reach:
+        return pw, pw + (w - pw) * 0.5 * h_reach / h
+    nw = w + math.copysign(rate * h, pw - w)
+    return nw, 0.5 * (w + nw)
+
+
+def _bisector(c0: float, s0: float, c1: float, s1: float) -> tuple[float, float]:
+    """cos and sin of the angle halfway between two angles given by theirs (less than π apart)."""
+    c, s = c0 + c1, s0 + s1
+    n = math.hypot(c, s)
+    return c / n, s / n
+
+
+def _to_world(bx: float, by: float, th: float) -> tuple[float, float]:
+    c, s = math.cos(th), math.sin(th)
+    return c * bx - s * by, s * bx + c * by
+
+
+def _to_body(wx: float, wy: float, th: float) -> tuple[float, float]:
+    c, s = math.cos(th), math.sin(th)
+    return c * wx + s * wy, -s * wx + c * wy
+
+
+def _ramp_linear(
+    vx: float, vy: float, cx: float, cy: float, accel: float, decel: float
+) -> tuple[float, float, float, float]:
+    """Linear DOF at (vx, vy) commanded (cx, cy): (rate, the velocity it heads for now, the
+    distance to it in m/s). Straight towards the command; at ``accel`` if that makes the speed
+    grow all the way, else at ``decel``, stopping first at the point of the straight path
+    closest to zero when the speed would shrink and then grow again."""
+    dx, dy = cx - vx, cy - vy
+    rate = accel if cx * cx + cy * cy > vx * vx + vy * vy else decel
+    dot = vx * dx + vy * dy
+    if dot < 0.0:
+        s = -dot / (dx * dx + dy * dy)
+        if s < 1.0 and s * math.hypot(dx, dy) > _ZERO:
+            px, py = vx + s * dx, vy + s * dy
+            return decel, px, py, math.hypot(px - vx, py - vy)
+    return rate, cx, cy, math.hypot(dx, dy)
+
+
+def _ramp_angular(w: float, c: float, accel: float, decel: float) -> tuple[float, float]:
+    """Angular DOF at ``w`` commanded ``c``: (rate, the speed it heads for now). Speeding up in
+    the same direction (or from rest) at ``accel``; anything else slows down at ``decel``, to
+    zero first when the command has the other sign."""
+    if w * (c - w) >= 0.0 and abs(c) > abs(w):
+        return accel, c
+    return decel, (0.0 if w * c < 0.0 else c)

@@ -1,0 +1,285 @@
+"""Sampling a planned path: exact state at any time, and fast expansion onto the time grid.
+
+Every DOF profile is piecewise quadratic in time (constant acceleration per phase), and so is
+any sum of them. Between two consecutive *breakpoints* (segment starts, phase boundaries and
+segment ends of every DOF) each world quantity is therefore one quadratic
+``q(t) = q0 + q1·τ + ½·q2·τ²`` with ``τ = t − t_start``. The sampler evaluates the exact state
+(:func:`state_at`) only at the few thousand piece starts (``q0``, ``q1``) and midpoints (``q2``),
+then expands the pieces onto the time grid block by block, and rotates and mixes each block
+while it is still in cache. The last sample is the end state: the last waypoint, at rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from planner.geometry import MixTable, mix_into
+from planner.profile import ProfileArrays, evaluate
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+IntArray = npt.NDArray[np.int64]
+
+#: Samples per block: ~10 temporaries of this many floats stay in L2 cache.
+BLOCK = 16384
+
+
+@dataclass(frozen=True, slots=True)
+class PathSegments:
+    """What evaluating a plan needs (SI, world frame), one row per segment ``k → k+1``.
+
+    ``wp`` holds x, y (m) and the unwrapped heading (rad) of each waypoint; ``u`` the unit
+    direction of travel (0 if the segment only turns); ``turn`` the sign of the heading change.
+    """
+
+    wp: FloatArray
+    u: FloatArray
+    turn: FloatArray
+    length: FloatArray
+    angle: FloatArray
+    cum_len: FloatArray
+    cum_ang: FloatArray
+    starts: FloatArray
+    ends: FloatArray
+    durations: FloatArray
+    lin: ProfileArrays
+    ang: ProfileArrays
+    blend: bool
+
+    @property
+    def total(self) -> float:
+        return float(self.ends.max())
+
+
+class State:
+    """World state at some times: pose, velocity, acceleration, and travelled distance/angle
+    with their unsigned rates (``ds``, ``dds``, ``dr``, ``ddr``)."""
+
+    NAMES = ("x", "vx", "ax", "y", "vy", "ay", "th", "w", "al", "dist", "ds", "dds", "ang", "dr", "ddr")
+
+    def __init__(self, n: int) -> None:
+        for name in self.NAMES:
+            setattr(self, name, np.zeros(n))
+
+    def add_at(self, sel: IntArray, other: State) -> None:
+        for name in self.NAMES:
+            getattr(self, name)[sel] += getattr(other, name)
+
+    def get(self, name: str) -> FloatArray:
+        value: FloatArray = getattr(self, name)
+        return value
+
+
+def state_at(path: PathSegments, ts: FloatArray) -> State:
+    """Exact state at times ``ts`` (s). In blend mode, segments still slowing down add the part
+    of their motion still to come on top of the segment that has started last."""
+    k_max = path.starts.shape[0] - 1
+    idx = np.clip(np.searchsorted(path.starts, ts, side="right") - 1, 0, k_max)
+    out = State(ts.shape[0])
+    _add_segment(out, path, ts, idx, remaining=False)
+    for name, base in (
+        ("x", path.wp[:, 0]),
+        ("y", path.wp[:, 1]),
+        ("th", path.wp[:, 2]),
+        ("dist", path.cum_len),
+        ("ang", path.cum_ang),
+    ):
+        out.get(name)[:] += base[idx]
+    back = 1
+    while path.blend:
+        prev = idx - back
+        live = (prev >= 0) & (ts < path.ends[np.maximum(prev, 0)])
+        if not live.any():
+            break
+        sel = np.nonzero(live)[0]
+        part = State(sel.shape[0])
+        _add_segment(part, path, ts[sel], prev[sel], remaining=True)
+        out.add_at(sel, part)
+        back += 1
+    return out
+
+
+def _add_segment(out: State, path: PathSegments, t: FloatArray, k: IntArray, *, remaining: bool) -> None:
+    """Add segment ``k[i]``'s motion at time ``t[i]``. With ``remaining`` add only the part
+    still to come (negative), for segments the base waypoint already counts as finished."""
+    tau = t - path.starts[k]
+    s, v, a = _eval(path.lin, k, tau)
+    r, w, al = _eval(path.ang, k, tau)
+    if remaining:
+        s = s - path.length[k]
+        r = r - path.angle[k]
+    ux, uy, sg = path.u[k, 0], path.u[k, 1], path.turn[k]
+    for name, value in (
+        ("x", ux * s),
+        ("y", uy * s),
+        ("vx", ux * v),
+        ("vy", uy * v),
+        ("ax", ux * a),
+        ("ay", uy * a),
+        ("th", sg * r),
+        ("w", sg * w),
+        ("al", sg * al),
+        ("dist", s),
+        ("ds", v),
+        ("dds", a),
+        ("ang", r),
+        ("dr", w),
+        ("ddr", al),
+    ):
+        out.get(name)[:] += value
+
+
+def _eval(p: ProfileArrays, k: IntArray, tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    return evaluate(
+        tau, p.distance[k], p.v0[k], p.v_peak[k], p.v_final[k], p.a1[k], p.a3[k], p.t1[k], p.t2[k], p.t3[k]
+    )
+
+
+def breakpoints(path: PathSegments) -> FloatArray:
+    """Sorted times (s) where any DOF of any segment changes phase, from 0 to the end."""
+    lp, ap = path.lin, path.ang
+    rel = np.empty((path.starts.shape[0], 8))
+    rel[:, 0] = 0.0
+    rel[:, 1] = lp.t1
+    rel[:, 2] = lp.t1 + lp.t2
+    rel[:, 3] = lp.duration
+    rel[:, 4] = ap.t1
+    rel[:, 5] = ap.t1 + ap.t2
+    rel[:, 6] = ap.duration
+    rel[:, 7] = path.durations
+    total = path.total
+    # A DOF stretched to the segment time ends within an ulp of it: snap such ends onto the
+    # segment end (= the next start in stop mode), so that the exact de-duplication below
+    # removes them and segment starts stay breakpoints of their own.
+    tol = 8.0 * np.finfo(np.float64).eps * max(1.0, total)
+    inner = rel[:, 1:7]
+    seg_end = rel[:, 7:8]
+    np.copyto(inner, np.broadcast_to(seg_end, inner.shape), where=np.abs(inner - seg_end) <= tol)
+    rel += path.starts[:, None]
+    b = np.concatenate([[0.0], rel.ravel(), [total]])
+    np.clip(b, 0.0, total, out=b)
+    b = np.unique(b)
+    if b.shape[0] < 2:
+        return np.array([0.0, total])
+    return b
+
+
+@dataclass(frozen=True, slots=True)
+class Samples:
+    """Per-sample arrays of a plan (see :class:`planner.plan.Plan` for the meaning)."""
+
+    x: FloatArray
+    y: FloatArray
+    theta: FloatArray
+    vx: FloatArray
+    vy: FloatArray
+    wz: FloatArray
+    vx_world: FloatArray
+    vy_world: FloatArray
+    ax_world: FloatArray
+    ay_world: FloatArray
+    alpha: FloatArray
+    distance_m: FloatArray
+    angle_rad: FloatArray
+    duty: FloatArray
+    saturated: BoolArray
+    segment_index: IntArray
+
+
+def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
+    """Expand the plan onto the sorted time grid ``t`` (s), ending at ``path.total``."""
+    b = breakpoints(path)
+    p_starts = b[:-1]
+    n_pieces = p_starts.shape[0]
+    # One exact evaluation at every piece start and every piece middle.
+    st = state_at(path, np.concatenate([p_starts, 0.5 * (p_starts + b[1:])]))
+    # Row layout: piece start, then (value, rate, second rate) of x, y, th, dist, ang.
+    coef = np.empty((16, n_pieces))
+    coef[0] = p_starts
+    for i, name in enumerate(State.NAMES):
+        # Values and rates are continuous: take them at the start. The second rate is constant
+        # on a piece but jumps at its ends: take it in the middle.
+        values = st.get(name)
+        coef[1 + i] = values[n_pieces : 2 * n_pieces] if i % 3 == 2 else values[:n_pieces]
+    # Every profile is rest to rest and the last sample is at or after every segment's end:
+    # it is the last waypoint at rest (the exact evaluation agrees to rounding).
+    end = dict.fromkeys(State.NAMES, 0.0)
+    end |= {"x": path.wp[-1, 0], "y": path.wp[-1, 1], "th": path.wp[-1, 2]}
+    end |= {"dist": path.cum_len[-1], "ang": path.cum_ang[-1]}
+    n = t.shape[0]
+    bounds = np.searchsorted(t, b[1:-1], side="left")
+    counts = np.diff(bounds, prepend=0, append=n)
+    piece = np.repeat(np.arange(n_pieces, dtype=np.intp), counts)
+    seg_of_piece = np.clip(np.searchsorted(path.starts, p_starts, side="right") - 1, 0, None)
+
+    out = {name: np.empty(n) for name in ("x", "y", "theta", "vx", "vy", "wz", "vx_world", "vy_world")}
+    out |= {name: np.empty(n) for name in ("ax_world", "ay_world", "alpha", "distance_m", "angle_rad")}
+    duty = np.empty((n, table.duty_matrix.shape[0]))
+    saturated = np.empty(n, dtype=np.bool_)
+    # (output value, output rate, output second rate, coef row of the value, end-state name)
+    triples = (
+        (out["x"], out["vx_world"], out["ax_world"], 1, "x"),
+        (out["y"], out["vy_world"], out["ay_world"], 4, "y"),
+        (out["theta"], out["wz"], out["alpha"], 7, "th"),
+    )
+    singles = ((out["distance_m"], 10, "dist"), (out["angle_rad"], 13, "ang"))
+    m_max = min(BLOCK, n)
+    tau_b, h_b, g_b, c_b, s_b, scale_b = (np.empty(m_max) for _ in range(6))
+    for i0 in range(0, n, BLOCK):
+        i1 = min(n, i0 + BLOCK)
+        m = i1 - i0
+        p = piece[i0:i1]
+        tau, h, g = tau_b[:m], h_b[:m], g_b[:m]
+        np.take(coef[0], p, out=tau, mode="wrap")
+        np.subtract(t[i0:i1], tau, out=tau)
+        for pos_a, vel_a, acc_a, row, _ in triples:
+            pos, vel, acc = pos_a[i0:i1], vel_a[i0:i1], acc_a[i0:i1]
+            np.take(coef[row], p, out=pos, mode="wrap")
+            np.take(coef[row + 1], p, out=vel, mode="wrap")
+            np.take(coef[row + 2], p, out=acc, mode="wrap")
+            # pos += τ·(vel + ½·acc·τ); vel += acc·τ
+            np.multiply(acc, tau, out=h)
+            np.multiply(h, 0.5, out=g)
+            g += vel
+            g *= tau
+            pos += g
+            vel += h
+        for pos_a, row, _ in singles:
+            pos = pos_a[i0:i1]
+            np.take(coef[row + 2], p, out=h, mode="wrap")
+            h *= tau
+            h *= 0.5
+            np.take(coef[row + 1], p, out=g, mode="wrap")
+            h += g
+            h *= tau
+            np.take(coef[row], p, out=pos, mode="wrap")
+            pos += h
+        if i1 == n:
+            for pos_a, vel_a, acc_a, row, name in triples:
+                pos_a[-1] = end[name]
+                vel_a[-1] = end[State.NAMES[row]]
+                acc_a[-1] = end[State.NAMES[row + 1]]
+            for pos_a, _, name in singles:
+                pos_a[-1] = end[name]
+        # World velocity → body twist at the planned heading, then mix to duty.
+        th, vxw, vyw = out["theta"][i0:i1], out["vx_world"][i0:i1], out["vy_world"][i0:i1]
+        c, s = c_b[:m], s_b[:m]
+        np.cos(th, out=c)
+        np.sin(th, out=s)
+        vxb, vyb = out["vx"][i0:i1], out["vy"][i0:i1]
+        np.multiply(c, vxw, out=vxb)
+        np.multiply(s, vyw, out=h)
+        vxb += h
+        np.multiply(c, vyw, out=vyb)
+        np.multiply(s, vxw, out=h)
+        vyb -= h
+        mix_into(table, vxb, vyb, out["wz"][i0:i1], duty[i0:i1], saturated[i0:i1], scale_b[:m])
+    return Samples(
+        duty=duty,
+        saturated=saturated,
+        segment_index=np.repeat(seg_of_piece.astype(np.int64), counts),
+        **out,
+    )

@@ -1,0 +1,44 @@
+"""``omniball sim-firmware``: the firmware emulator driving a simulated robot, on a new pty.
+
+Prints the device path (or ``--link``) and serves until Ctrl-C (exit 0, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from drivers.sim import pty_link
+from drivers.sim.plant import SimulatedRobot
+from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
+from server.cli import UsageError
+from server.inputs import load_json_file
+
+
+def register(sub: argparse._SubParsersAction[Any]) -> None:
+    p = sub.add_parser("sim-firmware", help="serve an emulated controller with a simulated robot on a pty")
+    truth = p.add_mutually_exclusive_group()
+    truth.add_argument("--truth", help="true-robot JSON file (TruthParams edge form)")
+    truth.add_argument(
+        "--preset",
+        choices=TRUTH_PRESETS,
+        default=None,
+        help=f"true-robot preset (default {DEFAULT_TRUTH_PRESET})",
+    )
+    p.add_argument("--baud", type=int, default=115200, help="paced baud rate, 8N1 (300..20000000)")
+    p.add_argument("--link", default=None, metavar="PATH", help="stable symlink to the pty")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 300 <= args.baud <= 20_000_000:
+        raise UsageError(f"--baud = {args.baud!r}: must be within [300, 20000000]")
+    if args.truth is not None:
+        truth: TruthParams = TruthParams.from_json(load_json_file(args.truth, "--truth"))
+    else:
+        truth = truth_preset(args.preset or DEFAULT_TRUTH_PRESET)
+    argv = ["--motors", str(truth.motor_count), "--baud", str(args.baud), "--seed", str(truth.seed)]
+    if args.link is not None:
+        argv += ["--link", args.link]
+    # pty_link.main prints the device path, serves until Ctrl-C and returns 0.
+    return pty_link.main(argv, plant_factory=lambda n: SimulatedRobot(truth, n))

@@ -1,0 +1,81 @@
+"""``omniball simulate WAYPOINTS.json``: plan a path, run it open loop on the simulated robot
+(virtual clock, real protocol bytes, firmware emulator, overhead camera) and report the errors."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from drivers.sim.lockstep import LockstepLink, execute_open_loop
+from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
+from planner.geometry import PRESETS, preset
+from planner.plan import WaypointMode, plan_path
+from planner.waypoints import waypoints_from_json
+from server.cli import UsageError
+from server.commands.plan_cmd import load_params
+from server.inputs import load_json_file
+
+MAX_SEED = 2**31 - 1
+
+
+def register(sub: argparse._SubParsersAction[Any]) -> None:
+    p = sub.add_parser("simulate", help="run a planned path open loop on the simulated robot")
+    p.add_argument("waypoints", help='waypoints JSON file: {"waypoints": [{x_m, y_m, heading_deg}, ...]}')
+    p.add_argument("--params", help="planner limits JSON file (default: the paper's ATOM gen-2 values)")
+    truth = p.add_mutually_exclusive_group()
+    truth.add_argument("--truth", help="true-robot JSON file (TruthParams edge form)")
+    truth.add_argument(
+        "--preset",
+        choices=TRUTH_PRESETS,
+        default=None,
+        help=f"true-robot preset (default {DEFAULT_TRUTH_PRESET})",
+    )
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: the truth's)")
+    p.add_argument("--geometry", default="diamond-4", choices=sorted(PRESETS), help="planner geometry")
+    p.add_argument("--dt-ms", type=float, default=10.0, help="sample and setpoint period in ms")
+    p.add_argument("--mode", default="stop", choices=[m.value for m in WaypointMode])
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(handler=run)
+
+
+def load_truth(args: argparse.Namespace) -> TruthParams:
+    if args.truth is not None:
+        truth = TruthParams.from_json(load_json_file(args.truth, "--truth"))
+    else:
+        truth = truth_preset(args.preset or DEFAULT_TRUTH_PRESET)
+    if args.seed is not None:
+        if not 0 <= args.seed <= MAX_SEED:
+            raise UsageError(f"--seed = {args.seed!r}: must be within [0, {MAX_SEED}]")
+        truth = truth.with_seed(args.seed)
+    return truth
+
+
+def run(args: argparse.Namespace) -> int:
+    # 1 ms .. 150 ms: finer is pointless for a 1 kHz plant, coarser would trip the 200 ms
+    # setpoint watchdog of the controller.
+    if not (1.0 <= args.dt_ms <= 150.0):
+        raise UsageError(f"--dt-ms = {args.dt_ms!r}: must be within [1, 150]")
+    waypoints = waypoints_from_json(load_json_file(args.waypoints, "waypoints"))
+    params = load_params(args.params)
+    truth = load_truth(args)
+    geometry = preset(args.geometry)
+    if geometry.motor_count != truth.motor_count:
+        raise UsageError(
+            f"--geometry = {args.geometry!r}: has {geometry.motor_count} motors, "
+            f"the simulated robot {truth.motor_count}"
+        )
+    plan = plan_path(waypoints, params, geometry, args.dt_ms / 1000.0, WaypointMode(args.mode))
+    result = execute_open_loop(plan, LockstepLink(truth))
+    if args.json:
+        json.dump(result.summary(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(f"truth {truth.name} (seed {truth.seed}), {len(waypoints)} waypoints, {args.mode} mode")
+    print(f"duration          {result.duration_s:8.3f} s")
+    print(f"final position    {result.final_position_error_m * 100:8.2f} cm   (eq. 5, camera)")
+    print(f"final heading     {result.final_heading_error_deg:8.2f} deg  (eq. 6, camera)")
+    print(f"position RMS      {result.rms_position_error_m * 100:8.2f} cm   along the way")
+    print(f"position max      {result.max_position_error_m * 100:8.2f} cm   along the way")
+    return 0

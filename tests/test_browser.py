@@ -1,0 +1,282 @@
+"""The operator page in a real headless Chromium against the real ``omniball serve --robot sim``.
+
+One server and one browser for the module; the tests run in file order and build on each
+other (waypoints → run → jog → e-stop → second read-only client). Screenshots of every step go
+to ``test-artifacts/``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.serverproc import ServerProc, start_server
+
+pytestmark = pytest.mark.browser
+
+ROOT = Path(__file__).resolve().parent.parent
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+#: The three waypoints clicked in (m, world frame); the first is where the robot starts.
+CLICKS_M = ((0.0, 0.0), (0.8, 0.0), (0.8, 0.6))
+
+FIVE_FRAMES_JS = """() => new Promise(resolve => {
+  let n = 0;
+  const step = () => (++n >= 5 ? resolve(true) : requestAnimationFrame(step));
+  requestAnimationFrame(step);
+})"""
+
+# Ground point (viser world, z = 0) → page pixel, through the grid node's world matrix (which
+# carries viser's z-up root rotation) and the three.js camera. Matrices are column-major.
+PROJECT_JS = """(pts) => {
+  const m = window.__viserMutable;
+  const g = m.nodeRefFromName["/ground"], cam = m.camera;
+  g.updateMatrixWorld(true); cam.updateMatrixWorld(true);
+  const mul = (e, v) => [0, 1, 2, 3].map(
+    r => e[r] * v[0] + e[4 + r] * v[1] + e[8 + r] * v[2] + e[12 + r] * v[3]);
+  const rect = m.canvas.getBoundingClientRect();
+  return pts.map(([x, y]) => {
+    let v = mul(g.matrixWorld.elements, [x, y, 0, 1]);
+    v = mul(cam.matrixWorldInverse.elements, v);
+    v = mul(cam.projectionMatrix.elements, v);
+    return [rect.left + (v[0] / v[3] + 1) / 2 * rect.width, rect.top + (1 - v[1] / v[3]) / 2 * rect.height];
+  });
+}"""
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+
+
+def _wait(pred: Callable[[], Any], timeout_s: float, what: str, interval_s: float = 0.1) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(interval_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def _status(srv: ServerProc) -> dict[str, Any]:
+    data: dict[str, Any] = httpx.get(srv.base + "/api/status", timeout=5.0).json()
+    return data
+
+
+def _runs(srv: ServerProc) -> list[dict[str, Any]]:
+    data: list[dict[str, Any]] = httpx.get(srv.base + "/api/runs", timeout=5.0).json()
+    return data
+
+
+def _run_events(srv: ServerProc, run_id: int) -> list[dict[str, Any]]:
+    events: list[dict[str, Any]] = httpx.get(srv.base + "/api/events?limit=500", timeout=5.0).json()
+    return [e for e in events if e.get("run_id") == run_id]
+
+
+def _pose(srv: ServerProc) -> tuple[float, float, float]:
+    p = _status(srv)["pose"] or {"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}
+    return float(p["x_m"]), float(p["y_m"]), float(p["heading_deg"])
+
+
+def _shot(page: Any, name: str) -> Path:
+    ARTIFACTS.mkdir(exist_ok=True)
+    path = ARTIFACTS / f"{name}.png"
+    page.screenshot(path=str(path))
+    return path
+
+
+class Browser:
+    """A persistent Chromium context with a fresh profile (closed and deleted at the end)."""
+
+    def __init__(self, pw: Any) -> None:
+        self.profile = Path(tempfile.mkdtemp(prefix="omniball-chromium-"))
+        self.context = pw.chromium.launch_persistent_context(
+            str(self.profile),
+            executable_path=str(CHROMIUM),
+            headless=True,
+            args=CHROMIUM_ARGS,
+            viewport={"width": 1280, "height": 800},
+        )
+
+    def open_console(self, srv: ServerProc) -> Any:
+        page = self.context.new_page()
+        page.set_default_timeout(60_000)
+        page.goto(f"http://127.0.0.1:{srv.viser_port}/")
+        page.wait_for_function("() => window.__viserPointer?.hasSceneClickFilter()")
+        page.get_by_role("button", name="E-STOP", exact=True).wait_for()
+        page.get_by_role("tab", name="Run", exact=True).wait_for()
+        page.evaluate(FIVE_FRAMES_JS)
+        return page
+
+    def close(self) -> None:
+        self.context.close()
+        shutil.rmtree(self.profile, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is not installed (run .ci/ensure-chromium)")
+    tmp = tmp_path_factory.mktemp("browser")
+    srv = start_server(tmp, "--robot", "sim", db=tmp / "t.db", viser=True, timeout_s=60.0)
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def pw() -> Iterator[Any]:
+    with playwright_sync.sync_playwright() as p:
+        yield p
+
+
+@pytest.fixture(scope="module")
+def browser(pw: Any) -> Iterator[Browser]:
+    b = Browser(pw)
+    yield b
+    b.close()
+
+
+@pytest.fixture(scope="module")
+def console(server: ServerProc, browser: Browser) -> Any:
+    """The first page, holding control."""
+    page = browser.open_console(server)
+    page.get_by_role("button", name="Take control").click()
+    page.get_by_role("button", name="Release control").wait_for()
+    owner = _wait(lambda: _status(server)["owner"], 10.0, "an owner")
+    assert owner.startswith("viser-")
+    return page
+
+
+def _tab(page: Any, name: str) -> None:
+    page.get_by_role("tab", name=name, exact=True).click()
+    page.evaluate(FIVE_FRAMES_JS)
+
+
+def _node(page: Any, name: str) -> bool:
+    return bool(page.evaluate("(n) => !!window.__viserSceneTree.getState()[n]", name))
+
+
+def _node_xy(page: Any, name: str) -> tuple[float, float] | None:
+    pos = page.evaluate("(n) => window.__viserMutable.nodePoseData[n]?.position ?? null", name)
+    return None if pos is None else (float(pos[0]), float(pos[1]))
+
+
+def test_click_adds_waypoints_path_and_preview(console: Any) -> None:
+    page = console
+    _tab(page, "Path")
+    pixels = page.evaluate(PROJECT_JS, [list(p) for p in CLICKS_M])
+    for i, (px, py) in enumerate(pixels):
+        page.mouse.click(px, py)
+        page.wait_for_function("(n) => !!window.__viserSceneTree.getState()[n]", arg=f"/wp/{i}")
+    for i, (x, y) in enumerate(CLICKS_M):
+        xy = _node_xy(page, f"/wp/{i}")
+        assert xy is not None and math.dist(xy, (x, y)) < 0.08, (i, xy)
+    assert _node(page, "/wp/2/label") and _node(page, "/path/planned")
+    _tab(page, "Run")
+    total = page.locator("p", has_text="Total time")
+    total.wait_for()
+    table = total.inner_text()
+    assert "3 waypoints" in table and "stop mode" in table
+    assert page.get_by_text("lin m").count() == 2  # one row per segment and DOF
+    _shot(page, "1-waypoints")
+
+
+def test_run_moves_robot_and_lists_run(server: ServerProc, console: Any) -> None:
+    page = console
+    start = _pose(server)
+    page.get_by_role("button", name="Run", exact=True).click()
+    st = _wait(lambda: (s := _status(server))["active_run"] and s, 15.0, "the run to start")
+    run_id = st["active_run"]["id"]
+    assert st["active_run"]["kind"] == "plan"
+    _wait(lambda: math.dist(_pose(server)[:2], start[:2]) > 0.1, 15.0, "the robot to move")
+    _wait(lambda: _status(server)["active_run"] is None, 30.0, "the run to end")
+    run = next(r for r in _runs(server) if r["id"] == run_id)
+    assert run["status"] == "completed", f"{run}\n{_run_events(server, run_id)}"
+    end = _pose(server)
+    assert math.dist(end[:2], CLICKS_M[-1]) < 0.1, end
+    page.get_by_text(f"Run #{run_id}").first.wait_for()
+    _tab(page, "Runs")
+    row = page.locator("tr", has=page.locator("td", has_text=re.compile(rf"^{run_id}$")))
+    row.first.wait_for()
+    assert "completed" in row.first.inner_text() and "plan" in row.first.inner_text()
+    _tab(page, "Run")
+    _shot(page, "2-run-complete")
+
+
+def test_jog_key_i_moves_and_release_stops(server: ServerProc, console: Any) -> None:
+    page = console
+    _tab(page, "Jog")
+    page.frame_locator("iframe[data-omniball-pad]").get_by_text("connected").wait_for()
+    _shot(page, "3-jog-tab")
+    x0, y0, h0 = _pose(server)
+    page.keyboard.down("i")
+    try:
+        _wait(lambda: _status(server)["mode"] == "jog", 10.0, "jog mode")
+        _wait(lambda: math.dist(_pose(server)[:2], (x0, y0)) > 0.05, 10.0, "the robot to move")
+        _shot(page, "4-jogging")
+    finally:
+        page.keyboard.up("i")
+    x1, y1, _ = _pose(server)
+    heading = math.radians(h0)
+    forward = (x1 - x0) * math.cos(heading) + (y1 - y0) * math.sin(heading)
+    assert forward > 0.04, (x0, y0, x1, y1)
+
+    def settled() -> bool:
+        a = _pose(server)
+        time.sleep(0.4)
+        b = _pose(server)
+        return math.dist(a[:2], b[:2]) < 0.003
+
+    _wait(settled, 10.0, "the robot to stop after key-up")
+
+
+def test_estop_during_run(server: ServerProc, console: Any) -> None:
+    page = console
+    _wait(lambda: _status(server)["active_run"] is None, 15.0, "the jog session to end")
+    _tab(page, "Run")
+    page.get_by_role("button", name="Run", exact=True).click()
+    st = _wait(lambda: (s := _status(server))["active_run"] and s, 15.0, "the second run to start")
+    run_id = st["active_run"]["id"]
+    time.sleep(0.5)
+    page.get_by_role("button", name="E-STOP", exact=True).click()
+    _wait(lambda: _status(server)["estopped"], 10.0, "the e-stop")
+    _wait(lambda: _status(server)["active_run"] is None, 10.0, "the run to end")
+    run = next(r for r in _runs(server) if r["id"] == run_id)
+    assert run["status"] == "estopped", run
+    _shot(page, "5-estopped")
+    page.get_by_role("button", name="Clear e-stop").click()
+    _wait(lambda: not _status(server)["estopped"], 10.0, "the e-stop to clear")
+
+
+def test_second_client_is_read_only(server: ServerProc, pw: Any, console: Any) -> None:
+    other = Browser(pw)
+    try:
+        page = other.open_console(server)
+        page.get_by_role("button", name="Take control").wait_for()
+        _tab(page, "Run")
+        run = page.get_by_role("button", name="Run", exact=True)
+        _wait(run.is_disabled, 10.0, "Run to be disabled for the second client")
+        owner = _status(server)["owner"]
+        page.get_by_text(f"{owner} (read-only here)").first.wait_for()  # the status names the owner
+        _shot(page, "6-second-client")
+    finally:
+        other.close()
+    # The first client still holds control.
+    assert console.get_by_role("button", name="Release control").is_visible()

@@ -1,0 +1,359 @@
+"""Whole plans (paper Table II, eq. 3): waypoints → sampled pose, twist and duty.
+
+Stop-mode plans are checked per DOF along each segment (no overshoot, speed and acceleration
+limits by the sign of a·v, time sync); blend-mode plans end on the last waypoint at rest.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner.errors import InvalidParameter
+from planner.geometry import preset
+from planner.params import ATOM_GEN2, DofLimits, MotionParams
+from planner.plan import MAX_SAMPLES, Plan, WaypointMode, build_segments, plan_path
+from planner.profile import ProfileCase, solve_min_time
+from planner.sampler import state_at
+from planner.waypoints import Waypoint, waypoints_from_json
+
+ROOT = Path(__file__).resolve().parent.parent
+DIAMOND = preset("diamond-4")
+TOL = 1e-9
+
+
+def load_example(name: str) -> tuple[Waypoint, ...]:
+    return waypoints_from_json(json.loads((ROOT / "examples" / name).read_text()))
+
+
+def wrap_pi(a: float) -> float:
+    """(-π, π], a half turn counter-clockwise (the planner's shortest-way rule)."""
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if abs(w + math.pi) <= 1e-15 and a > 0 else w
+
+
+# --- strategies ---------------------------------------------------------------------------------
+
+step = st.one_of(st.just(0.0), st.floats(-2.0, 2.0))
+turn = st.one_of(st.just(0.0), st.floats(-math.pi, math.pi))
+moves_st = st.lists(st.tuples(step, step, turn), min_size=1, max_size=5)
+params_st = st.builds(
+    MotionParams,
+    linear=st.builds(DofLimits, st.floats(0.2, 3.0), st.floats(0.2, 3.0), st.floats(0.2, 3.0)),
+    angular=st.builds(DofLimits, st.floats(0.5, 4.0), st.floats(0.5, 4.0), st.floats(0.5, 4.0)),
+)
+
+
+def make_waypoints(moves: list[tuple[float, float, float]], heading0: float = 0.3) -> list[Waypoint]:
+    wps = [Waypoint(0.0, 0.0, heading0)]
+    for dx, dy, dth in moves:
+        last = wps[-1]
+        wps.append(Waypoint(last.x_m + dx, last.y_m + dy, last.heading_rad + dth))
+    return wps
+
+
+# --- checks -------------------------------------------------------------------------------------
+
+
+def check_ends_on_target(plan: Plan, wps: list[Waypoint] | tuple[Waypoint, ...]) -> None:
+    last = wps[-1]
+    assert abs(plan.x[-1] - last.x_m) <= TOL
+    assert abs(plan.y[-1] - last.y_m) <= TOL
+    assert abs(wrap_pi(float(plan.theta[-1]) - last.heading_rad)) <= TOL
+    for rate in (plan.vx, plan.vy, plan.wz, plan.vx_world, plan.vy_world):
+        assert rate[-1] == 0.0
+    assert plan.t[-1] == plan.duration_s
+
+
+def check_stop_plan_per_dof(plan: Plan, wps: list[Waypoint], params: MotionParams) -> None:
+    """Every sample against its own segment: the linear DOF along the segment's line and the
+    angular DOF along its turn; motion monotone, never past the target, within the limits."""
+    xy = np.array([[w.x_m, w.y_m] for w in wps], dtype=np.float64)
+    heading = [wps[0].heading_rad]
+    dth = []
+    for a, b in itertools.pairwise(wps):
+        dth.append(wrap_pi(b.heading_rad - a.heading_rad))
+        heading.append(heading[-1] + dth[-1])
+    d = np.diff(xy, axis=0)
+    length = np.hypot(d[:, 0], d[:, 1])
+    u = np.divide(d, length[:, None], out=np.zeros_like(d), where=length[:, None] > 0)
+    k = plan.segment_index
+    rx, ry = plan.x - xy[k, 0], plan.y - xy[k, 1]
+    ux, uy = u[k, 0], u[k, 1]
+    along = rx * ux + ry * uy
+    across = rx * uy - ry * ux
+    v_along = plan.vx_world * ux + plan.vy_world * uy
+    a_along = plan.ax_world * ux + plan.ay_world * uy
+    moving = length[k] > 0
+    assert np.all(np.abs(across[moving]) <= TOL)
+    assert np.all(np.hypot(rx, ry)[~moving] <= TOL)
+    # World velocity is along the line, and the body twist is that velocity rotated.
+    assert np.all(np.abs(plan.vx_world * uy - plan.vy_world * ux)[moving] <= TOL)
+    assert np.allclose(np.hypot(plan.vx, plan.vy), np.hypot(plan.vx_world, plan.vy_world), atol=1e-12)
+
+    sg = np.sign(np.array(dth))[k]
+    rot = sg * (plan.theta - np.array(heading)[k])
+    w_along = sg * plan.wz
+    al_along = sg * plan.alpha
+    for pos, vel, acc, total, lim in (
+        (along, v_along, a_along, length[k], params.linear),
+        (rot, w_along, al_along, np.abs(np.array(dth))[k], params.angular),
+    ):
+        assert np.all(pos >= -1e-12)
+        assert np.all(pos <= total + TOL)
+        assert np.all(vel >= -1e-12)
+        assert np.all(vel <= lim.max_speed + TOL)
+        speeding = (acc * vel > 0.0) | ((vel <= 1e-12) & (acc > 0.0))
+        slowing = acc * vel < 0.0
+        assert np.all(acc[speeding] <= lim.accel + TOL)
+        assert np.all(-acc[slowing] <= lim.decel + TOL)
+        same = k[1:] == k[:-1]
+        dt = np.diff(plan.t)[same]
+        dpos, dv = np.diff(pos)[same], np.diff(vel)[same]
+        assert np.all(dpos >= -1e-12)
+        assert np.all(dv <= lim.accel * dt + 1e-12)
+        assert np.all(dv >= -lim.decel * dt - 1e-12)
+        # Samples integrate: a step is the trapezoid of its speeds up to the kink error
+        # (a⁺ + a⁻)·Δt²/4 when a phase boundary falls between the two samples.
+        trap = 0.5 * (vel[1:] + vel[:-1])[same] * dt
+        assert np.all(np.abs(dpos - trap) <= (lim.accel + lim.decel) * dt * dt / 4.0 + 1e-12)
+
+
+def check_time_sync(plan: Plan, params: MotionParams) -> None:
+    tab = plan.table
+    lin, ang = tab.linear, tab.angular
+    both = lin.moving & ang.moving
+    assert np.allclose(lin.duration[both], tab.duration_s[both], rtol=1e-9, atol=1e-12)
+    assert np.allclose(ang.duration[both], tab.duration_s[both], rtol=1e-9, atol=1e-12)
+    for p, lim in ((lin, params.linear), (ang, params.angular)):
+        fast = solve_min_time(p.distance, 0 * p.distance, 0 * p.distance, lim.max_speed, lim.accel, lim.decel)
+        assert np.all(p.v_peak <= fast.v_peak + 1e-12)
+        assert np.all(p.duration >= fast.duration - 1e-12)
+
+
+# --- properties ---------------------------------------------------------------------------------
+
+
+@settings(deadline=None)
+@given(moves=moves_st, params=params_st, dt=st.sampled_from([0.01, 0.005]))
+def test_stop_plan_limits_no_overshoot_and_on_target(
+    moves: list[tuple[float, float, float]], params: MotionParams, dt: float
+) -> None:
+    wps = make_waypoints(moves)
+    plan = plan_path(wps, params, DIAMOND, dt, WaypointMode.STOP)
+    check_stop_plan_per_dof(plan, wps, params)
+    check_time_sync(plan, params)
+    check_ends_on_target(plan, wps)
+    assert np.all(np.abs(plan.duty) <= 1.0)
+    # Stop mode: every segment follows the previous one's end, at rest.
+    assert np.allclose(plan.table.start_s[1:], (plan.table.start_s + plan.table.duration_s)[:-1])
+
+
+@settings(deadline=None)
+@given(moves=moves_st, params=params_st)
+def test_blend_plan_ends_on_target_at_rest_and_is_not_longer(
+    moves: list[tuple[float, float, float]], params: MotionParams
+) -> None:
+    wps = make_waypoints(moves)
+    blend = plan_path(wps, params, DIAMOND, 0.01, WaypointMode.BLEND)
+    stop = plan_path(wps, params, DIAMOND, 0.01, WaypointMode.STOP)
+    check_ends_on_target(blend, wps)
+    assert blend.duration_s <= stop.duration_s + 1e-12
+    assert blend.distance_m[-1] == pytest.approx(stop.distance_m[-1], abs=TOL)
+    assert blend.angle_rad[-1] == pytest.approx(stop.angle_rad[-1], abs=TOL)
+    assert np.all(np.abs(blend.duty) <= 1.0)
+
+
+@settings(deadline=None)
+@given(moves=moves_st, mode=st.sampled_from(list(WaypointMode)), dt=st.sampled_from([0.01, 0.0031]))
+def test_sampled_plan_equals_exact_evaluation(
+    moves: list[tuple[float, float, float]], mode: WaypointMode, dt: float
+) -> None:
+    # The sampler expands piecewise quadratics; the exact evaluator sums every live segment's
+    # profile at each time. They must agree at every sample.
+    wps = make_waypoints(moves)
+    plan = plan_path(wps, ATOM_GEN2, DIAMOND, dt, mode)
+    path = build_segments(np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps]), ATOM_GEN2, mode)
+    exact = state_at(path, np.asarray(plan.t))
+    for mine, theirs in (
+        (plan.x, exact.x),
+        (plan.y, exact.y),
+        (plan.theta, exact.th),
+        (plan.vx_world, exact.vx),
+        (plan.vy_world, exact.vy),
+        (plan.wz, exact.w),
+        (plan.distance_m, exact.dist),
+        (plan.angle_rad, exact.ang),
+    ):
+        assert np.allclose(mine, theirs, rtol=0.0, atol=1e-10)
+    c, s = np.cos(exact.th), np.sin(exact.th)
+    assert np.allclose(plan.vx, c * exact.vx + s * exact.vy, atol=1e-10)
+    assert np.allclose(plan.vy, c * exact.vy - s * exact.vx, atol=1e-10)
+
+
+# --- tables: the paper's experiments ------------------------------------------------------------
+
+
+def test_3m_line() -> None:
+    # Case I (hand arithmetic in test_profile.test_3m_line_is_case_one): total 4.10548 s;
+    # 411 grid samples 0 … 4.10 s plus the exact end; peak 1.143 m/s → duty 1.143·0.625 = 0.714.
+    plan = plan_path(load_example("line_3m.json"), ATOM_GEN2, DIAMOND, 0.01)
+    assert plan.duration_s == pytest.approx(4.1055, abs=1e-4)
+    assert plan.sample_count == 412
+    (seg,) = plan.segments
+    assert seg.linear.case is ProfileCase.TRAPEZOID and seg.angular.case is ProfileCase.NONE
+    assert seg.linear.t1_s == pytest.approx(1.143 / 0.65)
+    assert seg.linear.waypoint_radius == pytest.approx(0.6876, abs=1e-4)
+    assert plan.max_abs_duty == pytest.approx(1.143 * 0.625, rel=1e-12)
+    assert not plan.saturated.any()
+    # Pure forward motion: the side balls (left, right) turn, front and rear do not.
+    assert np.all(plan.duty[:, [0, 2]] == 0.0)
+    assert plan.x[-1] == 3.0 and plan.y[-1] == 0.0
+
+
+def test_rotate_90() -> None:
+    # Case II: peak 73.126 °/s, total 2.46149 s (test_profile.test_90_degree_rotation_is_case_two).
+    plan = plan_path(load_example("rotate_90.json"), ATOM_GEN2, DIAMOND, 0.01)
+    (seg,) = plan.segments
+    assert seg.angular.case is ProfileCase.TRIANGLE and seg.linear.case is ProfileCase.NONE
+    assert math.degrees(seg.angular.peak) == pytest.approx(73.13, abs=5e-3)
+    assert plan.duration_s == pytest.approx(2.4615, abs=1e-4)
+    assert float(plan.theta[-1]) == pytest.approx(math.pi / 2, abs=1e-12)
+    assert np.all(plan.x == 0.0) and np.all(plan.y == 0.0)
+    # A pure yaw drives all four balls by the same duty: ω·r·gain (r = 0.25 m, 0.625 per m/s).
+    for i in range(4):
+        assert np.allclose(plan.duty[:, i], plan.wz * 0.25 * 0.625, rtol=0.0, atol=1e-15)
+    assert plan.max_abs_duty <= seg.angular.peak * 0.25 * 0.625
+
+
+def test_l_path_stop_and_blend() -> None:
+    # Stop: 3 m (4.10548 s) + 90° (2.46149 s) + 3 m (4.10548 s) = 10.67245 s.
+    # Blend: the turn starts when the first line starts slowing, t1 + t2 = 1.75846 + 1.14386
+    # = 2.90232 s; the second line when the turn starts slowing, 2.90232 + 1.66879 = 4.57112 s;
+    # it ends 4.10548 s later at 8.67660 s — shorter by t3(line) + t3(turn) = 1.20316 + 0.79270.
+    wps = load_example("l_path_3x3.json")
+    stop = plan_path(wps, ATOM_GEN2, DIAMOND, 0.01, WaypointMode.STOP)
+    blend = plan_path(wps, ATOM_GEN2, DIAMOND, 0.01, WaypointMode.BLEND)
+    assert stop.duration_s == pytest.approx(10.6725, abs=1e-4)
+    assert blend.duration_s == pytest.approx(8.6766, abs=1e-4)
+    assert blend.table.start_s.tolist() == pytest.approx([0.0, 2.9023, 4.5711], abs=1e-4)
+    assert stop.duration_s - blend.duration_s == pytest.approx(1.143 / 0.95 + 0.79270, abs=1e-4)
+    assert [s.linear.case for s in stop.segments] == [ProfileCase.TRAPEZOID, ProfileCase.NONE] * 1 + [
+        ProfileCase.TRAPEZOID
+    ]
+    assert stop.segments[1].angular.case is ProfileCase.TRIANGLE
+    for plan in (stop, blend):
+        check_ends_on_target(plan, wps)
+        assert (plan.x[-1], plan.y[-1]) == pytest.approx((3.0, 3.0), abs=1e-12)
+        assert float(plan.theta[-1]) == pytest.approx(math.pi / 2, abs=1e-12)
+    check_stop_plan_per_dof(stop, list(wps), ATOM_GEN2)
+
+
+def test_tiny_move_and_zero_move() -> None:
+    tiny = plan_path([Waypoint(0, 0, 0), Waypoint(0.001, 0, 0)], ATOM_GEN2, DIAMOND, 0.01)
+    assert tiny.duration_s == pytest.approx(0.071987, abs=1e-6)
+    assert tiny.sample_count == 9 and tiny.x[-1] == 0.001
+    same = plan_path([Waypoint(1, 2, 0.5), Waypoint(1, 2, 0.5)], ATOM_GEN2, DIAMOND, 0.01)
+    assert same.duration_s == 0.0 and same.sample_count == 1
+    assert (same.x[0], same.y[0], same.theta[0]) == (1.0, 2.0, 0.5)
+    assert same.segments[0].linear.case is ProfileCase.NONE
+
+
+def test_duplicate_waypoint_inside_path() -> None:
+    wps = [Waypoint(0, 0, 0), Waypoint(1, 0, 0), Waypoint(1, 0, 0), Waypoint(1, 1, 0)]
+    for mode in WaypointMode:
+        plan = plan_path(wps, ATOM_GEN2, DIAMOND, 0.01, mode)
+        check_ends_on_target(plan, wps)
+    check_stop_plan_per_dof(plan_path(wps, ATOM_GEN2, DIAMOND, 0.01), wps, ATOM_GEN2)
+
+
+def test_half_turn_goes_counter_clockwise() -> None:
+    plan = plan_path([Waypoint(0, 0, 0), Waypoint(0, 0, math.pi)], ATOM_GEN2, DIAMOND, 0.01)
+    assert np.all(plan.wz >= 0.0) and float(plan.theta[-1]) == pytest.approx(math.pi)
+
+
+def test_plan_arrays_are_read_only() -> None:
+    plan = plan_path(load_example("line_3m.json"), ATOM_GEN2, DIAMOND, 0.01)
+    with pytest.raises(ValueError):
+        plan.x[0] = 1.0
+    with pytest.raises(ValueError):
+        plan.duty[0, 0] = 1.0
+
+
+# --- validation ---------------------------------------------------------------------------------
+
+LINE = [Waypoint(0, 0, 0), Waypoint(1, 0, 0)]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"waypoints": LINE[:1]}, "waypoints"),
+        ({"waypoints": [Waypoint(0, 0, 0), Waypoint(math.nan, 0, 0)]}, "waypoints[1].x_m"),
+        ({"waypoints": [Waypoint(0, math.inf, 0), Waypoint(1, 0, 0)]}, "waypoints[0].y_m"),
+        ({"waypoints": [Waypoint(0, 0, 0), Waypoint(1, 0, -math.inf)]}, "waypoints[1].heading_rad"),
+        ({"dt_s": 0.0}, "dt_s"),
+        ({"dt_s": -0.01}, "dt_s"),
+        ({"dt_s": math.nan}, "dt_s"),
+        ({"dt_s": 2.0}, "dt_s"),
+        ({"dt_s": True}, "dt_s"),
+        ({"mode": "drift"}, "mode"),
+    ],
+)
+def test_plan_path_rejects_bad_input(kwargs: dict[str, object], field: str) -> None:
+    args: dict[str, object] = {"waypoints": LINE, "params": ATOM_GEN2, "geometry": DIAMOND, **kwargs}
+    with pytest.raises(InvalidParameter) as exc:
+        plan_path(**args)  # type: ignore[arg-type]
+    assert exc.value.field == field
+
+
+def test_plan_path_refuses_too_many_samples() -> None:
+    # Slow limits: 1e4 m at 1e-3 m/s takes 1e7 s → 1e11 samples at 0.1 ms.
+    slow = MotionParams(DofLimits(1e-3, 1.0, 1.0), ATOM_GEN2.angular)
+    with pytest.raises(InvalidParameter) as exc:
+        plan_path([Waypoint(0, 0, 0), Waypoint(1e4, 0, 0)], slow, DIAMOND, 1e-4)
+    assert exc.value.field == "dt_s" and str(MAX_SAMPLES) in exc.value.rule
+    # Limits so small that the duration overflows to infinity: refused the same way.
+    tiny = MotionParams(DofLimits(5e-324, 1.0, 1.0), ATOM_GEN2.angular)
+    with pytest.raises(InvalidParameter):
+        plan_path([Waypoint(0, 0, 0), Waypoint(1e4, 0, 0)], tiny, DIAMOND, 0.01)
+
+
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ({}, "waypoints"),
+        ({"waypoints": "abc"}, "waypoints"),
+        ({"waypoints": [{"x_m": 0, "y_m": 0, "heading_deg": 0}]}, "waypoints"),
+        (
+            {"waypoints": [{"x_m": 0, "y_m": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]},
+            "waypoints[0].heading_deg",
+        ),
+        ({"waypoints": [{"x_m": 0, "y_m": 0, "heading_deg": 0}, 7]}, "waypoints[1]"),
+        ({"waypoints": [{"x_m": 0, "y_m": True, "heading_deg": 0}] * 2}, "waypoints[0].y_m"),
+        (
+            {"waypoints": [{"x_m": 0, "y_m": 0, "heading_deg": 0}, {"x_m": 1e5, "y_m": 0, "heading_deg": 0}]},
+            "waypoints[1].x_m",
+        ),
+    ],
+)
+def test_waypoints_from_json_names_field(data: object, field: str) -> None:
+    with pytest.raises(InvalidParameter) as exc:
+        waypoints_from_json(data)
+    assert exc.value.field == field
+
+
+def test_waypoints_json_is_degrees() -> None:
+    (a, b) = waypoints_from_json(
+        [{"x_m": 1, "y_m": 2, "heading_deg": 90}, {"x_m": 0, "y_m": 0, "heading_deg": -45}]
+    )
+    assert a == Waypoint(1.0, 2.0, math.pi / 2)
+    assert b.heading_rad == pytest.approx(-math.pi / 4)
+    assert a.to_json() == {"x_m": 1.0, "y_m": 2.0, "heading_deg": 90.0}

@@ -1,0 +1,195 @@
+"""One browser's GUI: the e-stop/status bar above the tabs and the tab panels.
+
+A reload is a new client, so everything here is rebuilt in ``on_client_connect``. Controls
+that change the robot or the shared path are "owner-only": disabled unless this client holds
+the control lease. The e-stop works for everyone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+
+import viser
+
+from planner.errors import PlannerError
+from web.editing import EditRefused
+from web.formatting import progress_text, status_md
+from web.gui_util import set_value
+from web.service import ConsoleStatus, RunSummary, ServiceError
+
+if TYPE_CHECKING:
+    from web.page import ConsolePage, PathSnapshot, PlanResult
+    from web.panels_jog import JogPanel
+    from web.panels_params import ParamsPanel
+    from web.panels_path import PathPanel
+    from web.panels_run import PreviewPanel, RunPanel
+    from web.panels_runs import RunsPanel
+
+
+class _Disableable(Protocol):
+    disabled: bool
+
+
+H = TypeVar("H", bound=_Disableable)
+
+#: Errors shown to the operator as a notification instead of propagating.
+OPERATOR_ERRORS = (ServiceError, EditRefused, PlannerError)
+
+
+class ClientSession:
+    """The GUI handles and per-client state of one connected browser."""
+
+    def __init__(self, page: ConsolePage, client: viser.ClientHandle, key: str) -> None:
+        self.page = page
+        self.service = page.service
+        self.client = client
+        self.gui = client.gui
+        self.key = key
+        self.is_owner = False
+        self._owner_only: list[_Disableable] = []
+        self._last_status_md = ""
+
+    # ----- helpers for panels
+    def notify(self, title: str, body: str, *, error: bool = True) -> None:
+        self.client.add_notification(
+            title, body, auto_close_seconds=6.0 if error else 3.0, color="red" if error else "green"
+        )
+
+    def guard(self, action: Callable[[], object], title: str = "Refused") -> bool:
+        """Run ``action``; an operator error becomes a notification. True if it succeeded."""
+        try:
+            action()
+        except OPERATOR_ERRORS as exc:
+            self.notify(title, str(exc))
+            return False
+        return True
+
+    def owned(self, handle: H) -> H:
+        """Register ``handle`` as owner-only and return it."""
+        handle.disabled = not self.is_owner
+        self._owner_only.append(handle)
+        return handle
+
+    def on_click(self, button: Any, action: Callable[[], object], title: str = "Refused") -> None:
+        """Call ``action`` (guarded) when a button or button group is clicked."""
+        button.on_click(lambda _ev: self.guard(action, title))
+
+    def on_user_update(self, handle: Any, action: Callable[[], object], title: str = "Refused") -> None:
+        """Call ``action`` (guarded) when the user changes ``handle``, not when the page sets it."""
+
+        def cb(ev: viser.GuiEvent[Any]) -> None:
+            if ev.client is not None:
+                self.guard(action, title)
+
+        handle.on_update(cb)
+
+    # ----- build
+    def build(self, snap: PathSnapshot, plan: PlanResult) -> None:
+        from web.panels_jog import JogPanel
+        from web.panels_params import ParamsPanel
+        from web.panels_path import PathPanel
+        from web.panels_run import PreviewPanel, RunPanel
+        from web.panels_runs import RunsPanel
+
+        self.is_owner = self.service.is_owner(self.key)
+        gui = self.gui
+        with self.client.atomic():
+            self.estop = gui.add_button(
+                "E-STOP", color="red", icon=viser.Icon.HAND_STOP, hint="Stop the robot now (anyone)"
+            )
+            self.on_click(self.estop, lambda: self.service.estop(self.key), "E-stop failed")
+            self.clear_estop = self.owned(gui.add_button("Clear e-stop", color="gray", visible=False))
+            self.on_click(self.clear_estop, lambda: self.service.clear_estop(self.key))
+            self.take = gui.add_button(
+                "Take control", color="blue", icon=viser.Icon.STEERING_WHEEL, visible=not self.is_owner
+            )
+            self.on_click(self.take, self._take)
+            self.release = gui.add_button("Release control", color="gray", visible=self.is_owner)
+            self.on_click(self.release, self._release)
+            self.status = gui.add_markdown("_connecting…_")
+            self.progress = gui.add_progress_bar(0.0, visible=False)
+            tabs = gui.add_tab_group()
+            with tabs.add_tab("Path", viser.Icon.ROUTE):
+                self.path: PathPanel = PathPanel(self)
+            with tabs.add_tab("Run", viser.Icon.PLAYER_PLAY):
+                self.run: RunPanel = RunPanel(self)
+                with gui.add_folder("Profile preview") as folder:
+                    self.preview: PreviewPanel = PreviewPanel(self, folder)
+            with tabs.add_tab("Jog", viser.Icon.DEVICE_GAMEPAD):
+                self.jog: JogPanel = JogPanel(self)
+            with tabs.add_tab("Runs", viser.Icon.HISTORY):
+                self.runs: RunsPanel = RunsPanel(self)
+            with tabs.add_tab("Params", viser.Icon.ADJUSTMENTS):
+                self.params: ParamsPanel = ParamsPanel(self)
+        self.apply_ownership()
+        self.show_path(snap)
+        self.show_plan(plan)
+        self.guard(lambda: self.show_runs(list(self.service.list_runs()), None), "Runs unavailable")
+
+    # ----- control lease
+    def _take(self) -> None:
+        self.service.take_control(self.key)
+        self.page_ownership_changed()
+
+    def _release(self) -> None:
+        self.service.release_control(self.key)
+        self.page_ownership_changed()
+
+    def page_ownership_changed(self) -> None:
+        for s in self.page.sessions():
+            s.apply_ownership()
+
+    def apply_ownership(self) -> None:
+        """Enable owner-only controls if this client holds the lease, else disable them."""
+        try:
+            owner = self.service.is_owner(self.key)
+        except ServiceError:
+            owner = False
+        self.is_owner = owner
+        with self.client.atomic():
+            for h in self._owner_only:
+                h.disabled = not owner
+            self.take.visible = not owner
+            self.release.visible = owner
+            self.jog.set_enabled(owner)
+
+    # ----- page → session updates
+    def show_status(self, status: ConsoleStatus) -> None:
+        text = status_md(status, self.key)
+        if text != self._last_status_md:
+            self._last_status_md = text
+            self.status.content = text
+        self.clear_estop.visible = status.estopped
+        run = status.run
+        if run is not None and run.kind == "jog":
+            self.progress.visible = False
+            self.run.show_progress(None, f"Jogging (session #{run.run_id}), {run.elapsed_s:.1f} s")
+        elif run is not None:
+            value, caption = progress_text(run.elapsed_s, run.planned_s)
+            self.progress.visible = True
+            set_value(self.progress, value)
+            self.run.show_progress(value, f"Run #{run.run_id}: {caption}")
+        else:
+            self.progress.visible = False
+            self.run.show_progress(None, None)
+
+    def show_path(self, snap: PathSnapshot) -> None:
+        self.path.show(snap)
+        self.run.show_mode(snap)
+
+    def show_plan(self, result: PlanResult) -> None:
+        self.preview.show(result)
+        self.run.show_plan(result)
+
+    def show_runs(self, runs: list[RunSummary], latest: RunSummary | None) -> None:
+        self.runs.show(runs)
+        if latest is not None:
+            self.run.show_metrics(latest)
+
+    def show_params(self) -> None:
+        self.params.refresh()
+        self.jog.refresh_limits()
+
+    def tick_replay(self, dt_s: float) -> None:
+        self.runs.tick(dt_s)

@@ -12,7 +12,9 @@ mode. In the same run it times
   segment (infinite jerk, accel/decel set per direction of travel) and ``Trajectory.at_time``
   called once per output sample. Only ``at_time`` is timed; ``calculate`` is reported apart.
 
-Figures are medians over repetitions (``--reps``) and µs per output sample. Targets:
+Figures are medians over repetitions (``--reps``) of wall time (and of this process's CPU
+time, which on a loaded machine leaves out the time spent waiting for a core), and µs per
+output sample (from the wall time). Targets:
 1000 moves at 10 ms in ≤ 25 ms; ≥ 10× the Python loop; per sample no slower than at_time.
 
 Usage: ``.venv/bin/python bench/plan_bench.py [--reps N] [--quick]``
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import sys
 import time
@@ -137,13 +140,23 @@ def reference_plan(
         times.append(total)
     times[-1] = total if len(times) > 1 else 0.0
 
-    rows = [[b.dir_x, b.dir_y, b.dir_y * b.px_m - b.dir_x * b.py_m] for b in geometry.balls]
-    gain = [b.gain_duty_per_m_s * b.sign for b in geometry.balls]
+    # Duty per unit twist, and 1/(1 − deadband), per motor.
+    rows = [
+        (g * b.dir_x, g * b.dir_y, g * (b.dir_y * b.px_m - b.dir_x * b.py_m), 1.0 / (1.0 - b.deadband_duty))
+        for b, g in ((b, b.gain_duty_per_m_s * b.sign) for b in geometry.balls)
+    ]
     dead = [b.deadband_duty for b in geometry.balls]
-    out: dict[str, list[float] | list[list[float]]] = {k: [] for k in ("x", "y", "theta", "vx", "vy", "wz")}
+    any_dead = any(dead)
+    xs: list[float] = []
+    ys: list[float] = []
+    ths: list[float] = []
+    vxs: list[float] = []
+    vys: list[float] = []
+    wzs: list[float] = []
     duty_rows: list[list[float]] = []
     k = 0
     last = len(segs) - 1
+    cos, sin = math.cos, math.sin
     for t in times:
         while k < last and segs[k + 1][0] <= t:
             k += 1
@@ -160,21 +173,28 @@ def reference_plan(
             x, y, th = x + pux * (s - plin.d), y + puy * (s - plin.d), th + psg * (r - pang.d)
             vxw, vyw, wz = vxw + pux * v, vyw + puy * v, wz + psg * w
             j -= 1
-        c, sn = math.cos(th), math.sin(th)
+        c, sn = cos(th), sin(th)
         vx, vy = c * vxw + sn * vyw, c * vyw - sn * vxw
-        lin_duty = [g * (m0 * vx + m1 * vy + m2 * wz) for g, (m0, m1, m2) in zip(gain, rows, strict=True)]
-        need = max(abs(d) / (1.0 - db) for d, db in zip(lin_duty, dead, strict=True))
-        scale = 1.0 / need if need > 1.0 else 1.0
-        duty = []
-        for d, db in zip(lin_duty, dead, strict=True):
-            d *= scale
-            d = d + math.copysign(db, d) if abs(d) > 1e-9 else 0.0
-            duty.append(min(1.0, max(-1.0, d)))
-        for key, val in (("x", x), ("y", y), ("theta", th), ("vx", vx), ("vy", vy), ("wz", wz)):
-            out[key].append(val)  # type: ignore[arg-type]
+        duty = [m0 * vx + m1 * vy + m2 * wz for m0, m1, m2, _ in rows]
+        need = 0.0
+        for d, (_, _, _, inv) in zip(duty, rows, strict=True):
+            mag = abs(d) * inv
+            if mag > need:
+                need = mag
+        if need > 1.0 or any_dead:
+            scale = 1.0 / need if need > 1.0 else 1.0
+            for i, db in enumerate(dead):
+                d = duty[i] * scale
+                d = d + math.copysign(db, d) if abs(d) > 1e-9 else 0.0
+                duty[i] = min(1.0, max(-1.0, d))
+        xs.append(x)
+        ys.append(y)
+        ths.append(th)
+        vxs.append(vx)
+        vys.append(vy)
+        wzs.append(wz)
         duty_rows.append(duty)
-    out["duty"] = duty_rows
-    return out
+    return {"x": xs, "y": ys, "theta": ths, "vx": vxs, "vy": vys, "wz": wzs, "duty": duty_rows}
 
 
 def max_difference(plan: Plan, ref: dict[str, list[float] | list[list[float]]]) -> float:
@@ -237,12 +257,19 @@ def ruckig_at_time(
 
 
 def median_time(fn: Callable[[], object], reps: int) -> float:
-    times = []
+    return median_times(fn, reps)[0]
+
+
+def median_times(fn: Callable[[], object], reps: int) -> tuple[float, float]:
+    """Median wall time and median CPU time of this process (s). On a loaded machine the
+    CPU time shows the cost without the time spent waiting for a core."""
+    wall, cpu = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        cpu.append(time.process_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 @dataclass
@@ -252,6 +279,7 @@ class Row:
     mode: WaypointMode
     samples: int
     t_plan: float
+    cpu_plan: float
     t_python: float = math.nan
     max_diff: float = math.nan
     ruckig_us: float = math.nan
@@ -277,12 +305,12 @@ class Row:
             rk = f"{self.ruckig_us:11.3f} {self.ruckig_calc_us:7.2f} {self.ruckig_us / self.us_plan:5.1f}×"
         return (
             f"{self.moves:>5} {self.dt * 1e3:>5g} {self.mode.value:>5} {self.samples:>8} | "
-            f"{self.t_plan * 1e3:10.2f} {self.us_plan:6.3f} | {py} | {rk}"
+            f"{self.t_plan * 1e3:10.2f} {self.cpu_plan * 1e3:7.2f} {self.us_plan:6.3f} | {py} | {rk}"
         )
 
 
 HEADER = (
-    f"{'moves':>5} {'dt ms':>5} {'mode':>5} {'samples':>8} | {'planner ms':>10} {'µs/s':>6} | "
+    f"{'moves':>5} {'dt ms':>5} {'mode':>5} {'samples':>8} | {'planner ms':>10} {'cpu ms':>7} {'µs/s':>6} | "
     f"{'python ms':>9} {'µs/s':>6} {'speedup':>7} {'max|diff|':>9} | "
     f"{'ruckig µs/s':>11} {'calc µs':>7} {'ratio':>6}"
 )
@@ -293,8 +321,10 @@ def bench_case(moves: int, dt: float, mode: WaypointMode, reps: int, with_python
     wps = random_waypoints(moves)
     plan = plan_path(wps, params, geometry, dt, mode)
     n = plan.sample_count
-    t_plan = median_time(lambda: plan_path(wps, params, geometry, dt, mode), reps if n < 200_000 else 3)
-    row = Row(moves, dt, mode, n, t_plan)
+    t_plan, cpu_plan = median_times(
+        lambda: plan_path(wps, params, geometry, dt, mode), reps if n < 200_000 else max(3, reps // 2)
+    )
+    row = Row(moves, dt, mode, n, t_plan, cpu_plan)
     if with_python:
         blend = mode is WaypointMode.BLEND
         ref = reference_plan(wps, params, geometry, dt, blend)
@@ -315,7 +345,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=9, help="repetitions of the planner (median)")
     ap.add_argument("--quick", action="store_true", help="skip the Python reference above 200k samples")
     args = ap.parse_args(argv)
-    print(f"python {sys.version.split()[0]}, numpy {np.__version__}; medians; µs per output sample")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} CPUs, load {load}")
+    print("medians; µs per output sample")
     print("ruckig: at_time µs per sample, calc µs per segment (calculate), ratio = at_time / planner")
     print(HEADER)
     print("-" * len(HEADER))
@@ -336,7 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             verdict = "MET" if row.t_plan * 1e3 <= TARGET_MS_1000_AT_10MS else "MISSED"
             print(
                 f"target: 1000 moves @10 ms ({row.mode.value}) ≤ {TARGET_MS_1000_AT_10MS:g} ms: "
-                f"{row.t_plan * 1e3:.2f} ms {verdict}"
+                f"{row.t_plan * 1e3:.2f} ms wall {verdict} (CPU {row.cpu_plan * 1e3:.2f} ms)"
             )
     timed = [r for r in rows if not math.isnan(r.t_python)]
     met = [r for r in timed if r.speedup >= TARGET_SPEEDUP_VS_PYTHON]
@@ -348,6 +380,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if r not in met
         )
     )
+    print("load average at the end: " + ", ".join(f"{v:.1f}" for v in os.getloadavg()))
     rk_rows = [r for r in rows if not math.isnan(r.ruckig_us)]
     if rk_rows:
         ok = [r for r in rk_rows if r.us_plan <= r.ruckig_us]

@@ -8,6 +8,7 @@ with ``ω × p = ω · (−py, px)``. Duty = ``sign · (gain · s_i)`` plus a de
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
@@ -161,9 +162,18 @@ class MixTable:
 
     @staticmethod
     def of(geometry: DriveGeometry) -> MixTable:
-        gain = np.array([b.gain_duty_per_m_s * b.sign for b in geometry.balls], dtype=np.float64)
-        dead = np.array([b.deadband_duty for b in geometry.balls], dtype=np.float64)
-        return MixTable(geometry.kinematic_matrix() * gain[:, None], 1.0 / (1.0 - dead), dead)
+        """The table of ``geometry`` (cached: geometries are immutable and hashable)."""
+        return _mix_table(geometry)
+
+
+@functools.lru_cache(maxsize=64)
+def _mix_table(geometry: DriveGeometry) -> MixTable:
+    gain = np.array([b.gain_duty_per_m_s * b.sign for b in geometry.balls], dtype=np.float64)
+    dead = np.array([b.deadband_duty for b in geometry.balls], dtype=np.float64)
+    table = MixTable(geometry.kinematic_matrix() * gain[:, None], 1.0 / (1.0 - dead), dead)
+    for a in (table.duty_matrix, table.inv_headroom, table.deadband):
+        a.setflags(write=False)
+    return table
 
 
 def surface_speeds(geometry: DriveGeometry, vx: FloatArray, vy: FloatArray, wz: FloatArray) -> FloatArray:
@@ -203,6 +213,9 @@ def mix_into(
 
     The plan calls this block by block so the temporaries stay in cache.
     """
+    if vx.shape[0] <= _SMALL:
+        _mix_small(table, vx, vy, wz, duty, saturated, scale)
+        return
     n_motors = table.duty_matrix.shape[0]
     lin = np.empty((n_motors, vx.shape[0]), dtype=np.float64)
     tmp = np.empty(vx.shape[0], dtype=np.float64)
@@ -248,7 +261,32 @@ def mix_into(
     if over or np.any(table.deadband > 0.0):
         # Scaled or offset duty may round a hair past ±1.
         np.clip(lin, -1.0, 1.0, out=lin)
-    duty[...] = lin.T
+    for i in range(n_motors):
+        duty[:, i] = lin[i]  # column by column: 2× faster than one transposed copy
+
+
+#: Up to this many samples (a control-loop call) one matrix product beats the column loops.
+_SMALL = 32
+
+
+def _mix_small(
+    table: MixTable,
+    vx: FloatArray,
+    vy: FloatArray,
+    wz: FloatArray,
+    duty: FloatArray,
+    saturated: BoolArray,
+    scale: FloatArray,
+) -> None:
+    """:func:`mix_into` for a few samples: the same rules in a dozen numpy calls."""
+    lin = np.column_stack((vx, vy, wz)) @ table.duty_matrix.T
+    need = (np.abs(lin) * table.inv_headroom).max(axis=1, initial=0.0)
+    np.greater(need, 1.0 + SATURATION_TOLERANCE, out=saturated)
+    np.divide(1.0, np.maximum(need, 1.0), out=scale)
+    lin *= scale[:, None]
+    if np.any(table.deadband > 0.0):
+        lin = np.where(np.abs(lin) > 1e-9, lin + np.copysign(table.deadband, lin), 0.0)
+    np.clip(lin, -1.0, 1.0, out=duty)
 
 
 def unmix(geometry: DriveGeometry, duty: FloatArray) -> FloatArray:

@@ -185,8 +185,7 @@ def build_segments(wp: FloatArray, params: MotionParams, mode: WaypointMode) -> 
     """Profiles, time sync and start times of every segment of the waypoints ``wp`` (K+1, 3)."""
     dxy = np.diff(wp[:, :2], axis=0)
     length = np.hypot(dxy[:, 0], dxy[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(length[:, None] > 0.0, dxy / length[:, None], 0.0)
+    u = np.divide(dxy, length[:, None], out=np.zeros_like(dxy), where=length[:, None] > 0.0)
     dth = _wrap(np.diff(wp[:, 2]))
     angle = np.abs(dth)
     heading = np.concatenate([[wp[0, 2]], wp[0, 2] + np.cumsum(dth)])

@@ -142,17 +142,20 @@ def _solve_rest_to_rest(d: FloatArray, vmax: float, acc: float, dec: float) -> P
     d1 = vmax * vmax / (2.0 * acc)
     d3 = vmax * vmax / (2.0 * dec)
     case1 = d1 + d3 < d
-    v_peak = np.where(case1, vmax, np.sqrt(2.0 * acc * dec * d / (acc + dec)))
+    v_peak = np.sqrt(2.0 * acc * dec * d / (acc + dec))
+    v_peak[case1] = vmax
     v_peak[~moving] = 0.0
-    t2 = np.where(case1, np.maximum(d - (d1 + d3), 0.0) / vmax, 0.0)
     zeros = np.zeros_like(d)
+    t2 = zeros.copy()
+    # d − (d1 + d3) > 0 exactly where d1 + d3 < d, so t2 > 0 exactly in case I.
+    t2[case1] = (d[case1] - (d1 + d3)) / vmax
     return ProfileArrays(
-        distance=np.where(moving, d, 0.0),
+        distance=d * moving,
         v0=zeros,
         v_peak=v_peak,
         v_final=zeros.copy(),
-        a1=np.where(moving, acc, 0.0),
-        a3=np.where(moving, -dec, 0.0),
+        a1=(moving * acc).astype(np.float64, copy=False),
+        a3=(moving * -dec).astype(np.float64, copy=False),
         t1=v_peak / acc,
         t2=t2,
         t3=v_peak / dec,
@@ -171,29 +174,37 @@ def stretch_rest_to_rest(
     A = (a⁺ + a⁻) / (2 a⁺ a⁻) the peak solves A·v² − T·v + d = 0 (smaller root).
     Profiles already at or above ``duration`` and profiles that do not move are returned as is.
     """
-    T = np.asarray(duration, dtype=np.float64)
-    d = profiles.distance
-    grow = profiles.moving & (profiles.duration * (1.0 + 1e-12) + EPS < T)
+    T = np.broadcast_to(np.asarray(duration, dtype=np.float64), profiles.distance.shape)
+    d_all = profiles.distance
+    grow = profiles.moving & (d_all > 0.0) & (profiles.duration * (1.0 + 1e-12) + EPS < T)
+    idx = np.flatnonzero(grow)
+    if idx.shape[0] == 0:
+        return profiles
+    # Work on the profiles that change only (boolean indexing, no where-chains over all).
+    d, Tg = d_all[idx], T[idx]
     A = (accel + decel) / (2.0 * accel * decel)
-    disc = np.maximum(T * T - 4.0 * A * d, 0.0)
-    # Rationalised form of (T - sqrt(disc)) / 2A; stable when the root is small.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.where(grow, 2.0 * d / (T + np.sqrt(disc)), profiles.v_peak)
-    v = np.where(grow, np.minimum(v, profiles.v_peak), v)
-    t1 = np.where(grow, v / accel, profiles.t1)
-    t3 = np.where(grow, v / decel, profiles.t3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t2 = np.where(grow, np.maximum(d / np.where(grow, v, 1.0) - 0.5 * t1 - 0.5 * t3, 0.0), profiles.t2)
+    disc = np.maximum(Tg * Tg - 4.0 * A * d, 0.0)
+    # Rationalised form of (T - sqrt(disc)) / 2A; stable when the root is small. d > 0 → v > 0.
+    v = np.minimum(2.0 * d / (Tg + np.sqrt(disc)), profiles.v_peak[idx])
+    t1 = v / accel
+    t3 = v / decel
+    t2 = np.maximum(d / v - 0.5 * t1 - 0.5 * t3, 0.0)
+
+    def put(base: FloatArray, values: FloatArray | float) -> FloatArray:
+        out = base.copy()
+        out[idx] = values
+        return out
+
     return ProfileArrays(
-        distance=d,
+        distance=d_all,
         v0=profiles.v0,
-        v_peak=v,
+        v_peak=put(profiles.v_peak, v),
         v_final=profiles.v_final,
-        a1=np.where(grow, accel, profiles.a1),
-        a3=np.where(grow, -decel, profiles.a3),
-        t1=t1,
-        t2=t2,
-        t3=t3,
+        a1=put(profiles.a1, accel),
+        a3=put(profiles.a3, -decel),
+        t1=put(profiles.t1, t1),
+        t2=put(profiles.t2, t2),
+        t3=put(profiles.t3, t3),
         final_speed_reached=profiles.final_speed_reached,
         moving=profiles.moving,
         braked=profiles.braked,
@@ -227,7 +238,7 @@ def evaluate(
     vel = v0 + a1 * p1 + a3 * p3
     pos = p1 * (v0 + 0.5 * a1 * p1) + v_peak * (p2 + p3) + (0.5 * a3) * p3 * p3
     # Right-continuous: at a phase boundary the acceleration is the one that starts there.
-    acc = np.where(tc < t1, a1, np.where(tc >= t12, a3, 0.0))
+    acc = (tc < t1) * a1 + (tc >= t12) * a3  # the two conditions never hold together
     shape = np.broadcast(pos, vel, acc).shape
     if pos.shape != shape or vel.shape != shape or acc.shape != shape:
         pos, vel, acc = (np.broadcast_to(a, shape).copy() for a in (pos, vel, acc))

@@ -5,17 +5,19 @@ any sum of them. Between two consecutive *breakpoints* (segment starts, phase bo
 segment ends of every DOF) each world quantity is therefore one quadratic
 ``q(t) = q0 + q1·τ + ½·q2·τ²`` with ``τ = t − t_start``. The sampler evaluates the exact state
 (:func:`state_at`) only at the few thousand piece starts (``q0``, ``q1``) and midpoints (``q2``),
-then expands the pieces onto the time grid block by block, and rotates and mixes each block
-while it is still in cache. The last sample is the end state: the last waypoint, at rest.
+then expands the pieces onto the time grid block by block, and rotates (``fastmath.sincos``)
+and mixes each block while it is still in cache. The last sample is the end state: the last waypoint, at rest.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
 
+from planner.fastmath import sincos
 from planner.geometry import MixTable, mix_into
 from planner.profile import ProfileArrays, evaluate
 
@@ -56,21 +58,19 @@ class PathSegments:
 
 class State:
     """World state at some times: pose, velocity, acceleration, and travelled distance/angle
-    with their unsigned rates (``ds``, ``dds``, ``dr``, ``ddr``)."""
+    with their unsigned rates (``ds``, ``dds``, ``dr``, ``ddr``). One row of ``data`` each."""
 
-    NAMES = ("x", "vx", "ax", "y", "vy", "ay", "th", "w", "al", "dist", "ds", "dds", "ang", "dr", "ddr")
+    NAMES: ClassVar[tuple[str, ...]] = (
+        "x", "vx", "ax", "y", "vy", "ay", "th", "w", "al", "dist", "ds", "dds", "ang", "dr", "ddr"
+    )  # fmt: skip
+    ROW: ClassVar[dict[str, int]] = {name: i for i, name in enumerate(NAMES)}
 
     def __init__(self, n: int) -> None:
-        for name in self.NAMES:
-            setattr(self, name, np.zeros(n))
-
-    def add_at(self, sel: IntArray, other: State) -> None:
-        for name in self.NAMES:
-            getattr(self, name)[sel] += getattr(other, name)
+        self.data = np.zeros((len(self.NAMES), n))
 
     def get(self, name: str) -> FloatArray:
-        value: FloatArray = getattr(self, name)
-        return value
+        row: FloatArray = self.data[self.ROW[name]]
+        return row
 
 
 def state_at(path: PathSegments, ts: FloatArray) -> State:
@@ -97,7 +97,7 @@ def state_at(path: PathSegments, ts: FloatArray) -> State:
         sel = np.nonzero(live)[0]
         part = State(sel.shape[0])
         _add_segment(part, path, ts[sel], prev[sel], remaining=True)
-        out.add_at(sel, part)
+        out.data[:, sel] += part.data
         back += 1
     return out
 
@@ -112,24 +112,10 @@ def _add_segment(out: State, path: PathSegments, t: FloatArray, k: IntArray, *, 
         s = s - path.length[k]
         r = r - path.angle[k]
     ux, uy, sg = path.u[k, 0], path.u[k, 1], path.turn[k]
-    for name, value in (
-        ("x", ux * s),
-        ("y", uy * s),
-        ("vx", ux * v),
-        ("vy", uy * v),
-        ("ax", ux * a),
-        ("ay", uy * a),
-        ("th", sg * r),
-        ("w", sg * w),
-        ("al", sg * al),
-        ("dist", s),
-        ("ds", v),
-        ("dds", a),
-        ("ang", r),
-        ("dr", w),
-        ("ddr", al),
-    ):
-        out.get(name)[:] += value
+    # Same order as State.NAMES.
+    out.data += np.stack(
+        [ux * s, ux * v, ux * a, uy * s, uy * v, uy * a, sg * r, sg * w, sg * al, s, v, a, r, w, al]
+    )
 
 
 def _eval(p: ProfileArrays, k: IntArray, tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -161,7 +147,11 @@ def breakpoints(path: PathSegments) -> FloatArray:
     rel += path.starts[:, None]
     b = np.concatenate([[0.0], rel.ravel(), [total]])
     np.clip(b, 0.0, total, out=b)
-    b = np.unique(b)
+    b.sort()
+    keep = np.empty(b.shape[0], dtype=np.bool_)
+    keep[0] = True
+    np.not_equal(b[1:], b[:-1], out=keep[1:])
+    b = b[keep]
     if b.shape[0] < 2:
         return np.array([0.0, total])
     return b
@@ -267,8 +257,7 @@ def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
         # World velocity → body twist at the planned heading, then mix to duty.
         th, vxw, vyw = out["theta"][i0:i1], out["vx_world"][i0:i1], out["vy_world"][i0:i1]
         c, s = c_b[:m], s_b[:m]
-        np.cos(th, out=c)
-        np.sin(th, out=s)
+        sincos(th, s, c)
         vxb, vyb = out["vx"][i0:i1], out["vy"][i0:i1]
         np.multiply(c, vxw, out=vxb)
         np.multiply(s, vyw, out=h)

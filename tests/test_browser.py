@@ -37,7 +37,7 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 #: The three waypoints clicked in (m, world frame); the first is where the robot starts.
-CLICKS_M = ((0.0, 0.0), (0.8, 0.0), (0.8, 0.6))
+CLICKS_M = ((0.0, 0.0), (1.5, 0.0), (1.5, 1.0))
 
 FIVE_FRAMES_JS = """() => new Promise(resolve => {
   let n = 0;
@@ -213,9 +213,9 @@ def test_run_moves_robot_and_lists_run(server: ServerProc, console: Any) -> None
     assert math.dist(end[:2], CLICKS_M[-1]) < 0.1, end
     page.get_by_text(f"Run #{run_id}").first.wait_for()
     _tab(page, "Runs")
-    row = page.locator("tr", has=page.locator("td", has_text=re.compile(rf"^{run_id}$")))
+    id_cell = page.locator("td", has_text=re.compile(rf"^{run_id}$"))
+    row = page.locator("tr").filter(has=id_cell).filter(has_text="completed").filter(has_text="plan")
     row.first.wait_for()
-    assert "completed" in row.first.inner_text() and "plan" in row.first.inner_text()
     _tab(page, "Run")
     _shot(page, "2-run-complete")
 

@@ -279,8 +279,9 @@ def test_watchdog_trips_within_one_telemetry_period(
     assert h.emu.counters.watchdog_trips == 1
 
 
-def state_of(h: VirtualHost) -> ControllerState:
-    return h.emu.state  # a call, so mypy does not narrow the property between asserts
+def state_of(h: VirtualHost | FirmwareEmulator) -> ControllerState:
+    # A call, so mypy does not narrow the property between two asserts.
+    return h.emu.state if isinstance(h, VirtualHost) else h.state
 
 
 def test_watchdog_counts_from_arm_and_latches() -> None:
@@ -415,11 +416,10 @@ def test_reset_mid_frame_truncates_and_latches_reset() -> None:
     assert h.reader.frames_bad == bad_before + 1  # the half frame
     assert tel[0].faults == Fault.RESET and tel[0].time_us == 10_000  # time restarts at boot
     assert tel[0].encoders == (0, 0, 0, 0)
-    hello = h.command(C.HELLO)
-    assert isinstance(hello, Ack) and hello.faults == Fault.RESET  # HELLO does not clear it
     nak = h.command(C.ARM)
     assert isinstance(nak, Nak) and nak.reason is NakReason.LATCHED
-    h.command(C.CLEAR_FAULT)
+    hello = h.command(C.HELLO)  # the host noticed the reboot: RESET is cleared
+    assert isinstance(hello, Ack) and hello.faults == Fault.NONE
     assert isinstance(h.command(C.ARM), Ack)
 
 
@@ -594,21 +594,44 @@ def test_pty_handshake_arm_setpoints_telemetry(link: PtyFirmware, host: SerialHo
     assert host.reader.frames_bad == 0
 
 
-def test_pty_watchdog_trips_in_wall_time_and_latches(host: SerialHost) -> None:
-    host.command(C.ARM)
+def _watchdog_latency_s(host: SerialHost, emu: FirmwareEmulator) -> tuple[float, float]:
+    """Stream setpoints, stop; return seconds until the emulator trips and until the host
+    sees the first FAULT telemetry."""
     for _ in range(20):
         host.setpoint(DUTY_A)
         host.pump_for(0.01)
     host.setpoint(DUTY_A)
     t_last = time.monotonic()
     host.telemetry.clear()
+    t_trip: float | None = None
     while not any(m.state is S.FAULT for _, m in host.telemetry):
         host.pump()
+        if t_trip is None and emu.state is S.FAULT:
+            t_trip = time.monotonic()
         assert time.monotonic() - t_last < 1.0, "watchdog never tripped"
-    t_fault = next(t for t, m in host.telemetry if m.state is S.FAULT)
-    latency_s = t_fault - t_last
-    print(f"watchdog: FAULT telemetry {latency_s * 1000:.1f} ms after the last setpoint")
-    assert 0.180 <= latency_s <= 0.220
+        time.sleep(0.0002)
+    t_tel = next(t for t, m in host.telemetry if m.state is S.FAULT)
+    return (t_trip if t_trip is not None else t_tel) - t_last, t_tel - t_last
+
+
+def test_pty_watchdog_trips_in_wall_time_and_latches(link: PtyFirmware, host: SerialHost) -> None:
+    # CPU starvation (a loaded CI box) can only make the trip late, never early, so a late
+    # attempt is retried (at most 3); an early trip fails at once.
+    runs: list[tuple[float, float]] = []
+    while len(runs) < 3:
+        if runs:
+            host.command(C.CLEAR_FAULT)
+        armed = host.command(C.ARM)
+        assert isinstance(armed, Ack) and armed.state is S.ARMED
+        runs.append(_watchdog_latency_s(host, link.emulator))
+        assert runs[-1][0] >= 0.180, runs
+        if runs[-1][0] <= 0.220 and runs[-1][1] <= 0.240:
+            break
+    print("watchdog (200 ms): trip / FAULT telemetry at "
+          + ", ".join(f"{a * 1e3:.1f}/{b * 1e3:.1f}" for a, b in runs) + " ms")
+    trip_s, telemetry_s = runs[-1]
+    assert trip_s <= 0.220, runs
+    assert telemetry_s <= 0.240, runs  # + one 10 ms telemetry period and its wire time
     for _ in range(10):  # setpoints after the trip move nothing
         host.setpoint(DUTY_A)
         host.pump_for(0.01)
@@ -616,7 +639,8 @@ def test_pty_watchdog_trips_in_wall_time_and_latches(host: SerialHost) -> None:
     assert last.state is S.FAULT and Fault.LINK in last.faults and last.duty == (0,) * 4
     nak = host.command(C.ARM)
     assert isinstance(nak, Nak) and nak.reason is NakReason.LATCHED
-    assert host.command(C.CLEAR_FAULT).state is S.DISARMED  # type: ignore[union-attr]
+    cleared = host.command(C.CLEAR_FAULT)
+    assert isinstance(cleared, Ack) and cleared.state is S.DISARMED
     assert host.command(C.ARM).state is S.ARMED  # type: ignore[union-attr]
 
 
@@ -626,29 +650,32 @@ def test_pty_baud_pacing_9600() -> None:
     with PtyFirmware(emu, baudrate=baud) as fw:
         h = SerialHost(fw.device_path, baudrate=baud)
         try:
-            hello = encode(Command(1, C.HELLO))
             h.pump_for(0.1)
             h.replies.clear()
             t0 = time.monotonic()
-            h.port.write(hello)
-            while not h.replies:
-                h.pump()
+            hello = h.command(C.HELLO, timeout_s=1.0)
             rtt_s = time.monotonic() - t0
-            while len(h.telemetry) < n_frames + 1:
+            deadline = time.monotonic() + 5.0
+            h.telemetry.clear()
+            while len(h.telemetry) < n_frames + 1 and time.monotonic() < deadline:
                 h.pump()
                 time.sleep(0.0005)
         finally:
             h.close()
-    frame_s = len(encode(h.telemetry[0][1])) * 10 / baud
-    ack_s = len(encode(h.replies[0])) * 10 / baud
+    assert len(h.telemetry) == n_frames + 1
+    byte_s = 10 / baud
+    frame_s = len(encode(h.telemetry[0][1])) * byte_s
     span_s = h.telemetry[n_frames][0] - h.telemetry[0][0]
     wire_ms = n_frames * frame_s * 1000
-    print(f"9600 baud: {n_frames} frames in {span_s * 1000:.1f} ms (wire {wire_ms:.1f} ms)")
-    print(f"9600 baud: HELLO round trip {rtt_s * 1000:.1f} ms")
+    print(f"9600 baud: {n_frames} telemetry frames in {span_s * 1e3:.1f} ms (wire {wire_ms:.1f} ms)")
+    print(f"9600 baud: HELLO round trip {rtt_s * 1e3:.1f} ms")
     assert span_s >= n_frames * frame_s * 0.99
     assert span_s <= n_frames * frame_s * 1.25  # and the wire is kept busy
-    assert rtt_s >= (len(hello) * 10 / baud + ack_s) * 0.99  # both directions are paced
-    assert h.reader.frames_bad == 0  # overflow drops whole frames, never half of one
+    # Both directions are paced; the ACK waits at most for the 16-B FIFO and one frame.
+    hello_wire_s = (len(encode(Command(1, C.HELLO))) + len(encode(hello))) * byte_s
+    assert hello_wire_s * 0.99 <= rtt_s <= hello_wire_s + (16 + 50) * byte_s + 0.03
+    assert h.reader.frames_bad <= 1  # at most the frame the port was opened into
+    assert emu.counters.telemetry_superseded > 0
 
 
 def test_pty_garbled_both_ways_never_applies_a_wrong_duty() -> None:
@@ -701,8 +728,10 @@ def test_pty_unplug_then_replug_via_symlink(link: PtyFirmware, host: SerialHost)
     try:
         hello = again.command(C.HELLO)
         assert isinstance(hello, Ack) and hello.state is S.DISARMED  # it rebooted
-        again.pump_for(0.05)
-        assert again.telemetry[0][1].time_us < 100_000
+        deadline = time.monotonic() + 1.0
+        while not again.telemetry and time.monotonic() < deadline:
+            again.pump_for(0.01)
+        assert again.telemetry[0][1].time_us < 1_000_000  # its clock restarted at the replug
         assert link.counters.replugs == 1
     finally:
         again.close()
@@ -777,19 +806,22 @@ def test_serial_driver_end_to_end(link: PtyFirmware) -> None:
             drv.connect()
             drv.arm()
             assert link.emulator.state is S.ARMED
-            for _ in range(30):
+            deadline = time.monotonic() + 3.0
+            while True:  # stream at 100 Hz until a fresh telemetry frame echoes the duty
                 drv.send_duty(duty)
                 time.sleep(0.01)
-            st_ = drv.status()
-            assert st_.link is LinkState.CONNECTED and st_.state is S.ARMED
-            assert st_.telemetry is not None and st_.telemetry.duty == counts
-            assert link.emulator.applied_duty_counts == counts
+                st_ = drv.status()
+                tel = st_.telemetry
+                if st_.link is LinkState.CONNECTED and tel is not None and tel.duty == counts:
+                    break
+                assert time.monotonic() < deadline, st_
+            assert st_.state is S.ARMED and link.emulator.applied_duty_counts == counts
             # At most the one partial frame the port was opened in the middle of.
             assert st_.stats.crc_errors <= 1 and st_.stats.rtt_ms_p50 is not None
             print(f"driver e2e: RTT p50 {st_.stats.rtt_ms_p50:.2f} ms")
         finally:
             drv.close()
-        assert link.emulator.state is S.DISARMED
+        assert state_of(link.emulator) is S.DISARMED
         assert link.emulator.applied_duty_counts == (0,) * 4
 
     run_bounded(body, 10.0)

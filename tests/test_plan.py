@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner.errors import InvalidParameter
+from planner.fastmath import MAX_ABS, sincos
 from planner.geometry import preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import MAX_SAMPLES, Plan, WaypointMode, build_segments, plan_path
@@ -183,19 +184,33 @@ def test_sampled_plan_equals_exact_evaluation(
     path = build_segments(np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps]), ATOM_GEN2, mode)
     exact = state_at(path, np.asarray(plan.t))
     for mine, theirs in (
-        (plan.x, exact.x),
-        (plan.y, exact.y),
-        (plan.theta, exact.th),
-        (plan.vx_world, exact.vx),
-        (plan.vy_world, exact.vy),
-        (plan.wz, exact.w),
-        (plan.distance_m, exact.dist),
-        (plan.angle_rad, exact.ang),
+        (plan.x, exact.get("x")),
+        (plan.y, exact.get("y")),
+        (plan.theta, exact.get("th")),
+        (plan.vx_world, exact.get("vx")),
+        (plan.vy_world, exact.get("vy")),
+        (plan.wz, exact.get("w")),
+        (plan.distance_m, exact.get("dist")),
+        (plan.angle_rad, exact.get("ang")),
     ):
         assert np.allclose(mine, theirs, rtol=0.0, atol=1e-10)
-    c, s = np.cos(exact.th), np.sin(exact.th)
-    assert np.allclose(plan.vx, c * exact.vx + s * exact.vy, atol=1e-10)
-    assert np.allclose(plan.vy, c * exact.vy - s * exact.vx, atol=1e-10)
+    c, s = np.cos(exact.get("th")), np.sin(exact.get("th"))
+    assert np.allclose(plan.vx, c * exact.get("vx") + s * exact.get("vy"), atol=1e-10)
+    assert np.allclose(plan.vy, c * exact.get("vy") - s * exact.get("vx"), atol=1e-10)
+
+
+@settings(deadline=None)
+@given(xs=st.lists(st.floats(-MAX_ABS, MAX_ABS), min_size=1, max_size=300))
+def test_fast_sincos_matches_numpy(xs: list[float]) -> None:
+    x = np.array([*xs, 0.0, -0.0, math.pi / 2, -math.pi, 3 * math.pi / 4, 1e-300, MAX_ABS])
+    s, c = np.empty_like(x), np.empty_like(x)
+    sincos(x, s, c)
+    # Within one ulp of 1 (1.1e-16) of libm, everywhere in the supported range.
+    assert np.all(np.abs(s - np.sin(x)) <= 2.3e-16)
+    assert np.all(np.abs(c - np.cos(x)) <= 2.3e-16)
+    big = np.array([2 * MAX_ABS, -1e12])
+    sincos(big, s[:2], c[:2])
+    assert np.array_equal(s[:2], np.sin(big)) and np.array_equal(c[:2], np.cos(big))
 
 
 # --- tables: the paper's experiments ------------------------------------------------------------

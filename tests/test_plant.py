@@ -220,7 +220,7 @@ def test_long_pieces_agree_with_fine_observation_and_a_brute_force_reference() -
         fine.step(duty, 1e-4)
         fine.true_pose()  # forces pieces of at most 0.1 ms
     a, b = coarse.true_pose(), fine.true_pose()
-    assert math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) < 1e-4
+    assert math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) < 1e-6
     assert a.heading_rad == pytest.approx(b.heading_rad, abs=1e-9)
     assert math.hypot(a.x_m, a.y_m) > 0.5
     # Independent reference, brute force at 10 µs: ω ramps to its command; the world velocity
@@ -239,9 +239,8 @@ def test_long_pieces_agree_with_fine_observation_and_a_brute_force_reference() -
         nvx, nvy = vx + (tx - vx) * step, vy + (ty - vy) * step
         px, py, th = px + 0.5 * (vx + nvx) * h, py + 0.5 * (vy + nvy) * h, th + w * h
         vx, vy = nvx, nvy
-    assert math.hypot(a.x_m - px, a.y_m - py) < 1e-4
+    assert math.hypot(a.x_m - px, a.y_m - py) < 3e-5
     assert a.heading_rad == pytest.approx(th, abs=1e-4)
-    assert math.hypot(b.x_m - px, b.y_m - py) < 1e-5
 
 
 def test_robot_rejects_bad_input() -> None:

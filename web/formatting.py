@@ -116,11 +116,18 @@ def metric_label(key: str) -> tuple[str, str]:
     return key.replace("_", " "), ""
 
 
+#: Metrics already shown as the duration rows of the summary.
+_SHOWN_AS_DURATION = frozenset({"duration_s", "planned_duration_s", "planned_s"})
+
+
 def _metric_value(key: str, value: float) -> str:
-    label, unit = metric_label(key)
-    del label
+    unit = metric_label(key)[1]
     if unit == "rad":
         return f"{math.degrees(value):.2f} °"
+    if unit == "m" and key.endswith("error_m"):
+        return f"{value * 1000.0:.1f} mm"
+    if key == "samples":
+        return f"{value:.0f}"
     return f"{value:.4g} {unit}".rstrip()
 
 
@@ -132,7 +139,7 @@ def _summary_rows(run: RunSummary) -> list[tuple[str, str]]:
     ]
     if run.duration_s is not None and run.planned_s:
         rows.append(("duration − plan", f"{run.duration_s - run.planned_s:+.2f} s"))
-    for key in sorted(run.metrics):
+    for key in sorted(set(run.metrics) - _SHOWN_AS_DURATION):
         rows.append((metric_label(key)[0], _metric_value(key, run.metrics[key])))
     return rows
 

@@ -2,10 +2,10 @@
 
 One :class:`viser.ViserServer` per page. The scene (robot, ghost, path, trace, waypoint
 handles) is shared by every browser; each browser gets its own GUI (a
-:class:`~web.session.ClientSession`), because ownership, selection of runs to replay and error
-messages are per client. The path being edited is shared and only the owner may change it.
-A daemon thread at ~30 Hz reads ``service.status()`` and moves the scene; it also replans the
-preview (throttled) and refreshes the GUI text at ~5 Hz.
+:class:`~web.session.ClientSession`), because ownership, replay and error messages are per
+client. The path being edited (:class:`~web.shared_path.SharedPath`) is shared and only the
+owner may change it. A daemon thread at ~30 Hz reads ``service.status()`` and moves the scene;
+it also replans the preview (throttled) and refreshes the GUI text at ~5 Hz.
 """
 
 from __future__ import annotations
@@ -15,48 +15,28 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import viser
 
-from planner.errors import PlannerError
-from planner.plan import Plan, WaypointMode
-from planner.waypoints import Waypoint
+from planner.plan import WaypointMode
 from web.editing import PRESETS, EditRefused, WaypointList, ground_hit, nearest_waypoint, yaw_from_wxyz
 from web.scene import SceneView
 from web.service import ConsoleStatus, PathInfo, RobotService, RunSummary, ServiceError
 from web.session import ClientSession
+from web.shared_path import KEEP, Keep, PathSnapshot, PlanResult, SharedPath
 
 log = logging.getLogger(__name__)
 
 UPDATE_HZ = 30.0
+#: GUI text and progress every 6th tick (~5 Hz).
 GUI_EVERY_TICKS = 6
-#: Every ~10 s: renew connected owners' leases (they lapse after 30 s of silence).
+#: Every ~10 s: renew connected owners' leases (the service lets an idle lease lapse).
 LEASE_RENEW_TICKS = 300
-#: Every ~1 s: notice a geometry change made outside this page (API, another tool).
+#: Every ~1 s: notice a geometry change made outside this page.
 GEOMETRY_CHECK_TICKS = 30
-#: Minimum time between two preview replans while a waypoint is dragged (s).
-REPLAN_MIN_INTERVAL_S = 0.12
-
-
-@dataclass(frozen=True, slots=True)
-class PathSnapshot:
-    """The shared editing state as the panels show it."""
-
-    waypoints: tuple[Waypoint, ...]
-    selected: int | None
-    mode: WaypointMode
-    can_undo: bool
-    path: PathInfo | None
-
-
-@dataclass(frozen=True, slots=True)
-class PlanResult:
-    """The current preview: a plan, or the reason there is none."""
-
-    plan: Plan | None
-    error: str | None
+#: The live measured trace is resent at most this often (s); it is the heaviest message.
+TRACE_RESEND_S = 0.25
 
 
 def client_key(client_id: int) -> str:
@@ -69,6 +49,7 @@ class ConsolePage:
 
     def __init__(self, service: RobotService, *, host: str, port: int) -> None:
         self.service = service
+        self.path = SharedPath(service.arena_half_size_m())
         self._host = host
         self._requested_port = port
         self._server: viser.ViserServer | None = None
@@ -77,15 +58,9 @@ class ConsolePage:
         self._sessions: dict[int, ClientSession] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._editor = WaypointList(service.arena_half_size_m())
-        self._selected: int | None = None
-        self._mode = WaypointMode.STOP
-        self._path: PathInfo | None = None
-        self._plan = PlanResult(None, "add at least 2 waypoints")
-        self._plan_dirty = True
-        self._plan_at = 0.0
         self._trace_run: int | None = None
         self._trace: list[tuple[float, float]] = []
+        self._trace_sent = 0.0
         self._last_run_id: int | None = None
         self._owner: str | None = None
         self._geometry_name = ""
@@ -111,11 +86,11 @@ class ConsolePage:
         server.gui.configure_theme(
             control_width="large", show_share_button=False, brand_color=(47, 111, 222)
         )
-        server.initial_camera.position = (-2.5, -4.5, 5.0)
-        server.initial_camera.look_at = (1.5, 1.0, 0.0)
+        server.initial_camera.position = (-1.2, -3.6, 3.6)
+        server.initial_camera.look_at = (1.3, 1.0, 0.0)
         geometry = self.service.geometry()
         self._geometry_name = geometry.name
-        self._scene = SceneView(server.scene, geometry, self._editor.half_size_m)
+        self._scene = SceneView(server.scene, geometry, self.path.half_size_m)
         status = self._status()
         self._last_run_id = status.last_run_id if status else None
         self._owner = status.owner if status else None
@@ -134,7 +109,7 @@ class ConsolePage:
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         session = ClientSession(self, client, client_key(client.client_id))
-        session.build(self.snapshot(), self.plan_result())
+        session.build(self.path.snapshot(), self.path.plan_result())
         with self._lock:
             self._sessions[client.client_id] = session
 
@@ -147,6 +122,10 @@ class ConsolePage:
                 self.service.release_control(session.key)
             except ServiceError as exc:
                 log.warning("release_control(%s): %s", session.key, exc)
+
+    def sessions(self) -> list[ClientSession]:
+        with self._lock:
+            return list(self._sessions.values())
 
     def _renew_leases(self) -> None:
         """Keep a connected owner's lease alive (the service lets an idle lease lapse).
@@ -162,53 +141,19 @@ class ConsolePage:
             except ServiceError as exc:
                 log.warning("lease renewal for %s: %s", s.key, exc)
 
-    def sessions(self) -> list[ClientSession]:
-        with self._lock:
-            return list(self._sessions.values())
-
-    # ----- shared editing state
-    def snapshot(self) -> PathSnapshot:
-        with self._lock:
-            return PathSnapshot(
-                self._editor.waypoints, self._selected, self._mode, self._editor.can_undo, self._path
-            )
-
-    def plan_result(self) -> PlanResult:
-        with self._lock:
-            return self._plan
-
+    # ----- shared path (owner only) → scene + every session
     def require_owner(self, key: str) -> None:
         if not self.service.is_owner(key):
             raise EditRefused("you do not hold control: press “Take control” first")
 
     def edit(
-        self,
-        key: str,
-        change: Callable[[WaypointList], int | None],
-        *,
-        rebuild: bool = True,
-        loaded: PathInfo | bool | None = False,
+        self, key: str, change: Callable[[WaypointList], int | None], *, loaded: PathInfo | Keep | None = KEEP
     ) -> None:
-        """Apply ``change`` to the shared path (owner only); it returns the index to select.
-
-        ``loaded`` is the saved path now being edited (None: an unsaved path; False: unchanged).
-        """
+        """Apply ``change`` to the shared path (owner only) and redraw the handles."""
         self.require_owner(key)
-        with self._lock:
-            index = change(self._editor)
-            if loaded is not False:
-                self._path = loaded if isinstance(loaded, PathInfo) else None
-            n = len(self._editor)
-            if index is not None:
-                self._selected = index
-            if self._selected is not None and self._selected >= n:
-                self._selected = n - 1 if n else None
-            self._plan_dirty = True
-            self._plan_at = 0.0
-        self._after_edit(rebuild=rebuild)
+        self._show_path(self.path.edit(change, loaded=loaded), rebuild=True)
 
-    def _after_edit(self, *, rebuild: bool) -> None:
-        snap = self.snapshot()
+    def _show_path(self, snap: PathSnapshot, *, rebuild: bool) -> None:
         if rebuild and self._scene is not None:
             with self.server.atomic():
                 self._scene.rebuild_waypoints(
@@ -218,23 +163,14 @@ class ConsolePage:
             s.show_path(snap)
 
     def select(self, index: int | None) -> None:
-        with self._lock:
-            n = len(self._editor)
-            self._selected = index if index is not None and 0 <= index < n else None
+        snap = self.path.select(index)
         if self._scene is not None:
-            self._scene.select(self._selected)
-        snap = self.snapshot()
-        for s in self.sessions():
-            s.show_path(snap)
+            self._scene.select(snap.selected)
+        self._show_path(snap, rebuild=False)
 
     def set_mode(self, key: str, mode: WaypointMode) -> None:
         self.require_owner(key)
-        with self._lock:
-            self._mode = mode
-            self._plan_dirty = True
-        snap = self.snapshot()
-        for s in self.sessions():
-            s.show_path(snap)
+        self._show_path(self.path.set_mode(mode), rebuild=False)
 
     def load_preset(self, key: str, name: str) -> None:
         if name not in PRESETS:
@@ -259,16 +195,14 @@ class ConsolePage:
 
     def save_path(self, key: str, name: str) -> PathInfo:
         self.require_owner(key)
-        snap = self.snapshot()
+        snap = self.path.snapshot()
         path_id = snap.path.path_id if snap.path is not None and snap.path.name == name else None
         info = self.service.save_path(name, snap.waypoints, key, path_id)
-        with self._lock:
-            self._path = info
-        self._after_edit(rebuild=False)
+        self._show_path(self.path.set_loaded(info), rebuild=False)
         return info
 
     def start_run(self, key: str) -> int:
-        snap = self.snapshot()
+        snap = self.path.snapshot()
         path_id = snap.path.path_id if snap.path and snap.path.waypoints == snap.waypoints else None
         return self.service.start_run(snap.waypoints, snap.mode, key, path_id)
 
@@ -280,9 +214,7 @@ class ConsolePage:
         self.params_changed()
 
     def params_changed(self) -> None:
-        with self._lock:
-            self._plan_dirty = True
-            self._plan_at = 0.0
+        self.path.invalidate()
         for s in self.sessions():
             s.show_params()
 
@@ -296,44 +228,50 @@ class ConsolePage:
         hit = ground_hit(ev.ray_origin, ev.ray_direction)
         if session is None or hit is None:
             return
-        near = nearest_waypoint(self.snapshot().waypoints, hit.x_m, hit.y_m)
+        near = nearest_waypoint(self.path.snapshot().waypoints, hit.x_m, hit.y_m)
         if near is not None:
             self.select(near)
             return
-        session.guard(lambda: self.edit(session.key, lambda ed: ed.add(hit.x_m, hit.y_m)), "Waypoint refused")
+        session.guard(
+            lambda: self.edit(session.key, lambda ed: ed.add(hit.x_m, hit.y_m)), "Waypoint refused"
+        )
 
     def _on_ball_click(self, index: int, ev: viser.SceneNodePointerEvent[viser.IcosphereHandle]) -> None:
         self.select(index)
+
+    def _restore_handle(self, index: int) -> None:
+        wps = self.path.snapshot().waypoints
+        if self._scene is not None and index < len(wps):
+            self._scene.move_waypoint(index, wps[index])
 
     def _on_gizmo(self, index: int, ev: viser.TransformControlsEvent) -> None:
         session = self._session(ev.client_id)
         if session is None:
             return
-        pos, yaw = ev.target.position, yaw_from_wxyz(ev.target.wxyz)
         if not self.service.is_owner(session.key):
             if ev.phase == "start":
                 session.notify("Read-only", "you do not hold control: press “Take control” first")
-            if ev.phase == "end" and self._scene is not None:
-                wps = self.snapshot().waypoints
-                if index < len(wps):
-                    self._scene.move_waypoint(index, wps[index])
+            if ev.phase == "end":
+                self._restore_handle(index)
             return
+        pos, heading_deg = ev.target.position, math.degrees(yaw_from_wxyz(ev.target.wxyz))
 
         def change(ed: WaypointList) -> int:
             if ev.phase == "start":
-                ed.checkpoint()
-            ed.set(index, float(pos[0]), float(pos[1]), math.degrees(yaw), record=False)
+                ed.checkpoint()  # one undo step per drag
+            ed.set(index, float(pos[0]), float(pos[1]), heading_deg, record=False)
             return index
 
         try:
-            self.edit(session.key, change, rebuild=False)
+            snap = self.path.drag(change) if ev.phase == "update" else self.path.edit(change)
         except EditRefused as exc:
             session.notify("Waypoint refused", str(exc))
-            wps = self.snapshot().waypoints
-            if self._scene is not None and index < len(wps):
-                self._scene.move_waypoint(index, wps[index])
+            self._restore_handle(index)
+            return
         if ev.phase != "update" and self._scene is not None:
             self._scene.select(index)
+        for s in self.sessions():
+            s.show_path(snap)
 
     # ----- update loop
     def _status(self) -> ConsoleStatus | None:
@@ -367,7 +305,9 @@ class ConsolePage:
                 run = status.run
                 scene.show_ghost(run.planned_pose if run is not None and run.kind != "jog" else None)
                 self._follow_trace(status, scene)
-        self._maybe_replan()
+        result = self.path.replan(self.service.plan)
+        if result is not None:
+            self._show_plan(result)
         for s in self.sessions():
             s.tick_replay(dt)
         if status is None or tick % GUI_EVERY_TICKS:
@@ -386,6 +326,16 @@ class ConsolePage:
         for s in self.sessions():
             s.show_status(status)
 
+    def _show_plan(self, result: PlanResult) -> None:
+        if self._scene is not None:
+            if result.plan is not None:
+                self._scene.show_planned(np.column_stack([result.plan.x, result.plan.y]))
+            else:
+                wps = self.path.snapshot().waypoints
+                self._scene.show_planned(np.array([[w.x_m, w.y_m] for w in wps]).reshape(-1, 2))
+        for s in self.sessions():
+            s.show_plan(result)
+
     def _follow_trace(self, status: ConsoleStatus, scene: SceneView) -> None:
         run = status.run
         if run is None or status.pose is None:
@@ -395,8 +345,10 @@ class ConsolePage:
         p = (status.pose.x_m, status.pose.y_m)
         if not self._trace or math.dist(self._trace[-1], p) > 0.01:
             self._trace.append(p)
-            if len(self._trace) % 3 == 0 or len(self._trace) < 3:
-                scene.show_measured(np.array(self._trace))
+        now = time.monotonic()
+        if len(self._trace) >= 2 and now - self._trace_sent >= TRACE_RESEND_S:
+            self._trace_sent = now
+            scene.show_measured(np.array(self._trace))
 
     def _run_finished(self, run_id: int | None) -> None:
         runs: list[RunSummary] = []
@@ -411,29 +363,3 @@ class ConsolePage:
         latest = next((r for r in runs if r.run_id == run_id and r.kind != "jog"), None)
         for s in self.sessions():
             s.show_runs(runs, latest)
-
-    def _maybe_replan(self) -> None:
-        with self._lock:
-            if not self._plan_dirty or time.monotonic() - self._plan_at < REPLAN_MIN_INTERVAL_S:
-                return
-            self._plan_dirty = False
-            self._plan_at = time.monotonic()
-            waypoints, mode = self._editor.waypoints, self._mode
-        result = self._compute_plan(waypoints, mode)
-        with self._lock:
-            self._plan = result
-        if self._scene is not None:
-            if result.plan is not None:
-                self._scene.show_planned(np.column_stack([result.plan.x, result.plan.y]))
-            else:
-                self._scene.show_planned(np.array([[w.x_m, w.y_m] for w in waypoints]).reshape(-1, 2))
-        for s in self.sessions():
-            s.show_plan(result)
-
-    def _compute_plan(self, waypoints: tuple[Waypoint, ...], mode: WaypointMode) -> PlanResult:
-        if len(waypoints) < 2:
-            return PlanResult(None, "add at least 2 waypoints to see the profile")
-        try:
-            return PlanResult(self.service.plan(waypoints, mode), None)
-        except (ServiceError, PlannerError) as exc:
-            return PlanResult(None, str(exc))

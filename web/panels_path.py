@@ -15,8 +15,8 @@ from web.formatting import waypoint_table_md
 from web.gui_util import set_value
 
 if TYPE_CHECKING:
-    from web.page import PathSnapshot
     from web.session import ClientSession
+    from web.shared_path import PathSnapshot
 
 NONE_SELECTED = "–"
 #: Number-input changes to the same waypoint within this time share one undo step (s).
@@ -83,7 +83,7 @@ class PathPanel:
         self.s.page.select(None if value == NONE_SELECTED else int(value))
 
     def _on_number(self) -> None:
-        snap = self.s.page.snapshot()
+        snap = self.s.page.path.snapshot()
         if snap.selected is None:
             raise EditRefused("select a waypoint first (click it or pick it in “Selected”)")
         index = snap.selected
@@ -99,16 +99,16 @@ class PathPanel:
         try:
             self.s.page.edit(self.s.key, change)
         except EditRefused:
-            self.show(self.s.page.snapshot())  # put the inputs back to the stored values
+            self.show(self.s.page.path.snapshot())  # put the inputs back to the stored values
             raise
         self._last_commit = (index, now)
 
     def _list_op(self, op: str) -> None:
         page, key = self.s.page, self.s.key
-        sel = page.snapshot().selected
+        sel = page.path.snapshot().selected
         if op in ("Insert", "Delete", "Up", "Down") and sel is None:
-            if op == "Insert" and len(page.snapshot().waypoints):
-                sel = len(page.snapshot().waypoints) - 1
+            if op == "Insert" and len(page.path.snapshot().waypoints):
+                sel = len(page.path.snapshot().waypoints) - 1
             else:
                 raise EditRefused("select a waypoint first (click it or pick it in “Selected”)")
         index = sel if sel is not None else 0
@@ -140,7 +140,7 @@ class PathPanel:
         name = self.name.value.strip()
         if not name:
             raise EditRefused("name = '': type a name for the path first")
-        if len(self.s.page.snapshot().waypoints) < 2:
+        if len(self.s.page.path.snapshot().waypoints) < 2:
             raise EditRefused("waypoints: a saved path needs at least 2 waypoints")
         info = self.s.page.save_path(self.s.key, name)
         self.s.notify("Saved", f"path “{info.name}” version {info.version}", error=False)

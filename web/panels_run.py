@@ -15,8 +15,8 @@ from web.gui_util import set_value
 from web.service import RunSummary
 
 if TYPE_CHECKING:
-    from web.page import PathSnapshot, PlanResult
     from web.session import ClientSession
+    from web.shared_path import PathSnapshot, PlanResult
 
 MODE_LABELS = {WaypointMode.STOP: "stop at waypoints", WaypointMode.BLEND: "blend (waypoint radius)"}
 MODE_BY_LABEL = {v: k for k, v in MODE_LABELS.items()}

@@ -7,6 +7,7 @@ the control lease. The e-stop works for everyone.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
@@ -19,12 +20,13 @@ from web.gui_util import set_value
 from web.service import ConsoleStatus, RunSummary, ServiceError
 
 if TYPE_CHECKING:
-    from web.page import ConsolePage, PathSnapshot, PlanResult
+    from web.page import ConsolePage
     from web.panels_jog import JogPanel
     from web.panels_params import ParamsPanel
     from web.panels_path import PathPanel
     from web.panels_run import PreviewPanel, RunPanel
     from web.panels_runs import RunsPanel
+    from web.shared_path import PathSnapshot, PlanResult
 
 
 class _Disableable(Protocol):
@@ -33,6 +35,7 @@ class _Disableable(Protocol):
 
 H = TypeVar("H", bound=_Disableable)
 
+STATUS_MIN_INTERVAL_S = 0.5
 #: Errors shown to the operator as a notification instead of propagating.
 OPERATOR_ERRORS = (ServiceError, EditRefused, PlannerError)
 
@@ -49,6 +52,7 @@ class ClientSession:
         self.is_owner = False
         self._owner_only: list[_Disableable] = []
         self._last_status_md = ""
+        self._status_sent = -float("inf")
 
     # ----- helpers for panels
     def notify(self, title: str, body: str, *, error: bool = True) -> None:
@@ -125,7 +129,12 @@ class ClientSession:
         self.apply_ownership()
         self.show_path(snap)
         self.show_plan(plan)
-        self.guard(lambda: self.show_runs(list(self.service.list_runs()), None), "Runs unavailable")
+        self.guard(self._show_stored_runs, "Runs unavailable")
+
+    def _show_stored_runs(self) -> None:
+        runs = list(self.service.list_runs())
+        finished = [r for r in runs if r.kind != "jog" and r.status != "running"]
+        self.show_runs(runs, finished[0] if finished else None)
 
     # ----- control lease
     def _take(self) -> None:
@@ -157,8 +166,10 @@ class ClientSession:
     # ----- page → session updates
     def show_status(self, status: ConsoleStatus) -> None:
         text = status_md(status, self.key)
-        if text != self._last_status_md:
-            self._last_status_md = text
+        now = time.monotonic()
+        # RTT and frame counters change on every call; 2 Hz is plenty for reading them.
+        if text != self._last_status_md and now - self._status_sent >= STATUS_MIN_INTERVAL_S:
+            self._last_status_md, self._status_sent = text, now
             self.status.content = text
         self.clear_estop.visible = status.estopped
         run = status.run

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import random
 import threading
+from collections import deque
 from dataclasses import dataclass, replace
 
 
@@ -190,3 +191,66 @@ class FaultCommands:
     def fault_config(self) -> FaultConfig:
         """The fault injection in force now."""
         return self._injector.config
+
+
+@dataclass(frozen=True, slots=True)
+class _Queued:
+    release_s: float
+    telemetry: bool
+    frame: bytes
+
+
+class TxQueue:
+    """The controller's output path: frames wait out the reply delay here, then leave through
+    the injector's drop/garble. Silent mode discards frames as they are queued.
+
+    Counters: `overflowed` (frames refused because max_frames were queued) and
+    `telemetry_superseded` (stale telemetry dropped under wire backpressure, see take()).
+    """
+
+    def __init__(self, injector: FaultInjector, *, max_frames: int = 1024) -> None:
+        self._injector = injector
+        self._max_frames = max_frames
+        self._q: deque[_Queued] = deque()
+        self.overflowed = 0
+        self.telemetry_superseded = 0
+
+    def push(self, frame: bytes, now_s: float, *, telemetry: bool = False) -> None:
+        """Queue `frame` generated at now_s; it becomes due after the reply delay."""
+        if self._injector.silence(frame):
+            return
+        if len(self._q) >= self._max_frames:
+            self.overflowed += 1
+            return
+        self._q.append(_Queued(now_s + self._injector.config.reply_delay_s, telemetry, frame))
+
+    def take(self, now_s: float, max_bytes: int | None = None) -> bytes:
+        """Whole frames due by now_s, in order, after drop/garble injection.
+
+        With max_bytes (a wire-limited caller passes the room in its TX FIFO), a telemetry
+        frame still waiting when a newer one is due is dropped as stale, as firmware only
+        queues telemetry when the UART has room; then frames are returned while they fit
+        (always at least one).
+        """
+        n_due = next((i for i, p in enumerate(self._q) if p.release_s > now_s), len(self._q))
+        if max_bytes is not None and n_due > 1:
+            due = [self._q.popleft() for _ in range(n_due)]
+            newest = max((i for i, p in enumerate(due) if p.telemetry), default=-1)
+            keep = [p for i, p in enumerate(due) if not p.telemetry or i == newest]
+            self.telemetry_superseded += n_due - len(keep)
+            self._q.extendleft(reversed(keep))
+            n_due = len(keep)
+        chunks: list[bytes] = []
+        size = 0
+        for _ in range(n_due):
+            frame = self._q[0].frame
+            if max_bytes is not None and chunks and size + len(frame) > max_bytes:
+                break
+            self._q.popleft()
+            size += len(frame)
+            chunks.append(self._injector.corrupt_tx(frame))
+        return b"".join(chunks)
+
+    def clear(self) -> None:
+        """Forget every queued frame (power loss)."""
+        self._q.clear()

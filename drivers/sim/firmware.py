@@ -5,40 +5,25 @@
 `receive`, time passes through `advance`, and bytes for the host come out of `take_output`.
 The physics live in a `Plant`; `NullPlant` is a trivial one for tests.
 
-Semantics (see docs/protocol.md for the wire format):
+It implements docs/protocol.md §4 (states, commands, duplicates, setpoints, watchdog,
+telemetry). Choices that document leaves to the firmware:
 
-- Power-on: DISARMED, no faults, duty zero, watchdog at the constructor's `watchdog_ms`.
-- HELLO (any state) -> ACK with version, motor_count, SCHEMA_HASH; it also restarts the
-  setpoint seq window (a new host session may start from any seq). It clears no fault.
-- ARM: DISARMED with no latched fault -> ARMED; latched fault -> NAK(LATCHED); any other
-  state -> NAK(BAD_STATE). The watchdog counts from the ARM.
-- DISARM: ARMED -> DISARMED with duty zero; in any other state it is an ACKed no-op (it
-  never leaves FAULT or ESTOP, only CLEAR_FAULT does).
-- CLEAR_FAULT: clears every latched fault (LINK, ESTOP, RESET and the injected ones) and goes
-  to DISARMED from any state, never straight to ARMED.
-- SET_WATCHDOG(ms): 20..5000 accepted in any state, else NAK(BAD_ARGUMENT).
-- ESTOP (any state): state ESTOP, Fault.ESTOP latched, duty zero.
-- SETPOINT: wrong motor count -> ignored and counted. A seq not newer than the last accepted
-  one (u16, newer = 1..32767 ahead) -> ignored and counted. Otherwise it is accepted, feeds the
-  watchdog, and sets the duty when ARMED and enable=1; any other accepted setpoint zeroes it.
-- Watchdog: ARMED and no accepted setpoint for watchdog_ms -> duty zero, state FAULT,
-  Fault.LINK latched (checked at the exact deadline on the caller's time base).
-- A COMMAND with the same (seq, code, arg) as the previous one is a retry: the cached reply
-  is sent again and the command is not executed again.
-- TELEMETRY every telemetry_period_s on a fixed schedule from boot (no drift).
-- reset_mid_frame(): half a telemetry frame goes out, then the controller reboots to the
-  power-on state with Fault.RESET latched; ARM is refused (LATCHED) until CLEAR_FAULT (not
-  HELLO: an unexpected reboot must be acknowledged, never resumed from automatically).
-  power_on() is the same reboot without the flag: a fresh power-up (construction, replug)
-  has no session to lose, and the host must reconnect and HELLO anyway.
-  Encoders and time_us count from the last boot.
+- The watchdog is checked at its exact deadline on the caller's time base, and the plant
+  is stepped in sub-steps of at most MAX_SUBSTEP_S, so a trip zeroes the duty on time.
+- A stale setpoint (not newer than the last accepted seq, equal included) is ignored
+  entirely: it neither changes the duty nor feeds the watchdog.
+- CLEAR_FAULT from ARMED also disarms (it always ends in DISARMED).
+- reset_mid_frame(): half a telemetry frame goes out, then the controller reboots with
+  Fault.RESET set (ARM refused, LATCHED, until HELLO or CLEAR_FAULT). power_on() is the
+  same reboot without RESET and with the output queue lost (a clean power-up, e.g. a
+  replug). Encoders and time_us count from the last boot.
+- UNKNOWN_COMMAND is never sent: protocol.FrameReader drops a frame with an unknown code.
 """
 
 from __future__ import annotations
 
 import math
 import threading
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Protocol
@@ -62,14 +47,15 @@ from drivers.protocol import (
     encode,
     seq_newer,
 )
-from drivers.sim.faults import FaultCommands, FaultConfig, FaultCounters, FaultInjector
+from drivers.sim.faults import FaultCommands, FaultConfig, FaultCounters, FaultInjector, TxQueue
 
 WATCHDOG_MIN_MS = 20
 WATCHDOG_MAX_MS = 5000
 MAX_SUBSTEP_S = 0.001
 """Longest single plant.step; advance() splits longer spans into equal sub-steps."""
-MAX_PENDING_FRAMES = 1024
-"""Output frames held before new ones are dropped (the controller's TX buffer)."""
+_TIME_EPS_S = 1e-9  # boot + k * period rounds differently from a caller's running sum
+_S = ControllerState
+
 
 class Plant(Protocol):
     """The physical system driven by the controller's duty outputs."""
@@ -92,14 +78,12 @@ class NullPlant:
     def __init__(self, motor_count: int = 4, *, counts_per_s_at_full_duty: float = 10_000.0):
         if not (isinstance(motor_count, int) and 1 <= motor_count <= MAX_MOTORS):
             raise ValueError(f"motor_count={motor_count!r}: must be an int in 1..{MAX_MOTORS}")
-        if not (math.isfinite(counts_per_s_at_full_duty) and counts_per_s_at_full_duty > 0):
-            raise ValueError(
-                f"counts_per_s_at_full_duty={counts_per_s_at_full_duty!r}: must be > 0 and finite"
-            )
+        cps = counts_per_s_at_full_duty
+        if not (math.isfinite(cps) and cps > 0):
+            raise ValueError(f"counts_per_s_at_full_duty={cps!r}: must be > 0 and finite")
         self._n = motor_count
-        self._cps = float(counts_per_s_at_full_duty)
+        self._cps = float(cps)
         self._pos = [0.0] * motor_count
-        self.elapsed_s = 0.0
 
     @property
     def motor_count(self) -> int:
@@ -108,7 +92,6 @@ class NullPlant:
     def step(self, duty: Sequence[float], dt_s: float) -> None:
         for i, d in enumerate(duty):
             self._pos[i] += d * self._cps * dt_s
-        self.elapsed_s += dt_s
 
     def encoder_counts(self) -> tuple[int, ...]:
         return tuple(round(p) for p in self._pos)
@@ -116,7 +99,11 @@ class NullPlant:
 
 @dataclass(frozen=True, slots=True)
 class FirmwareCounters:
-    """Event counts since construction (they survive reboots); `injected` = fault injection."""
+    """Event counts since construction (they survive reboots); `injected` = fault injection.
+
+    tx_frames_overflowed: refused by a full output queue; telemetry_superseded: stale
+    telemetry dropped under wire backpressure (see take_output).
+    """
 
     frames_rx_ok: int
     frames_rx_bad: int
@@ -131,11 +118,12 @@ class FirmwareCounters:
     watchdog_trips: int
     resets: int
     tx_frames_overflowed: int
+    telemetry_superseded: int
     injected: FaultCounters
 
 
-_TIME_EPS_S = 1e-9
-_DERIVED_COUNTERS = ("frames_rx_ok", "frames_rx_bad", "rx_bytes_dropped", "injected")
+_DERIVED = ("frames_rx_ok", "frames_rx_bad", "rx_bytes_dropped", "tx_frames_overflowed",
+            "telemetry_superseded", "injected")  # fmt: skip
 
 
 def _wrap_i32(x: int) -> int:
@@ -146,7 +134,8 @@ class FirmwareEmulator(FaultCommands):
     """The motor controller's protocol state machine; time is always passed in.
 
     Thread-safe: every public method holds an internal lock, so a link thread can drive it
-    while another thread injects faults or reads state.
+    while another thread injects faults or reads state. The first receive/advance call
+    sets the boot time.
     """
 
     def __init__(
@@ -173,10 +162,10 @@ class FirmwareEmulator(FaultCommands):
         self._period_s = float(p)
         self._default_watchdog_ms = watchdog_ms
         self._injector = FaultInjector(faults, seed=seed)
+        self._tx = TxQueue(self._injector)
         self._now_s: float | None = None
-        self._out: deque[tuple[float, bytes]] = deque()
-        own = (f.name for f in fields(FirmwareCounters) if f.name not in _DERIVED_COUNTERS)
-        self._c: dict[str, int] = dict.fromkeys(own, 0)
+        own = (f.name for f in fields(FirmwareCounters) if f.name not in _DERIVED)
+        self._c = dict.fromkeys(own, 0)
         self._reader = FrameReader()
         # Per-boot state, (re)initialised by _reboot().
         self._state: ControllerState
@@ -208,8 +197,7 @@ class FirmwareEmulator(FaultCommands):
             if not (isinstance(now_s, int | float) and math.isfinite(now_s)):
                 raise ValueError(f"now_s={now_s!r}: must be finite")
             if last is None:
-                self._now_s = float(now_s)
-                self._boot_s = float(now_s)
+                self._now_s = self._boot_s = float(now_s)
                 return
             if now_s < last:
                 raise ValueError(f"now_s={now_s!r}: must not be earlier than {last!r}")
@@ -217,26 +205,26 @@ class FirmwareEmulator(FaultCommands):
                 t_tel = self._boot_s + self._tel_index * self._period_s
                 t_wd = self._watchdog_deadline_s()
                 t_evt = min(t_tel, t_wd)
-                # 1 ns slack: boot + k * period rounds differently from a caller's sum.
                 if t_evt > now_s + _TIME_EPS_S:
                     break
                 self._step_plant_to(min(t_evt, now_s))
-                if t_wd <= t_evt and self._state is ControllerState.ARMED:
+                if t_wd <= t_evt and self._state is _S.ARMED:
                     self._trip_watchdog()
                 if t_tel <= t_evt:
                     self._tel_index += 1
                     self._c["telemetry_sent"] += 1
-                    self._enqueue(encode(self._telemetry()))
+                    self._tx.push(encode(self._telemetry()), self._now(), telemetry=True)
             self._step_plant_to(float(now_s))
 
-    def take_output(self) -> bytes:
-        """Bytes due for the host by the current time, after drop/garble injection."""
+    def take_output(self, max_bytes: int | None = None) -> bytes:
+        """Whole frames due for the host by the current time, after drop/garble injection.
+
+        max_bytes: passed by a wire-limited caller (the pty link) as the room in its TX
+        FIFO; stale telemetry is then superseded instead of queueing up (TxQueue.take).
+        """
         with self._lock:
             now = self._now_s if self._now_s is not None else -math.inf
-            chunks: list[bytes] = []
-            while self._out and self._out[0][0] <= now:
-                chunks.append(self._injector.corrupt_tx(self._out.popleft()[1]))
-            return b"".join(chunks)
+            return self._tx.take(now, max_bytes)
 
     # --- runtime fault commands (inject_garble & co. come from FaultCommands) ----------
     def inject_fault(self, fault: Fault) -> None:
@@ -245,22 +233,22 @@ class FirmwareEmulator(FaultCommands):
             if fault == Fault.NONE:
                 return
             self._faults |= fault
-            if self._state is not ControllerState.ESTOP:
-                self._state = ControllerState.FAULT
+            if self._state is not _S.ESTOP:
+                self._state = _S.FAULT
             self._zero_duty()
 
     def reset_mid_frame(self) -> None:
-        """Send the first half of a telemetry frame, then reboot with Fault.RESET latched."""
+        """Send the first half of a telemetry frame, then reboot with Fault.RESET set."""
         with self._lock:
             frame = encode(self._telemetry())
-            self._enqueue(frame[: len(frame) // 2])
+            self._tx.push(frame[: len(frame) // 2], self._now())
             self._c["resets"] += 1
             self._reboot(Fault.RESET)
 
     def power_on(self) -> None:
         """Reboot to the power-on state without Fault.RESET; pending output is lost."""
         with self._lock:
-            self._out.clear()
+            self._tx.clear()
             self._c["resets"] += 1
             self._reboot(Fault.NONE)
 
@@ -276,7 +264,7 @@ class FirmwareEmulator(FaultCommands):
     @property
     def applied_duty(self) -> tuple[float, ...]:
         """Duty driving the plant, in [-1, 1] per motor."""
-        return tuple(counts_to_duty(c) for c in self._duty_counts)
+        return self._duty_float
 
     @property
     def applied_duty_counts(self) -> tuple[int, ...]:
@@ -309,6 +297,8 @@ class FirmwareEmulator(FaultCommands):
                 frames_rx_ok=r.frames_ok,
                 frames_rx_bad=r.frames_bad,
                 rx_bytes_dropped=r.bytes_dropped,
+                tx_frames_overflowed=self._tx.overflowed,
+                telemetry_superseded=self._tx.telemetry_superseded,
                 injected=self._injector.counters,
                 **self._c,
             )
@@ -316,15 +306,14 @@ class FirmwareEmulator(FaultCommands):
     # --- internals -----------------------------------------------------------------------
     def _reboot(self, faults: Fault) -> None:
         self._reader.reset()  # a partial frame is lost; the reader's counters are kept
-        self._state = ControllerState.DISARMED
+        self._state = _S.DISARMED
         self._faults = faults
         self._zero_duty()
         self._last_seq = None
-        self._wd_ref_s = self._now()
+        self._wd_ref_s = self._boot_s = self._now()
         self._watchdog_ms = self._default_watchdog_ms
         self._last_cmd = None
         self._last_reply = b""
-        self._boot_s = self._now()
         self._tel_index = 1
         self._encoder_offset = self._plant.encoder_counts()
 
@@ -332,18 +321,16 @@ class FirmwareEmulator(FaultCommands):
         return self._now_s if self._now_s is not None else 0.0
 
     def _watchdog_deadline_s(self) -> float:
-        if self._state is not ControllerState.ARMED:
+        if self._state is not _S.ARMED:
             return math.inf
         return self._wd_ref_s + self._watchdog_ms / 1000.0
 
     def _step_plant_to(self, t_s: float) -> None:
-        t0 = self._now()
-        span = t_s - t0
+        span = t_s - self._now()
         if span > 0.0:
             steps = max(1, math.ceil(span / MAX_SUBSTEP_S - 1e-9))
-            dt = span / steps
             for _ in range(steps):
-                self._plant.step(self._duty_float, dt)
+                self._plant.step(self._duty_float, span / steps)
             self._now_s = t_s
 
     def _set_duty(self, counts: tuple[int, ...]) -> None:
@@ -355,43 +342,33 @@ class FirmwareEmulator(FaultCommands):
 
     def _trip_watchdog(self) -> None:
         self._zero_duty()
-        self._state = ControllerState.FAULT
+        self._state = _S.FAULT
         self._faults |= Fault.LINK
         self._c["watchdog_trips"] += 1
 
     def _telemetry(self) -> Telemetry:
-        enc = self._plant.encoder_counts()
+        enc = zip(self._plant.encoder_counts(), self._encoder_offset, strict=True)
         return Telemetry(
             last_seq=self._last_seq if self._last_seq is not None else 0,
             time_us=round((self._now() - self._boot_s) * 1e6) % (1 << 32),
-            encoders=tuple(_wrap_i32(e - o) for e, o in zip(enc, self._encoder_offset, strict=True)),
+            encoders=tuple(_wrap_i32(e - o) for e, o in enc),
             duty=self._duty_counts,
             faults=self._faults,
             state=self._state,
         )
-
-    def _enqueue(self, frame: bytes) -> None:
-        if self._injector.silence(frame):
-            return
-        if len(self._out) >= MAX_PENDING_FRAMES:
-            self._c["tx_frames_overflowed"] += 1
-            return
-        self._out.append((self._now() + self._injector.config.reply_delay_s, frame))
 
     def _handle(self, msg: Message) -> None:
         if isinstance(msg, Setpoint):
             self._handle_setpoint(msg)
         elif isinstance(msg, Command):
             key = (msg.seq, int(msg.code), msg.arg)
-            if key == self._last_cmd:
+            if key == self._last_cmd:  # a retry: same answer, not executed again
                 self._c["commands_duplicate"] += 1
-                self._enqueue(self._last_reply)
-                return
-            self._c["commands_executed"] += 1
-            reply = encode(self._execute(msg))
-            self._last_cmd = key
-            self._last_reply = reply
-            self._enqueue(reply)
+            else:
+                self._c["commands_executed"] += 1
+                self._last_reply = encode(self._execute(msg))
+                self._last_cmd = key
+            self._tx.push(self._last_reply, self._now())
         else:
             self._c["messages_unexpected"] += 1
 
@@ -405,51 +382,41 @@ class FirmwareEmulator(FaultCommands):
         self._c["setpoints_accepted"] += 1
         self._last_seq = sp.seq
         self._wd_ref_s = self._now()
-        if self._state is ControllerState.ARMED and sp.enable:
+        if self._state is _S.ARMED and sp.enable:
             self._set_duty(sp.duty)  # Setpoint already validated each to ±DUTY_FULL_SCALE
         else:
             self._zero_duty()
 
-    def _ack(self, cmd: Command) -> Ack:
-        return Ack(seq=cmd.seq, code=cmd.code, state=self._state, faults=self._faults)
-
     def _execute(self, cmd: Command) -> Ack | Nak:
-        code = cmd.code
+        code, seq = cmd.code, cmd.seq
         if code == CommandCode.HELLO:
+            self._faults &= ~Fault.RESET
             self._last_seq = None
-            return Ack(
-                seq=cmd.seq, code=code, state=self._state, faults=self._faults,
-                version=PROTOCOL_VERSION, motor_count=self._n, schema_hash=SCHEMA_HASH,
-            )
+            return Ack(seq, code, self._state, self._faults, PROTOCOL_VERSION, self._n, SCHEMA_HASH)
         if code == CommandCode.ARM:
             if self._faults != Fault.NONE:
-                return Nak(seq=cmd.seq, code=code, reason=NakReason.LATCHED)
-            if self._state is not ControllerState.DISARMED:
-                return Nak(seq=cmd.seq, code=code, reason=NakReason.BAD_STATE)
-            self._state = ControllerState.ARMED
+                return Nak(seq, code, NakReason.LATCHED)
+            if self._state is not _S.DISARMED:
+                return Nak(seq, code, NakReason.BAD_STATE)
+            self._state = _S.ARMED
             self._wd_ref_s = self._now()
             self._zero_duty()
-            return self._ack(cmd)
-        if code == CommandCode.DISARM:
-            if self._state is ControllerState.ARMED:
-                self._state = ControllerState.DISARMED
+        elif code == CommandCode.DISARM:
+            if self._state is _S.ARMED:  # in FAULT/ESTOP an ACKed no-op
+                self._state = _S.DISARMED
                 self._zero_duty()
-            return self._ack(cmd)
-        if code == CommandCode.CLEAR_FAULT:
+        elif code == CommandCode.CLEAR_FAULT:
             self._faults = Fault.NONE
-            self._state = ControllerState.DISARMED
+            self._state = _S.DISARMED
             self._zero_duty()
-            return self._ack(cmd)
-        if code == CommandCode.SET_WATCHDOG:
+        elif code == CommandCode.SET_WATCHDOG:
             if not WATCHDOG_MIN_MS <= cmd.arg <= WATCHDOG_MAX_MS:
-                return Nak(seq=cmd.seq, code=code, reason=NakReason.BAD_ARGUMENT)
+                return Nak(seq, code, NakReason.BAD_ARGUMENT)
             self._watchdog_ms = cmd.arg
-            return self._ack(cmd)
-        if code == CommandCode.ESTOP:
-            self._state = ControllerState.ESTOP
+        elif code == CommandCode.ESTOP:
+            self._state = _S.ESTOP
             self._faults |= Fault.ESTOP
             self._zero_duty()
-            return self._ack(cmd)
-        # Unreachable with protocol.FrameReader (it drops frames with an unknown code), kept
-        # so a future code without a handler is answered instead of ignored.
-        return Nak(seq=cmd.seq, code=code, reason=NakReason.UNKNOWN_COMMAND)
+        else:  # unreachable with protocol.FrameReader; a future code gets an answer
+            return Nak(seq, code, NakReason.UNKNOWN_COMMAND)
+        return Ack(seq, code, self._state, self._faults)

@@ -2,38 +2,33 @@
 
 Model (the paper's, §V, with the truth's values instead of the planner's):
 
-1. Duty → surface speed per ball: ``|duty|`` is clipped at ``duty_saturation``; below the
-   ball's deadband nothing moves, above it ``s = sign · sgn(duty) · (|duty| − deadband) / gain``
+1. Duty → surface speed per ball: ``|duty|`` clipped at ``duty_saturation``; nothing moves
+   below the ball's deadband, above it ``s = sign · sgn(duty) · (|duty| − deadband) / gain``
    (the exact inverse of ``planner.geometry.mix`` with the true gain, sign and deadband).
-2. Commanded body twist = least-squares twist of those surface speeds (pseudo-inverse of the
-   true kinematic matrix), clipped to the true max speeds.
-3. The robot's velocity follows the commanded one at the true rate limits of the two DOFs the
-   planner uses. Linear: the velocity vector, limited in the world frame, because the limit
-   stands for the traction force the ground can give (§IV: "a single resultant force
-   vector"); a robot that spins while it translates needs no force for that, and one driving
-   a curve at constant wheel speeds does. Angular: ω. Per DOF, ``accel`` while the speed
-   grows and ``decel`` while it shrinks; a linear command on the far side of zero first brakes
-   straight towards the point of the path closest to zero, then speeds up; an angular one
-   brakes to zero, then speeds up. Max speeds cap |v| and |ω| of the command.
-4. Ground slip (truth ``slip_sigma``): Gauss-Markov noise, updated every 10 ms, scales the
-   speed, turns the direction of travel and scales the yaw rate of the body's motion.
-5. Pose: position integrates the world velocity, heading the yaw rate (for a piece without
-   turning this is exactly ``planner.state.propagate``). Encoders count the balls' surface
-   travel under the pre-slip body twist (they see the ball, not the ground).
+2. Commanded body twist = least-squares twist of those speeds (pseudo-inverse of the true
+   kinematic matrix), capped at the true max speeds (|v| and |ω|).
+3. The velocity follows the command at the true rate limits of the planner's two DOFs, per
+   DOF ``accel`` while the speed grows and ``decel`` while it shrinks. Linear: the velocity
+   vector in the world frame, since the limit stands for the traction the ground gives (§IV,
+   "a single resultant force vector"): spinning while translating needs none, a curve at
+   constant wheel speeds does. A command beyond zero brakes to the point of the straight path
+   closest to zero first (angular: to zero), then speeds up.
+4. Ground slip (``slip_sigma``): Gauss-Markov noise, updated every 10 ms, scales the speed,
+   turns the direction of travel and scales the yaw rate of the body's motion.
+5. Position integrates the world velocity, heading the yaw rate (without turning this is
+   ``planner.state.propagate``). Encoders count ball surface travel of the pre-slip twist.
 
-Integration is event-driven and exact where the maths allows it, so that the robot runs many
-hundred times faster than real time in pure Python. ``step`` only accumulates time; the work
-is done when the duty changes or something is observed. While the robot does not turn, each
-DOF's speed is linear in time up to the moment it reaches its target, then constant, and a
-piece of any length is integrated exactly from its mean velocity. While it turns and
-translates, the commanded world velocity turns with the heading; pieces are then cut so that
-the error of following it piecewise, about ``|c|·ω²·h³/12`` (chord for arc) while the robot
-keeps up and ``|c|·ω·(ω + a/(|c| + 0.5 m/s))·h³/12`` while it is still catching up, stays
-below ``LOCAL_ERROR_TOL_M``: 0.6 ms at full speed and full yaw rate, 3 ms for the slight
-drift of the atom robot turning in place, up to 10 ms (``MAX_TURNING_PIECE_S``) for the slight
-yaw of a straight line. Measured: a 3 s spiral from rest (0.53 m/s at 1.07 rad/s) lands within
-0.1 mm of a 10 µs brute-force integration, the paper's three experiments within 2 µm of a
-run with 1000× finer pieces; straight moves and turns in place are exact to round-off.
+Integration is event-driven, so that pure Python runs many hundred times faster than real
+time: ``step`` only adds up time; the work is done when the duty changes or something is
+observed. Without turning, each DOF's speed is linear in time until it reaches its target,
+then constant, and a piece of any length is exact. Turning while translating, the target
+velocity turns with the heading and pieces are cut so that the error, about ``|c|·ω²·h³/12``
+(``|c|·ω·(ω + a/(|c| + 0.5 m/s))·h³/12`` while still catching up), stays below
+``LOCAL_ERROR_TOL_M``: 0.6 ms at full speed and yaw rate, 10 ms at most; meanwhile the chase
+heads straight for the target at accel if that makes it faster, else decel. Measured: a 3 s
+spiral (0.53 m/s, 1.07 rad/s) in one ``step`` agrees with 0.1 ms observation to 0.1 µm and
+with a 10 µs brute-force integration to 5 µm; the paper's three experiments agree with 1000×
+finer pieces to 2 µm; a streamed spin-while-translating plan to 0.1 mm.
 """
 
 from __future__ import annotations
@@ -325,9 +320,17 @@ class SimulatedRobot:
             tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
             nvx, nvy, mx, my = vx, vy, vx, vy
             if vx != tx or vy != ty:
-                lin, px, py, dist = _ramp_linear(vx, vy, tx, ty, a_lin, d_lin)
+                if turning:
+                    # The target moves on: no braking point, straight at the end target, at
+                    # accel if that is faster than now, else decel (following a target that
+                    # turns at constant speed is the limit of both).
+                    px, py, braking = tx, ty, False
+                    dist = math.hypot(tx - vx, ty - vy)
+                    lin = a_lin if tx * tx + ty * ty > vx * vx + vy * vy else d_lin
+                else:
+                    lin, px, py, dist = _ramp_linear(vx, vy, tx, ty, a_lin, d_lin)
+                    braking = px != tx or py != ty
                 h_lin = dist / lin
-                braking = px != tx or py != ty
                 if braking and h_lin < h:
                     # Braking to the point closest to zero, then speeding up: two pieces.
                     h = h_lin
@@ -354,12 +357,12 @@ class SimulatedRobot:
                     # mid-piece velocity to the mid-piece target (a midpoint step, second order).
                     cm, sm = _bisector(cos_th, sin_th, c1, s1)
                     qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
-                    lin, px, py, dist = _ramp_linear(vx, vy, qx, qy, a_lin, d_lin)
-                    f = min(1.0, 0.5 * lin * h / dist) if dist > 0.0 else 0.0
-                    hx, hy = vx + (px - vx) * f, vy + (py - vy) * f
-                    lin, px, py, dist = _ramp_linear(hx, hy, qx, qy, a_lin, d_lin)
-                    f = lin * h / dist if dist > 0.0 else 0.0
-                    nvx, nvy = vx + (px - hx) * f, vy + (py - hy) * f
+                    d0 = math.hypot(qx - vx, qy - vy)
+                    f = min(1.0, 0.5 * lin * h / d0) if d0 > 0.0 else 0.0
+                    hx, hy = vx + (qx - vx) * f, vy + (qy - vy) * f
+                    d1 = math.hypot(qx - hx, qy - hy)
+                    f = lin * h / d1 if d1 > 0.0 else 0.0
+                    nvx, nvy = vx + (qx - hx) * f, vy + (qy - hy) * f
                     mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
             if mx != 0.0 or my != 0.0:
                 g, nr = 1.0 + self._ns, self._nr

@@ -73,8 +73,6 @@ class LinkCounters:
 
     rx_bytes: int
     tx_bytes: int
-    tx_bytes_overflowed: int
-    """Dropped because the emulated TX buffer (tx_buffer_bytes) was full."""
     tx_bytes_unread: int
     """Dropped because the kernel pty buffer was full (the host is not reading)."""
     tx_bytes_unplugged: int
@@ -82,7 +80,13 @@ class LinkCounters:
 
 
 class PtyFirmware:
-    """A firmware emulator served on a pty; use as a context manager or start()/stop()."""
+    """A firmware emulator served on a pty; use as a context manager or start()/stop().
+
+    tx_fifo_bytes models the controller's UART TX FIFO: whole frames are pulled from the
+    emulator only while it has room (at least one frame at a time), so at a low baud rate
+    the emulator drops stale telemetry rather than delaying ACKs behind it.
+    poll_interval_s bounds how late the emulator's time (watchdog, telemetry) runs.
+    """
 
     def __init__(
         self,
@@ -90,19 +94,19 @@ class PtyFirmware:
         *,
         baudrate: int = 115200,
         link_path: str | None = None,
-        tx_buffer_bytes: int = 512,
+        tx_fifo_bytes: int = 16,
         poll_interval_s: float = 0.001,
     ) -> None:
         if not (isinstance(baudrate, int) and 300 <= baudrate <= 20_000_000):
             raise ValueError(f"baudrate={baudrate!r}: must be an int in 300..20000000")
-        if not (isinstance(tx_buffer_bytes, int) and tx_buffer_bytes >= 64):
-            raise ValueError(f"tx_buffer_bytes={tx_buffer_bytes!r}: must be an int >= 64")
+        if not (isinstance(tx_fifo_bytes, int) and 1 <= tx_fifo_bytes <= 1 << 20):
+            raise ValueError(f"tx_fifo_bytes={tx_fifo_bytes!r}: must be an int in 1..1048576")
         if not (math.isfinite(poll_interval_s) and 0.0001 <= poll_interval_s <= 0.1):
             raise ValueError(f"poll_interval_s={poll_interval_s!r}: must be in [0.0001, 0.1]")
         self.emulator = emulator
         self.baudrate = baudrate
         self.link_path = link_path
-        self._tx_cap = tx_buffer_bytes
+        self._tx_cap = tx_fifo_bytes
         self._poll_s = poll_interval_s
         byte_s = BITS_PER_BYTE / baudrate
         self._tx = _WirePacer(byte_s)
@@ -116,7 +120,7 @@ class PtyFirmware:
         self._ops_lock = threading.Lock()
         self._error: BaseException | None = None
         self._n = dict.fromkeys(
-            ("rx_bytes", "tx_bytes", "tx_bytes_overflowed", "tx_bytes_unread",
+            ("rx_bytes", "tx_bytes", "tx_bytes_unread",
              "tx_bytes_unplugged", "replugs"),
             0,
         )
@@ -282,14 +286,12 @@ class PtyFirmware:
             self.emulator.receive(incoming, now)
         else:
             self.emulator.advance(now)
-        out = self.emulator.take_output()
-        if out:
-            if master is None:
-                self._n["tx_bytes_unplugged"] += len(out)
-            elif len(self._tx.buf) + len(out) > self._tx_cap:
-                self._n["tx_bytes_overflowed"] += len(out)
-            else:
-                self._tx.push(out, now)
+        if master is None:
+            self._n["tx_bytes_unplugged"] += len(self.emulator.take_output())
+        elif len(self._tx.buf) < self._tx_cap:
+            # Pull whole frames only while the FIFO has room: backpressure lets the emulator
+            # skip stale telemetry instead of queueing seconds of it ahead of an ACK.
+            self._tx.push(self.emulator.take_output(self._tx_cap - len(self._tx.buf)), now)
         due = self._tx.pop_due(now)
         if due and master is not None:
             try:

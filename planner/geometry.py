@@ -159,6 +159,7 @@ class MixTable:
     duty_matrix: FloatArray
     inv_headroom: FloatArray
     deadband: FloatArray
+    has_deadband: bool
 
     @staticmethod
     def of(geometry: DriveGeometry) -> MixTable:
@@ -170,7 +171,7 @@ class MixTable:
 def _mix_table(geometry: DriveGeometry) -> MixTable:
     gain = np.array([b.gain_duty_per_m_s * b.sign for b in geometry.balls], dtype=np.float64)
     dead = np.array([b.deadband_duty for b in geometry.balls], dtype=np.float64)
-    table = MixTable(geometry.kinematic_matrix() * gain[:, None], 1.0 / (1.0 - dead), dead)
+    table = MixTable(geometry.kinematic_matrix() * gain[:, None], 1.0 / (1.0 - dead), dead, bool(dead.any()))
     for a in (table.duty_matrix, table.inv_headroom, table.deadband):
         a.setflags(write=False)
     return table
@@ -179,19 +180,25 @@ def _mix_table(geometry: DriveGeometry) -> MixTable:
 def surface_speeds(geometry: DriveGeometry, vx: FloatArray, vy: FloatArray, wz: FloatArray) -> FloatArray:
     """Surface speed (m/s) of each ball, shape (N, n), for body twists (m/s, m/s, rad/s)."""
     m = geometry.kinematic_matrix()
-    x, y, w = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (vx, vy, wz))
-    x, y, w = np.broadcast_arrays(x, y, w)
+    x, y, w = _twist_arrays(vx, vy, wz)
     out = np.empty((x.shape[0], m.shape[0]), dtype=np.float64)
     for i, row in enumerate(m):
         out[:, i] = row[0] * x + row[1] * y + row[2] * w
     return out
 
 
+def _twist_arrays(vx: object, vy: object, wz: object) -> tuple[FloatArray, FloatArray, FloatArray]:
+    x, y, w = (np.asarray(a, dtype=np.float64) for a in (vx, vy, wz))
+    if x.ndim == 1 and x.shape == y.shape == w.shape:
+        return x, y, w
+    x, y, w = np.broadcast_arrays(np.atleast_1d(x), np.atleast_1d(y), np.atleast_1d(w))
+    return x, y, w
+
+
 def mix(geometry: DriveGeometry, vx: FloatArray, vy: FloatArray, wz: FloatArray) -> MixResult:
     """Body twist → duty. If any motor would exceed ±1, all linear parts are scaled by the same
     factor (direction of motion kept, ArduPilot-style) and the sample is flagged saturated."""
-    x, y, w = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (vx, vy, wz))
-    x, y, w = np.broadcast_arrays(x, y, w)
+    x, y, w = _twist_arrays(vx, vy, wz)
     n = x.shape[0]
     duty = np.empty((n, geometry.motor_count), dtype=np.float64)
     saturated = np.empty(n, dtype=np.bool_)
@@ -249,7 +256,7 @@ def mix_into(
         lin *= scale
     else:
         scale.fill(1.0)
-    if np.any(table.deadband > 0.0):
+    if table.has_deadband:
         for i in range(n_motors):
             dead = table.deadband[i]
             if dead > 0.0:
@@ -258,7 +265,7 @@ def mix_into(
                 moving = np.abs(row) > 1e-9
                 row += np.where(moving, np.copysign(dead, row), 0.0)
                 row[~moving] = 0.0
-    if over or np.any(table.deadband > 0.0):
+    if over or table.has_deadband:
         # Scaled or offset duty may round a hair past ±1.
         np.clip(lin, -1.0, 1.0, out=lin)
     for i in range(n_motors):
@@ -284,7 +291,7 @@ def _mix_small(
     np.greater(need, 1.0 + SATURATION_TOLERANCE, out=saturated)
     np.divide(1.0, np.maximum(need, 1.0), out=scale)
     lin *= scale[:, None]
-    if np.any(table.deadband > 0.0):
+    if table.has_deadband:
         lin = np.where(np.abs(lin) > 1e-9, lin + np.copysign(table.deadband, lin), 0.0)
     np.clip(lin, -1.0, 1.0, out=duty)
 

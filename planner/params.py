@@ -15,11 +15,20 @@ from typing import Any
 from planner.errors import InvalidParameter
 
 
-def require_positive_finite(field: str, value: object) -> float:
-    """Return ``value`` as float if it is a real number > 0 and finite, else raise InvalidParameter."""
+def _as_float(field: str, value: object, rule: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise InvalidParameter(field, value, "must be a number")
-    v = float(value)
+    try:
+        return float(value)
+    except OverflowError:
+        # A JSON integer with hundreds of digits: too large for a float, hence not finite.
+        bits = value.bit_length() if isinstance(value, int) else 0
+        raise InvalidParameter(field, f"<integer of {bits} bits>", rule) from None
+
+
+def require_positive_finite(field: str, value: object) -> float:
+    """Return ``value`` as float if it is a real number > 0 and finite, else raise InvalidParameter."""
+    v = _as_float(field, value, "must be > 0 and finite")
     if not math.isfinite(v) or v <= 0.0:
         raise InvalidParameter(field, value, "must be > 0 and finite")
     return v
@@ -27,9 +36,7 @@ def require_positive_finite(field: str, value: object) -> float:
 
 def require_finite(field: str, value: object) -> float:
     """Return ``value`` as float if it is a finite real number, else raise InvalidParameter."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InvalidParameter(field, value, "must be a number")
-    v = float(value)
+    v = _as_float(field, value, "must be finite")
     if not math.isfinite(v):
         raise InvalidParameter(field, value, "must be finite")
     return v

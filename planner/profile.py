@@ -106,9 +106,10 @@ def plan_profile(
 ) -> Profile:
     """Minimum-time profile, or, with ``duration``, the one that takes exactly that long.
 
-    Raises InvalidParameter for negative or non-finite inputs or ``v_final > max_speed``;
-    InfeasibleProfile if ``duration`` is below the minimum or cannot be met without slowing
-    below a non-zero boundary speed.
+    ``v0`` may exceed ``max_speed`` (the profile then slows to it first). Raises
+    InvalidParameter for negative or non-finite inputs or ``v_final > max_speed``;
+    InfeasibleProfile if ``duration`` is below the minimum, if v0 cannot reach v_final within
+    ``distance`` at all, or if the duration is so long that the robot would have to reverse.
     """
     d = _non_negative("distance", distance)
     s0 = _non_negative("v0", v0)

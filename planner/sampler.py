@@ -102,6 +102,38 @@ def state_at(path: PathSegments, ts: FloatArray) -> State:
     return out
 
 
+def accel_at(path: PathSegments, ts: FloatArray) -> FloatArray:
+    """Second rates at times ``ts``: rows ax, ay, α (world) and the unsigned linear and angular
+    accelerations, summed over the live segments like :func:`state_at` (a fraction of its work)."""
+    k_max = path.starts.shape[0] - 1
+    idx = np.clip(np.searchsorted(path.starts, ts, side="right") - 1, 0, k_max)
+    out = _segment_accel(path, ts, idx)
+    back = 1
+    while path.blend:
+        prev = idx - back
+        live = (prev >= 0) & (ts < path.ends[np.maximum(prev, 0)])
+        if not live.any():
+            break
+        sel = np.nonzero(live)[0]
+        out[:, sel] += _segment_accel(path, ts[sel], prev[sel])
+        back += 1
+    return out
+
+
+def _segment_accel(path: PathSegments, t: FloatArray, k: IntArray) -> FloatArray:
+    tau = t - path.starts[k]
+    rows = []
+    for p in (path.lin, path.ang):
+        t1 = p.t1[k]
+        t12 = t1 + p.t2[k]
+        # evaluate()'s rule: a1 in phase 1, a3 from t1 + t2 on, 0 before the start and after the end.
+        a = (tau < t1) * p.a1[k] + ((tau >= t12) & (tau < t12 + p.t3[k])) * p.a3[k]
+        a *= tau >= 0.0
+        rows.append(a)
+    a_lin, a_ang = rows
+    return np.stack([path.u[k, 0] * a_lin, path.u[k, 1] * a_lin, path.turn[k] * a_ang, a_lin, a_ang])
+
+
 def _add_segment(out: State, path: PathSegments, t: FloatArray, k: IntArray, *, remaining: bool) -> None:
     """Add segment ``k[i]``'s motion at time ``t[i]``. With ``remaining`` add only the part
     still to come (negative), for segments the base waypoint already counts as finished."""
@@ -184,16 +216,15 @@ def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
     b = breakpoints(path)
     p_starts = b[:-1]
     n_pieces = p_starts.shape[0]
-    # One exact evaluation at every piece start and every piece middle.
-    st = state_at(path, np.concatenate([p_starts, 0.5 * (p_starts + b[1:])]))
+    # Values and rates are continuous: take them exactly at each piece start. The second rate
+    # is constant on a piece but jumps at its ends: take it in the middle.
+    st = state_at(path, p_starts)
+    acc = accel_at(path, 0.5 * (p_starts + b[1:]))
     # Row layout: piece start, then (value, rate, second rate) of x, y, th, dist, ang.
     coef = np.empty((16, n_pieces))
     coef[0] = p_starts
-    for i, name in enumerate(State.NAMES):
-        # Values and rates are continuous: take them at the start. The second rate is constant
-        # on a piece but jumps at its ends: take it in the middle.
-        values = st.get(name)
-        coef[1 + i] = values[n_pieces : 2 * n_pieces] if i % 3 == 2 else values[:n_pieces]
+    coef[1:] = st.data
+    coef[3::3] = acc
     # Every profile is rest to rest and the last sample is at or after every segment's end:
     # it is the last waypoint at rest (the exact evaluation agrees to rounding).
     end = dict.fromkeys(State.NAMES, 0.0)

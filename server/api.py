@@ -76,7 +76,7 @@ def _pose(p: Any) -> dict[str, float] | None:
 
 def status_dict(svc: ConsoleService) -> dict[str, Any]:
     st = svc.status()
-    tel = svc.hardware.driver.status().telemetry
+    tel = svc.host.driver_status().telemetry
     return {
         "applied_duty": [d / 32767.0 for d in tel.duty] if tel is not None else None,
         "link": st.link,
@@ -326,7 +326,7 @@ def abort_run(run_id: int, request: Request, client: ClientId = "api") -> dict[s
         svc.db.get_run(run_id)
     except NotFound as exc:
         raise HTTPException(404, detail=str(exc)) from None
-    active = svc.loop.snapshot().run_id
+    active = svc.host.snapshot().run_id
     if active != run_id:
         raise HTTPException(409, detail=f"run {run_id} is not in progress")
     try:

@@ -16,9 +16,7 @@ from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 
-from planner.geometry import preset
 from server.api import router
-from server.hardware import build_hardware
 from server.security import install, load_or_create_token
 from server.service import ConsoleService
 from server.settings import Settings
@@ -38,13 +36,11 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         db = open_database(settings.db)
-        hardware = None
         page = None
         service = None
         try:
-            hardware = build_hardware(settings, preset(settings.geometry))
             host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
-            service = ConsoleService(settings, db, hardware, api_base=f"http://{host}:{settings.http_port}")
+            service = ConsoleService(settings, db, api_base=f"http://{host}:{settings.http_port}")
             service.access_token = token
             service.start()
             app.state.service = service
@@ -61,15 +57,15 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 viser_url = f"http://{host}:{page.port}/" if page else "(viser disabled)"
                 print(f"omniball console: {viser_url}", flush=True)
                 print(f"API docs:         http://{host}:{settings.http_port}/docs", flush=True)
-                print(f"robot:            {settings.robot.value} on {hardware.device}", flush=True)
+                print(f"robot:            {settings.robot.value} on {service.host.device}", flush=True)
         except Exception as exc:
             eprint(f"error: cannot start the console: {exc}")
-            _shutdown(page, service, hardware, db)
+            _shutdown(page, service, db)
             raise
         try:
             yield
         finally:
-            _shutdown(page, service, hardware, db)
+            _shutdown(page, service, db)
 
     app = FastAPI(title="omniball console API", version="0.1.0", lifespan=lifespan)
     install(app, settings, token)
@@ -103,12 +99,11 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
     return app
 
 
-def _shutdown(page: object, service: ConsoleService | None, hardware: object, db: object) -> None:
+def _shutdown(page: object, service: ConsoleService | None, db: object) -> None:
     """Stop in reverse order of start; each step runs even if an earlier one fails."""
     steps = [
         getattr(page, "stop", None),
         getattr(service, "close", None),
-        getattr(hardware, "close", None),
         getattr(db, "close", None),
     ]
     for step in steps:

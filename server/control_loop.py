@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-from drivers.pose_source import PoseSource
 
 from drivers.motor_driver import LinkState, MotorDriver
+from drivers.pose_source import PoseSource
 from drivers.protocol import ControllerState
 from planner.geometry import DriveGeometry, mix
 from planner.limiter import limit_twist
@@ -121,6 +121,8 @@ class ControlLoop:
         self._last_fault: str | None = None
         self._stale_since: float | None = None
         self._period_errors: list[float] = []
+        self._jog_probe = False
+        self._jog_writes: list[float] = []
         self._finisher = _Finisher()
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -146,6 +148,11 @@ class ControlLoop:
                 raise LoopBusy("cannot change the geometry while the robot is moving")
             self._geometry = geometry
             self._duty = (0.0,) * geometry.motor_count
+
+    def jog_write_times_s(self) -> list[float]:
+        """Clock times (s) at which a jog from rest first wrote a non-zero setpoint."""
+        with self._lock:
+            return list(self._jog_writes)
 
     def period_errors_s(self) -> list[float]:
         """Absolute period errors of the recent ticks (s), for benchmarks."""
@@ -180,10 +187,13 @@ class ControlLoop:
         with self._lock:
             if self._mode is not LoopMode.JOG:
                 return False
+            was_zero = self._jog_target == Twist2D(0.0, 0.0, 0.0)
             self._jog_target = Twist2D(
                 vx * lim.linear.max_speed, vy * lim.linear.max_speed, wz * lim.angular.max_speed
             )
             self._jog_last_msg = self._clock()
+            if was_zero and self._jog_target != Twist2D(0.0, 0.0, 0.0):
+                self._jog_probe = True
             return True
 
     def jog_release(self) -> None:
@@ -288,6 +298,11 @@ class ControlLoop:
             self._driver.stop()
         else:
             self._driver.send_duty(duty)
+            if self._jog_probe and any(d != 0.0 for d in duty):
+                # Latency probe for the benchmark: when a jog from rest first reaches the wire.
+                self._jog_probe = False
+                self._jog_writes.append(self._clock())
+                del self._jog_writes[:-1000]
         sample = self._pose.latest()
         status = self._driver.status()
         with self._lock:

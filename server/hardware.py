@@ -3,23 +3,27 @@ firmware emulator with the simulated robot on a pty. Both use the same ``SerialM
 
 from __future__ import annotations
 
+import itertools
+import os
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from drivers.pose_source import PoseSample, PoseSource
-from drivers.sim.camera import SimulatedCamera
-from drivers.sim.plant import SimulatedRobot
-
 from drivers.motor_driver import MotorDriver
+from drivers.pose_source import PoseSample, PoseSource
 from drivers.serial_driver import SerialMotorDriver
+from drivers.sim.camera import SimulatedCamera
 from drivers.sim.firmware import FirmwareEmulator
+from drivers.sim.plant import SimulatedRobot
 from drivers.sim.pty_link import PtyFirmware
 from drivers.sim.truth import TruthParams, truth_preset
 from planner.geometry import DriveGeometry
 from server.inputs import load_json_file
 from server.settings import RobotKind, Settings
+
+_SIM_IDS = itertools.count()
 
 
 class NoPoseSource:
@@ -80,7 +84,8 @@ def build_hardware(settings: Settings, geometry: DriveGeometry) -> Hardware:
         truth = load_truth(settings)
         robot = SimulatedRobot(truth, motor_count=geometry.motor_count)
         emulator = FirmwareEmulator(robot, seed=settings.seed)
-        link = str(Path(settings.db).with_suffix(".pty"))
+        # A stable name for this process's emulator, so a replug re-points it (tests use that).
+        link = str(Path(tempfile.gettempdir()) / f"omniball-sim-{os.getpid()}-{next(_SIM_IDS)}.pty")
         firmware = PtyFirmware(emulator, baudrate=settings.baud, link_path=link)
         firmware.start()
         driver = SerialMotorDriver(

@@ -7,9 +7,9 @@ from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
-from drivers.pose_source import PoseSample
 
 from drivers.motor_driver import DriverStatus, LinkState
+from drivers.pose_source import PoseSample
 from planner.plan import Plan
 from planner.state import Pose2D, Twist2D, wrap_angle
 

@@ -13,7 +13,7 @@ import json
 import math
 import secrets
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -25,9 +25,9 @@ from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import Plan, WaypointMode, plan_path
 from planner.waypoints import Waypoint, waypoints_from_json
-from server.control_loop import ControlLoop, EndStatus, LoopBusy
-from server.hardware import Hardware
-from server.metrics import RunRecorder
+from server.control_host import ControlHost, ProcessHost, ThreadHost
+from server.control_loop import EndStatus, LoopBusy
+from server.metrics import sample_columns
 from server.ownership import NotOwnerError, Ownership
 from server.settings import Settings
 from server.storage import Database, EventKind, NotFound, Provenance, RunKind, RunStatus, StorageError
@@ -58,10 +58,9 @@ def _wp_json(waypoints: Sequence[Waypoint]) -> list[dict[str, float]]:
 class ConsoleService:
     """See module docstring. ``api_base`` is the HTTP base URL the browser can reach."""
 
-    def __init__(self, settings: Settings, db: Database, hardware: Hardware, *, api_base: str) -> None:
+    def __init__(self, settings: Settings, db: Database, *, api_base: str) -> None:
         self.settings = settings
         self.db = db
-        self.hardware = hardware
         self._api_base = api_base.rstrip("/")
         self._lock = threading.RLock()
         self._secret = secrets.token_bytes(32)
@@ -74,14 +73,9 @@ class ConsoleService:
         self._message = ""
         self._last_link: LinkState | None = None
         self.ownership = Ownership(self._ownership_event)
-        lim = self.jog_limits()
-        self.loop = ControlLoop(
-            hardware.driver,
-            hardware.pose_source,
-            self._geometry,
-            lim,
-            self._run_finished,
-            rate_hz=settings.loop_hz,
+        host_cls = ProcessHost if settings.control == "process" else ThreadHost
+        self.host: ControlHost = host_cls(
+            settings, self._geometry, self.jog_limits(), self._rows, self._run_finished
         )
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -90,11 +84,14 @@ class ConsoleService:
         interrupted = self.db.mark_interrupted_runs()
         for rid in interrupted:
             self.db.add_event(EventKind.RUN, {"status": "interrupted"}, run_id=rid)
-        self.loop.start()
+        self.host.start()
 
     def close(self) -> None:
-        self.loop.stop()
+        self.host.stop()
         self.db.flush_samples()
+
+    def _rows(self, run_id: int, block: npt.NDArray[np.float64]) -> None:
+        self.db.append_samples(run_id, block)
 
     # -- setup helpers -----------------------------------------------------------------------
 
@@ -122,8 +119,8 @@ class ConsoleService:
     # -- status ------------------------------------------------------------------------------
 
     def status(self) -> ConsoleStatus:
-        snap = self.loop.snapshot()
-        drv = self.hardware.driver.status()
+        snap = self.host.snapshot()
+        drv = self.host.driver_status()
         if drv.link is not self._last_link:
             if self._last_link is not None:
                 kind = EventKind.LINK_UP if drv.link is LinkState.CONNECTED else EventKind.LINK_DOWN
@@ -170,7 +167,7 @@ class ConsoleService:
         if g.motor_count != self._geometry.motor_count:
             raise Rejected(f"geometry = {name!r}: the controller drives {self._geometry.motor_count} motors")
         try:
-            self.loop.set_geometry(g)
+            self.host.set_geometry(g)
         except LoopBusy as exc:
             raise Busy(str(exc)) from None
         with self._lock:
@@ -230,7 +227,7 @@ class ConsoleService:
         kind: RunKind = RunKind.PLAN,
     ) -> int:
         self._require_owner(client)
-        if self.loop.snapshot().estopped:
+        if self.host.snapshot().estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
         if path_id is not None:
             try:
@@ -248,7 +245,7 @@ class ConsoleService:
             try:
                 run = self.db.start_run(
                     kind,
-                    sample_columns=RunRecorder(self._geometry.motor_count, lambda _r: None, None).columns,
+                    sample_columns=sample_columns(self._geometry.motor_count),
                     path_id=path_id,
                     path_version=path_version,
                     param_set_id=active.id if active else None,
@@ -263,58 +260,44 @@ class ConsoleService:
                 )
             except StorageError as exc:
                 raise Busy(str(exc)) from None
-            recorder = RunRecorder(self._geometry.motor_count, self._sink(run.id), plan)
             try:
-                self.loop.start_plan(plan, run.id, recorder, kind=kind.value)
+                self.host.start_plan(plan, run.id, kind.value)
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {"error": 1.0})
                 raise Busy(str(exc)) from None
         self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
         return run.id
 
-    def _sink(self, run_id: int) -> Callable[[npt.NDArray[np.float64]], None]:
-        def append(row: npt.NDArray[np.float64]) -> None:
-            self.db.append_samples(run_id, row)
-
-        return append
-
     def _arm(self) -> None:
-        drv = self.hardware.driver
-        st = drv.status()
         try:
-            if st.state is not None and st.state.name in ("FAULT", "ESTOP"):
-                drv.clear_fault()
-            if not st.armed_since_connect or (st.state is not None and st.state.name != "ARMED"):
-                drv.arm()
+            self.host.arm()
         except Exception as exc:
             raise Busy(f"cannot arm the controller: {exc}") from None
 
-    def _run_finished(
-        self, run_id: int, status: EndStatus, metrics: dict[str, float], _rec: RunRecorder
-    ) -> None:
+    def _run_finished(self, run_id: int, status: EndStatus, metrics: dict[str, float]) -> None:
         clean = {k: v for k, v in metrics.items() if math.isfinite(v)}
         try:
             self.db.finish_run(run_id, _END_TO_STATUS[status], clean)
             self.db.add_event(EventKind.RUN, {"status": status.value}, run_id=run_id)
             if status is EndStatus.FAULTED:
-                self.db.add_event(EventKind.FAULT, {"detail": self.loop.snapshot().last_fault}, run_id=run_id)
+                self.db.add_event(EventKind.FAULT, {"detail": self.host.snapshot().last_fault}, run_id=run_id)
         finally:
             with self._lock:
                 self._last_run_id = run_id
 
     def abort_run(self, client: str) -> None:
         self._require_owner(client)
-        if not self.loop.abort():
+        if not self.host.abort():
             raise Rejected("no run is in progress")
 
     def estop(self, client: str) -> None:
-        self.loop.estop()
+        self.host.estop()
         self.db.add_event(EventKind.ESTOP, {"client": client})
 
     def clear_estop(self, client: str) -> None:
         self._require_owner(client)
         try:
-            self.loop.clear_estop()
+            self.host.clear_estop()
         except Exception as exc:
             raise Busy(f"cannot clear the e-stop: {exc}") from None
         self.db.add_event(EventKind.ESTOP_CLEAR, {"client": client})
@@ -324,11 +307,11 @@ class ConsoleService:
             if not (isinstance(v, int | float) and math.isfinite(v) and -1.0 <= v <= 1.0):
                 raise Rejected(f"{name} = {v!r}: must be a number in [-1, 1]")
         self._require_owner(client)
-        if self.loop.jog(vx, vy, wz):
+        if self.host.jog(vx, vy, wz):
             return
         if vx == 0 and vy == 0 and wz == 0:
             return
-        snap = self.loop.snapshot()
+        snap = self.host.snapshot()
         if snap.estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
         if snap.run_id is not None:
@@ -339,24 +322,23 @@ class ConsoleService:
             try:
                 run = self.db.start_run(
                     RunKind.JOG,
-                    sample_columns=RunRecorder(self._geometry.motor_count, lambda _r: None, None).columns,
+                    sample_columns=sample_columns(self._geometry.motor_count),
                     param_set_id=active.id if active else None,
                     geometry_id=self._geometry_id,
                     meta={"client": client},
                 )
             except StorageError as exc:
                 raise Busy(str(exc)) from None
-            recorder = RunRecorder(self._geometry.motor_count, self._sink(run.id), None)
             try:
-                self.loop.start_jog(run.id, recorder, self.active_params().params)
+                self.host.start_jog(run.id, self.active_params().params)
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {})
                 raise Busy(str(exc)) from None
-        self.loop.jog(vx, vy, wz)
+        self.host.jog(vx, vy, wz)
 
     def jog_release(self, client: str) -> None:
         if self.ownership.is_owner(client):
-            self.loop.jog_release()
+            self.host.jog_release()
 
     # -- ownership ---------------------------------------------------------------------------
 

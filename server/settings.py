@@ -43,6 +43,8 @@ class Settings:
     jog_max_speed_deg_s: float = 60.0
     seed: int = 0
     viser: bool = True
+    #: "process": the control loop runs in a child process (no GIL jitter); "thread": in-process.
+    control: str = "process"
 
     def validated(self) -> Settings:
         s = replace(self, robot=_enum("robot", self.robot, RobotKind))
@@ -75,6 +77,8 @@ class Settings:
             v = getattr(s, name)
             if not (isinstance(v, int | float) and 0 < v < 1e4):
                 raise SettingsError(f"{name} = {v!r}: must be > 0 and < 10000")
+        if s.control not in ("process", "thread"):
+            raise SettingsError(f"control = {s.control!r}: must be 'process' or 'thread'")
         if not s.db:
             raise SettingsError("db = '': must be a file path")
         return s

@@ -198,6 +198,44 @@ def test_click_adds_waypoints_path_and_preview(console: Any) -> None:
     _shot(page, "1-waypoints")
 
 
+def _drag(page: Any, start_m: tuple[float, float], end_m: tuple[float, float]) -> None:
+    a, b = page.evaluate(PROJECT_JS, [list(start_m), list(end_m)])
+    page.mouse.move(*a)
+    page.mouse.down()
+    for k in range(1, 9):
+        page.mouse.move(a[0] + (b[0] - a[0]) * k / 8, a[1] + (b[1] - a[1]) * k / 8)
+        time.sleep(0.05)
+    page.mouse.up()
+
+
+def test_drag_moves_waypoint_updates_preview_and_undo_restores(console: Any) -> None:
+    page = console
+    total = page.locator("p", has_text="Total time")
+    before = total.inner_text()
+    x, y = CLICKS_M[2]
+    moved: tuple[float, float] | None = None
+    # Grab the gizmo's x arrow (it starts a little off the handle's centre); a miss orbits the
+    # camera instead, which is harmless because positions are re-projected every time.
+    for grab in (0.3, 0.22, 0.36):
+        _drag(page, (x + grab, y), (x + grab + 0.6, y))
+        time.sleep(1.0)
+        xy = _node_xy(page, "/wp/2")
+        if xy is not None and xy[0] > x + 0.2:
+            moved = xy
+            break
+    assert moved is not None, "dragging the x arrow of waypoint 2 did not move it"
+    assert abs(moved[1] - y) < 0.02  # the x arrow moves along x only
+    _wait(lambda: total.inner_text() != before, 10.0, "the preview to follow the drag")
+    _shot(page, "1b-dragged")
+    _tab(page, "Path")
+    row = page.locator("tr").filter(has=page.locator("td", has_text=re.compile(r"^2$")))
+    _wait(lambda: abs(float(row.first.locator("td").nth(1).inner_text()) - moved[0]) < 0.01, 10.0, "table")
+    page.get_by_role("button", name="Undo last edit").click()
+    _wait(lambda: (p := _node_xy(page, "/wp/2")) is not None and math.dist(p, (x, y)) < 0.08, 10.0, "undo")
+    _tab(page, "Run")
+    _wait(lambda: total.inner_text() == before, 10.0, "the preview to return after undo")
+
+
 def test_run_moves_robot_and_lists_run(server: ServerProc, console: Any) -> None:
     page = console
     start = _pose(server)

@@ -380,7 +380,7 @@ def test_garble_and_drop_are_deterministic_and_caught() -> None:
     r = FrameReader()
     msgs = r.feed(a)
     assert 0 < len(msgs) < 50 and r.frames_bad > 0
-    assert FrameReader().feed(clean) and len(FrameReader().feed(clean)) == 50
+    assert len(FrameReader().feed(clean)) == 50
 
 
 def test_full_garble_lets_nothing_through_and_rx_garble_blocks_commands() -> None:
@@ -403,6 +403,19 @@ def test_silent_and_delay() -> None:
     h.tick(0.049)
     assert not [m for m in h.drain() if isinstance(m, Ack)]
     assert [m for m in h.tick(0.002) if isinstance(m, Ack)]
+
+
+def test_wire_limited_output_supersedes_stale_telemetry_but_keeps_replies() -> None:
+    h = make()
+    h.emu.advance(0.045)  # telemetry at 10..40 ms is queued, untaken
+    h.emu.receive(encode(Command(1, C.HELLO)), 0.045)
+    h.emu.advance(0.055)  # one more telemetry at 50 ms, after the ACK
+    first = h.reader.feed(h.emu.take_output(max_bytes=1))  # at least one whole frame
+    rest = h.reader.feed(h.emu.take_output(max_bytes=1000))
+    assert [type(m) for m in first + rest] == [Ack, Telemetry]  # the ACK is never dropped
+    assert isinstance(rest[0], Telemetry) and rest[0].time_us == 50_000  # only the newest
+    assert h.emu.counters.telemetry_superseded == 4
+    assert h.emu.take_output(max_bytes=1000) == b""
 
 
 def test_reset_mid_frame_truncates_and_latches_reset() -> None:
@@ -482,6 +495,11 @@ class FirmwareMachine(RuleBasedStateMachine):
                 self.enabled_sent.add(duty)
                 assert self.h.emu.applied_duty_counts == duty
         assert self.h.emu.last_seq == self.accepted
+
+    @rule(duty=st.tuples(*[st.integers(-32767, 32767).filter(bool)] * 4))
+    def drive(self, duty: tuple[int, ...]) -> None:
+        """A fresh enabled setpoint (the common case, so non-zero duty is reached often)."""
+        self.setpoint(True, duty, 1)
 
     @rule(dt_ms=st.one_of(st.integers(0, 30), st.integers(0, 300)))
     def advance(self, dt_ms: int) -> None:

@@ -22,7 +22,7 @@ from planner.geometry import preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import MAX_SAMPLES, Plan, WaypointMode, build_segments, plan_path
 from planner.profile import ProfileCase, solve_min_time
-from planner.sampler import state_at
+from planner.sampler import breakpoints, state_at
 from planner.waypoints import Waypoint, waypoints_from_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -194,6 +194,12 @@ def test_sampled_plan_equals_exact_evaluation(
         (plan.angle_rad, exact.get("ang")),
     ):
         assert np.allclose(mine, theirs, rtol=0.0, atol=1e-10)
+    # Accelerations jump at phase boundaries: compare away from them (a sample exactly on one
+    # may fall either side by an ulp of τ).
+    b = breakpoints(path)
+    near = np.abs(np.asarray(plan.t)[:, None] - b[None, :]).min(axis=1) < 1e-9
+    for mine, name in ((plan.ax_world, "ax"), (plan.ay_world, "ay"), (plan.alpha, "al")):
+        assert np.allclose(mine[~near], exact.get(name)[~near], rtol=0.0, atol=1e-12)
     c, s = np.cos(exact.get("th")), np.sin(exact.get("th"))
     assert np.allclose(plan.vx, c * exact.get("vx") + s * exact.get("vy"), atol=1e-10)
     assert np.allclose(plan.vy, c * exact.get("vy") - s * exact.get("vx"), atol=1e-10)

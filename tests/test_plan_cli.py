@@ -135,6 +135,8 @@ BAD_INPUTS: list[tuple[str, dict[str, str], list[str], str]] = [
     ("NaN", {"w.json": TWO.replace('"x_m": 1', '"x_m": NaN')}, ["{tmp}/w.json"], "NaN"),
     ("Infinity", {"w.json": TWO.replace('"x_m": 1', '"x_m": Infinity')}, ["{tmp}/w.json"], "Infinity"),
     ("inf by overflow", {"w.json": TWO.replace('"x_m": 1', '"x_m": 1e400')}, ["{tmp}/w.json"], "x_m"),
+    # A 401-digit JSON integer parses to a Python int too large for a float.
+    ("huge integer", {"w.json": TWO.replace('"x_m": 1', '"x_m": 1' + "0" * 400)}, ["{tmp}/w.json"], "x_m"),
     ("missing field", {"w.json": TWO.replace('"y_m": 0, ', "", 1)}, ["{tmp}/w.json"], "waypoints[0].y_m"),
     (
         "one waypoint",

@@ -342,7 +342,7 @@ FIELDS = [
     ("angular", "accel_deg_s2"),
     ("angular", "decel_deg_s2"),
 ]
-BAD_VALUES = [0, 0.0, -1.0, math.nan, math.inf, -math.inf, True, False, "1.0", None]
+BAD_VALUES = [0, 0.0, -1.0, math.nan, math.inf, -math.inf, True, False, "1.0", None, 10**400, [1.0]]
 
 
 @pytest.mark.parametrize(("section", "key"), FIELDS)

@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 
 from drivers.protocol import ControllerState
-from planner.geometry import preset
 from planner.plan import WaypointMode
 from planner.waypoints import waypoints_from_json
-from server.hardware import Hardware, build_hardware
+from server.control_host import ThreadHost
+from server.hardware import Hardware
 from server.service import ConsoleService
 from server.settings import Settings
 from server.storage import open_database
@@ -26,16 +26,16 @@ LINE = waypoints_from_json(json.loads((ROOT / "examples" / "line_3m.json").read_
 
 @pytest.fixture
 def console(tmp_path: Path) -> Iterator[tuple[ConsoleService, Hardware]]:
-    settings = Settings(db=str(tmp_path / "svc.db")).validated()
+    # The thread host runs the same loop in-process, so the test can watch the emulator.
+    settings = Settings(db=str(tmp_path / "svc.db"), control="thread").validated()
     db = open_database(settings.db)
-    hw = build_hardware(settings, preset(settings.geometry))
-    svc = ConsoleService(settings, db, hw, api_base="http://127.0.0.1:1")
+    svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
+    assert isinstance(svc.host, ThreadHost)
     svc.start()
     try:
-        yield svc, hw
+        yield svc, svc.host.hardware
     finally:
         svc.close()
-        hw.close()
         db.close()
 
 
@@ -75,6 +75,6 @@ def test_link_loss_mid_run_ends_faulted_and_keeps_samples(console: tuple[Console
     kinds = [e.kind.value for e in svc.db.list_events(run_id=run_id)]
     assert "fault" in kinds
     hw.firmware.replug()
-    assert wait_for(lambda: hw.driver.status().link.value == "connected", 5.0)
+    assert wait_for(lambda: svc.host.driver_status().link.value == "connected", 5.0)
     # After a reconnect nothing moves until re-armed: the controller rebooted DISARMED.
     assert hw.firmware.emulator.state is ControllerState.DISARMED

@@ -52,7 +52,8 @@ class ParamsPanel:
         self.active = gui.add_markdown("")
         self.inputs: dict[str, viser.GuiNumberHandle[float]] = {}
         for label, field in FIELDS:
-            self.inputs[field] = session.owned(gui.add_number(label, 1.0, step=0.01))
+            step = 0.001 if field.startswith("linear.") else 0.01  # shows 1.143 m/s, 43.82 °/s²
+            self.inputs[field] = session.owned(gui.add_number(label, 1.0, step=step))
         self.name = session.owned(gui.add_text("Version name", ""))
         self.save = session.owned(gui.add_button("Save as new version", icon=viser.Icon.DEVICE_FLOPPY))
         session.on_click(self.save, self._save, "Parameters refused")

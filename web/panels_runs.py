@@ -95,7 +95,7 @@ class RunsPanel:
         self._robot_measured = add_robot(scene, "/replay/robot_measured", geometry, MEASURED_COLOUR, 0.8)
         self._nodes += [self._robot_planned, self._robot_measured]
         duration = trace_duration_s(trace)
-        self.time.max = max(duration, 0.05)
+        self.time.max = max(round(duration, 2), 0.05)
         set_value(self.time, 0.0)
         self.time.disabled = self.play.disabled = self.clear.disabled = False
         same = [k for k, r in self._runs.items() if r.path_name == run.path_name and r.run_id != run.run_id]

@@ -107,6 +107,21 @@ def _bind_click(
     return handler
 
 
+#: Pose changes below these are not sent (each send makes every browser render a frame).
+POSE_EPS_M = 5e-4
+POSE_EPS_RAD = math.radians(0.05)
+
+
+def moved(before: Pose2D | None, after: Pose2D) -> bool:
+    """True if ``after`` differs from ``before`` by more than the send thresholds."""
+    if before is None:
+        return True
+    return (
+        math.hypot(after.x_m - before.x_m, after.y_m - before.y_m) > POSE_EPS_M
+        or abs(after.heading_rad - before.heading_rad) > POSE_EPS_RAD
+    )
+
+
 def set_pose(handle: viser.SceneNodeHandle, pose: Pose2D) -> None:
     handle.position = (pose.x_m, pose.y_m, 0.0)
     handle.wxyz = wxyz_from_yaw(pose.heading_rad)
@@ -148,6 +163,8 @@ class SceneView:
             "/path/measured", np.zeros((1, 2, 3)), MEASURED_COLOUR, thickness=3.0, thickness_units="screen"
         )
         self.measured.visible = False
+        self._robot_pose: Pose2D | None = None
+        self._ghost_pose: Pose2D | None = None
         self.handles: list[viser.TransformControlsHandle] = []
         self._balls: list[viser.IcosphereHandle] = []
         self._selected: int | None = None
@@ -156,6 +173,7 @@ class SceneView:
         """Redraw robot and ghost for another ball layout."""
         self.geometry = geometry
         pose_pos, pose_wxyz, ghost_visible = self.robot.position, self.robot.wxyz, self.ghost.visible
+        self._ghost_pose = None
         self.robot.remove()
         self.ghost.remove()
         self.robot = add_robot(self._scene, "/robot", geometry, ROBOT_COLOUR, None)
@@ -164,7 +182,8 @@ class SceneView:
         self.ghost.visible = ghost_visible
 
     def show_robot(self, pose: Pose2D | None) -> None:
-        if pose is not None:
+        if pose is not None and moved(self._robot_pose, pose):
+            self._robot_pose = pose
             set_pose(self.robot, pose)
 
     def show_ghost(self, pose: Pose2D | None) -> None:
@@ -172,7 +191,9 @@ class SceneView:
             if self.ghost.visible:
                 self.ghost.visible = False
             return
-        set_pose(self.ghost, pose)
+        if moved(self._ghost_pose, pose):
+            self._ghost_pose = pose
+            set_pose(self.ghost, pose)
         if not self.ghost.visible:
             self.ghost.visible = True
 

@@ -251,6 +251,10 @@ class TxQueue:
             chunks.append(self._injector.corrupt_tx(frame))
         return b"".join(chunks)
 
+    def next_release_s(self, now_s: float) -> float:
+        """When the next frame held back by the reply delay becomes due; inf if none."""
+        return next((p.release_s for p in self._q if p.release_s > now_s), math.inf)
+
     def clear(self) -> None:
         """Forget every queued frame (power loss)."""
         self._q.clear()

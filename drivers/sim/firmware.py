@@ -226,6 +226,15 @@ class FirmwareEmulator(FaultCommands):
             now = self._now_s if self._now_s is not None else -math.inf
             return self._tx.take(now, max_bytes)
 
+    def next_event_s(self) -> float:
+        """The earliest time at which advance() has work: telemetry, the watchdog deadline or
+        a delayed frame coming due (a real-time driver sleeps until then)."""
+        with self._lock:
+            if self._now_s is None:
+                return -math.inf
+            t_tel = self._boot_s + self._tel_index * self._period_s
+            return min(t_tel, self._watchdog_deadline_s(), self._tx.next_release_s(self._now_s))
+
     # --- runtime fault commands (inject_garble & co. come from FaultCommands) ----------
     def inject_fault(self, fault: Fault) -> None:
         """Latch `fault` (e.g. OVERCURRENT) as if the hardware raised it: FAULT, duty zero."""

@@ -33,6 +33,7 @@ from drivers.sim.firmware import FirmwareEmulator, NullPlant, Plant
 
 BITS_PER_BYTE = 10
 """8N1: start bit, 8 data bits, stop bit."""
+_PACING_GRANULE_S = 0.0005  # bytes due within this are written together (fewer wake-ups)
 
 
 class _WirePacer:
@@ -85,7 +86,9 @@ class PtyFirmware:
     tx_fifo_bytes models the controller's UART TX FIFO: whole frames are pulled from the
     emulator only while it has room (at least one frame at a time), so at a low baud rate
     the emulator drops stale telemetry rather than delaying ACKs behind it.
-    poll_interval_s bounds how late the emulator's time (watchdog, telemetry) runs.
+    The thread sleeps until the emulator's next event (telemetry, watchdog deadline, delayed
+    reply), the next byte's wire time or host input; poll_interval_s bounds the sleep, and
+    so how long unplug()/replug()/stop() wait for the thread.
     """
 
     def __init__(
@@ -95,7 +98,7 @@ class PtyFirmware:
         baudrate: int = 115200,
         link_path: str | None = None,
         tx_fifo_bytes: int = 16,
-        poll_interval_s: float = 0.001,
+        poll_interval_s: float = 0.01,
     ) -> None:
         if not (isinstance(baudrate, int) and 300 <= baudrate <= 20_000_000):
             raise ValueError(f"baudrate={baudrate!r}: must be an int in 300..20000000")
@@ -130,7 +133,8 @@ class PtyFirmware:
         """Create the pty (and symlink) and start the I/O thread."""
         if self._thread is not None:
             raise RuntimeError("PtyFirmware.start: already started")
-        self._plug()
+        if self._master is None:  # replug() before start() already made one
+            self._plug()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="pty-firmware", daemon=True)
         self._thread.start()
@@ -263,8 +267,15 @@ class PtyFirmware:
 
     def _iterate(self) -> None:
         now = time.monotonic()
-        wait = min(self._poll_s, self._tx.next_due_s() - now, self._rx.next_due_s() - now)
-        wait = max(0.0, wait)
+        # Sleep until the next thing to do: an emulator event, a byte's wire time (in
+        # granules, not per byte), or the poll bound for ops and stop().
+        t_next = min(
+            now + self._poll_s,
+            self.emulator.next_event_s(),
+            max(self._tx.next_due_s(), now + _PACING_GRANULE_S),
+            max(self._rx.next_due_s(), now + _PACING_GRANULE_S),
+        )
+        wait = max(0.0, t_next - now)
         master = self._master
         if master is None:
             time.sleep(wait)

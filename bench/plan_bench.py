@@ -134,6 +134,7 @@ def reference_plan(
         heading += dth
         start += advance
     total = max(s[1] for s in segs)
+    latest_end = list(itertools.accumulate((s[1] for s in segs), max))
     n = math.floor(total / dt * (1.0 + 1e-12))
     times = [i * dt for i in range(n + 1)]
     if total - n * dt > 1e-9 * dt:
@@ -166,12 +167,14 @@ def reference_plan(
         x, y, th = x + ux * s, y + uy * s, th + sg * r
         vxw, vyw, wz = ux * v, uy * v, sg * w
         j = k - 1
-        while blend and j >= 0 and t < segs[j][1]:
-            p0, _, _, _, _, pux, puy, psg, plin, pang = segs[j]
-            s, v, _a = _at(plin, t - p0)
-            r, w, _al = _at(pang, t - p0)
-            x, y, th = x + pux * (s - plin.d), y + puy * (s - plin.d), th + psg * (r - pang.d)
-            vxw, vyw, wz = vxw + pux * v, vyw + puy * v, wz + psg * w
+        # Earlier segments still slowing down; a short one may end before a longer one.
+        while blend and j >= 0 and t < latest_end[j]:
+            p0, p_end, _, _, _, pux, puy, psg, plin, pang = segs[j]
+            if t < p_end:
+                s, v, _a = _at(plin, t - p0)
+                r, w, _al = _at(pang, t - p0)
+                x, y, th = x + pux * (s - plin.d), y + puy * (s - plin.d), th + psg * (r - pang.d)
+                vxw, vyw, wz = vxw + pux * v, vyw + puy * v, wz + psg * w
             j -= 1
         c, sn = cos(th), sin(th)
         vx, vy = c * vxw + sn * vyw, c * vyw - sn * vxw

@@ -11,6 +11,7 @@ and mixes each block while it is still in cache. The last sample is the end stat
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -88,18 +89,34 @@ def state_at(path: PathSegments, ts: FloatArray) -> State:
         ("ang", path.cum_ang),
     ):
         out.get(name)[:] += base[idx]
-    back = 1
-    while path.blend:
-        prev = idx - back
-        live = (prev >= 0) & (ts < path.ends[np.maximum(prev, 0)])
-        if not live.any():
-            break
-        sel = np.nonzero(live)[0]
+    for sel, prev in _live_earlier(path, ts, idx):
         part = State(sel.shape[0])
-        _add_segment(part, path, ts[sel], prev[sel], remaining=True)
+        _add_segment(part, path, ts[sel], prev, remaining=True)
         out.data[:, sel] += part.data
-        back += 1
     return out
+
+
+def _live_earlier(path: PathSegments, ts: FloatArray, idx: IntArray) -> Iterator[tuple[IntArray, IntArray]]:
+    """In blend mode, (samples, segment) pairs of segments before the base one still moving.
+
+    A short segment can end before an earlier, longer one has finished slowing down, so the
+    search goes back until no segment at or before ``prev`` ends after ``t`` (the running
+    maximum of the end times), not just until the first finished one.
+    """
+    if not path.blend:
+        return
+    latest_end = np.maximum.accumulate(path.ends)
+    back = 1
+    while True:
+        prev = idx - back
+        safe = np.maximum(prev, 0)
+        maybe = (prev >= 0) & (ts < latest_end[safe])
+        if not maybe.any():
+            return
+        sel = np.nonzero(maybe & (ts < path.ends[safe]))[0]
+        if sel.shape[0]:
+            yield sel, prev[sel]
+        back += 1
 
 
 def accel_at(path: PathSegments, ts: FloatArray) -> FloatArray:
@@ -108,15 +125,8 @@ def accel_at(path: PathSegments, ts: FloatArray) -> FloatArray:
     k_max = path.starts.shape[0] - 1
     idx = np.clip(np.searchsorted(path.starts, ts, side="right") - 1, 0, k_max)
     out = _segment_accel(path, ts, idx)
-    back = 1
-    while path.blend:
-        prev = idx - back
-        live = (prev >= 0) & (ts < path.ends[np.maximum(prev, 0)])
-        if not live.any():
-            break
-        sel = np.nonzero(live)[0]
-        out[:, sel] += _segment_accel(path, ts[sel], prev[sel])
-        back += 1
+    for sel, prev in _live_earlier(path, ts, idx):
+        out[:, sel] += _segment_accel(path, ts[sel], prev)
     return out
 
 

@@ -127,6 +127,20 @@ def check_stop_plan_per_dof(plan: Plan, wps: list[Waypoint], params: MotionParam
         assert np.all(np.abs(dpos - trap) <= (lim.accel + lim.decel) * dt * dt / 4.0 + 1e-12)
 
 
+def check_samples_integrate(plan: Plan, params: MotionParams) -> None:
+    """Every step of the pose is the trapezoid of the sampled rates, up to the kink error: the
+    plan never jumps, whatever overlaps (blend) or phase boundaries fall between two samples."""
+    dt = np.diff(plan.t)
+    for pos, rate, lim in (
+        (plan.x, plan.vx_world, params.linear),
+        (plan.y, plan.vy_world, params.linear),
+        (plan.theta, plan.wz, params.angular),
+    ):
+        # Up to a few overlapping segments, each contributing kinks of at most a⁺ + a⁻.
+        bound = 4.0 * (lim.accel + lim.decel) * dt * dt + 1e-12
+        assert np.all(np.abs(np.diff(pos) - 0.5 * (rate[1:] + rate[:-1]) * dt) <= bound)
+
+
 def check_time_sync(plan: Plan, params: MotionParams) -> None:
     tab = plan.table
     lin, ang = tab.linear, tab.angular
@@ -166,6 +180,7 @@ def test_blend_plan_ends_on_target_at_rest_and_is_not_longer(
     blend = plan_path(wps, params, DIAMOND, 0.01, WaypointMode.BLEND)
     stop = plan_path(wps, params, DIAMOND, 0.01, WaypointMode.STOP)
     check_ends_on_target(blend, wps)
+    check_samples_integrate(blend, params)
     assert blend.duration_s <= stop.duration_s + 1e-12
     assert blend.distance_m[-1] == pytest.approx(stop.distance_m[-1], abs=TOL)
     assert blend.angle_rad[-1] == pytest.approx(stop.angle_rad[-1], abs=TOL)
@@ -285,6 +300,28 @@ def test_tiny_move_and_zero_move() -> None:
     assert same.duration_s == 0.0 and same.sample_count == 1
     assert (same.x[0], same.y[0], same.theta[0]) == (1.0, 2.0, 0.5)
     assert same.segments[0].linear.case is ProfileCase.NONE
+
+
+def test_blend_short_segment_inside_a_longer_deceleration() -> None:
+    # 1 rad turn (decelerating for 0.79 s at the end), then a 2.5e-8 rad turn that starts and
+    # ends inside that deceleration, then a repeated waypoint. The first turn must still be
+    # completed smoothly, not dropped when the short one ends (a bug hypothesis found).
+    wps = make_waypoints([(0.0, 0.0, 1.0), (0.0, 0.0, 2.5050760253406863e-08), (0.0, 0.0, 0.0)])
+    plan = plan_path(wps, ATOM_GEN2, DIAMOND, 0.01, WaypointMode.BLEND)
+    check_ends_on_target(plan, wps)
+    check_samples_integrate(plan, ATOM_GEN2)
+    assert np.all(np.diff(plan.theta) >= -1e-12)
+    assert np.all(np.abs(plan.wz) <= ATOM_GEN2.angular.max_speed + 1e-9)
+    # The exact evaluator at times none of which falls inside the short segment: the first
+    # turn's remaining motion is still there (it used to stop looking at the short segment).
+    path = build_segments(
+        np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps]), ATOM_GEN2, WaypointMode.BLEND
+    )
+    ts = np.array([1.34, 1.5, 1.9])
+    assert np.all(ts > path.ends[1]) and np.all(ts < path.ends[0])
+    exact = state_at(path, ts)
+    assert np.all(exact.get("w") > 0.0)
+    assert np.all(exact.get("th") < wps[-1].heading_rad - 1e-3)
 
 
 def test_duplicate_waypoint_inside_path() -> None:

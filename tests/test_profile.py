@@ -346,7 +346,7 @@ BAD_VALUES = [0, 0.0, -1.0, math.nan, math.inf, -math.inf, True, False, "1.0", N
 
 
 @pytest.mark.parametrize(("section", "key"), FIELDS)
-@pytest.mark.parametrize("bad", BAD_VALUES, ids=repr)
+@pytest.mark.parametrize("bad", BAD_VALUES, ids=lambda v: repr(v)[:16])
 def test_params_reject_bad_field(section: str, key: str, bad: object) -> None:
     data = ATOM_GEN2.to_json()
     data[section][key] = bad  # type: ignore[assignment]

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers import protocol
@@ -45,6 +45,9 @@ from drivers.protocol import (
     schema_text,
     seq_newer,
 )
+
+# No deadline or too_slow check: the suite also runs on loaded CI machines.
+RELAXED = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
@@ -88,6 +91,7 @@ def feed_chunked(reader: FrameReader, data: bytes, cuts: list[int]) -> list[Mess
 
 
 # ------------------------------------------------------------------ round trips
+@settings(**RELAXED)  # type: ignore[arg-type]
 @given(messages)
 def test_every_message_round_trips(msg: Message) -> None:
     frame = encode(msg)
@@ -99,6 +103,7 @@ def test_every_message_round_trips(msg: Message) -> None:
     assert (reader.frames_ok, reader.frames_bad, reader.bytes_dropped) == (1, 0, 0)
 
 
+@settings(**RELAXED)  # type: ignore[arg-type]
 @given(st.binary(max_size=1200))
 def test_cobs_round_trip_and_overhead(data: bytes) -> None:
     enc = cobs_encode(data)
@@ -112,7 +117,7 @@ def test_crc_check_value() -> None:
 
 
 # ------------------------------------------------------------------ robustness
-@settings(max_examples=300)
+@settings(max_examples=300, **RELAXED)  # type: ignore[arg-type]
 @given(st.binary(max_size=700), st.lists(st.integers(0, 700), max_size=8))
 def test_feed_arbitrary_bytes_never_raises(data: bytes, cuts: list[int]) -> None:
     reader = FrameReader()
@@ -123,7 +128,7 @@ def test_feed_arbitrary_bytes_never_raises(data: bytes, cuts: list[int]) -> None
         assert decode_frame(encode(msg)[1:-1]) == msg
 
 
-@settings(max_examples=400)
+@settings(max_examples=400, **RELAXED)  # type: ignore[arg-type]
 @given(messages, messages, st.data())
 def test_single_byte_corruption_is_never_accepted(
     msg: Message, follower: Message, data: st.DataObject
@@ -156,7 +161,7 @@ def test_every_single_bit_flip_is_rejected_exhaustively(msg: Message) -> None:
 chunks = st.tuples(messages, st.binary(max_size=40), st.none() | st.integers(1, 200))
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, **RELAXED)  # type: ignore[arg-type]
 @given(st.lists(chunks, max_size=12), st.lists(st.integers(0, 5000), max_size=10))
 def test_intact_frames_survive_garbage_and_truncation(
     items: list[tuple[Message, bytes, int | None]], cuts: list[int]
@@ -302,6 +307,7 @@ def test_duty_conversion_limits() -> None:
         duty_to_counts(float("nan"))
 
 
+@settings(**RELAXED)  # type: ignore[arg-type]
 @given(st.floats(-1.0, 1.0))
 def test_duty_conversion_error_is_half_a_count(d: float) -> None:
     assert abs(counts_to_duty(duty_to_counts(d)) - d) <= 0.5 / DUTY_FULL_SCALE + 1e-15

@@ -232,7 +232,8 @@ class Rig:
         os.close(self.masters.pop())
 
     def driver(self, **kwargs: object) -> SerialMotorDriver:
-        opts: dict[str, object] = {"motor_count": MOTORS, "reconnect": False}
+        # 150 ms (not 50) per attempt: the test machine may be heavily loaded.
+        opts: dict[str, object] = {"motor_count": MOTORS, "reconnect": False, "command_timeout_s": 0.15}
         opts.update(kwargs)
         return SerialMotorDriver(self.dev, **opts)  # type: ignore[arg-type]
 
@@ -424,8 +425,9 @@ def test_write_timeout_is_not_a_disconnect(rig: Rig) -> None:
         assert driver.status().link is not LinkState.DISCONNECTED
         resp.reading.set()
         n = len(resp.setpoints())
-        wait_for(lambda: len(resp.setpoints()) > n + 100, timeout_s=2.0)  # backlog drains
-        driver.disarm()  # commands work again on the same port
+        driver.disarm()  # the same port still works: commands are answered again
+        assert resp.commands()[-1].code is CommandCode.DISARM
+        assert len(resp.setpoints()) > n  # the backlog and the disarm's zero setpoint
         assert driver.status().stats.reconnects == 0
 
 

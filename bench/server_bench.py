@@ -128,8 +128,10 @@ def main() -> None:
                         lat.append((writes[-1] - t0) * 1e3)
                         break
                     time.sleep(0.002)
-        print(f"jog latency (ws message → first non-zero setpoint written): p50 {pct(lat, 50):.2f} ms, "
-              f"p99 {pct(lat, 99):.2f} ms ({len(lat)} steps; includes up to one 10 ms loop period)")
+        print(
+            f"jog latency (ws message → first non-zero setpoint written): p50 {pct(lat, 50):.2f} ms, "
+            f"p99 {pct(lat, 99):.2f} ms ({len(lat)} steps; includes up to one 10 ms loop period)"
+        )
         server.should_exit = True
         th.join(timeout=10)
 
@@ -153,7 +155,8 @@ def main() -> None:
         db.close()
         print(f"ingest: {ingest:,.0f} samples/s (23 columns, blocks of 100 through the writer thread)")
         print(
-            f"load 360k-sample run: median {statistics.median(loads):.1f} ms (min {min(loads):.1f}), bit-exact {ok}"
+            f"load 360k-sample run: median {statistics.median(loads):.1f} ms "
+            f"(min {min(loads):.1f}), bit-exact {ok}"
         )
         print(
             f"targets: loop p99 <= 0.5 ms, jog p99 <= 15 ms, ingest >= 100k/s, load <= 30 ms  [{root.name}]"

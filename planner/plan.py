@@ -29,7 +29,7 @@ from planner.profile import (
     stretch_rest_to_rest,
     time_grid,
 )
-from planner.sampler import PathSegments, sample
+from planner.sampler import PathSegments, breakpoints, sample, state_at
 from planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
@@ -81,6 +81,8 @@ class SegmentTable:
     duration_s: FloatArray
     linear: ProfileArrays
     angular: ProfileArrays
+    #: True where segment k blends into k + 1 (blend mode and the corner is within the limits).
+    blended: BoolArray
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,8 +183,14 @@ def _check_mode(mode: object) -> WaypointMode:
         raise InvalidParameter("mode", mode, f"must be one of {[m.value for m in WaypointMode]}") from None
 
 
-def build_segments(wp: FloatArray, params: MotionParams, mode: WaypointMode) -> PathSegments:
-    """Profiles, time sync and start times of every segment of the waypoints ``wp`` (K+1, 3)."""
+def build_segments(
+    wp: FloatArray, params: MotionParams, mode: WaypointMode, stop_at: BoolArray | None = None
+) -> PathSegments:
+    """Profiles, time sync and start times of every segment of the waypoints ``wp`` (K+1, 3).
+
+    In blend mode ``stop_at[k]`` (one per segment) makes the robot stop at the end of segment
+    ``k`` instead of blending into segment ``k + 1``.
+    """
     dxy = np.diff(wp[:, :2], axis=0)
     length = np.hypot(dxy[:, 0], dxy[:, 1])
     u = np.divide(dxy, length[:, None], out=np.zeros_like(dxy), where=length[:, None] > 0.0)
@@ -207,6 +215,8 @@ def build_segments(wp: FloatArray, params: MotionParams, mode: WaypointMode) -> 
         lin_go = np.where(lin_p.moving, lin_p.t1 + lin_p.t2, 0.0)
         ang_go = np.where(ang_p.moving, ang_p.t1 + ang_p.t2, 0.0)
         advance = np.maximum(lin_go, ang_go)
+        if stop_at is not None:
+            advance = np.where(stop_at, seg_t, advance)
     starts = np.concatenate([[0.0], np.cumsum(advance)[:-1]])
     wp_unwrapped = np.column_stack([wp[:, 0], wp[:, 1], heading])
     return PathSegments(
@@ -245,6 +255,9 @@ def plan_path(
     with np.errstate(over="ignore"):
         # Absurdly small limits overflow durations to inf: refused just below, not warned.
         path = build_segments(wp, params, mode)
+        blended = np.zeros(path.starts.shape[0], dtype=np.bool_)
+        if mode is WaypointMode.BLEND and path.starts.shape[0] > 1 and math.isfinite(path.total):
+            path, blended = _safe_blend(wp, params, path)
     total = path.total
     if not math.isfinite(total) or total / dt + 2.0 > MAX_SAMPLES:
         raise InvalidParameter(
@@ -252,7 +265,9 @@ def plan_path(
         )
     t = time_grid(total, dt)
     smp = sample(path, t, MixTable.of(geometry))
-    table = SegmentTable(start_s=path.starts, duration_s=path.durations, linear=path.lin, angular=path.ang)
+    table = SegmentTable(
+        start_s=path.starts, duration_s=path.durations, linear=path.lin, angular=path.ang, blended=blended
+    )
     for f in fields(smp):
         getattr(smp, f.name).setflags(write=False)
     t.setflags(write=False)
@@ -282,3 +297,72 @@ def plan_path(
         saturated=smp.saturated,
         segment_index=smp.segment_index,
     )
+
+
+_MAX_BLEND_PASSES = 8
+
+
+def _safe_blend(wp: FloatArray, params: MotionParams, path: PathSegments) -> tuple[PathSegments, BoolArray]:
+    """Blend only at corners where the overlapping motion stays within every limit.
+
+    Overlapping segments add their velocities and accelerations; at a sharp corner the sum of
+    one segment's deceleration and the next one's acceleration exceeds the limits (1.15 m/s²
+    at 90° with the paper's values, 1.6 m/s² on a reversal). Such corners become stops, and
+    the check repeats until the whole plan is within the limits (a plan with every corner
+    stopped is the stop-mode plan, which always is).
+    """
+    k = path.starts.shape[0]
+    stop_at = np.zeros(k, dtype=np.bool_)
+    stop_at[-1] = True
+    for _ in range(_MAX_BLEND_PASSES):
+        bad = _corner_violations(path, params)
+        if not bad.any():
+            return path, ~stop_at
+        stop_at |= bad
+        path = build_segments(wp, params, WaypointMode.BLEND, stop_at)
+    stop_at[:] = True
+    return build_segments(wp, params, WaypointMode.BLEND, stop_at), ~stop_at
+
+
+def _corner_violations(path: PathSegments, params: MotionParams) -> BoolArray:
+    """Per segment k: does the overlap of k with k + 1 contain a sample beyond a limit?"""
+    bp = breakpoints(path)
+    ends = state_at(path, bp)
+    mids = state_at(path, 0.5 * (bp[:-1] + bp[1:]))
+    tol = 1e-9
+    lin, ang = params.linear, params.angular
+
+    def over_accel(
+        a_mid: FloatArray, p0: FloatArray, p1: FloatArray, accel: float, decel: float
+    ) -> BoolArray:
+        # Accelerations are constant between breakpoints; the power a·v is linear there, so
+        # its sign at both ends tells speeding up (≤ accel), slowing down (≤ decel) or both.
+        limit = np.where(
+            (p0 > 0) & (p1 > 0), accel, np.where((p0 <= 0) & (p1 <= 0), decel, min(accel, decel))
+        )
+        bad: BoolArray = a_mid > limit * (1.0 + tol) + tol
+        return bad
+
+    ax, ay = mids.get("ax"), mids.get("ay")
+    vx, vy = ends.get("vx"), ends.get("vy")
+    pw = ax[None, :] * np.stack([vx[:-1], vx[1:]]) + ay[None, :] * np.stack([vy[:-1], vy[1:]])
+    bad_piece = over_accel(np.hypot(ax, ay), pw[0], pw[1], lin.accel, lin.decel)
+    al, w = mids.get("al"), ends.get("w")
+    bad_piece |= over_accel(np.abs(al), al * w[:-1], al * w[1:], ang.accel, ang.decel)
+    speed = np.hypot(vx, vy) > lin.max_speed * (1.0 + tol) + tol
+    speed |= np.abs(w) > ang.max_speed * (1.0 + tol) + tol
+    bad_piece |= speed[:-1] | speed[1:]
+    lo, hi = bp[:-1][bad_piece], bp[1:][bad_piece]
+    out = np.zeros(path.starts.shape[0], dtype=np.bool_)
+    if lo.shape[0] == 0:
+        return out
+    # Corner k overlaps over [start of k + 1, end of k]; a bad piece inside it condemns k.
+    win_lo = np.append(path.starts[1:], np.inf)
+    win_hi = path.ends
+    order = np.argsort(lo)
+    lo_s, hi_max = lo[order], np.maximum.accumulate(hi[order])
+    first = np.searchsorted(lo_s, win_hi, side="left")  # pieces starting before the window ends
+    has = first > 0
+    idx = np.maximum(first - 1, 0)
+    out = has & (hi_max[idx] > win_lo) & (win_lo < win_hi)
+    return out

@@ -11,10 +11,7 @@ from collections.abc import Callable, Sequence
 from typing import NoReturn
 
 from planner.errors import PlannerError
-
-
-class UsageError(Exception):
-    """A bad command-line input; printed as one line, exit code 2."""
+from server.errors import UsageError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,6 +50,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         return 0
 
+
+__all__ = ["UsageError", "build_parser", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

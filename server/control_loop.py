@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
+import numpy.typing as npt
 
 from drivers.motor_driver import LinkState, MotorDriver
 from drivers.pose_source import PoseSource
@@ -349,8 +350,20 @@ class ControlLoop:
                 if self._end_at is None:
                     self._end_at = self._t0 + plan.duration_s + SETTLE_S
                 return zero
-            self._cmd = Twist2D(float(plan.vx[k]), float(plan.vy[k]), float(plan.wz[k]))
-            return tuple(float(d) for d in plan.duty[k])
+            # The drive ramps toward a commanded speed at its acceleration limit, so it is told
+            # the plan's state at the END of this period (as drivers.sim.lockstep does too).
+            lead = min(elapsed + dt, plan.duration_s)
+            j = min(int(lead / plan.dt_s), plan.sample_count - 2) if plan.sample_count > 1 else 0
+            span = plan.t[j + 1] - plan.t[j] if plan.sample_count > 1 else 0.0
+            f = float(min(max((lead - plan.t[j]) / span, 0.0), 1.0)) if span > 0 else 0.0
+            j1 = min(j + 1, plan.sample_count - 1)
+
+            def at(a: npt.NDArray[np.float64]) -> float:
+                return float(a[j] + (a[j1] - a[j]) * f)
+
+            self._cmd = Twist2D(at(plan.vx), at(plan.vy), at(plan.wz))
+            d0, d1 = plan.duty[j], plan.duty[j1]
+            return tuple(float(d0[i] + (d1[i] - d0[i]) * f) for i in range(len(d0)))
         if self._mode is LoopMode.JOG:
             target = self._jog_target
             if now - self._jog_last_msg > JOG_DEADMAN_S:

@@ -52,13 +52,32 @@ class ServerProc:
         return self.log.read_text(errors="replace")
 
 
-def start_server(tmp: Path, *extra: str, db: Path | None = None, host: str = "127.0.0.1",
-                 viser: bool = False, timeout_s: float = 30.0) -> ServerProc:
+def start_server(
+    tmp: Path,
+    *extra: str,
+    db: Path | None = None,
+    host: str = "127.0.0.1",
+    viser: bool = False,
+    timeout_s: float = 30.0,
+) -> ServerProc:
     http_port, viser_port = free_port(), free_port()
     db = db or tmp / "console.db"
     log = tmp / f"server-{http_port}.log"
-    args = [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--host", host,
-            "--http-port", str(http_port), "--viser-port", str(viser_port), *extra]
+    args = [
+        sys.executable,
+        "-m",
+        "server.cli",
+        "serve",
+        "--db",
+        str(db),
+        "--host",
+        host,
+        "--http-port",
+        str(http_port),
+        "--viser-port",
+        str(viser_port),
+        *extra,
+    ]
     if not viser:
         args.append("--no-viser")
     env = dict(os.environ, PYTHONUNBUFFERED="1")

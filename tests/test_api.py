@@ -59,7 +59,9 @@ def test_plan_matches_cli_table(server: ServerProc) -> None:
     body = r.json()
     seg = body["segments"][0]["linear"]
     assert seg["case"] == "I"
-    assert math.isclose(body["duration_s"], 1.143 / 0.65 + 1.143 / 0.95 + (3 - 1.143**2 / 1.3 - 1.143**2 / 1.9) / 1.143)
+    assert math.isclose(
+        body["duration_s"], 1.143 / 0.65 + 1.143 / 0.95 + (3 - 1.143**2 / 1.3 - 1.143**2 / 1.9) / 1.143
+    )
     assert len(body["arrays"]["t_s"]) == body["samples"]
     assert len(body["arrays"]["duty"][0]) == 4
 
@@ -77,8 +79,14 @@ def test_l_path_run_end_to_end(server: ServerProc, tmp_path: Path) -> None:
     assert run["status"] == "completed", run
     metrics = run["metrics"]
     assert isinstance(metrics, dict)
-    for key in ("final_position_error_m", "final_heading_error_deg", "rms_position_error_m",
-                "max_position_error_m", "duration_s", "planned_duration_s"):
+    for key in (
+        "final_position_error_m",
+        "final_heading_error_deg",
+        "rms_position_error_m",
+        "max_position_error_m",
+        "duration_s",
+        "planned_duration_s",
+    ):
         assert key in metrics
     assert metrics["duration_s"] >= metrics["planned_duration_s"]
     # The simulated atom robot is open loop: the error is real but bounded.
@@ -129,13 +137,33 @@ def test_estop_mid_run_latches(server: ServerProc) -> None:
 
 BAD_INPUTS = [
     ("/api/plan", {"waypoints": [{"x_m": 0, "y_m": 0, "heading_deg": 0}]}, "waypoints"),
-    ("/api/plan", {"waypoints": [{"x_m": 0, "y_m": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]}, "heading_deg"),
-    ("/api/plan", {"waypoints": [{"x_m": 1e9, "y_m": 0, "heading_deg": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]}, "x_m"),
-    ("/api/plan", {"waypoints": [{"x_m": "a", "y_m": 0, "heading_deg": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]}, "x_m"),
+    (
+        "/api/plan",
+        {"waypoints": [{"x_m": 0, "y_m": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]},
+        "heading_deg",
+    ),
+    (
+        "/api/plan",
+        {"waypoints": [{"x_m": 1e9, "y_m": 0, "heading_deg": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]},
+        "x_m",
+    ),
+    (
+        "/api/plan",
+        {"waypoints": [{"x_m": "a", "y_m": 0, "heading_deg": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]},
+        "x_m",
+    ),
     ("/api/plan", {"waypoints": _example("line_3m.json"), "mode": "zigzag"}, "mode"),
-    ("/api/plan", {"waypoints": _example("line_3m.json"), "params": {"linear": {"max_speed_m_s": -1,
-     "accel_m_s2": 1, "decel_m_s2": 1}, "angular": {"max_speed_deg_s": 1, "accel_deg_s2": 1, "decel_deg_s2": 1}}},
-     "max_speed_m_s"),
+    (
+        "/api/plan",
+        {
+            "waypoints": _example("line_3m.json"),
+            "params": {
+                "linear": {"max_speed_m_s": -1, "accel_m_s2": 1, "decel_m_s2": 1},
+                "angular": {"max_speed_deg_s": 1, "accel_deg_s2": 1, "decel_deg_s2": 1},
+            },
+        },
+        "max_speed_m_s",
+    ),
     ("/api/runs", {}, "waypoints"),
     ("/api/paths", {"name": "", "waypoints": _example("line_3m.json")}, "name"),
     ("/api/params", {"name": "x", "params": {"linear": {}}}, "linear"),
@@ -145,9 +173,17 @@ BAD_INPUTS = [
 @pytest.mark.parametrize(("url", "body", "field"), BAD_INPUTS)
 def test_bad_input_names_the_field(server: ServerProc, url: str, body: object, field: str) -> None:
     with server.client() as c:
-        before = (len(c.get("/api/runs").json()), len(c.get("/api/paths").json()), len(c.get("/api/params").json()))
+        before = (
+            len(c.get("/api/runs").json()),
+            len(c.get("/api/paths").json()),
+            len(c.get("/api/params").json()),
+        )
         r = c.post(url, json=body)
-        after = (len(c.get("/api/runs").json()), len(c.get("/api/paths").json()), len(c.get("/api/params").json()))
+        after = (
+            len(c.get("/api/runs").json()),
+            len(c.get("/api/paths").json()),
+            len(c.get("/api/params").json()),
+        )
     assert r.status_code == 422, r.text
     assert field in r.text
     assert before == after  # nothing written
@@ -155,7 +191,10 @@ def test_bad_input_names_the_field(server: ServerProc, url: str, body: object, f
 
 def test_nan_and_malformed_json_rejected(server: ServerProc) -> None:
     with server.client() as c:
-        nan = '{"waypoints": [{"x_m": NaN, "y_m": 0, "heading_deg": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]}'
+        nan = (
+            '{"waypoints": [{"x_m": NaN, "y_m": 0, "heading_deg": 0},'
+            ' {"x_m": 1, "y_m": 0, "heading_deg": 0}]}'
+        )
         r = c.post("/api/plan", content=nan, headers={"content-type": "application/json"})
         assert r.status_code == 422 and "x_m" in r.text
         r = c.post("/api/plan", content="{not json", headers={"content-type": "application/json"})
@@ -171,14 +210,23 @@ def test_paths_and_params_versioning(server: ServerProc) -> None:
     with server.client() as c:
         p = c.post("/api/paths", json={"name": "line", "waypoints": _example("line_3m.json")}).json()
         assert p["version"] == 1
-        q = c.put(f"/api/paths/{p['id']}", json={"name": "line", "waypoints": _example("l_path_3x3.json")}).json()
+        q = c.put(
+            f"/api/paths/{p['id']}", json={"name": "line", "waypoints": _example("l_path_3x3.json")}
+        ).json()
         assert q["id"] == p["id"] and q["version"] == 2
         assert c.get(f"/api/paths/{p['id']}").json()["version"] == 2
         active = [ps for ps in c.get("/api/params").json() if ps["active"]]
         assert len(active) == 1
-        new = c.post("/api/params", json={"name": "slower", "params": {
-            "linear": {"max_speed_m_s": 0.8, "accel_m_s2": 0.5, "decel_m_s2": 0.7},
-            "angular": {"max_speed_deg_s": 90, "accel_deg_s2": 40, "decel_deg_s2": 80}}}).json()
+        new = c.post(
+            "/api/params",
+            json={
+                "name": "slower",
+                "params": {
+                    "linear": {"max_speed_m_s": 0.8, "accel_m_s2": 0.5, "decel_m_s2": 0.7},
+                    "angular": {"max_speed_deg_s": 90, "accel_deg_s2": 40, "decel_deg_s2": 80},
+                },
+            },
+        ).json()
         assert new["provenance"] == "manual" and new["parent_id"] == active[0]["id"] and not new["active"]
         c.post(f"/api/params/{new['id']}/activate")
         sets = c.get("/api/params").json()
@@ -193,8 +241,15 @@ def test_paths_and_params_versioning(server: ServerProc) -> None:
 
 def test_ownership_lease(server: ServerProc) -> None:
     with server.client() as c:
-        assert c.post("/api/control", json={"takeover": True}, headers={"X-Client-Id": "alice"}).json()["owner"] == "alice"
-        r = c.post("/api/paths", json={"name": "x", "waypoints": _example("line_3m.json")}, headers={"X-Client-Id": "bob"})
+        assert (
+            c.post("/api/control", json={"takeover": True}, headers={"X-Client-Id": "alice"}).json()["owner"]
+            == "alice"
+        )
+        r = c.post(
+            "/api/paths",
+            json={"name": "x", "waypoints": _example("line_3m.json")},
+            headers={"X-Client-Id": "bob"},
+        )
         assert r.status_code == 409 and "alice" in r.text
         # E-stop is always allowed; take back control for the other tests.
         assert c.post("/api/control", json={"takeover": True}).json()["owner"] == "api"

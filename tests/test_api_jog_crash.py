@@ -52,6 +52,7 @@ def test_jog_moves_and_deadman_stops(tmp_path: Path) -> None:
             ws.send(json.dumps(bad))
             reply = json.loads(ws.recv())
             assert reply["ok"] is False and "vx" in reply["error"]
+
         # The jog session is stored as a run of kind jog with samples.
         def jog_done() -> bool:
             runs = c.get("/api/runs", params={"kind": "jog"}).json()
@@ -114,7 +115,9 @@ def test_token_required_off_loopback(tmp_path: Path) -> None:
             assert c.post("/api/plan", json={}).status_code == 401
             ok = c.post("/api/control", json={}, headers={"Authorization": f"Bearer {token}"})
             assert ok.status_code == 200
-            assert c.post("/api/control", json={}, headers={"Authorization": "Bearer wrong"}).status_code == 401
+            assert (
+                c.post("/api/control", json={}, headers={"Authorization": "Bearer wrong"}).status_code == 401
+            )
         with pytest.raises(InvalidStatus):
             with connect(f"ws://127.0.0.1:{srv.http_port}/api/telemetry"):
                 pass
@@ -130,8 +133,9 @@ def test_websocket_origin_checked(tmp_path: Path) -> None:
         with pytest.raises(InvalidStatus):
             with connect(f"ws://127.0.0.1:{srv.http_port}/api/telemetry", origin="http://evil.example"):  # type: ignore[arg-type]
                 pass
-        with connect(f"ws://127.0.0.1:{srv.http_port}/api/telemetry",
-                     origin=f"http://127.0.0.1:{srv.viser_port}") as ws:  # type: ignore[arg-type]
+        with connect(
+            f"ws://127.0.0.1:{srv.http_port}/api/telemetry", origin=f"http://127.0.0.1:{srv.viser_port}"
+        ) as ws:  # type: ignore[arg-type]
             msg = json.loads(ws.recv())
             assert msg["link"] == "connected"
         with pytest.raises(InvalidStatus):

@@ -165,6 +165,10 @@ class Browser:
         page.get_by_role("button", name="E-STOP", exact=True).wait_for()
         page.get_by_role("tab", name="Run", exact=True).wait_for()
         page.evaluate(FIVE_FRAMES_JS)
+        # viser's "Software WebGL rendering detected" toast would cover every screenshot.
+        toast = page.locator(".mantine-Notification-root").filter(has_text="Software WebGL")
+        if toast.count():
+            toast.first.locator("button").first.click()
         return page
 
     def close(self) -> None:
@@ -361,7 +365,13 @@ def test_second_client_is_read_only(server: ServerProc, pw: Any, console: Any) -
         owner = _status(server)["owner"]
         page.get_by_text(f"{owner} (read-only here)").first.wait_for()  # the status names the owner
         _shot(page, "6-second-client")
+        # E-stop works for everyone; clearing it needs the lease.
+        page.get_by_role("button", name="E-STOP", exact=True).click()
+        _wait(lambda: _status(server)["estopped"], 10.0, "the read-only client's e-stop")
+        assert page.get_by_role("button", name="Clear e-stop").is_disabled()
     finally:
         other.close()
-    # The first client still holds control.
+    # The first client still holds control and clears the e-stop.
     assert console.get_by_role("button", name="Release control").is_visible()
+    console.get_by_role("button", name="Clear e-stop").click()
+    _wait(lambda: not _status(server)["estopped"], 10.0, "the owner to clear the e-stop")

@@ -249,6 +249,21 @@ def test_shared_path_reports_planner_errors() -> None:
     assert path.plan_result() == result
 
 
+def test_mode_change_replans_in_that_mode() -> None:
+    path = SharedPath(5.0, FakeClock())
+    path.edit(lambda ed: ed.replace_all(PRESETS["3×3 m L path"]))
+
+    def planner(wps: object, mode: WaypointMode) -> Plan:
+        return plan_path(tuple(wps), ATOM_GEN2, DIAMOND, 0.01, mode)  # type: ignore[arg-type]
+
+    stop = path.replan(planner)
+    path.set_mode(WaypointMode.BLEND)
+    blend = path.replan(planner)
+    assert stop is not None and stop.plan is not None and blend is not None and blend.plan is not None
+    assert blend.plan.mode is WaypointMode.BLEND and path.snapshot().mode is WaypointMode.BLEND
+    assert blend.plan.duration_s < stop.plan.duration_s  # blending overlaps the segments
+
+
 def test_failed_edit_keeps_selection_and_path() -> None:
     path = SharedPath(5.0, FakeClock())
     path.edit(lambda ed: ed.replace_all(PRESETS["3 m line"]))

@@ -196,7 +196,9 @@ def test_sampled_plan_equals_exact_evaluation(
     # profile at each time. They must agree at every sample.
     wps = make_waypoints(moves)
     plan = plan_path(wps, ATOM_GEN2, DIAMOND, dt, mode)
-    path = build_segments(np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps]), ATOM_GEN2, mode)
+    # Blend mode stops at corners that would break a limit; rebuild with the same choice.
+    stop_at = None if mode is WaypointMode.STOP else ~plan.table.blended
+    path = build_segments(np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps]), ATOM_GEN2, mode, stop_at)
     exact = state_at(path, np.asarray(plan.t))
     for mine, theirs in (
         (plan.x, exact.get("x")),
@@ -415,3 +417,32 @@ def test_waypoints_json_is_degrees() -> None:
     assert a == Waypoint(1.0, 2.0, math.pi / 2)
     assert b.heading_rad == pytest.approx(-math.pi / 4)
     assert a.to_json() == {"x_m": 1.0, "y_m": 2.0, "heading_deg": 90.0}
+
+
+@settings(deadline=None)
+@given(moves=moves_st, params=params_st)
+def test_blend_plan_stays_within_every_limit(moves: list[tuple[float, float, float]], params: MotionParams) -> None:
+    # Overlapping segments add accelerations; corners where the sum would exceed a limit must
+    # become stops. Checked on the sampled arrays, independently of the planner's own check.
+    wps = make_waypoints(moves)
+    plan = plan_path(wps, params, DIAMOND, 0.005, WaypointMode.BLEND)
+    lin, ang = params.linear, params.angular
+    assert np.all(np.hypot(plan.vx_world, plan.vy_world) <= lin.max_speed * (1 + 1e-9) + 1e-9)
+    assert np.all(np.abs(plan.wz) <= ang.max_speed * (1 + 1e-9) + 1e-9)
+    assert np.all(np.hypot(plan.ax_world, plan.ay_world) <= max(lin.accel, lin.decel) * (1 + 1e-9) + 1e-9)
+    assert np.all(np.abs(plan.alpha) <= max(ang.accel, ang.decel) * (1 + 1e-9) + 1e-9)
+    dt = np.diff(plan.t)
+    dv = np.hypot(np.diff(plan.vx_world), np.diff(plan.vy_world))
+    assert np.all(dv <= max(lin.accel, lin.decel) * dt * (1 + 1e-9) + 1e-9)
+    check_ends_on_target(plan, wps)
+
+
+def test_blend_stops_at_a_right_angle_and_blends_collinear_waypoints() -> None:
+    # At 90° the decel of one leg plus the accel of the next is sqrt(0.65² + 0.95²) = 1.15 m/s²,
+    # over both limits: the corner must be a stop. Collinear legs add 0.95 - 0.65 < 0.65: blend.
+    corner = plan_path(make_waypoints([(3.0, 0.0, 0.0), (0.0, 3.0, 0.0)]), ATOM_GEN2, DIAMOND, 0.01, "blend")
+    assert corner.table.blended.tolist() == [False, False]
+    line = plan_path(make_waypoints([(1.0, 0.0, 0.0)] * 3), ATOM_GEN2, DIAMOND, 0.01, WaypointMode.BLEND)
+    assert line.table.blended.tolist() == [True, True, False]
+    stop = plan_path(make_waypoints([(1.0, 0.0, 0.0)] * 3), ATOM_GEN2, DIAMOND, 0.01, WaypointMode.STOP)
+    assert line.duration_s < stop.duration_s - 1.0

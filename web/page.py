@@ -86,8 +86,8 @@ class ConsolePage:
         server.gui.configure_theme(
             control_width="large", show_share_button=False, brand_color=(47, 111, 222)
         )
-        server.initial_camera.position = (-1.2, -3.6, 3.6)
-        server.initial_camera.look_at = (1.3, 1.0, 0.0)
+        server.initial_camera.position = (-0.9, -3.1, 3.1)
+        server.initial_camera.look_at = (1.4, 1.0, 0.0)
         geometry = self.service.geometry()
         self._geometry_name = geometry.name
         self._scene = SceneView(server.scene, geometry, self.path.half_size_m)

@@ -12,7 +12,7 @@ from planner.geometry import PRESETS, preset
 from planner.params import ATOM_GEN2, MotionParams
 from planner.plan import WaypointMode, plan_path
 from planner.waypoints import waypoints_from_json
-from server.cli import UsageError
+from server.errors import UsageError
 from server.inputs import load_json_file
 from server.plan_json import format_table, plan_csv, plan_summary
 

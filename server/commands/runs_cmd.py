@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.cli import UsageError
+from server.errors import UsageError
 from server.export import run_csv, run_mcap
 from server.storage import NotFound, StorageError, open_database
 

@@ -6,7 +6,7 @@ import argparse
 import logging
 from typing import Any
 
-from server.cli import UsageError
+from server.errors import UsageError
 from server.settings import SettingsError, load_settings
 
 

@@ -11,7 +11,7 @@ from typing import Any
 from drivers.sim import pty_link
 from drivers.sim.plant import SimulatedRobot
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
-from server.cli import UsageError
+from server.errors import UsageError
 from server.inputs import load_json_file
 
 

@@ -1,0 +1,72 @@
+"""The twist rate limiter used by jog and abort: speeding up ≤ accel, slowing down ≤ decel."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner.limiter import limit_twist
+from planner.params import ATOM_GEN2, DofLimits, MotionParams
+from planner.state import Twist2D
+
+P = ATOM_GEN2
+speeds = st.floats(-2.0, 2.0, allow_nan=False)
+rates = st.floats(-5.0, 5.0, allow_nan=False)
+
+
+@settings(deadline=None, max_examples=200)
+@given(vx=speeds, vy=speeds, w=rates, tx=speeds, ty=speeds, tw=rates, dt=st.sampled_from([0.001, 0.01, 0.05]))
+def test_one_step_respects_the_two_limits(
+    vx: float, vy: float, w: float, tx: float, ty: float, tw: float, dt: float
+) -> None:
+    lin, ang = P.linear, P.angular
+    cur = Twist2D(vx, vy, w)
+    nxt = limit_twist(cur, Twist2D(tx, ty, tw), P, dt)
+    step = math.hypot(nxt.vx_m_s - vx, nxt.vy_m_s - vy)
+    # The step's length is bounded by accel when the speed grows, by decel when it shrinks.
+    grows = math.hypot(nxt.vx_m_s, nxt.vy_m_s) > math.hypot(vx, vy) + 1e-12
+    # (A target no longer than the current speed lies inside its circle, so a growing speed
+    # means the limiter was speeding up.)
+    assert step <= (lin.accel if grows else max(lin.accel, lin.decel)) * dt + 1e-12
+    if math.hypot(vx, vy) <= lin.max_speed:
+        assert math.hypot(nxt.vx_m_s, nxt.vy_m_s) <= lin.max_speed + 1e-12
+    dw = abs(nxt.wz_rad_s - w)
+    if abs(nxt.wz_rad_s) > abs(w) and nxt.wz_rad_s * w >= 0:
+        assert dw <= ang.accel * dt + 1e-12
+    else:
+        assert dw <= max(ang.accel, ang.decel) * dt + 1e-12
+
+
+def test_ramp_up_and_down_take_the_expected_times() -> None:
+    # From rest to 0.5 m/s at 0.65 m/s² takes 0.769 s; back to rest at 0.95 m/s² takes 0.526 s.
+    dt = 0.01
+    cur = Twist2D(0.0, 0.0, 0.0)
+    target = Twist2D(0.5, 0.0, 0.0)
+    steps_up = 0
+    while cur != target:
+        cur = limit_twist(cur, target, P, dt)
+        steps_up += 1
+    assert steps_up == math.ceil(0.5 / 0.65 / dt)
+    steps_down = 0
+    while cur != Twist2D(0.0, 0.0, 0.0):
+        cur = limit_twist(cur, Twist2D(0.0, 0.0, 0.0), P, dt)
+        steps_down += 1
+    assert steps_down == math.ceil(0.5 / 0.95 / dt)
+
+
+def test_target_beyond_max_speed_is_clamped() -> None:
+    slow = MotionParams(DofLimits(0.2, 10.0, 10.0), DofLimits(0.5, 10.0, 10.0))
+    cur = Twist2D(0.0, 0.0, 0.0)
+    for _ in range(100):
+        cur = limit_twist(cur, Twist2D(3.0, 4.0, 9.0), slow, 0.01)
+    assert math.hypot(cur.vx_m_s, cur.vy_m_s) == pytest.approx(0.2)
+    assert cur.wz_rad_s == pytest.approx(0.5)
+
+
+def test_reversing_rotation_slows_down_at_decel_first() -> None:
+    cur = Twist2D(0.0, 0.0, 1.0)
+    nxt = limit_twist(cur, Twist2D(0.0, 0.0, -1.0), P, 0.01)
+    assert nxt.wz_rad_s == pytest.approx(1.0 - P.angular.decel * 0.01)

@@ -90,7 +90,20 @@ class RunRecorder:
         n = self._n
         mx, my, mth, mt = (data[:, 7 + n + i] for i in range(4))
         ok = np.isfinite(mx) & np.isfinite(mt)
-        out: dict[str, float] = {"samples": float(len(data)), "duration_s": float(data[-1, 0])}
+        # The run lasted until the controller last applied a non-zero duty (from telemetry;
+        # the commanded duty where no telemetry came back); the settling tail is not motion.
+        applied = data[:, 11 + n : 11 + 2 * n]
+        cmd = data[:, 7 : 7 + n]
+        moving = np.where(
+            np.isfinite(applied).all(axis=1), np.abs(applied).max(axis=1) > 0, np.abs(cmd).max(axis=1) > 0
+        )
+        last = np.nonzero(moving)[0]
+        duration = float(data[last[-1], 0]) if len(last) else 0.0
+        out: dict[str, float] = {
+            "samples": float(len(data)),
+            "duration_s": duration,
+            "recorded_s": float(data[-1, 0]),
+        }
         if planned_s is not None:
             out["planned_duration_s"] = float(planned_s)
         if not ok.any():

@@ -88,7 +88,9 @@ def test_l_path_run_end_to_end(server: ServerProc, tmp_path: Path) -> None:
         "planned_duration_s",
     ):
         assert key in metrics
-    assert metrics["duration_s"] >= metrics["planned_duration_s"]
+    # Open loop: the duty stream lasts as long as the plan (to a loop period or two).
+    assert abs(metrics["duration_s"] - metrics["planned_duration_s"]) < 0.05
+    assert metrics["recorded_s"] > metrics["duration_s"]  # the settling tail is recorded too
     # The simulated atom robot is open loop: the error is real but bounded.
     assert 0.0 < metrics["final_position_error_m"] < 1.0
     with server.client() as c:

@@ -1,0 +1,41 @@
+"""The one place that imports ``cv2``, lazily, so the project imports and tests without it.
+
+``cv2`` is returned as ``Any``: its bundled stubs change between 4.8 and 5.x, and mypy must pass
+with or without the extra installed. Callers convert every array that leaves OpenCV with
+``np.asarray(..., dtype=...)`` so the rest of the package is typed.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from drivers.camera.errors import OpenCVMissing
+
+_cv2: Any = None
+
+
+def cv2_module() -> Any:
+    """The ``cv2`` module; raises :class:`OpenCVMissing` if it or its ArUco detector is absent."""
+    global _cv2
+    if _cv2 is not None:
+        return _cv2
+    try:
+        mod: Any = importlib.import_module("cv2")
+    except ImportError as exc:
+        raise OpenCVMissing(f"import cv2 failed: {exc}") from None
+    aruco = getattr(mod, "aruco", None)
+    if aruco is None or not hasattr(aruco, "ArucoDetector"):
+        version = getattr(mod, "__version__", "?")
+        raise OpenCVMissing(f"cv2 {version} has no cv2.aruco.ArucoDetector (needs >= 4.7)")
+    _cv2 = mod
+    return mod
+
+
+def opencv_available() -> bool:
+    """True if :func:`cv2_module` would succeed."""
+    try:
+        cv2_module()
+    except OpenCVMissing:
+        return False
+    return True

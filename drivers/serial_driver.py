@@ -1,25 +1,23 @@
 """SerialMotorDriver: the omniball protocol over any pyserial URL or device path.
 
-Threads: a reader thread (sole reader and sole closer of ports), an optional supervisor
-thread (reconnects with back-off), and any number of caller threads. Lock order is
-``_write_lock`` then ``_lock``; never the other way round.
+The port lifecycle (open + handshake, reader thread, reconnect with back-off, closing) is
+``drivers.serial_link.SerialLink``; this module holds commands, setpoints and the decoded
+messages. Threads: the link's reader and supervisor threads, and any number of caller threads.
+Lock order is ``_write_lock`` then ``_lock``; never the other way round. Neither is reentrant:
+holding ``_write_lock``, write with ``SerialLink.write_locked``, never ``SerialLink.write``.
 """
 
 from __future__ import annotations
 
-import io
 import math
 import random
-import select
 import statistics
 import threading
 import time
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext, suppress
 from types import TracebackType
-from typing import Protocol, Self
-
-import serial
+from typing import Self
 
 from drivers.errors import CommandRejected, DriverError, HandshakeError, InvalidField, LinkError
 from drivers.motor_driver import DriverStatus, EchoTracker, LinkState, LinkStats
@@ -32,7 +30,6 @@ from drivers.protocol import (
     CommandCode,
     ControllerState,
     Fault,
-    FrameReader,
     Message,
     Nak,
     Setpoint,
@@ -40,20 +37,12 @@ from drivers.protocol import (
     duty_to_counts,
     encode,
 )
+from drivers.serial_link import BACKOFF_MAX_S, BACKOFF_MIN_S, POLL_S, LinkHooks, SerialLink
 
-BACKOFF_MIN_S = 0.05
-BACKOFF_MAX_S = 1.0
+# The back-off and poll constants were defined here before the link moved out: still importable.
+__all__ = ["BACKOFF_MAX_S", "BACKOFF_MIN_S", "POLL_S", "STALE_PERIODS", "SerialMotorDriver"]
+
 STALE_PERIODS = 3
-POLL_S = 0.02  # reader wake-up period: bounds close() latency and unplug detection
-
-
-class _Port(Protocol):
-    in_waiting: int
-
-    def read(self, size: int) -> bytes: ...
-    def write(self, data: bytes) -> int | None: ...
-    def close(self) -> None: ...
-    def fileno(self) -> int: ...
 
 
 class _Pending:
@@ -65,13 +54,6 @@ class _Pending:
         self.done = threading.Event()
         self.reply: Ack | Nak | None = None
         self.error: DriverError | None = None
-
-
-def _fileno(port: _Port) -> int | None:
-    try:
-        return port.fileno()
-    except (OSError, io.UnsupportedOperation, AttributeError):
-        return None  # loop://, socket:// ... : poll in_waiting instead
 
 
 class SerialMotorDriver:
@@ -107,60 +89,49 @@ class SerialMotorDriver:
                 raise InvalidField(name, count, f"must be >= {low}")
         self.url = url
         self.motor_count = motor_count
-        self._baudrate = baudrate
         self._period_s = telemetry_period_s
         self._cmd_timeout_s = command_timeout_s
         self._cmd_retries = command_retries
-        self._reconnect = reconnect
         self._clock = clock
-        self._write_timeout_s = write_timeout_s
+        # Shared with the link: a port change and the disarm it implies are one atomic step.
         self._lock = threading.Lock()
-        self._cond = threading.Condition(self._lock)
         self._write_lock = threading.Lock()
         self._cmd_lock = threading.Lock()  # one ordinary COMMAND outstanding at a time
-        self._closing = threading.Event()
-        self._lost = threading.Event()
         self._closed = False
-        self._running = False
-        self._threads: list[threading.Thread] = []
-        self._port: _Port | None = None
-        self._to_close: list[_Port] = []
-        self._link = LinkState.DISCONNECTED
-        self._connected_t = 0.0
         self._armed = False
         self._epoch = 0  # bumped by disarm/estop/link loss: a late ARM ACK must not re-arm
         self._state: ControllerState | None = None
         self._faults = Fault.NONE
         self._telemetry: Telemetry | None = None
         self._telemetry_t: float | None = None
-        self._last_error: str | None = None
-        self._frames = FrameReader()
         self._pending: dict[int, _Pending] = {}
         # Random starts so a new session never collides with a seq the controller remembers.
         self._cmd_seq = random.getrandbits(16)
         self._sp_seq = random.getrandbits(16)
         self._tracker = EchoTracker(telemetry_period_s, rtt_window)
-        self._frames_sent = 0
         self._retried = 0
-        self._reconnects = 0
+        self._link = SerialLink(
+            url,
+            baudrate=baudrate,
+            write_timeout_s=write_timeout_s,
+            reconnect=reconnect,
+            clock=clock,
+            lock=self._lock,
+            write_lock=self._write_lock,
+            hooks=LinkHooks(
+                attached_locked=self._attached_locked,
+                detached_locked=self._detached_locked,
+                handshake=self._handshake,
+                received=self._dispatch,
+            ),
+        )
 
     # ------------------------------------------------------------ public API
     def connect(self) -> None:
         """Open the port, start the reader, HELLO; a controller found ARMED is DISARMED."""
         if self._closed:
             raise LinkError("driver is closed")
-        if self._port is not None or (self._running and self._reconnect):
-            return  # connected, or the supervisor is already reconnecting
-        self._closing.clear()
-        self._start_thread(self._reader_loop, "serial-reader")
-        try:
-            self._open_and_handshake()
-        except DriverError:
-            self._shutdown()
-            raise
-        self._running = True
-        if self._reconnect:
-            self._start_thread(self._supervise, "serial-reconnect")
+        self._link.open()  # no-op if connected, or the supervisor is already reconnecting
 
     def arm(self) -> None:
         ack = self._command(CommandCode.ARM)
@@ -210,26 +181,27 @@ class SerialMotorDriver:
     def status(self) -> DriverStatus:
         now = self._clock()
         with self._lock:
-            link = self._link
+            link = self._link.state
             if link is LinkState.CONNECTED:
-                ref = max(self._telemetry_t or self._connected_t, self._connected_t)
+                connected_t = self._link.connected_t
+                ref = max(self._telemetry_t or connected_t, connected_t)
                 if now - ref > STALE_PERIODS * self._period_s:
                     link = LinkState.STALE
             rtts = list(self._tracker.rtts_ms)
             stats = LinkStats(
-                frames_sent=self._frames_sent,
-                frames_received=self._frames.frames_ok,
-                crc_errors=self._frames.frames_bad,
+                frames_sent=self._link.frames_sent,
+                frames_received=self._link.frames.frames_ok,
+                crc_errors=self._link.frames.frames_bad,
                 commands_retried=self._retried,
                 rtt_ms_last=self._tracker.rtt_ms_last,
                 rtt_ms_p50=statistics.median(rtts) if rtts else None,
                 setpoints_lost=self._tracker.lost,
-                reconnects=self._reconnects,
+                reconnects=self._link.reconnects,
             )
             age = None if self._telemetry_t is None else now - self._telemetry_t
             return DriverStatus(
                 link, self._state, self._faults, self._telemetry, age,
-                self._armed, stats, self._last_error,
+                self._armed, stats, self._link.last_error,
             )  # fmt: skip
 
     def rtt_samples_ms(self) -> tuple[float, ...]:
@@ -242,12 +214,12 @@ class SerialMotorDriver:
         if self._closed:
             return
         self._closed = True
-        if self._port is not None:
+        if self._link.has_port:
             self._disable()
             self._send_setpoint(self._zeros())
             with suppress(DriverError):  # best effort: the controller watchdog is the backstop
                 self._command(CommandCode.DISARM)
-        self._shutdown()
+        self._link.shutdown()
 
     def __enter__(self) -> Self:
         self.connect()
@@ -289,7 +261,7 @@ class SerialMotorDriver:
                     if attempt:
                         with self._lock:
                             self._retried += 1
-                    self._write(frame)
+                    self._link.write(frame)
                     if pending.done.wait(self._cmd_timeout_s):
                         break
                 else:
@@ -309,29 +281,6 @@ class SerialMotorDriver:
             raise LinkError(f"{code.name} seq {seq}: no reply")
         return reply
 
-    def _write(self, data: bytes) -> None:
-        with self._write_lock:
-            self._write_locked(data)
-
-    def _write_locked(self, data: bytes) -> None:
-        """Write one frame; the caller holds _write_lock. Raises LinkError."""
-        port = self._port
-        if port is None:
-            raise LinkError(f"not connected to {self.url}")
-        try:
-            port.write(data)
-        except serial.SerialTimeoutException as exc:
-            # Not a disconnect: pyserial raises this after a complete write too, when the
-            # thread was descheduled past write_timeout. Treat the frame as maybe lost.
-            with self._lock:
-                self._last_error = f"write timeout on {self.url}: {exc}"
-            return
-        except (serial.SerialException, OSError) as exc:
-            self._link_lost(port, f"write failed: {exc}")
-            raise LinkError(f"write to {self.url} failed: {exc}") from exc
-        with self._lock:
-            self._frames_sent += 1
-
     def _send_setpoint(self, counts: tuple[int, ...]) -> None:
         """Write one setpoint; enable and real duty only when armed. Never raises LinkError."""
         with self._write_lock:  # seq order on the wire == allocation order
@@ -341,58 +290,37 @@ class SerialMotorDriver:
                 self._sp_seq = (seq + 1) & 0xFFFF
             frame = encode(Setpoint(seq, enable, counts if enable else self._zeros()))
             try:
-                self._write_locked(frame)
+                self._link.write_locked(frame)
             except LinkError:
                 return
             with self._lock:
                 self._tracker.sent(seq, self._clock())
 
-    # ------------------------------------------------------------ connection lifecycle
-    def _start_thread(self, target: Callable[[], None], name: str) -> None:
-        self._threads = [t for t in self._threads if t.is_alive()]
-        if any(t.name == name for t in self._threads):
-            return
-        thread = threading.Thread(target=target, name=name, daemon=True)
-        self._threads.append(thread)
-        thread.start()
+    # ------------------------------------------------------------ link hooks
+    def _attached_locked(self) -> None:
+        """A new port is in place (lock held): arming and echo tracking start afresh."""
+        self._armed = False
+        self._epoch += 1
+        self._tracker.clear()
 
-    def _open_and_handshake(self) -> None:
-        with self._lock:
-            self._link = LinkState.CONNECTING
-        try:
-            port: _Port = serial.serial_for_url(
-                self.url, baudrate=self._baudrate, timeout=0, write_timeout=self._write_timeout_s
-            )
-        except (serial.SerialException, OSError, ValueError) as exc:
-            with self._lock:
-                self._link = LinkState.DISCONNECTED
-                self._last_error = f"cannot open {self.url}: {exc}"
-            raise LinkError(f"cannot open {self.url}: {exc}") from exc
-        with self._lock:
-            if self._closing.is_set():  # close() ran while we were opening
-                self._to_close.append(port)
-                raise LinkError("driver closed during connect")
-            self._port = port
-            self._armed = False
-            self._epoch += 1
-            self._connected_t = self._clock()
-            self._tracker.clear()
-            self._frames.foreign_version = None
-            self._cond.notify_all()
-        try:
-            self._handshake()
-        except DriverError as exc:
-            self._link_lost(port, str(exc))
-            raise
-        with self._lock:
-            if self._port is port:
-                self._link = LinkState.CONNECTED
+    def _detached_locked(self, why: str) -> Callable[[], None]:
+        """The port is gone (lock held): disarm; the returned call fails waiting commands."""
+        self._armed = False
+        self._epoch += 1
+        pending = list(self._pending.values())
+
+        def fail_pending() -> None:  # run by the link once the lock is released
+            for p in pending:
+                p.error = LinkError(f"link to {self.url} lost while waiting for {p.code.name}: {why}")
+                p.done.set()
+
+        return fail_pending
 
     def _handshake(self) -> None:
         try:
             ack = self._command(CommandCode.HELLO)
         except LinkError as exc:
-            foreign = self._frames.foreign_version
+            foreign = self._link.frames.foreign_version
             if foreign is not None:
                 raise HandshakeError(
                     f"HELLO mismatch: protocol version expected {PROTOCOL_VERSION}, "
@@ -412,103 +340,6 @@ class SerialMotorDriver:
             raise HandshakeError(f"HELLO mismatch on {self.url}: " + "; ".join(wrong))
         if ack.state is ControllerState.ARMED:  # armed by a previous session: not ours
             self._command(CommandCode.DISARM)
-
-    def _link_lost(self, port: _Port, why: str) -> None:
-        with self._lock:
-            if self._port is not port:
-                return
-            self._port = None
-            self._to_close.append(port)
-            self._link = LinkState.DISCONNECTED
-            self._armed = False
-            self._epoch += 1
-            self._last_error = why
-            pending = list(self._pending.values())
-            self._cond.notify_all()
-        for p in pending:
-            p.error = LinkError(f"link to {self.url} lost while waiting for {p.code.name}: {why}")
-            p.done.set()
-        self._lost.set()
-
-    def _supervise(self) -> None:
-        delay = BACKOFF_MIN_S
-        while not self._closing.is_set():
-            with self._lock:
-                up = self._port is not None
-            if up:  # _lost only wakes us early; the port check is authoritative
-                delay = BACKOFF_MIN_S
-                self._lost.wait(POLL_S * 5)
-                self._lost.clear()
-                continue
-            if self._closing.wait(delay):
-                return
-            try:
-                self._open_and_handshake()
-            except DriverError:
-                delay = min(delay * 2, BACKOFF_MAX_S)
-                continue
-            with self._lock:
-                self._reconnects += 1
-
-    def _shutdown(self) -> None:
-        self._running = False
-        self._closing.set()
-        self._lost.set()
-        with self._lock:
-            if self._port is not None:
-                self._to_close.append(self._port)
-                self._port = None
-            self._link = LinkState.DISCONNECTED
-            self._cond.notify_all()
-        for t in self._threads:
-            if t is not threading.current_thread():
-                t.join(timeout=2.0)
-        self._close_detached()
-
-    def _close_detached(self) -> None:
-        with self._lock:
-            ports, self._to_close = self._to_close, []
-        for port in ports:
-            with self._write_lock, suppress(serial.SerialException, OSError):
-                port.close()
-
-    # ------------------------------------------------------------ reader thread
-    def _reader_loop(self) -> None:
-        port: _Port | None = None
-        fd: int | None = None
-        while not self._closing.is_set():
-            with self._lock:
-                if self._port is not port:
-                    port = self._port
-                    fd = None if port is None else _fileno(port)
-                    self._frames.reset()
-                if port is None:
-                    self._cond.wait(POLL_S)
-            self._close_detached()  # only this thread closes: no fd reuse under select()
-            if port is None:
-                continue
-            try:
-                data = self._read_some(port, fd)
-            except (serial.SerialException, OSError) as exc:
-                self._link_lost(port, f"read failed: {exc}")
-                continue
-            if data:
-                self._dispatch(self._frames.feed(data), self._clock())
-
-    @staticmethod
-    def _read_some(port: _Port, fd: int | None) -> bytes:
-        # Never read(n) with n > available: it would wait for all n bytes (pyserial#216).
-        if fd is None:
-            waiting = port.in_waiting
-            if waiting:
-                return port.read(waiting)
-            time.sleep(0.001)
-            return b""
-        ready, _, _ = select.select([fd], [], [], POLL_S)
-        if not ready:
-            return b""
-        # Readable with nothing waiting = hang-up; read(1) (timeout=0) then raises.
-        return port.read(max(1, port.in_waiting))
 
     def _dispatch(self, msgs: list[Message], now: float) -> None:
         for msg in msgs:

@@ -312,13 +312,15 @@ def test_run_moves_robot_and_lists_run(server: ServerProc, console: Any) -> None
 def test_jog_key_i_moves_and_release_stops(server: ServerProc, console: Any) -> None:
     page = console
     _tab(page, "Jog")
-    page.frame_locator("iframe[data-omniball-pad]").get_by_text("connected").wait_for()
+    pad = page.frame_locator("iframe[data-omniball-pad]")
+    pad.get_by_text("connected").wait_for()
     _shot(page, "3-jog-tab")
     x0, y0, h0 = _pose(server)
     page.keyboard.down("i")
     try:
         _wait(lambda: _status(server)["mode"] == "jog", 10.0, "jog mode")
         _wait(lambda: math.dist(_pose(server)[:2], (x0, y0)) > 0.05, 10.0, "the robot to move")
+        pad.get_by_text("keyboard · vx 0.50").wait_for()  # the pad echoes the held key at scale 0.5
         _shot(page, "4-jogging")
     finally:
         page.keyboard.up("i")
@@ -365,13 +367,21 @@ def test_second_client_is_read_only(server: ServerProc, pw: Any, console: Any) -
         owner = _status(server)["owner"]
         page.get_by_text(f"{owner} (read-only here)").first.wait_for()  # the status names the owner
         _shot(page, "6-second-client")
-        # E-stop works for everyone; clearing it needs the lease.
-        page.get_by_role("button", name="E-STOP", exact=True).click()
-        _wait(lambda: _status(server)["estopped"], 10.0, "the read-only client's e-stop")
-        assert page.get_by_role("button", name="Clear e-stop").is_disabled()
+        _tab(page, "Jog")
+        page.frame_locator("iframe[data-omniball-pad]").get_by_text("read-only").wait_for()
+        page.get_by_text("take control to jog").wait_for()
+        # E-stop works for everyone (button and space bar); clearing it needs the lease.
+        for how in ("button", "space bar"):
+            if how == "button":
+                page.get_by_role("button", name="E-STOP", exact=True).click()
+            else:
+                page.keyboard.press("Space")
+            _wait(lambda: _status(server)["estopped"], 10.0, f"the read-only client's e-stop ({how})")
+            clear = page.get_by_role("button", name="Clear e-stop")
+            clear.wait_for()
+            assert clear.is_disabled()
+            console.get_by_role("button", name="Clear e-stop").click()
+            _wait(lambda: not _status(server)["estopped"], 10.0, "the owner to clear the e-stop")
     finally:
         other.close()
-    # The first client still holds control and clears the e-stop.
-    assert console.get_by_role("button", name="Release control").is_visible()
-    console.get_by_role("button", name="Clear e-stop").click()
-    _wait(lambda: not _status(server)["estopped"], 10.0, "the owner to clear the e-stop")
+    assert console.get_by_role("button", name="Release control").is_visible()  # still the owner

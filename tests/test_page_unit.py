@@ -36,6 +36,7 @@ from web.formatting import (
     metric_label,
     metrics_compare_md,
     metrics_md,
+    metrics_summary_md,
     params_diff_md,
     progress_text,
     runs_table_md,
@@ -347,6 +348,9 @@ def test_metrics_are_shown_with_units_and_side_by_side() -> None:
     assert rows["final position error"] == ["12.3 mm", "20.0 mm"]
     assert rows["rms position error"] == ["–", "10.0 mm"]
     assert metric_label("final_heading_error_deg") == ("final heading error", "°")
+    summary = metrics_summary_md(b)
+    assert "final error **20.0 mm**" in summary and "RMS 10.0 mm" in summary
+    assert "11.20 s (plan 10.70 s, +0.50 s)" in summary and "**completed**" in summary
 
 
 def test_runs_table_and_export_links() -> None:

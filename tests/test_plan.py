@@ -421,7 +421,9 @@ def test_waypoints_json_is_degrees() -> None:
 
 @settings(deadline=None)
 @given(moves=moves_st, params=params_st)
-def test_blend_plan_stays_within_every_limit(moves: list[tuple[float, float, float]], params: MotionParams) -> None:
+def test_blend_plan_stays_within_every_limit(
+    moves: list[tuple[float, float, float]], params: MotionParams
+) -> None:
     # Overlapping segments add accelerations; corners where the sum would exceed a limit must
     # become stops. Checked on the sampled arrays, independently of the planner's own check.
     wps = make_waypoints(moves)

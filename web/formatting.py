@@ -152,6 +152,25 @@ def metrics_md(run: RunSummary) -> str:
     return "\n".join(rows)
 
 
+def metrics_summary_md(run: RunSummary) -> str:
+    """Two lines for the Run tab: outcome and duration vs plan, then the error metrics."""
+    m = run.metrics
+    timing = _fmt_opt(run.duration_s, ".2f", "s")
+    if run.duration_s is not None and run.planned_s:
+        timing += f" (plan {run.planned_s:.2f} s, {run.duration_s - run.planned_s:+.2f} s)"
+    parts = []
+    if "final_position_error_m" in m:
+        final = f"final error **{m['final_position_error_m'] * 1000.0:.1f} mm**"
+        if "final_heading_error_deg" in m:
+            final += f", {m['final_heading_error_deg']:.2f}°"
+        parts.append(final)
+    for key, label in (("rms_position_error_m", "RMS"), ("max_position_error_m", "max")):
+        if key in m:
+            parts.append(f"{label} {m[key] * 1000.0:.1f} mm")
+    head = f"**Run #{run.run_id}** {run.kind} · **{run.status}** · {timing}"
+    return head + ("  \n" + " · ".join(parts) if parts else "")
+
+
 def metrics_compare_md(a: RunSummary, b: RunSummary) -> str:
     """Two runs' metrics side by side (rows present in either run)."""
     ra, rb = dict(_summary_rows(a)), dict(_summary_rows(b))
@@ -240,5 +259,6 @@ def jog_limits_md(limits: MotionParams, scale: float) -> str:
         f"{math.degrees(ang.max_speed) * scale:.0f} °/s (max {math.degrees(ang.max_speed):.0f}); "
         f"accel {lin.accel:.2f} m/s², {math.degrees(ang.accel):.0f} °/s²  \n"
         "Keys (hold): **I/K** forward/back · **J/L** left/right · **U/O** rotate left/right. "
-        "Gamepad: hold **LB/RB** (dead-man), left stick moves, right stick rotates."
+        "Gamepad: hold **LB/RB** (dead-man), left stick moves, right stick rotates. "
+        "**Space** = E-STOP."
     )

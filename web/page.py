@@ -196,7 +196,10 @@ class ConsolePage:
     def save_path(self, key: str, name: str) -> PathInfo:
         self.require_owner(key)
         snap = self.path.snapshot()
+        # Saving under an existing name stores a new version of that path.
         path_id = snap.path.path_id if snap.path is not None and snap.path.name == name else None
+        if path_id is None:
+            path_id = next((p.path_id for p in self.service.list_paths() if p.name == name), None)
         info = self.service.save_path(name, snap.waypoints, key, path_id)
         self._show_path(self.path.set_loaded(info), rebuild=False)
         return info
@@ -337,8 +340,9 @@ class ConsolePage:
             s.show_plan(result)
 
     def _follow_trace(self, status: ConsoleStatus, scene: SceneView) -> None:
+        # The executed trace is that of the last path run; jogging does not replace it.
         run = status.run
-        if run is None or status.pose is None:
+        if run is None or run.kind == "jog" or status.pose is None:
             return
         if run.run_id != self._trace_run:
             self._trace_run, self._trace = run.run_id, []
@@ -354,8 +358,9 @@ class ConsolePage:
         runs: list[RunSummary] = []
         try:
             runs = list(self.service.list_runs())
-            if run_id is not None and self._scene is not None:
-                trace = self.service.run_trace(run_id)
+            finished = next((r for r in runs if r.run_id == run_id), None)
+            if finished is not None and finished.kind != "jog" and self._scene is not None:
+                trace = self.service.run_trace(finished.run_id)
                 xy = np.column_stack([trace.measured_x, trace.measured_y])
                 self._scene.show_measured(xy[np.isfinite(xy).all(axis=1)])
         except ServiceError as exc:

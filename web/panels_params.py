@@ -55,6 +55,7 @@ class ParamsPanel:
             step = 0.001 if field.startswith("linear.") else 0.01  # shows 1.143 m/s, 43.82 °/s²
             self.inputs[field] = session.owned(gui.add_number(label, 1.0, step=step))
         self.name = session.owned(gui.add_text("Version name", ""))
+        self.activate_new = session.owned(gui.add_checkbox("Activate after saving", True))
         self.save = session.owned(gui.add_button("Save as new version", icon=viser.Icon.DEVICE_FLOPPY))
         session.on_click(self.save, self._save, "Parameters refused")
         with gui.add_folder("History and diff"):
@@ -70,7 +71,7 @@ class ParamsPanel:
             presets = tuple(session.service.geometry_presets()) or (NONE,)
             current = session.service.geometry().name
             self.geometry = gui.add_dropdown(
-                "Preset", presets, initial_value=current if current in presets else presets[0]
+                "Geometry", presets, initial_value=current if current in presets else presets[0]
             )
             self.apply_geometry = session.owned(gui.add_button("Apply geometry"))
             session.on_click(self.apply_geometry, self._set_geometry, "Geometry refused")
@@ -81,7 +82,10 @@ class ParamsPanel:
         params = params_from_inputs(values)
         name = self.name.value.strip() or f"{self.s.service.active_params().name}-edit"
         info = self.s.service.save_params(params, name, self.s.key)
-        self.s.notify("Parameters saved", f"version #{info.param_set_id} “{info.name}”", error=False)
+        if self.activate_new.value and not info.active:
+            self.s.service.activate_params(info.param_set_id, self.s.key)
+        state = "saved and active" if self.activate_new.value else "saved (not active)"
+        self.s.notify("Parameters", f"version #{info.param_set_id} “{info.name}” {state}", error=False)
         self.s.page.params_changed()
 
     def _activate(self) -> None:

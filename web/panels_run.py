@@ -10,7 +10,7 @@ import viser
 
 from planner.plan import WaypointMode
 from web.charts import PreviewCharts, empty_preview, preview_data
-from web.formatting import metrics_md, segment_table_md
+from web.formatting import metrics_summary_md, segment_table_md
 from web.gui_util import set_value
 from web.service import RunSummary
 
@@ -20,6 +20,8 @@ if TYPE_CHECKING:
 
 MODE_LABELS = {WaypointMode.STOP: "stop at waypoints", WaypointMode.BLEND: "blend (waypoint radius)"}
 MODE_BY_LABEL = {v: k for k, v in MODE_LABELS.items()}
+#: Distance (m) from the robot to waypoint 0 above which the Run tab warns.
+START_OFFSET_WARN_M = 0.10
 
 
 class RunPanel:
@@ -31,6 +33,7 @@ class RunPanel:
         self.mode = session.owned(gui.add_dropdown("Waypoints", tuple(MODE_LABELS.values())))
         session.on_user_update(self.mode, self._on_mode)
         self.plan_line = gui.add_markdown("_no plan yet_")
+        self.start_note = gui.add_markdown("")
         self.start = session.owned(
             gui.add_button("Run", color="green", icon=viser.Icon.PLAYER_PLAY, hint="Run the edited path")
         )
@@ -39,8 +42,7 @@ class RunPanel:
         session.on_click(self.abort, lambda: session.service.abort_run(session.key), "Abort refused")
         self.progress = gui.add_progress_bar(0.0, animated=True)
         self.caption = gui.add_markdown("_idle_")
-        gui.add_markdown("**Last run**")
-        self.metrics = gui.add_markdown("_no finished run yet_")
+        self.metrics = gui.add_markdown("_No finished run yet._")
         self._caption = ""
 
     def _on_mode(self) -> None:
@@ -69,8 +71,18 @@ class RunPanel:
             self._caption = text
             self.caption.content = text
 
+    def show_start_offset(self, offset_m: float | None) -> None:
+        """Warn when the robot is away from waypoint 0: the plan starts from where it is."""
+        text = (
+            f"⚠ The robot is **{offset_m:.2f} m** from waypoint 0; the run starts from its pose."
+            if offset_m is not None and offset_m > START_OFFSET_WARN_M
+            else ""
+        )
+        if text != self.start_note.content:
+            self.start_note.content = text
+
     def show_metrics(self, run: RunSummary) -> None:
-        self.metrics.content = metrics_md(run)
+        self.metrics.content = metrics_summary_md(run)
 
 
 class PreviewPanel:

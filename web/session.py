@@ -7,6 +7,7 @@ the control lease. The e-stop works for everyone.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
@@ -100,9 +101,17 @@ class ClientSession:
         gui = self.gui
         with self.client.atomic():
             self.estop = gui.add_button(
-                "E-STOP", color="red", icon=viser.Icon.HAND_STOP, hint="Stop the robot now (anyone)"
+                "E-STOP",
+                color="red",
+                icon=viser.Icon.HAND_STOP,
+                hint="Stop the robot now (anyone; also the space bar)",
             )
             self.on_click(self.estop, lambda: self.service.estop(self.key), "E-stop failed")
+            # The button scrolls with the panel; the space bar stops the robot from anywhere.
+            self.estop_key = gui.add_command(
+                "E-STOP", description="Stop the robot now", hotkey="space", icon=viser.Icon.HAND_STOP
+            )
+            self.estop_key.on_trigger(self._estop_hotkey)
             self.clear_estop = self.owned(gui.add_button("Clear e-stop", color="gray", visible=False))
             self.on_click(self.clear_estop, lambda: self.service.clear_estop(self.key))
             self.take = gui.add_button(
@@ -135,6 +144,9 @@ class ClientSession:
         runs = list(self.service.list_runs())
         finished = [r for r in runs if r.kind != "jog" and r.status != "running"]
         self.show_runs(runs, finished[0] if finished else None)
+
+    def _estop_hotkey(self, _ev: viser.CommandEvent) -> None:
+        self.guard(lambda: self.service.estop(self.key), "E-stop failed")
 
     # ----- control lease
     def _take(self) -> None:
@@ -172,6 +184,11 @@ class ClientSession:
             self._last_status_md, self._status_sent = text, now
             self.status.content = text
         self.clear_estop.visible = status.estopped
+        wps = self.page.path.snapshot().waypoints
+        offset = None
+        if wps and status.pose is not None:
+            offset = math.hypot(status.pose.x_m - wps[0].x_m, status.pose.y_m - wps[0].y_m)
+        self.run.show_start_offset(offset if status.run is None else None)
         run = status.run
         if run is not None and run.kind == "jog":
             self.progress.visible = False

@@ -13,8 +13,8 @@ from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, 
 from planner.geometry import PRESETS, preset
 from planner.plan import WaypointMode, plan_path
 from planner.waypoints import waypoints_from_json
-from server.errors import UsageError
 from server.commands.plan_cmd import load_params
+from server.errors import UsageError
 from server.inputs import load_json_file
 
 MAX_SEED = 2**31 - 1

@@ -161,6 +161,7 @@
       const out = { vx: clamp(cmd.vx * s), vy: clamp(cmd.vy * s), wz: clamp(cmd.wz * s) };
       state.last = out;
       send(out);
+      echoToPads(out);
       state.moving = true;
       state.zerosPending = 3;
       return;
@@ -169,11 +170,20 @@
     if (state.zerosPending > 0) {
       state.last = { vx: 0, vy: 0, wz: 0 };
       if (send(state.last)) state.zerosPending -= 1;
+      echoToPads(null);
     }
   }
 
   function postToPads() {
     const msg = { omniball: "config", scale: state.scale, enabled: state.enabled };
+    document.querySelectorAll("iframe[data-omniball-pad]").forEach(function (f) {
+      if (f.contentWindow) f.contentWindow.postMessage(msg, "*");
+    });
+  }
+
+  // The pad shows what the keyboard or gamepad is sending (null: stopped).
+  function echoToPads(cmd) {
+    const msg = { omniball: "echo", source: state.source, cmd: cmd };
     document.querySelectorAll("iframe[data-omniball-pad]").forEach(function (f) {
       if (f.contentWindow) f.contentWindow.postMessage(msg, "*");
     });

@@ -1,0 +1,394 @@
+"""The iterative empirical calibration of the paper's Table I, on the simulated robot.
+
+Starting from the active parameter set (step 3), each iteration
+
+1. plans and runs the validation experiments N times open loop and logs them (steps 2–4);
+2. computes the tracking residual (step 5): per experiment the systematic final error, i.e.
+   the length of the mean final position error and the magnitude of the mean heading error
+   over the repeats (what a parameter change can remove; the spread is the slip noise);
+3. if the residual is above the threshold (step 6): runs the identification probes (which
+   command more than the current parameters allow, see ``planner.calibrate_update``),
+   estimates the limits, gains and deadbands, pools them with every earlier iteration's, and
+   repeats with the updated parameters.
+
+It stops when the residual is below the threshold (``converged``), when an update would
+change no limit by more than ``param_tolerance`` (``stable``: the open-loop residual left is
+noise), or after ``max_iterations``. Every run is stored (kind ``calibration``) linked to the
+session; the result is a new, inactive parameter set with provenance ``calibration`` and that
+session, shown as a diff against the old set; accepting activates it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from drivers.sim.closed_loop import stream_schedule
+from drivers.sim.lockstep import LockstepLink
+from drivers.sim.truth import TruthParams, truth_preset
+from planner.calibrate import Dof, DofEstimate, Estimate, estimate_dof
+from planner.calibrate_update import (
+    PooledDof,
+    ProbeSettings,
+    corrected_geometry,
+    pool,
+    probe_schedule,
+    updated_params,
+)
+from planner.errors import InvalidParameter
+from planner.geometry import preset
+from server.experiments import (
+    EXPERIMENTS,
+    ExperimentRun,
+    ExperimentSummary,
+    RobotModel,
+    ensure_geometry,
+    ensure_param_set,
+    model_from_json,
+    model_to_json,
+    run_experiment,
+    store_run,
+)
+from server.storage import CalibrationStatus, Database, ParamSet, Provenance, RunKind
+
+_DEG = math.degrees(1.0)
+_LIMIT_KEYS = (
+    ("linear", "max_speed", "max_speed_m_s", 1.0), ("linear", "accel", "accel_m_s2", 1.0),
+    ("linear", "decel", "decel_m_s2", 1.0), ("angular", "max_speed", "max_speed_deg_s", _DEG),
+    ("angular", "accel", "accel_deg_s2", _DEG), ("angular", "decel", "decel_deg_s2", _DEG),
+)  # fmt: skip
+
+
+MIN_LATENCY_S = 0.02
+"""A measured latency below this (s; under one 30 Hz frame) is not compensated: the probes
+resolve the latency to about ±10 ms per run."""
+
+
+class Stage(StrEnum):
+    VALIDATING = "validating"
+    PROBING = "probing"
+    DONE = "done"
+
+
+class Outcome(StrEnum):
+    CONVERGED = "converged"
+    STABLE = "stable"
+    MAX_ITERATIONS = "max_iterations"
+    ABORTED = "aborted"
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationConfig:
+    """Experiments to validate with, repeats (probes default to the same), iteration limit,
+    residual thresholds (m, deg), the relative limit change that counts as settled, the
+    simulated robot and the base seed, the planner geometry preset, probe settings."""
+
+    experiments: tuple[str, ...] = ("rotate90", "line3m", "lpath")
+    repeat: int = 5
+    probe_repeat: int | None = None
+    max_iterations: int = 5
+    threshold_m: float = 0.02
+    threshold_deg: float = 1.0
+    param_tolerance: float = 0.02
+    truth: TruthParams = field(default_factory=lambda: truth_preset("atom"))
+    seed: int = 0
+    geometry: str = "diamond-4"
+    probe: ProbeSettings = field(default_factory=ProbeSettings)
+    name: str | None = None
+
+    def __post_init__(self) -> None:
+        for e in self.experiments:
+            if e not in EXPERIMENTS:
+                raise InvalidParameter("experiments", e, f"must be among {sorted(EXPERIMENTS)}")
+        if not self.experiments:
+            raise InvalidParameter("experiments", (), "needs at least one experiment")
+        for name, lo, hi in (("repeat", 1, 100), ("max_iterations", 1, 50)):
+            n = getattr(self, name)
+            if isinstance(n, bool) or not isinstance(n, int) or not lo <= n <= hi:
+                raise InvalidParameter(name, n, f"must be an integer within [{lo}, {hi}]")
+        if self.probe_repeat is not None and not 1 <= self.probe_repeat <= 100:
+            raise InvalidParameter("probe_repeat", self.probe_repeat, "must be within [1, 100]")
+        for key, top in (("threshold_m", 10.0), ("threshold_deg", 180.0), ("param_tolerance", 1.0)):
+            x = getattr(self, key)
+            if not (isinstance(x, int | float) and 0.0 < x <= top):
+                raise InvalidParameter(key, x, f"must be within (0, {top}]")
+        preset(self.geometry)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "experiments": list(self.experiments), "repeat": self.repeat, "probe_repeat": self.probes,
+            "max_iterations": self.max_iterations, "threshold_m": self.threshold_m,
+            "threshold_deg": self.threshold_deg, "param_tolerance": self.param_tolerance,
+            "truth": self.truth.to_json(), "seed": self.seed, "geometry": self.geometry,
+            "probe": {"levels": list(self.probe.levels), "excitation": self.probe.excitation,
+                      "plateau_s": self.probe.plateau_s, "rest_s": self.probe.rest_s},
+        }  # fmt: skip
+
+    @property
+    def probes(self) -> int:
+        return self.repeat if self.probe_repeat is None else self.probe_repeat
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationProgress:
+    """Reported after every run: where the loop is, runs done of the most it may run, the
+    newest residual (m, deg; None before the first) and the limits in use (edge JSON)."""
+
+    session_id: int
+    iteration: int
+    max_iterations: int
+    stage: Stage
+    runs_done: int
+    runs_max: int
+    message: str
+    residual_m: float | None
+    residual_deg: float | None
+    params: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class ParamChange:
+    """One parameter, old → new in edge units, the estimate's 1-σ (None if not estimated)."""
+
+    name: str
+    old: float
+    new: float
+    sigma: float | None
+
+    @property
+    def change_pct(self) -> float | None:
+        """Relative change in %, None from a zero old value."""
+        return 100.0 * (self.new - self.old) / self.old if self.old != 0.0 else None
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationResult:
+    session_id: int
+    outcome: Outcome
+    iterations: tuple[dict[str, Any], ...]
+    old_param_set_id: int
+    new_param_set_id: int | None
+    old_params: dict[str, Any]
+    new_params: dict[str, Any] | None
+    diff: tuple[ParamChange, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "session_id": self.session_id, "outcome": self.outcome.value, "iterations": list(self.iterations),
+            "old_param_set_id": self.old_param_set_id, "new_param_set_id": self.new_param_set_id,
+            "old_params": self.old_params, "new_params": self.new_params,
+            "diff": [{"name": c.name, "old": c.old, "new": c.new, "sigma": c.sigma,
+                      "change_pct": c.change_pct} for c in self.diff],
+        }  # fmt: skip
+
+
+def residuals(summary: ExperimentSummary) -> tuple[float, float]:
+    """Systematic final error of an experiment: |mean (x, y) error| (m), |mean heading error| (deg)."""
+    mx, my = summary.stat("x_error_m")[0], summary.stat("y_error_m")[0]
+    return math.hypot(mx, my), abs(summary.stat("heading_error_deg")[0])
+
+
+def _edge(e: Estimate | None, scale: float) -> dict[str, float] | None:
+    return None if e is None else {"value": e.value * scale, "sigma": e.sigma * scale}
+
+
+def _pooled_json(p: PooledDof) -> dict[str, Any]:
+    ang = math.degrees(1.0) if p.dof is Dof.ANGULAR else 1.0
+    return {
+        "runs": p.runs, "max_speed": _edge(p.max_speed, ang), "accel": _edge(p.accel, ang),
+        "decel": _edge(p.decel, ang), "gain": _edge(p.gain, 1.0),
+        "deadband_duty": _edge(p.deadband_duty, 1.0), "latency_s": _edge(p.latency_s, 1.0),
+        "refusals": [[r.parameter, r.reason] for r in p.refusals],
+    }  # fmt: skip
+
+
+def diff_params(
+    old: RobotModel, new: RobotModel, pooled: dict[Dof, PooledDof] | None = None
+) -> tuple[ParamChange, ...]:
+    """Every limit, ball gain and deadband and the latency, old → new (edge units)."""
+    out = []
+    oj, nj = old.limits.to_json(), new.limits.to_json()
+    for dof, attr, key, scale in _LIMIT_KEYS:
+        est = getattr(pooled[Dof(dof)], attr) if pooled and Dof(dof) in pooled else None
+        sigma = None if est is None else est.sigma * scale
+        out.append(ParamChange(f"{dof}.{key}", oj[dof][key], nj[dof][key], sigma))
+    for bo, bn in zip(old.geometry.balls, new.geometry.balls, strict=True):
+        out.append(
+            ParamChange(
+                f"drive.{bo.name}.gain_duty_per_m_s", bo.gain_duty_per_m_s, bn.gain_duty_per_m_s, None
+            )
+        )
+        out.append(ParamChange(f"drive.{bo.name}.deadband_duty", bo.deadband_duty, bn.deadband_duty, None))
+    out.append(ParamChange("drive.latency_s", old.latency_s, new.latency_s, None))
+    return tuple(out)
+
+
+def _max_change(a: RobotModel, b: RobotModel) -> float:
+    ja, jb = a.limits.to_json(), b.limits.to_json()
+    return max(abs(jb[d][k] / ja[d][k] - 1.0) for d, _, k, _ in _LIMIT_KEYS)
+
+
+def run_calibration(
+    db: Database,
+    config: CalibrationConfig,
+    progress: Callable[[CalibrationProgress], None] | None = None,
+    *,
+    cancelled: Callable[[], bool] | None = None,
+) -> CalibrationResult:
+    """Run the loop (module doc) and store the session, its runs and the new parameter set
+    (inactive). ``progress`` is called after every run; ``cancelled`` is polled before each
+    run and, once true, ends the session ``aborted`` with no new set. Any other error marks
+    the session ``failed`` and is raised again."""
+    active = ensure_param_set(db)
+    base = preset(config.geometry)
+    model = model_from_json(active.params, base)
+    start = model
+    session = db.create_calibration_session({**config.to_json(), "start_param_set_id": active.id})
+    sid = session.id
+    per_iteration = len(config.experiments) * config.repeat + 2 * config.probes
+    done = 0
+    iterations: list[dict[str, Any]] = []
+    estimates: dict[Dof, list[DofEstimate]] = {Dof.LINEAR: [], Dof.ANGULAR: []}
+    residual: tuple[float, float] | None = None
+    pooled: dict[Dof, PooledDof] = {}
+    geometry_id = ensure_geometry(db, model.geometry)
+
+    def tick(it: int, stage: Stage, msg: str) -> None:
+        nonlocal done
+        done += 1
+        if cancelled is not None and cancelled():
+            raise _Cancelled
+        if progress is not None:
+            res_m, res_deg = residual if residual is not None else (None, None)
+            total = per_iteration * config.max_iterations
+            progress(CalibrationProgress(sid, it, config.max_iterations, stage, done, total, msg, res_m,
+                                         res_deg, model.limits.to_json()))  # fmt: skip
+
+    outcome, final = Outcome.MAX_ITERATIONS, model
+    try:
+        if cancelled is not None and cancelled():
+            raise _Cancelled
+        for it in range(1, config.max_iterations + 1):
+            seed = config.seed + 1000 * it
+            meta = {"iteration": it, "role": "validation"}
+            summaries = []
+            for name in config.experiments:
+
+                def on_run(r: ExperimentRun, it: int = it, n: str = name) -> None:
+                    tick(it, Stage.VALIDATING, f"{n} run {r.run_id}")
+
+                summaries.append(run_experiment(
+                    db, name, EXPERIMENTS[name], model, config.truth, repeat=config.repeat, closed_loop=False,
+                    seed=seed, param_set_id=active.id, kind=RunKind.CALIBRATION, session_id=sid, meta=meta,
+                    on_run=on_run,
+                ))  # fmt: skip
+            per_exp = {s.name: residuals(s) for s in summaries}
+            residual = (max(r[0] for r in per_exp.values()), max(r[1] for r in per_exp.values()))
+            report: dict[str, Any] = {
+                "iteration": it, "params": model_to_json(model), "residual_m": residual[0],
+                "residual_deg": residual[1], "experiments": [s.to_json() for s in summaries],
+            }  # fmt: skip
+            if residual[0] <= config.threshold_m and residual[1] <= config.threshold_deg:
+                iterations.append(report)
+                outcome, final = Outcome.CONVERGED, model
+                break
+            for dof in (Dof.LINEAR, Dof.ANGULAR):
+                for r in range(config.probes):
+                    estimates[dof].append(
+                        _probe(db, config, model, dof, seed + 500 + r, sid, it, geometry_id, active)
+                    )
+                    tick(it, Stage.PROBING, f"{dof.value} probe {r + 1}")
+            pooled = {dof: pool(dof, est) for dof, est in estimates.items()}
+            candidate = _candidate(model, base, pooled)
+            change = _max_change(model, candidate)
+            report.update(estimates={d.value: _pooled_json(p) for d, p in pooled.items()}, max_change=change)
+            iterations.append(report)
+            db.update_calibration_session(sid, report={"iterations": iterations})
+            final = candidate
+            if it > 1 and change <= config.param_tolerance:
+                outcome = Outcome.STABLE
+                break
+            model = candidate
+    except _Cancelled:
+        db.update_calibration_session(
+            sid, status=CalibrationStatus.ABORTED, report={"iterations": iterations}
+        )
+        return CalibrationResult(
+            sid, Outcome.ABORTED, tuple(iterations), active.id, None, active.params, None, ()
+        )
+    except Exception as exc:
+        db.update_calibration_session(sid, status=CalibrationStatus.FAILED, report={"error": str(exc)})
+        raise
+    name = config.name or f"calibration {sid} ({config.truth.name}, {outcome.value})"
+    new_json = model_to_json(final)
+    ps = db.create_param_set(name, new_json, Provenance.CALIBRATION, calibration_id=sid, parent_id=active.id)
+    diff = diff_params(start, final, pooled)
+    result = CalibrationResult(
+        sid, outcome, tuple(iterations), active.id, ps.id, active.params, new_json, diff
+    )
+    db.update_calibration_session(
+        sid, status=CalibrationStatus.COMPLETED, result_param_set_id=ps.id,
+        report={**result.to_json(), "decision": "pending"},
+    )  # fmt: skip
+    if progress is not None:
+        res_m, res_deg = residual if residual is not None else (None, None)
+        progress(CalibrationProgress(sid, len(iterations), config.max_iterations, Stage.DONE, done,
+                                     done, outcome.value, res_m, res_deg, new_json))  # fmt: skip
+    return result
+
+
+class _Cancelled(Exception):
+    pass
+
+
+def _probe(
+    db: Database, config: CalibrationConfig, model: RobotModel, dof: Dof, seed: int,
+    sid: int, it: int, geometry_id: int, active: ParamSet,
+) -> DofEstimate:  # fmt: skip
+    sched = probe_schedule(dof, model.limits, model.geometry, settings=config.probe)
+    log = stream_schedule(sched, LockstepLink(config.truth, seed=seed))
+    est = estimate_dof(log.run_log(), model.geometry, dof)
+
+    def ref(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[type-arg]
+        return (np.interp(t, sched.t_s, sched.x_m), np.interp(t, sched.t_s, sched.y_m),
+                np.interp(t, sched.t_s, sched.heading_rad))  # fmt: skip
+
+    metrics = {q: getattr(est, q).value for q in ("max_speed", "accel", "decel", "gain", "latency_s")
+               if getattr(est, q) is not None}  # fmt: skip
+    meta = {"iteration": it, "role": "probe", "dof": dof.value, "seed": seed, "truth": config.truth.name,
+            "refusals": [[r.parameter, r.reason] for r in est.refusals]}  # fmt: skip
+    store_run(db, RunKind.CALIBRATION, log, ref, meta=meta, metrics=metrics, param_set_id=active.id,
+              geometry_id=geometry_id, session_id=sid)  # fmt: skip
+    return est
+
+
+def _candidate(model: RobotModel, base: Any, pooled: dict[Dof, PooledDof]) -> RobotModel:
+    lin, ang = pooled.get(Dof.LINEAR), pooled.get(Dof.ANGULAR)
+    limits = updated_params(model.limits, lin, ang)
+    geometry = corrected_geometry(base, lin, ang)
+    lat = [p.latency_s for p in (lin, ang) if p is not None and p.latency_s is not None]
+    latency = model.latency_s
+    if lat:
+        # Only a latency the probes resolve (above MIN_LATENCY_S and 3 σ) is compensated.
+        best = min(lat, key=lambda e: e.sigma)
+        latency = best.value if best.value > max(MIN_LATENCY_S, 3.0 * best.sigma) else 0.0
+    return replace(model, limits=limits, geometry=geometry, latency_s=latency)
+
+
+def accept_calibration(db: Database, result: CalibrationResult) -> ParamSet:
+    """Activate the result's parameter set and record the decision in the session."""
+    if result.new_param_set_id is None:
+        raise InvalidParameter("calibration", result.session_id, "produced no parameter set")
+    ps = db.activate_param_set(result.new_param_set_id)
+    db.update_calibration_session(result.session_id, report={**result.to_json(), "decision": "accepted"})
+    return ps
+
+
+def reject_calibration(db: Database, result: CalibrationResult) -> None:
+    """Leave the result's set inactive and record the decision in the session."""
+    db.update_calibration_session(result.session_id, report={**result.to_json(), "decision": "rejected"})

@@ -24,6 +24,7 @@ from planner.errors import PlannerError
 from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import Plan, WaypointMode, plan_path
+from planner.state import wrap_angle
 from planner.waypoints import Waypoint, waypoints_from_json
 from server.control_host import ControlHost, ProcessHost, ThreadHost
 from server.control_loop import EndStatus, LoopBusy
@@ -42,6 +43,11 @@ from web.service import (
     RunSummary,
     RunTrace,
 )
+
+#: A run starts with a lead-in from the measured pose when it is farther than this from the
+#: first waypoint (3 cm, 3°: well above the camera's 5 mm / 0.5° noise).
+LEAD_IN_M = 0.03
+LEAD_IN_DEG = 3.0
 
 _END_TO_STATUS = {
     EndStatus.COMPLETED: RunStatus.COMPLETED,
@@ -238,6 +244,7 @@ class ConsoleService:
             path_version = pv.version
         else:
             path_id, path_version = self._adhoc_path(waypoints)
+        waypoints, lead_in = self._lead_in(waypoints)
         plan = self.plan(waypoints, mode)
         self._arm()
         active = self.db.active_param_set()
@@ -255,6 +262,7 @@ class ConsoleService:
                         "dt_s": plan.dt_s,
                         "planned_duration_s": plan.duration_s,
                         "waypoints": _wp_json(waypoints),
+                        "lead_in_from_pose": lead_in,
                         "params": plan.params.to_json(),
                     },
                 )
@@ -267,6 +275,21 @@ class ConsoleService:
                 raise Busy(str(exc)) from None
         self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
         return run.id
+
+    def _lead_in(self, waypoints: Sequence[Waypoint]) -> tuple[list[Waypoint], bool]:
+        """Start from where the robot is: if the measured pose is away from the first waypoint
+        (beyond the camera's noise), the run first drives there. Without a pose source the
+        robot is assumed to stand on the first waypoint, as the operator placed it."""
+        wps = list(waypoints)
+        pose = self.host.snapshot().measured_pose
+        if pose is None or not wps:
+            return wps, False
+        first = wps[0]
+        far = math.hypot(pose.x_m - first.x_m, pose.y_m - first.y_m) > LEAD_IN_M
+        turned = abs(wrap_angle(pose.heading_rad - first.heading_rad)) > math.radians(LEAD_IN_DEG)
+        if not (far or turned):
+            return wps, False
+        return [Waypoint(pose.x_m, pose.y_m, pose.heading_rad), *wps], True
 
     def _arm(self) -> None:
         try:

@@ -72,9 +72,9 @@ class RunPanel:
             self.caption.content = text
 
     def show_start_offset(self, offset_m: float | None) -> None:
-        """Warn when the robot is away from waypoint 0: the plan starts from where it is."""
+        """Say so when the robot is away from waypoint 0: the run first drives there."""
         text = (
-            f"⚠ The robot is **{offset_m:.2f} m** from waypoint 0; the run starts from its pose."
+            f"ⓘ The robot is **{offset_m:.2f} m** from waypoint 0; the run first drives there."
             if offset_m is not None and offset_m > START_OFFSET_WARN_M
             else ""
         )

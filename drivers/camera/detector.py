@@ -28,7 +28,7 @@ import numpy.typing as npt
 
 from drivers.camera.homography import GroundHomography, correct_parallax, fit_ground
 from drivers.camera.layout import MIN_GROUND_MARKERS, MarkerLayout, RobotMarker
-from drivers.camera.opencv import cv2_module
+from drivers.camera.opencv import cv2_module, undistort_points
 from drivers.camera.refine import refine_corners
 from drivers.pose_source import PoseSample
 from planner.errors import InvalidParameter
@@ -173,8 +173,7 @@ class FrameAnalyzer:
 
     def _undistort(self, points_px: FloatArray) -> FloatArray:
         cv2 = self._cv2
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-6)
-        und = cv2.undistortPointsIter(points_px.reshape(-1, 1, 2), self._k, self._dist, None, self._k, crit)
+        und = undistort_points(cv2, points_px, self._k, self._dist, 30, 1e-6)
         return np.asarray(und, dtype=np.float64).reshape(-1, 2)
 
     def analyze(self, image: ImageU8, t_s: float, frame_index: int = 0) -> FrameResult:

@@ -39,3 +39,16 @@ def opencv_available() -> bool:
     except OpenCVMissing:
         return False
     return True
+
+
+def undistort_points(
+    cv2: Any, points_px: Any, camera_matrix: Any, distortion: Any, iterations: int, eps: float
+) -> Any:
+    """``cv2.undistortPoints`` back to pixels (P = the camera matrix) with an explicit stopping
+    rule: OpenCV 4.x calls that variant ``undistortPointsIter``, 5.x gives ``undistortPoints`` a
+    ``criteria`` argument. Returns what OpenCV returns, shape (N, 1, 2)."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps)
+    pts = points_px.reshape(-1, 1, 2)
+    if hasattr(cv2, "undistortPointsIter"):
+        return cv2.undistortPointsIter(pts, camera_matrix, distortion, None, camera_matrix, crit)
+    return cv2.undistortPoints(pts, camera_matrix, distortion, R=None, P=camera_matrix, criteria=crit)

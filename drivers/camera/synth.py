@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.camera.layout import Intrinsics, MarkerLayout
-from drivers.camera.opencv import cv2_module
+from drivers.camera.opencv import cv2_module, undistort_points
 from planner.state import Pose2D
 
 FloatArray = npt.NDArray[np.float64]
@@ -207,19 +207,28 @@ class SceneRenderer:
         cv2 = self._cv2
         if self._distort_map is None:
             # For every distorted (fine) pixel, the undistorted pixel it shows: the inverse of the
-            # lens model, solved to 1e-10 px so the synthetic lens is exact.
+            # lens model, solved to 1e-12 on a grid every 8 fine pixels and interpolated (cubic)
+            # between; the map is smooth, so that costs well under 0.01 px.
             w, h = self._fine_size
             s = float(self._ss)
-            xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+            step = 8
+            pad = 2  # grid nodes beyond the image on each side, so the cubic has support there
+            gx = np.arange(-pad * step, w + (pad + 1) * step, step, dtype=np.float64)
+            gy = np.arange(-pad * step, h + (pad + 1) * step, step, dtype=np.float64)
+            xs, ys = np.meshgrid(gx, gy)
             coarse = np.column_stack([(xs.ravel() - 0.5 * (s - 1)) / s, (ys.ravel() - 0.5 * (s - 1)) / s])
             k = self.camera.intrinsics().matrix()
             d = np.array(self.camera.distortion, dtype=np.float64)
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-            und = cv2.undistortPointsIter(coarse.reshape(-1, 1, 2), k, d, None, k, crit)
+            und = undistort_points(cv2, coarse, k, d, 100, 1e-12)
             und = np.asarray(und, dtype=np.float64).reshape(-1, 2) * s + 0.5 * (s - 1)
+            grid_x = und[:, 0].reshape(gy.size, gx.size).astype(np.float32)
+            grid_y = und[:, 1].reshape(gy.size, gx.size).astype(np.float32)
+            fx, fy = np.meshgrid(
+                np.arange(w, dtype=np.float32) / step + pad, np.arange(h, dtype=np.float32) / step + pad
+            )
             self._distort_map = (
-                und[:, 0].reshape(h, w).astype(np.float32),
-                und[:, 1].reshape(h, w).astype(np.float32),
+                np.asarray(cv2.remap(grid_x, fx, fy, cv2.INTER_CUBIC), dtype=np.float32),
+                np.asarray(cv2.remap(grid_y, fx, fy, cv2.INTER_CUBIC), dtype=np.float32),
             )
         mx, my = self._distort_map
         return np.asarray(

@@ -191,7 +191,11 @@ def _track(log: RunLog, geometry: DriveGeometry, dof: Dof, window_s: float) -> _
     if peak <= (1e-4 if dof is Dof.LINEAR else 1e-3):
         return None
     dt = float(np.median(np.diff(log.t_meas_s)))
-    t = np.arange(log.t_meas_s[0], log.t_meas_s[-1] + 1e-9, dt)
+    half = max(2, round(window_s / dt / 2.0))
+    # The robot rests before the first setpoint: the track starts half an SG window earlier
+    # at the first measured pose, so the first move's onset is inside the fitted range.
+    start = min(float(log.t_meas_s[0]), float(log.t_cmd_s[0]) - half * dt)
+    t = np.arange(start, log.t_meas_s[-1] + 1e-9, dt)
     th = np.interp(t, log.t_meas_s, np.unwrap(log.heading_rad))
     moving = c > 1e-3 * peak
     idx = np.maximum.accumulate(np.where(moving, np.arange(c.shape[0]), 0))
@@ -211,13 +215,15 @@ def _track(log: RunLog, geometry: DriveGeometry, dof: Dof, window_s: float) -> _
         ds = np.diff(th) * np.sign(tw[src, 2])[:-1]
         direction = (0.0, 0.0)
     s = np.concatenate([[0.0], np.cumsum(ds)])
-    half = max(2, round(window_s / dt / 2.0))
     if t.shape[0] < 4 * half + 8:
         raise InvalidParameter("log.t_meas_s", t.shape[0], f"too few poses for a {window_s} s window")
     kernel = _sg_kernel(half, dt)
     v_meas = np.convolve(s, kernel, mode="valid")
     hold = np.diff(log.t_cmd_s)
-    mid = log.t_cmd_s + 0.5 * np.concatenate([hold, hold[-1:]])
+    hold = np.concatenate([hold, hold[-1:]])
+    # Setpoint k at the middle of its hold; nothing commanded before the first or after the last.
+    mid = np.concatenate([[log.t_cmd_s[0]], log.t_cmd_s + 0.5 * hold, [log.t_cmd_s[-1] + hold[-1]]])
+    c = np.concatenate([[0.0], c, [0.0]])
     sub = max(1, math.ceil(dt / 0.01 - 1e-9))
     fine_t = t[0] + np.arange((t.shape[0] - 1) * sub + 1) * (dt / sub)
     return _Track(t, v_meas, kernel, mid, c, peak, direction, fine_t)
@@ -319,7 +325,7 @@ def estimate_dof(
     refusals: dict[str, str] = {}
     for _ in range(3):
         p, jac = _lm(resid, p, free, steps, bounds)
-        verdict = _identify(tr, p, st, dof)
+        verdict = _identify(tr, p, st)
         newly = [i for i in free if _FREE_NAMES[i] in verdict]
         if not newly:
             break
@@ -351,41 +357,53 @@ def _autocorr_time(r: FloatArray) -> float:
     return total
 
 
-def _identify(tr: _Track, p: FloatArray, st: EstimatorSettings, dof: Dof) -> dict[str, str]:
-    """Reasons for the parameters the fit ``p`` cannot support (empty: all identified)."""
+def _identify(tr: _Track, p: FloatArray, st: EstimatorSettings) -> dict[str, str]:
+    """Reasons for the parameters the fit ``p`` cannot support (empty: all identified).
+
+    A limit must bind, with the command ``margin`` beyond what the robot does, for
+    ``min_phase_s`` plus the SG window (a shorter phase can be an artefact of the smoothing);
+    the gain needs the robot to follow a steady command that long, the deadband two levels."""
     vf, _, want = _simulate(tr, p)
     h = float(tr.fine_t[1] - tr.fine_t[0])
     k, vmax, a_up, a_dn = float(p[0]), float(p[2]), float(p[3]), float(p[4])
     margin = st.margin_fraction * tr.peak * k
     prev = np.concatenate([[0.0], vf[:-1]])
     target = np.clip(want, 0.0, vmax)
+    c = np.interp(tr.fine_t - p[5], tr.t_cmd_mid, tr.c_cmd)
+    steady = np.abs(np.gradient(c, h)) <= 0.05 * tr.peak
     up = (vf - prev > 0.999 * a_up * h) & (target - vf > margin)
     down = (prev - vf > 0.999 * a_dn * h) & (vf - target > margin)
     capped = (want - vmax > margin) & (vf >= vmax * (1.0 - 1e-9))
-    follow = (np.abs(target - vf) <= 1e-9 * tr.peak) & (want > 0.05 * tr.peak * k) & ~capped
-    need = st.min_phase_s / h
+    follow = (np.abs(target - vf) <= 1e-9 * tr.peak) & (c > 0.05 * tr.peak) & ~capped & steady
+    span = st.min_phase_s + st.window_s
+    need = span / h
     out: dict[str, str] = {}
     if up.sum() < need:
         out["accel"] = (
             f"the robot kept up with every commanded speed-up (the command was never {margin:.3g} "
-            f"ahead for {st.min_phase_s} s); command a faster ramp than the robot can follow"
+            f"ahead for {span:g} s); command a faster ramp than the robot can follow"
         )
     if down.sum() < need:
         out["decel"] = (
             f"the robot kept up with every commanded slow-down (never {margin:.3g} behind for "
-            f"{st.min_phase_s} s); command a faster stop than the robot can follow"
+            f"{span:g} s); command a faster stop than the robot can follow"
         )
     if capped.sum() < need:
+        asked, got = float(want.max()), float(tr.v_meas.max())
         out["max_speed"] = (
-            f"the robot never cruised at its limit: the command asked for at most "
-            f"{float(want.max()):.4g} and the robot reached {float(vf.max()):.4g}; a move too short "
-            "or too slow to reach vmax cannot identify it"
+            f"the robot never cruised at a limit for {span:g} s (the command asked for at most "
+            f"{asked:.4g}, the robot reached {got:.4g}): a move too short or too slow to reach vmax "
+            "cannot identify it"
         )
     if follow.sum() < need:
-        out["speed_ratio"] = "the robot never followed a steady command below its limits"
-    levels = np.interp(tr.fine_t - p[5], tr.t_cmd_mid, tr.c_cmd)[follow]
-    if levels.size == 0 or (levels < st.level_ratio * levels.max()).sum() < need:
-        out["offset"] = "needs the robot to follow two speed levels (one below 60 % of the other)"
+        out["speed_ratio"] = f"the robot never followed a steady command below its limits for {span:g} s"
+    levels = c[follow]
+    low = levels < st.level_ratio * levels.max() if levels.size else levels > 0
+    if low.sum() < need or (~low).sum() < need:
+        out["offset"] = (
+            f"needs the robot to follow two steady speed levels for {span:g} s each, one below "
+            f"{st.level_ratio:.0%} of the other"
+        )
     return out
 
 
@@ -446,4 +464,3 @@ def _finish(
         refusals=tuple(refusals),
         rms_residual=rms,
     )
-

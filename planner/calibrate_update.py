@@ -24,14 +24,14 @@ FloatArray = npt.NDArray[np.float64]
 class ProbeSettings:
     """An identification probe: one pulse per level (fraction of the assumed max speed), its
     ramps commanded ``excitation`` times faster than the assumed accel and decel, each level
-    held ``plateau_s`` beyond the time the robot needs to reach it at 2/3 of the assumed accel,
+    held ``plateau_s`` beyond the time the robot needs to reach it at 80 % of the assumed accel,
     and a rest of ``rest_s`` beyond its stop. A level above 1 drives the robot into its true
     max speed; two levels below it separate the gain from the deadband."""
 
     levels: tuple[float, ...] = (0.25, 0.6, 1.5)
     excitation: float = 3.0
     plateau_s: float = 1.5
-    rest_s: float = 0.5
+    rest_s: float = 0.3
 
     def __post_init__(self) -> None:
         if not self.levels or any(not (0.01 <= lv <= 3.0) for lv in self.levels):
@@ -62,7 +62,7 @@ def probe_schedule(
     dof: Dof,
     params: MotionParams,
     geometry: DriveGeometry,
-    dt_s: float = 0.01,
+    dt_s: float = 0.02,
     settings: ProbeSettings | None = None,
 ) -> CommandSchedule:
     """The identification probe of ``dof`` (linear: straight ahead; angular: turning CCW)
@@ -77,8 +77,8 @@ def probe_schedule(
         reach = min(level, 1.2 * lim.max_speed)
         n_up = max(1, math.ceil(level / (st.excitation * lim.accel) / dt_s))
         n_dn = max(1, math.ceil(level / (st.excitation * lim.decel) / dt_s))
-        hold = st.plateau_s + 1.5 * reach / lim.accel
-        rest = st.rest_s + 1.5 * reach / lim.decel
+        hold = st.plateau_s + 1.25 * reach / lim.accel
+        rest = st.rest_s + 1.25 * reach / lim.decel
         parts += [
             level * np.arange(1, n_up + 1) / n_up,
             np.full(math.ceil(hold / dt_s), level),

@@ -44,6 +44,7 @@ from planner.errors import InvalidParameter
 from planner.geometry import preset
 from server.experiments import (
     EXPERIMENTS,
+    SIM_TELEMETRY_PERIOD_S,
     ExperimentRun,
     ExperimentSummary,
     RobotModel,
@@ -351,7 +352,9 @@ def _probe(
     sid: int, it: int, geometry_id: int, active: ParamSet,
 ) -> DofEstimate:  # fmt: skip
     sched = probe_schedule(dof, model.limits, model.geometry, settings=config.probe)
-    log = stream_schedule(sched, LockstepLink(config.truth, seed=seed))
+    log = stream_schedule(
+        sched, LockstepLink(config.truth, seed=seed, telemetry_period_s=SIM_TELEMETRY_PERIOD_S)
+    )
     est = estimate_dof(log.run_log(), model.geometry, dof)
 
     def ref(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[type-arg]

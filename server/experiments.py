@@ -55,6 +55,9 @@ PAPER = {
 }
 DEFAULT_GAINS = TrackingGains()
 FACTORY_NAME = "ATOM gen-2 (paper §VI)"
+SIM_TELEMETRY_PERIOD_S = 0.1
+"""Experiments use no telemetry: the simulated controller sends it at 10 Hz (its protocol
+work is half the cost of a simulated run at 100 Hz)."""
 CLOSED_LOOP_HEADROOM = 0.85
 """Closed-loop plans use this fraction of every limit; the feedback gets the rest."""
 
@@ -290,7 +293,7 @@ def run_experiment(
     goal = waypoints[-1]
     runs = []
     for i in range(repeat):
-        link = LockstepLink(truth, seed=seed + i)
+        link = LockstepLink(truth, seed=seed + i, telemetry_period_s=SIM_TELEMETRY_PERIOD_S)
         if closed_loop:
             res = execute_closed_loop(
                 plan, link, gains=model.tracking, limits=model.limits, latency_s=model.latency_s

@@ -24,6 +24,16 @@ def _pose(c: httpx.Client) -> dict[str, float]:
     return p
 
 
+def _mean_pose(c: httpx.Client, n: int = 10) -> tuple[float, float]:
+    xs, ys = [], []
+    for _ in range(n):
+        p = _pose(c)
+        xs.append(p["x_m"])
+        ys.append(p["y_m"])
+        time.sleep(0.04)  # the camera runs at 30 Hz: one new frame each
+    return sum(xs) / n, sum(ys) / n
+
+
 def test_jog_moves_and_deadman_stops(tmp_path: Path) -> None:
     srv = start_server(tmp_path)
     try:
@@ -44,10 +54,11 @@ def test_jog_moves_and_deadman_stops(tmp_path: Path) -> None:
             assert wait_for(lambda: all(d == 0.0 for d in c.get("/api/status").json()["duty"]), 2.0)
             stopped_after = time.monotonic() - silent_at
             assert stopped_after < 0.25 + 0.53 + 0.3
-            a = _pose(c)
-            time.sleep(0.5)
-            b = _pose(c)
-            assert math.hypot(b["x_m"] - a["x_m"], b["y_m"] - a["y_m"]) < 0.02
+            # At rest: the mean of ten camera poses (σ 5 mm each) does not move.
+            a = _mean_pose(c)
+            time.sleep(0.3)
+            b = _mean_pose(c)
+            assert math.hypot(b[0] - a[0], b[1] - a[1]) < 0.01
             bad = {"vx": 2.0, "vy": 0, "wz": 0}
             ws.send(json.dumps(bad))
             reply = json.loads(ws.recv())

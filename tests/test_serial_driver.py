@@ -130,7 +130,9 @@ class Responder:
             try:
                 data = os.read(self.fd, 4096)
             except OSError as exc:
-                if exc.errno != errno.EIO:  # EIO: no slave open right now
+                # EIO: no slave open right now; EAGAIN: select saw the master readable with no
+                # slave open, and the slave was opened before the read.
+                if exc.errno not in (errno.EIO, errno.EAGAIN):
                     raise
                 time.sleep(0.002)
                 continue

@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     ck.add_argument(
         "--seconds", type=float, default=5.0, help="how long to read (s of frame time; default 5)"
     )
-    ck.add_argument("--every", type=float, default=0.5, help="print one frame line every this many s")
+    ck.add_argument("--every", type=float, default=0.5, help="print a frame line every this many s (0: all)")
     ck.add_argument("--json", action="store_true", help="print one JSON summary object")
     rec = cs.add_parser("record", help="save a video (or images) plus poses.jsonl for calibration")
     _add_source(rec)
@@ -105,6 +105,7 @@ class _Tally:
     ground_seen: dict[int, int] = field(default_factory=dict)
     ground_resid: dict[int, list[float]] = field(default_factory=dict)
     robot_sizes: list[float] = field(default_factory=list)
+    size_px: tuple[int, int] = (0, 0)
     statuses: dict[str, int] = field(default_factory=dict)
 
     def add(self, r: FrameResult) -> None:
@@ -134,6 +135,8 @@ class _Tally:
         ms = self.analysis_ms or [0.0]
         return {
             "frames": self.frames,
+            "width_px": self.size_px[0],
+            "height_px": self.size_px[1],
             "poses": self.poses,
             "duration_s": self.span_s(),
             "frame_rate_hz": self.frame_rate_hz(),
@@ -175,7 +178,8 @@ def _frame_line(r: FrameResult, layout: MarkerLayout, t0: float) -> str:
 def _print_summary(s: dict[str, Any], layout: MarkerLayout) -> None:
     share = 100.0 * s["poses"] / s["frames"] if s["frames"] else 0.0
     print(
-        f"summary: {s['frames']} frames in {s['duration_s']:.2f} s ({s['frame_rate_hz']:.1f} frames/s), "
+        f"summary: {s['frames']} frames of {s['width_px']}x{s['height_px']} in {s['duration_s']:.2f} s "
+        f"({s['frame_rate_hz']:.1f} frames/s), "
         f"pose in {s['poses']} ({s['pose_rate_hz']:.1f} poses/s, {share:.1f} %), "
         f"analysis median {s['analysis_ms_median']:.1f} ms (max {s['analysis_ms_max']:.1f} ms)"
     )
@@ -198,7 +202,8 @@ def _print_summary(s: dict[str, Any], layout: MarkerLayout) -> None:
 def _check(
     args: argparse.Namespace, layout: MarkerLayout, source: FrameSource, analyzer: FrameAnalyzer
 ) -> int:
-    _positive("--every", args.every, MAX_SECONDS)
+    if not (math.isfinite(args.every) and 0.0 <= args.every <= MAX_SECONDS):
+        raise UsageError(f"--every = {args.every!r}: must be within [0, {MAX_SECONDS:g}] (0: every frame)")
     tally = _Tally(layout)
     next_print = -math.inf
     t0: float | None = None
@@ -214,8 +219,7 @@ def _check(
         result = analyzer.analyze(frame.image, frame.t_s, frame.index)
         tally.add(result)
         t0 = frame.t_s if t0 is None else t0
-        if frame.index == 0 and not args.json:
-            print(f"frame size {frame.image.shape[1]}x{frame.image.shape[0]}")
+        tally.size_px = (int(frame.image.shape[1]), int(frame.image.shape[0]))
         if not args.json and frame.t_s >= next_print:
             print(_frame_line(result, layout, t0))
             next_print = frame.t_s + args.every

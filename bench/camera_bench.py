@@ -29,10 +29,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from drivers.camera.capture import CameraPoseSource, CaptureState
 from drivers.camera.detector import FrameAnalyzer
 from drivers.camera.layout import load_layout
 from drivers.camera.opencv import cv2_module
-from drivers.camera.sources import CameraPoseSource, CaptureState, Frame
+from drivers.camera.sources import Frame
 from drivers.camera.synth import Effects, SceneRenderer
 from planner.state import Pose2D, wrap_angle
 
@@ -166,9 +167,7 @@ def main() -> None:
             f"{name:<6} {wall:9.1f} {cpu:8.1f} {p50:7.2f} {p95:7.2f} {aruco:10.1f} {threaded:10.1f} | "
             f"{pr:10.3f} {pm:6.3f} {hr:10.3f} {hm:6.3f} {lost:5d}"
         )
-    print(
-        "target: >= 30 frames/s on one core (cpu f/s); aruco dflt: cv2 detectMarkers alone with default parameters"
-    )
+    print("target: >= 30 frames/s on one core (cpu f/s); aruco dflt: detectMarkers alone, default parameters")
 
 
 if __name__ == "__main__":

@@ -141,10 +141,13 @@ def predict_pose(
 ) -> Pose2D:
     """``measured`` (captured at ``measured_t_s − latency_s``) carried forward to ``now_s``
     with the commands in ``history``: command k, sent at t_k, is the speed the robot ramps to
-    by t_(k+1), so the interval runs at the mean of commands k−1 and k."""
+    by t_(k+1), so the interval runs at the mean of commands k−1 and k; the last command
+    holds until ``now_s``."""
     pose = measured
     t = measured_t_s - latency_s
-    prev = (0.0, 0.0, 0.0)
+    # The oldest command's predecessor is unknown: it counts as held (the history keeps two
+    # steps before the measurement, so this only matters at the very start).
+    prev = history[0][1:] if history else (0.0, 0.0, 0.0)
     for k, (tk, vx, vy, wz) in enumerate(history):
         t_next = history[k + 1][0] if k + 1 < len(history) else now_s
         lo, hi = max(t, tk), min(now_s, t_next)
@@ -169,19 +172,25 @@ def track_step(
     geometry: DriveGeometry,
     latency_s: float = 0.0,
     max_age_s: float = 0.5,
+    compensate_latency: bool = True,
 ) -> tuple[TrackerState, TrackingOutput]:
     """One control step of ``dt_s``: the command to send now (see the module doc).
 
     ``reference`` is the plan at ``now_s`` (the error's target), ``feedforward`` the plan at
     the end of this step (the speed to reach by then). A measurement older than ``max_age_s``
-    (or None) gives feedforward and the held integral only.
+    (or None) gives feedforward and the held integral only. ``compensate_latency=False`` uses
+    the measurement as if it were taken now (for comparison only).
     """
     fresh = measured is not None and now_s - (measured_t_s - latency_s) <= max_age_s
     ix, iy, ith = state.integral_x, state.integral_y, state.integral_th
     ex = ey = eth = 0.0
     predicted = None
     if measured is not None and fresh:
-        predicted = predict_pose(measured, measured_t_s, state.history, now_s, latency_s)
+        predicted = (
+            predict_pose(measured, measured_t_s, state.history, now_s, latency_s)
+            if compensate_latency
+            else measured
+        )
         ex, ey = reference.x_m - predicted.x_m, reference.y_m - predicted.y_m
         eth = wrap_angle(reference.heading_rad - predicted.heading_rad)
         heading = predicted.heading_rad

@@ -351,11 +351,14 @@ def _probe(
     db: Database, config: CalibrationConfig, model: RobotModel, dof: Dof, seed: int,
     sid: int, it: int, geometry_id: int, active: ParamSet,
 ) -> DofEstimate:  # fmt: skip
-    sched = probe_schedule(dof, model.limits, model.geometry, settings=config.probe)
+    # Probes are mixed with the uncorrected preset geometry, so that the gain and deadband
+    # every iteration measures are relative to the same model and pool.
+    base = preset(config.geometry)
+    sched = probe_schedule(dof, model.limits, base, settings=config.probe)
     log = stream_schedule(
         sched, LockstepLink(config.truth, seed=seed, telemetry_period_s=SIM_TELEMETRY_PERIOD_S)
     )
-    est = estimate_dof(log.run_log(), model.geometry, dof)
+    est = estimate_dof(log.run_log(), base, dof)
 
     def ref(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[type-arg]
         return (np.interp(t, sched.t_s, sched.x_m), np.interp(t, sched.t_s, sched.y_m),

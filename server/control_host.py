@@ -26,7 +26,7 @@ from planner.geometry import DriveGeometry
 from planner.params import MotionParams
 from planner.plan import Plan
 from server.control_loop import ControlLoop, EndStatus, LoopBusy, LoopSnapshot
-from server.hardware import Hardware, build_hardware
+from server.hardware import Hardware, build_hardware, camera_layout
 from server.metrics import RunRecorder
 from server.settings import Settings
 
@@ -56,6 +56,7 @@ class ControlHost(Protocol):
     def set_geometry(self, geometry: DriveGeometry) -> None: ...
     def period_errors_s(self) -> list[float]: ...
     def jog_write_times_s(self) -> list[float]: ...
+    def camera_frame(self) -> npt.NDArray[np.uint8] | None: ...
 
 
 def arm_driver(hardware: Hardware) -> None:
@@ -80,6 +81,7 @@ class _Core:
         on_finish: FinishCallback,
     ) -> None:
         self.hardware = build_hardware(settings, geometry)
+        self._layout = camera_layout(settings)
         self.motor_count = geometry.motor_count
         self._on_rows = on_rows
 
@@ -117,6 +119,8 @@ class _Core:
         if name == "start_jog":
             run_id, params = args
             return loop.start_jog(run_id, self.recorder(run_id, None), params)
+        if name == "camera_frame":
+            return self.camera_frame()
         if name == "set_geometry":
             (geometry,) = args
             loop.set_geometry(geometry)
@@ -133,6 +137,18 @@ class _Core:
         ):
             return getattr(loop, name)(*args)
         raise ControlHostError(f"unknown control command {name!r}")
+
+    def camera_frame(self) -> npt.NDArray[np.uint8] | None:
+        """A small RGB preview of the newest camera frame with detections, if a camera is used."""
+        if self._layout is None:
+            return None
+        from drivers.camera.capture import CameraPoseSource
+        from drivers.camera.preview import preview_rgb
+
+        src = self.hardware.pose_source
+        if not isinstance(src, CameraPoseSource):
+            return None
+        return preview_rgb(src, self._layout)  # type: ignore[arg-type]
 
     def close(self) -> None:
         try:
@@ -208,10 +224,15 @@ class ThreadHost:
         times: list[float] = self._call("jog_write_times_s")
         return times
 
+    def camera_frame(self) -> npt.NDArray[np.uint8] | None:
+        frame: npt.NDArray[np.uint8] | None = self._call("camera_frame")
+        return frame
+
 
 # -- the child process -------------------------------------------------------------------------
 
 _MUTATING = frozenset({"arm", "start_plan", "start_jog", "abort", "estop", "clear_estop", "set_geometry"})
+_FRAME_EVERY = 25  # camera preview to the parent every 25 pumps = 2 Hz
 _ROW_FLUSH_S = 0.02  # rows and status to the parent at 50 Hz
 
 
@@ -255,10 +276,14 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
     send(("ready", core.hardware.device))
 
     def pump() -> None:
+        ticks = 0
         while not done.wait(_ROW_FLUSH_S):
+            ticks += 1
             try:
                 flush_rows()
                 send(("status", core.loop.snapshot(), core.hardware.driver.status()))
+                if ticks % _FRAME_EVERY == 0 and core._layout is not None:
+                    send(("frame", core.camera_frame()))
             except (OSError, EOFError, BrokenPipeError):
                 done.set()
 
@@ -318,6 +343,7 @@ class ProcessHost(ThreadHost):
         self._snapshot: LoopSnapshot | None = None
         self._status: DriverStatus | None = None
         self._dead: str | None = None
+        self._frame: npt.NDArray[np.uint8] | None = None
         self._proc.start()
         child.close()
         if not self._conn.poll(start_timeout_s):
@@ -358,6 +384,9 @@ class ProcessHost(ThreadHost):
             if kind == "status":
                 with self._lock:
                     self._snapshot, self._status = msg[1], msg[2]
+            elif kind == "frame":
+                with self._lock:
+                    self._frame = msg[1]
             elif kind == "rows":
                 self._on_rows(msg[1], msg[2])
             elif kind == "finished":
@@ -414,3 +443,7 @@ class ProcessHost(ThreadHost):
         with self._lock:
             st = self._status
         return st if st is not None else self._call("driver_status")
+
+    def camera_frame(self) -> npt.NDArray[np.uint8] | None:
+        with self._lock:
+            return self._frame

@@ -78,6 +78,26 @@ def load_truth(settings: Settings) -> TruthParams:
     return truth_preset(settings.preset)
 
 
+def open_camera(settings: Settings) -> PoseSource:
+    """The OpenCV ArUco pose source of ``--pose camera`` (imported only then: optional extra)."""
+    from drivers.camera.capture import open_camera_pose_source
+    from drivers.camera.layout import load_layout
+
+    layout = load_layout(settings.layout or "")
+    dev: int | str | None = settings.camera_device
+    if isinstance(dev, str) and dev.isdigit():
+        dev = int(dev)
+    return open_camera_pose_source(layout, device=dev, replay=settings.camera_replay)
+
+
+def camera_layout(settings: Settings) -> object | None:
+    if settings.pose != "camera" or not settings.layout:
+        return None
+    from drivers.camera.layout import load_layout
+
+    return load_layout(settings.layout)
+
+
 def build_hardware(settings: Settings, geometry: DriveGeometry) -> Hardware:
     """Open the robot link; in sim mode first start the emulator on a fresh pty."""
     if settings.robot is RobotKind.SIM:
@@ -92,8 +112,19 @@ def build_hardware(settings: Settings, geometry: DriveGeometry) -> Hardware:
             firmware.device_path, motor_count=geometry.motor_count, baudrate=settings.baud
         )
         driver.connect()
-        camera = RealtimeCamera(SimulatedCamera(robot, seed=settings.seed))
-        return Hardware(driver, camera, firmware.device_path, firmware=firmware, robot=robot)
+        pose: PoseSource
+        if settings.pose == "camera":
+            pose = open_camera(settings)
+        elif settings.pose == "none":
+            pose = NoPoseSource()
+        else:
+            pose = RealtimeCamera(SimulatedCamera(robot, seed=settings.seed))
+        return Hardware(driver, pose, firmware.device_path, firmware=firmware, robot=robot)
+    pose = open_camera(settings) if settings.pose == "camera" else NoPoseSource()
     driver = SerialMotorDriver(settings.device, motor_count=geometry.motor_count, baudrate=settings.baud)
-    driver.connect()
-    return Hardware(driver, NoPoseSource(), settings.device)
+    try:
+        driver.connect()
+    except Exception:
+        pose.close()
+        raise
+    return Hardware(driver, pose, settings.device)

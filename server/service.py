@@ -491,6 +491,10 @@ class ConsoleService:
         except StorageError as exc:
             raise Rejected(str(exc)) from None
 
+    def camera_frame(self) -> npt.NDArray[np.uint8] | None:
+        """The newest camera frame (RGB preview with detections), or None without a camera."""
+        return self.host.camera_frame()
+
     # -- URLs --------------------------------------------------------------------------------
 
     def client_key(self, client: str) -> str:

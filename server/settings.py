@@ -45,6 +45,12 @@ class Settings:
     viser: bool = True
     #: "process": the control loop runs in a child process (no GIL jitter); "thread": in-process.
     control: str = "process"
+    #: Measured pose: "auto" (the simulated camera with --robot sim, none with serial),
+    #: "camera" (OpenCV ArUco: needs layout and camera_device or camera_replay), "none".
+    pose: str = "auto"
+    camera_device: str | None = None
+    camera_replay: str | None = None
+    layout: str | None = None
 
     def validated(self) -> Settings:
         s = replace(self, robot=_enum("robot", self.robot, RobotKind))
@@ -79,6 +85,15 @@ class Settings:
                 raise SettingsError(f"{name} = {v!r}: must be > 0 and < 10000")
         if s.control not in ("process", "thread"):
             raise SettingsError(f"control = {s.control!r}: must be 'process' or 'thread'")
+        if s.pose not in ("auto", "camera", "none"):
+            raise SettingsError(f"pose = {s.pose!r}: must be 'auto', 'camera' or 'none'")
+        if s.pose == "camera":
+            if not s.layout:
+                raise SettingsError("layout = None: --pose camera needs --layout LAYOUT.json")
+            if (s.camera_device is None) == (s.camera_replay is None):
+                raise SettingsError(
+                    "camera_device: --pose camera needs exactly one of --camera-device or --camera-replay"
+                )
         if not s.db:
             raise SettingsError("db = '': must be a file path")
         return s

@@ -365,6 +365,26 @@ def test_overlay_draws_on_a_copy(renderer: Any, layout: MarkerLayout) -> None:
     assert int(np.count_nonzero(np.any(out != image, axis=2))) > 1000
 
 
+def test_marker_sheets_are_true_size_and_match_the_detector(
+    cv2: Any, layout: MarkerLayout, tmp_path: Path
+) -> None:
+    import re
+
+    from drivers.camera.markers import write_marker_sheets
+
+    paths = write_marker_sheets(layout, tmp_path)
+    assert sorted(p.name for p in paths) == [*(f"ground-{i}.svg" for i in range(5)), "robot-10.svg"]
+    svg = (tmp_path / "robot-10.svg").read_text()
+    # 150 mm of black square in 6 cells of 25 mm, one cell of white margin each side.
+    assert 'width="200.0000mm"' in svg
+    cells = np.ones((6, 6), dtype=np.uint8)
+    for x, y in re.findall(r'<rect x="([\d.]+)" y="([\d.]+)" width="25.0000"', svg):
+        cells[round((float(y) - 25.0) / 25.0), round((float(x) - 25.0) / 25.0)] = 0
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    assert np.array_equal(cells, (cv2.aruco.generateImageMarker(d, 10, 6) > 127).astype(np.uint8))
+    assert cells[0].sum() == 0 and cells[:, 0].sum() == 0  # the black border
+
+
 # ---------------------------------------------------------------- sources and recordings
 
 
@@ -494,8 +514,9 @@ def _until(cond: Any, timeout_s: float = 10.0) -> None:
 
 
 def test_pose_source_never_reports_a_stale_pose(renderer: Any, layout: MarkerLayout) -> None:
+    from drivers.camera.capture import CameraPoseSource, CaptureState
     from drivers.camera.errors import CaptureError
-    from drivers.camera.sources import CameraPoseSource, CaptureState, Frame
+    from drivers.camera.sources import Frame
     from drivers.camera.synth import Effects
 
     true = Pose2D(1.5, 1.0, 2.0)
@@ -531,8 +552,38 @@ def test_pose_source_never_reports_a_stale_pose(renderer: Any, layout: MarkerLay
     assert src.stats().state is CaptureState.CLOSED
 
 
+def test_pose_source_fails_closed_on_an_analysis_error(renderer: Any, layout: MarkerLayout) -> None:
+    from drivers.camera.capture import CameraPoseSource, CaptureState
+    from drivers.camera.sources import Frame
+
+    frames = QueueFrames()
+    src = CameraPoseSource(frames, analyzer(layout)).start()
+    frames.items.put(Frame(0, 1.0, renderer.render(Pose2D(1.5, 1.0, 0.0))))
+    _until(lambda: src.latest() is not None)
+    frames.items.put(Frame(1, 1.033, np.zeros((0, 0, 3), np.uint8)))  # OpenCV raises on it
+    assert src.wait(10.0)
+    stats = src.stats()
+    assert stats.state is CaptureState.FAILED and "capture thread stopped" in (stats.last_error or "")
+    assert src.latest() is None and frames.closed.is_set()
+    src.close()
+
+
+def test_open_camera_pose_source(image_folder: Path, layout: MarkerLayout) -> None:
+    from drivers.camera.capture import CaptureState, open_camera_pose_source
+    from drivers.camera.errors import CaptureError
+
+    src = open_camera_pose_source(layout, replay=image_folder, realtime=False)
+    assert src.wait(10.0) and src.stats().state is CaptureState.ENDED and src.stats().frames == 8
+    src.close()
+    with pytest.raises(InvalidParameter):
+        open_camera_pose_source(layout)
+    with pytest.raises(CaptureError):
+        open_camera_pose_source(layout, device="/nonexistent/video99")
+
+
 def test_pose_source_replays_a_folder_in_real_time(image_folder: Path, layout: MarkerLayout) -> None:
-    from drivers.camera.sources import CameraPoseSource, CaptureState, open_replay
+    from drivers.camera.capture import CameraPoseSource, CaptureState
+    from drivers.camera.sources import open_replay
 
     start = time.monotonic()
     src = CameraPoseSource(open_replay(image_folder), analyzer(layout), realtime=True).start()
@@ -685,8 +736,9 @@ def test_without_opencv_the_project_imports_and_the_cli_says_how_to_install(
     code = (
         "import importlib, sys\n"
         "for m in ('drivers.camera', 'drivers.camera.layout', 'drivers.camera.homography',"
-        " 'drivers.camera.detector', 'drivers.camera.sources', 'drivers.camera.record',"
-        " 'drivers.camera.synth', 'server.commands.camera_cmd', 'server.cli'):\n"
+        " 'drivers.camera.detector', 'drivers.camera.sources', 'drivers.camera.capture',"
+        " 'drivers.camera.record', 'drivers.camera.synth', 'drivers.camera.markers',"
+        " 'server.commands.camera_cmd', 'server.cli'):\n"
         "    importlib.import_module(m)\n"
         "from drivers.camera.opencv import opencv_available\n"
         "assert 'cv2' not in sys.modules and not opencv_available()\n"

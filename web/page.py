@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 UPDATE_HZ = 30.0
 #: GUI text and progress every 6th tick (~5 Hz).
 GUI_EVERY_TICKS = 6
+#: Camera preview at about 2 Hz (the image is resent whole each time).
+CAMERA_EVERY_TICKS = 15
 #: Every ~10 s: renew connected owners' leases (the service lets an idle lease lapse).
 LEASE_RENEW_TICKS = 300
 #: Every ~1 s: notice a geometry change made outside this page.
@@ -64,6 +66,7 @@ class ConsolePage:
         self._last_run_id: int | None = None
         self._owner: str | None = None
         self._geometry_name = ""
+        self._camera_image: viser.GuiImageHandle | None = None
 
     # ----- lifecycle
     @property
@@ -83,9 +86,7 @@ class ConsolePage:
             host=self._host, port=self._requested_port, label="omniball", verbose=False
         )
         self._server = server
-        server.gui.configure_theme(
-            control_width="large", show_share_button=False, brand_color=(47, 111, 222)
-        )
+        server.gui.configure_theme(control_width="large", show_share_button=False, brand_color=(47, 111, 222))
         server.initial_camera.position = (-0.9, -3.1, 3.1)
         server.initial_camera.look_at = (1.4, 1.0, 0.0)
         geometry = self.service.geometry()
@@ -235,9 +236,7 @@ class ConsolePage:
         if near is not None:
             self.select(near)
             return
-        session.guard(
-            lambda: self.edit(session.key, lambda ed: ed.add(hit.x_m, hit.y_m)), "Waypoint refused"
-        )
+        session.guard(lambda: self.edit(session.key, lambda ed: ed.add(hit.x_m, hit.y_m)), "Waypoint refused")
 
     def _on_ball_click(self, index: int, ev: viser.SceneNodePointerEvent[viser.IcosphereHandle]) -> None:
         self.select(index)
@@ -313,6 +312,8 @@ class ConsolePage:
             self._show_plan(result)
         for s in self.sessions():
             s.tick_replay(dt)
+        if tick % CAMERA_EVERY_TICKS == 0:
+            self._show_camera()
         if status is None or tick % GUI_EVERY_TICKS:
             return
         if tick % LEASE_RENEW_TICKS == 0:
@@ -328,6 +329,16 @@ class ConsolePage:
             self._run_finished(status.last_run_id)
         for s in self.sessions():
             s.show_status(status)
+
+    def _show_camera(self) -> None:
+        """The newest overhead-camera frame with detections (only when a camera is in use)."""
+        frame = self.service.camera_frame()
+        if frame is None:
+            return
+        if self._camera_image is None:
+            self._camera_image = self.server.gui.add_image(frame, label="Overhead camera", format="jpeg")
+        else:
+            self._camera_image.image = frame
 
     def _show_plan(self, result: PlanResult) -> None:
         if self._scene is not None:

@@ -1,12 +1,12 @@
-"""Overhead-camera pose source (paper §VI) on OpenCV ArUco markers.
+"""Overhead-camera pose source (paper §VI) on OpenCV ArUco markers. See docs/camera.md.
 
-Ground markers at known world positions (``layout.py``) give the image → ground-plane
-homography (``homography.py``); one marker on the robot gives its pose (``detector.py``);
-``sources.py`` reads a live device, a video file or a folder of images on a capture thread and
-implements :class:`drivers.pose_source.PoseSource`; ``record.py`` saves sessions.
+``layout.py`` (where the markers are), ``detector.py`` + ``refine.py`` (markers and robot pose in
+one frame), ``homography.py`` (image → ground plane, parallax), ``sources.py`` (device, video,
+image folder, recorded session), ``capture.py`` (the capture thread, a
+:class:`drivers.pose_source.PoseSource`), ``record.py`` (sessions), ``markers.py`` (printable
+sheets), ``synth.py`` (synthetic frames for tests and benchmarks).
 
-OpenCV is the optional extra ``omniball[camera]``. Importing this package, ``layout`` and
-``homography`` never imports ``cv2``; the other modules import it when first used and raise
-:class:`drivers.camera.errors.OpenCVMissing` (one line: ``pip install omniball[camera]``)
-when it is not installed.
+OpenCV is the optional extra ``omniball[camera]``. Importing any of these modules never imports
+``cv2``; it is imported when first used (``opencv.py``), and its absence raises
+:class:`drivers.camera.errors.OpenCVMissing` (one line: ``pip install omniball[camera]``).
 """

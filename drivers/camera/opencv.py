@@ -41,6 +41,21 @@ def opencv_available() -> bool:
     return True
 
 
+def open_capture(cv2: Any, target: int | str) -> Any:
+    """``cv2.VideoCapture(target)`` with OpenCV's own warnings silenced while it tries the
+    backends (a missing camera otherwise prints two ``[ WARN ]`` lines before our one-line
+    error)."""
+    log = getattr(getattr(cv2, "utils", None), "logging", None)
+    if log is None:
+        return cv2.VideoCapture(target)
+    previous = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_ERROR)
+    try:
+        return cv2.VideoCapture(target)
+    finally:
+        log.setLogLevel(previous)
+
+
 def undistort_points(
     cv2: Any, points_px: Any, camera_matrix: Any, distortion: Any, iterations: int, eps: float
 ) -> Any:

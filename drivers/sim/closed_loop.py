@@ -147,12 +147,14 @@ def execute_closed_loop(
     rest_s: float = 1.5,
     settle_window_s: float = 0.5,
     latency_s: float = 0.0,
+    compensate_latency: bool = True,
 ) -> ClosedLoopResult:
     """Run ``plan`` closed loop: every ``dt_s`` (default ``plan.dt_s``) one ``track_step`` on
     the newest camera pose, then ``rest_s`` s holding the last waypoint under control, DISARM.
 
     ``limits`` (default ``plan.params``) bound the commanded twist's accel, decel and speed;
-    ``latency_s`` is latency beyond the camera's capture stamps. The final errors use the mean
+    ``latency_s`` is latency beyond the camera's capture stamps; ``compensate_latency=False``
+    feeds the measured pose back as if it were current (for comparison). The final errors use the mean
     camera pose of the last ``settle_window_s`` of the hold, as ``execute_open_loop`` does.
     """
     dt = _check_dt(plan.dt_s if dt_s is None else dt_s, link)
@@ -188,6 +190,7 @@ def execute_closed_loop(
             limits=lim,
             geometry=plan.geometry,
             latency_s=latency_s,
+            compensate_latency=compensate_latency,
         )
         link.send_duty(out.duty)
         link.advance(dt)

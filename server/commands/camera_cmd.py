@@ -1,11 +1,12 @@
-"""``omniball camera check | record``: the overhead camera pose source from the command line.
+"""``omniball camera check | record | markers``: the overhead camera from the command line.
 
 ``check`` reads frames for a while (``--seconds``, default 5) and prints what it sees: the ground
 markers, the homography's fit, the robot pose, then the frame and pose rates. ``record`` saves a
 session (video or images plus ``poses.jsonl``) for a later calibration, until ``--seconds`` or
 Ctrl-C. Both read a live camera (``--camera-device 0``) or a recording (``--replay PATH``: a
-session folder, a video file or a folder of images). OpenCV is the optional extra
-``omniball[camera]``; without it both print one line and exit 2.
+session folder, a video file or a folder of images). ``markers`` writes printable SVG sheets
+of a layout's markers at their true size. OpenCV is the optional extra
+``omniball[camera]``; without it every subcommand prints one line and exits 2.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import statistics
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from drivers.camera.detector import FrameAnalyzer, FrameResult, PoseStatus
@@ -46,7 +48,7 @@ def _add_source(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("camera", help="check or record the overhead camera (ArUco markers)")
+    p = sub.add_parser("camera", help="check or record the overhead camera, print its ArUco markers")
     cs = p.add_subparsers(dest="camera_command", required=True, parser_class=type(p))
     ck = cs.add_parser("check", help="print the detections, the robot pose and the pose rate")
     _add_source(ck)
@@ -62,6 +64,9 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     rec.add_argument(
         "--format", choices=["video", "images"], default="video", help="MJPG video or PNG images"
     )
+    mk = cs.add_parser("markers", help="write printable SVGs (true size in mm) of a layout's markers")
+    mk.add_argument("--layout", required=True, help="marker layout JSON")
+    mk.add_argument("--out", required=True, help="folder for the SVG files")
     p.set_defaults(handler=run)
 
 
@@ -271,7 +276,25 @@ def _record(
     return 0
 
 
+def _markers(args: argparse.Namespace) -> int:
+    from drivers.camera.markers import write_marker_sheets
+
+    layout = load_layout(args.layout)
+    try:
+        paths = write_marker_sheets(layout, Path(args.out))
+    except CameraError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"--out = {args.out!r}: cannot write: {exc.strerror}") from None
+    print(
+        f"wrote {len(paths)} marker sheets to {args.out} (print at 100 %, then check the black squares' size)"
+    )
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.camera_command == "markers":
+        return _markers(args)
     _positive("--seconds", args.seconds, MAX_SECONDS)
     _positive("--frames", args.frames, 10**9)
     _positive("--width", args.width, 100_000)

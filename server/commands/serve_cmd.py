@@ -26,6 +26,14 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--http-port", type=int, help="API port (default 8000)")
     p.add_argument("--viser-port", type=int, help="3D page port (default 8080)")
     p.add_argument("--no-viser", action="store_true", help="API only, no 3D page")
+    p.add_argument(
+        "--pose",
+        choices=["auto", "camera", "none"],
+        help="measured pose: auto (simulated camera in sim), camera (OpenCV ArUco), none",
+    )
+    p.add_argument("--camera-device", help="camera for --pose camera: an index (0) or a device path")
+    p.add_argument("--camera-replay", help="recorded session, video or image folder instead of a camera")
+    p.add_argument("--layout", help="ground-marker layout JSON for --pose camera")
     p.set_defaults(handler=run)
 
 
@@ -64,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
             "host",
             "http_port",
             "viser_port",
+            "pose",
+            "camera_device",
+            "camera_replay",
+            "layout",
         )
     }
     if args.no_viser:

@@ -12,8 +12,8 @@ Starting from the active parameter set (step 3), each iteration
    repeats with the updated parameters.
 
 It stops when the residual is below the threshold (``converged``), when an update would
-change no limit by more than ``param_tolerance`` (``stable``: the open-loop residual left is
-noise), or after ``max_iterations``. Every run is stored (kind ``calibration``) linked to the
+change no limit by more than ``param_tolerance`` or 3 σ of its estimate, whichever is larger
+(``stable``: the open-loop residual left is noise), or after ``max_iterations``. Every run is stored (kind ``calibration``) linked to the
 session; the result is a new, inactive parameter set with provenance ``calibration`` and that
 session, shown as a diff against the old set; accepting activates it.
 """
@@ -229,6 +229,18 @@ def diff_params(
     return tuple(out)
 
 
+def _significant(a: RobotModel, b: RobotModel, pooled: dict[Dof, PooledDof], tol: float) -> list[str]:
+    """The limits whose update a → b exceeds both ``tol`` (relative) and 3 σ of its estimate."""
+    ja, jb = a.limits.to_json(), b.limits.to_json()
+    out = []
+    for dof, attr, key, scale in _LIMIT_KEYS:
+        est = getattr(pooled[Dof(dof)], attr)
+        sigma = 0.0 if est is None else est.sigma * scale
+        if abs(jb[dof][key] - ja[dof][key]) > max(tol * abs(ja[dof][key]), 3.0 * sigma):
+            out.append(f"{dof}.{key}")
+    return out
+
+
 def _max_change(a: RobotModel, b: RobotModel) -> float:
     ja, jb = a.limits.to_json(), b.limits.to_json()
     return max(abs(jb[d][k] / ja[d][k] - 1.0) for d, _, k, _ in _LIMIT_KEYS)
@@ -307,11 +319,16 @@ def run_calibration(
             pooled = {dof: pool(dof, est) for dof, est in estimates.items()}
             candidate = _candidate(model, base, pooled)
             change = _max_change(model, candidate)
-            report.update(estimates={d.value: _pooled_json(p) for d, p in pooled.items()}, max_change=change)
+            moved = _significant(model, candidate, pooled, config.param_tolerance)
+            report.update(
+                estimates={d.value: _pooled_json(p) for d, p in pooled.items()},
+                max_change=change,
+                moved=moved,
+            )
             iterations.append(report)
             db.update_calibration_session(sid, report={"iterations": iterations})
             final = candidate
-            if it > 1 and change <= config.param_tolerance:
+            if it > 1 and not moved:
                 outcome = Outcome.STABLE
                 break
             model = candidate

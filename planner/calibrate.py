@@ -33,7 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from planner.calibrate_fit import Dof, RunLog, Track, autocorr_time, lm, project, simulate
-from planner.errors import PlannerError
+from planner.errors import InvalidParameter, PlannerError
 from planner.geometry import DriveGeometry, MixTable
 
 FloatArray = npt.NDArray[np.float64]
@@ -84,12 +84,16 @@ class Estimate:
 
 @dataclass(frozen=True, slots=True)
 class Refusal:
+    """A parameter (edge name) the run cannot identify, and why."""
+
     parameter: str
     reason: str
 
 
 @dataclass(frozen=True, slots=True)
 class PhaseSpan:
+    """One phase of the fitted motion, in measurement time (s, the log's clock)."""
+
     phase: Phase
     start_s: float
     end_s: float
@@ -107,6 +111,16 @@ class EstimatorSettings:
     level_ratio: float = 0.6
     gain_band: tuple[float, float] = (0.7, 1.3)
 
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("window_s", 0.1, 5.0), ("min_phase_s", 0.0, 10.0),
+                             ("margin_fraction", 0.0, 0.5), ("level_ratio", 0.1, 0.95)):  # fmt: skip
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and lo <= v <= hi):
+                raise InvalidParameter(f"estimator.{name}", v, f"must be within [{lo}, {hi}]")
+        lo_k, hi_k = self.gain_band
+        if not 0.0 < lo_k <= 1.0 <= hi_k < 10.0:
+            raise InvalidParameter("estimator.gain_band", self.gain_band, "must hold 1, within (0, 10)")
+
 
 @dataclass(frozen=True, slots=True)
 class DofEstimate:
@@ -114,6 +128,7 @@ class DofEstimate:
     duty per unit speed of the busiest motor and ``deadband_duty`` its deadband."""
 
     dof: Dof
+    #: Limits in SI (m/s, m/s² or rad/s, rad/s²); None when refused (see ``refusals``).
     max_speed: Estimate | None = None
     accel: Estimate | None = None
     decel: Estimate | None = None
@@ -122,6 +137,7 @@ class DofEstimate:
     gain: Estimate | None = None
     deadband_duty: Estimate | None = None
     latency_s: Estimate | None = None
+    #: Mean commanded direction in the body frame (linear DOF; (0, 0) for the angular one).
     direction: tuple[float, float] = (1.0, 0.0)
     phases: tuple[PhaseSpan, ...] = ()
     refusals: tuple[Refusal, ...] = ()
@@ -130,12 +146,15 @@ class DofEstimate:
     def require(self, *quantities: str) -> None:
         """Raise NotIdentifiable for the first of ``quantities`` (e.g. "max_speed") not identified."""
         for q in quantities:
+            if q not in _QUANTITIES:
+                raise InvalidParameter("quantity", q, f"must be one of {list(_QUANTITIES)}")
             if getattr(self, q) is None:
                 name = edge_name(self.dof, q)
                 why = next((r.reason for r in self.refusals if r.parameter == name), "not estimated")
                 raise NotIdentifiable(name, why)
 
 
+_QUANTITIES = ("max_speed", "accel", "decel", "speed_ratio", "offset", "gain", "deadband_duty", "latency_s")
 _FREE_NAMES = ("speed_ratio", "offset", "max_speed", "accel", "decel", "latency_s")
 
 
@@ -223,6 +242,7 @@ def _identify(tr: Track, p: FloatArray, st: EstimatorSettings) -> dict[str, str]
     k_lo, k_hi = (k, k) if follow.sum() >= need else st.gain_band
     up = (vf - prev > 0.999 * a_up * h) & (k_lo * c - b - vf > margin)
     down = (prev - vf > 0.999 * a_dn * h) & (vf - np.maximum(k_hi * c - b, 0.0) > margin)
+    cruised = capped.sum() >= need
     capped &= k_lo * c - b - vmax > margin
     out: dict[str, str] = {}
     if up.sum() < need:
@@ -235,7 +255,12 @@ def _identify(tr: Track, p: FloatArray, st: EstimatorSettings) -> dict[str, str]
             f"the robot kept up with every commanded slow-down (never {margin:.3g} behind for "
             f"{span:g} s); command a faster stop than the robot can follow"
         )
-    if capped.sum() < need:
+    if capped.sum() < need and cruised:
+        out["max_speed"] = (
+            f"the robot cruised below its command, but with no steady follow phase to measure the "
+            f"gain a gain ratio within {st.gain_band} could explain that; add a slower level"
+        )
+    elif capped.sum() < need:
         asked, got = float(want.max()), float(tr.v_meas.max())
         out["max_speed"] = (
             f"the robot never cruised at a limit for {span:g} s (the command asked for at most "

@@ -19,7 +19,6 @@ from planner.params import DofLimits, MotionParams
 FloatArray = npt.NDArray[np.float64]
 
 
-
 @dataclass(frozen=True, slots=True)
 class ProbeSettings:
     """An identification probe: one pulse per level (fraction of the assumed max speed), its
@@ -75,8 +74,8 @@ def probe_schedule(
     for lv in st.levels:
         level = lv * lim.max_speed
         reach = min(level, 1.2 * lim.max_speed)
-        n_up = max(1, math.ceil(level / (st.excitation * lim.accel) / dt_s))
-        n_dn = max(1, math.ceil(level / (st.excitation * lim.decel) / dt_s))
+        n_up = max(1, math.floor(level / (st.excitation * lim.accel) / dt_s))
+        n_dn = max(1, math.floor(level / (st.excitation * lim.decel) / dt_s))
         hold = st.plateau_s + 1.25 * reach / lim.accel
         rest = st.rest_s + 1.25 * reach / lim.decel
         parts += [
@@ -144,7 +143,10 @@ def pool(dof: Dof, estimates: Sequence[DofEstimate]) -> PooledDof:
             refusals.append(Refusal(name, why))
     moved = [e for e in mine if e.latency_s is not None]
     direction = moved[0].direction if moved else (1.0, 0.0)
-    return PooledDof(dof, len(mine), **got, direction=direction, refusals=tuple(refusals))  # type: ignore[arg-type]
+    return PooledDof(
+        dof, len(mine), got["max_speed"], got["accel"], got["decel"], got["gain"], got["deadband_duty"],
+        got["latency_s"], direction, tuple(refusals),
+    )  # fmt: skip
 
 
 def updated_params(

@@ -16,8 +16,10 @@ from planner.state import Twist2D
 def _step_speed_vector(
     vx: float, vy: float, tx: float, ty: float, lim: DofLimits, dt: float
 ) -> tuple[float, float]:
-    # The linear DOF is a vector: limit its magnitude to max_speed, then move the current
-    # velocity toward the target by at most accel·dt (growing) or decel·dt (shrinking).
+    # The linear DOF is a vector: limit the target's magnitude to max_speed, then move the
+    # velocity straight toward it. Along that line the speed first falls (while the velocity
+    # nears the point of the line closest to zero), at most at decel, then grows, at most at
+    # accel; a step that crosses the turning point uses each rate for its own part.
     mag = math.hypot(tx, ty)
     if mag > lim.max_speed:
         tx, ty = tx * lim.max_speed / mag, ty * lim.max_speed / mag
@@ -25,24 +27,31 @@ def _step_speed_vector(
     dist = math.hypot(dx, dy)
     if dist <= 1e-15:
         return tx, ty
-    speeding_up = math.hypot(tx, ty) > math.hypot(vx, vy)
-    rate = lim.accel if speeding_up else lim.decel
-    step = rate * dt
-    if dist <= step:
+    ux, uy = dx / dist, dy / dist
+    turn = min(max(-(vx * ux + vy * uy), 0.0), dist)  # distance to the slowest point
+    slow = min(turn, lim.decel * dt)
+    travel = slow
+    if slow >= turn:
+        travel += lim.accel * (dt - slow / lim.decel)
+    if travel >= dist:
         return tx, ty
-    return vx + dx * step / dist, vy + dy * step / dist
+    return vx + ux * travel, vy + uy * travel
 
 
 def _step_speed_scalar(w: float, target: float, lim: DofLimits, dt: float) -> float:
+    # Toward zero at decel, away from zero at accel; a step through zero uses both in turn.
     target = max(-lim.max_speed, min(lim.max_speed, target))
-    if abs(target) > abs(w) and (target * w >= 0.0):
-        rate = lim.accel
-    else:
-        rate = lim.decel
-    step = rate * dt
-    if abs(target - w) <= step:
+    if target == w:
+        return w
+    direction = math.copysign(1.0, target - w)
+    toward_zero = min(abs(w), abs(target - w)) if w * direction < 0.0 else 0.0
+    slow = min(toward_zero, lim.decel * dt)
+    travel = slow
+    if slow >= toward_zero:
+        travel += lim.accel * (dt - slow / lim.decel)
+    if travel >= abs(target - w):
         return target
-    return w + math.copysign(step, target - w)
+    return w + direction * travel
 
 
 def limit_twist(current: Twist2D, target: Twist2D, params: MotionParams, dt_s: float) -> Twist2D:

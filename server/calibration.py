@@ -13,15 +13,16 @@ Starting from the active parameter set (step 3), each iteration
 
 It stops when the residual is below the threshold (``converged``), when an update would
 change no limit by more than ``param_tolerance`` or 3 σ of its estimate, whichever is larger
-(``stable``: the open-loop residual left is noise), or after ``max_iterations``. Every run is stored (kind ``calibration``) linked to the
-session; the result is a new, inactive parameter set with provenance ``calibration`` and that
-session, shown as a diff against the old set; accepting activates it.
+(``stable``: the open-loop residual left is noise), or after ``max_iterations``. Every run is
+stored (kind ``calibration``) linked to the session; the result is a new, inactive parameter
+set with provenance ``calibration`` and that session, shown as a diff against the old set;
+accepting activates it.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
@@ -42,12 +43,14 @@ from planner.calibrate_update import (
 )
 from planner.errors import InvalidParameter
 from planner.geometry import preset
+from planner.params import require_finite
 from server.experiments import (
     EXPERIMENTS,
     SIM_TELEMETRY_PERIOD_S,
     ExperimentRun,
-    ExperimentSummary,
+    ParamChange,
     RobotModel,
+    diff_models,
     ensure_geometry,
     ensure_param_set,
     model_from_json,
@@ -108,17 +111,19 @@ class CalibrationConfig:
                 raise InvalidParameter("experiments", e, f"must be among {sorted(EXPERIMENTS)}")
         if not self.experiments:
             raise InvalidParameter("experiments", (), "needs at least one experiment")
-        for name, lo, hi in (("repeat", 1, 100), ("max_iterations", 1, 50)):
+        for name, lo, hi in (("repeat", 1, 100), ("max_iterations", 1, 50), ("probe_repeat", 1, 100)):
             n = getattr(self, name)
+            if name == "probe_repeat" and n is None:
+                continue
             if isinstance(n, bool) or not isinstance(n, int) or not lo <= n <= hi:
                 raise InvalidParameter(name, n, f"must be an integer within [{lo}, {hi}]")
-        if self.probe_repeat is not None and not 1 <= self.probe_repeat <= 100:
-            raise InvalidParameter("probe_repeat", self.probe_repeat, "must be within [1, 100]")
         for key, top in (("threshold_m", 10.0), ("threshold_deg", 180.0), ("param_tolerance", 1.0)):
             x = getattr(self, key)
             if not (isinstance(x, int | float) and 0.0 < x <= top):
                 raise InvalidParameter(key, x, f"must be within (0, {top}]")
         preset(self.geometry)
+        if self.name is not None and not (isinstance(self.name, str) and self.name.strip()):
+            raise InvalidParameter("name", self.name, "must be a non-empty string")
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -133,6 +138,38 @@ class CalibrationConfig:
     @property
     def probes(self) -> int:
         return self.repeat if self.probe_repeat is None else self.probe_repeat
+
+
+_BODY_KEYS = ("experiments", "repeat", "probe_repeat", "max_iterations", "threshold_cm", "threshold_deg",
+              "seed", "geometry", "name")  # fmt: skip
+
+
+def config_from_json(data: object, truth: TruthParams) -> CalibrationConfig:
+    """A request body (every key optional: ``experiments`` list, ``repeat``, ``probe_repeat``,
+    ``max_iterations``, ``threshold_cm``, ``threshold_deg``, ``seed``, ``geometry``, ``name``)
+    → config on ``truth``. Unknown keys and bad values raise InvalidParameter naming them."""
+    if not isinstance(data, Mapping):
+        raise InvalidParameter("body", data, "must be an object")
+    for key in data:
+        if key not in _BODY_KEYS:
+            raise InvalidParameter(key, data[key], f"unknown field; expected {list(_BODY_KEYS)}")
+    kw: dict[str, Any] = {
+        k: data[k] for k in ("repeat", "probe_repeat", "max_iterations", "name") if k in data
+    }
+    exps = data.get("experiments", list(EXPERIMENTS))
+    if not isinstance(exps, list) or not all(isinstance(e, str) for e in exps):
+        raise InvalidParameter("experiments", exps, "must be a list of names")
+    kw["experiments"] = tuple(exps)
+    if "threshold_cm" in data:
+        kw["threshold_m"] = require_finite("threshold_cm", data["threshold_cm"]) / 100.0
+    if "threshold_deg" in data:
+        kw["threshold_deg"] = require_finite("threshold_deg", data["threshold_deg"])
+    if "geometry" in data:
+        kw["geometry"] = str(data["geometry"])
+    seed = data.get("seed", truth.seed)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
+        raise InvalidParameter("seed", seed, "must be an integer within [0, 2**31)")
+    return CalibrationConfig(truth=truth, seed=seed, **kw)
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,21 +187,6 @@ class CalibrationProgress:
     residual_m: float | None
     residual_deg: float | None
     params: dict[str, Any]
-
-
-@dataclass(frozen=True, slots=True)
-class ParamChange:
-    """One parameter, old → new in edge units, the estimate's 1-σ (None if not estimated)."""
-
-    name: str
-    old: float
-    new: float
-    sigma: float | None
-
-    @property
-    def change_pct(self) -> float | None:
-        """Relative change in %, None from a zero old value."""
-        return 100.0 * (self.new - self.old) / self.old if self.old != 0.0 else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,12 +210,6 @@ class CalibrationResult:
         }  # fmt: skip
 
 
-def residuals(summary: ExperimentSummary) -> tuple[float, float]:
-    """Systematic final error of an experiment: |mean (x, y) error| (m), |mean heading error| (deg)."""
-    mx, my = summary.stat("x_error_m")[0], summary.stat("y_error_m")[0]
-    return math.hypot(mx, my), abs(summary.stat("heading_error_deg")[0])
-
-
 def _edge(e: Estimate | None, scale: float) -> dict[str, float] | None:
     return None if e is None else {"value": e.value * scale, "sigma": e.sigma * scale}
 
@@ -208,25 +224,14 @@ def _pooled_json(p: PooledDof) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def diff_params(
-    old: RobotModel, new: RobotModel, pooled: dict[Dof, PooledDof] | None = None
-) -> tuple[ParamChange, ...]:
-    """Every limit, ball gain and deadband and the latency, old → new (edge units)."""
-    out = []
-    oj, nj = old.limits.to_json(), new.limits.to_json()
+def _sigmas(pooled: dict[Dof, PooledDof]) -> dict[str, float]:
+    """1-σ of each estimated limit, by edge name and in edge units."""
+    out = {}
     for dof, attr, key, scale in _LIMIT_KEYS:
-        est = getattr(pooled[Dof(dof)], attr) if pooled and Dof(dof) in pooled else None
-        sigma = None if est is None else est.sigma * scale
-        out.append(ParamChange(f"{dof}.{key}", oj[dof][key], nj[dof][key], sigma))
-    for bo, bn in zip(old.geometry.balls, new.geometry.balls, strict=True):
-        out.append(
-            ParamChange(
-                f"drive.{bo.name}.gain_duty_per_m_s", bo.gain_duty_per_m_s, bn.gain_duty_per_m_s, None
-            )
-        )
-        out.append(ParamChange(f"drive.{bo.name}.deadband_duty", bo.deadband_duty, bn.deadband_duty, None))
-    out.append(ParamChange("drive.latency_s", old.latency_s, new.latency_s, None))
-    return tuple(out)
+        est = getattr(pooled[Dof(dof)], attr) if Dof(dof) in pooled else None
+        if est is not None:
+            out[f"{dof}.{key}"] = est.sigma * scale
+    return out
 
 
 def _significant(a: RobotModel, b: RobotModel, pooled: dict[Dof, PooledDof], tol: float) -> list[str]:
@@ -300,7 +305,7 @@ def run_calibration(
                     seed=seed, param_set_id=active.id, kind=RunKind.CALIBRATION, session_id=sid, meta=meta,
                     on_run=on_run,
                 ))  # fmt: skip
-            per_exp = {s.name: residuals(s) for s in summaries}
+            per_exp = {s.name: s.residuals() for s in summaries}
             residual = (max(r[0] for r in per_exp.values()), max(r[1] for r in per_exp.values()))
             report: dict[str, Any] = {
                 "iteration": it, "params": model_to_json(model), "residual_m": residual[0],
@@ -333,6 +338,7 @@ def run_calibration(
                 break
             model = candidate
     except _Cancelled:
+        db.flush_samples()
         db.update_calibration_session(
             sid, status=CalibrationStatus.ABORTED, report={"iterations": iterations}
         )
@@ -342,10 +348,11 @@ def run_calibration(
     except Exception as exc:
         db.update_calibration_session(sid, status=CalibrationStatus.FAILED, report={"error": str(exc)})
         raise
+    db.flush_samples()
     name = config.name or f"calibration {sid} ({config.truth.name}, {outcome.value})"
     new_json = model_to_json(final)
     ps = db.create_param_set(name, new_json, Provenance.CALIBRATION, calibration_id=sid, parent_id=active.id)
-    diff = diff_params(start, final, pooled)
+    diff = diff_models(start, final, _sigmas(pooled))
     result = CalibrationResult(
         sid, outcome, tuple(iterations), active.id, ps.id, active.params, new_json, diff
     )

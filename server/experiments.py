@@ -74,14 +74,22 @@ class RobotModel:
 
 def model_from_json(data: Mapping[str, Any], base: DriveGeometry | None = None) -> RobotModel:
     """A parameter set's JSON → model. ``drive.balls`` override the gain and deadband of the
-    named balls of ``drive.geometry`` (a preset name, default ``base`` or ``diamond-4``)."""
+    named balls of ``base`` (default: the preset ``drive.geometry``, else ``diamond-4``); a set
+    whose ``drive.geometry`` is another preset than ``base`` is refused."""
     limits = MotionParams.from_json(data)
     drive = data.get("drive", {})
     if not isinstance(drive, Mapping):
         raise InvalidParameter("drive", drive, "must be an object")
-    geometry = preset(str(drive["geometry"])) if "geometry" in drive else (base or preset("diamond-4"))
+    geometry = base or preset(str(drive.get("geometry", "diamond-4")))
+    if "geometry" in drive and drive["geometry"] != geometry.name:
+        raise InvalidParameter(
+            "drive.geometry", drive["geometry"], f"was calibrated for, not {geometry.name!r}"
+        )
+    raw = drive.get("balls", [])
+    if not isinstance(raw, list):
+        raise InvalidParameter("drive.balls", raw, "must be a list")
     overrides = {}
-    for i, b in enumerate(drive.get("balls", [])):
+    for i, b in enumerate(raw):
         if not isinstance(b, Mapping) or not isinstance(b.get("name"), str):
             raise InvalidParameter(f"drive.balls[{i}]", b, "must be an object with a name")
         overrides[b["name"]] = b
@@ -186,6 +194,12 @@ class ExperimentSummary:
         """Mean and sample standard deviation of one ``ExperimentRun`` field."""
         x = np.array([getattr(r, field) for r in self.runs], dtype=np.float64)
         return float(x.mean()), float(x.std(ddof=1)) if x.shape[0] > 1 else 0.0
+
+    def residuals(self) -> tuple[float, float]:
+        """The systematic final error: |mean (x, y) error| (m) and |mean heading error| (deg)."""
+        return math.hypot(self.stat("x_error_m")[0], self.stat("y_error_m")[0]), abs(
+            self.stat("heading_error_deg")[0]
+        )
 
     def to_json(self) -> dict[str, Any]:
         fields = ("position_error_m", "heading_error_deg", "x_error_m", "y_error_m", "rms_position_error_m")
@@ -357,3 +371,36 @@ def format_table(summaries: Sequence[ExperimentSummary], truth_name: str) -> str
 
 def with_gains(model: RobotModel, gains: TrackingGains) -> RobotModel:
     return replace(model, tracking=gains)
+
+
+@dataclass(frozen=True, slots=True)
+class ParamChange:
+    """One parameter, old → new in edge units, the estimate's 1-σ (None if not estimated)."""
+
+    name: str
+    old: float
+    new: float
+    sigma: float | None
+
+    @property
+    def change_pct(self) -> float | None:
+        """Relative change in %, None from a zero old value."""
+        return 100.0 * (self.new - self.old) / self.old if self.old != 0.0 else None
+
+
+def diff_models(old: RobotModel, new: RobotModel, sigmas: Mapping[str, float]) -> tuple[ParamChange, ...]:
+    """Every limit, ball gain and deadband and the latency, old → new in edge units; ``sigmas``
+    gives the 1-σ of those that were estimated, by name (``linear.max_speed_m_s``, …)."""
+    out = []
+    oj, nj = old.limits.to_json(), new.limits.to_json()
+    for dof in ("linear", "angular"):
+        for key, value in oj[dof].items():
+            name = f"{dof}.{key}"
+            out.append(ParamChange(name, value, nj[dof][key], sigmas.get(name)))
+    for bo, bn in zip(old.geometry.balls, new.geometry.balls, strict=True):
+        gain = f"drive.{bo.name}.gain_duty_per_m_s"
+        out.append(ParamChange(gain, bo.gain_duty_per_m_s, bn.gain_duty_per_m_s, sigmas.get(gain)))
+        dead = f"drive.{bo.name}.deadband_duty"
+        out.append(ParamChange(dead, bo.deadband_duty, bn.deadband_duty, sigmas.get(dead)))
+    out.append(ParamChange("drive.latency_s", old.latency_s, new.latency_s, sigmas.get("drive.latency_s")))
+    return tuple(out)

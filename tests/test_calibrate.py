@@ -23,7 +23,14 @@ from planner.geometry import DriveGeometry, mix, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import plan_path
 from planner.waypoints import Waypoint
-from server.calibration import CalibrationConfig, CalibrationProgress, Outcome, Stage, run_calibration
+from server.calibration import (
+    CalibrationConfig,
+    CalibrationProgress,
+    Outcome,
+    Stage,
+    config_from_json,
+    run_calibration,
+)
 from server.experiments import EXPERIMENTS
 from server.storage import CalibrationStatus, Provenance, RunKind, open_database
 
@@ -99,17 +106,21 @@ def test_a_move_too_short_to_reach_vmax_cannot_identify_it() -> None:
         e.require("max_speed")
     assert info.value.parameter == "linear.max_speed_m_s"
     assert "too short" in str(info.value)
-    # The same command on a long line does reach it.
+    # On a long line the robot does cruise at its limit, below the command; with one level
+    # the gain is unknown, so vmax stays refused, but the ramps (far slower than commanded) count.
     long = (Waypoint(0.0, 0.0, 0.0), Waypoint(6.0, 0.0, 0.0))
     e_long = estimate_dof(_open_loop(NOISELESS, long, inflated), GEO, Dof.LINEAR)
-    assert e_long.max_speed is not None
-    assert e_long.max_speed.value == pytest.approx(NOISELESS.limits.linear.max_speed, rel=0.01)
+    assert e_long.max_speed is None
+    assert "slower level" in {r.parameter: r.reason for r in e_long.refusals}["linear.max_speed_m_s"]
     assert e_long.accel is not None and e_long.decel is not None
+    assert e_long.accel.value == pytest.approx(NOISELESS.limits.linear.accel, rel=0.01)
+    assert e_long.decel.value == pytest.approx(NOISELESS.limits.linear.decel, rel=0.01)
 
 
 def test_a_robot_that_follows_its_plan_shows_no_limits() -> None:
     # The planner's limits are the ideal robot's: nothing it commands is beyond them.
-    e = estimate_dof(_open_loop(truth_preset("ideal"), EXPERIMENTS["line3m"], ATOM_GEN2), GEO, Dof.LINEAR)
+    line = _open_loop(truth_preset("ideal"), (Waypoint(0.0, 0.0, 0.0), Waypoint(6.0, 0.0, 0.0)), ATOM_GEN2)
+    e = estimate_dof(line, GEO, Dof.LINEAR)
     assert e.max_speed is None and e.accel is None and e.decel is None
     reasons = {r.parameter: r.reason for r in e.refusals}
     assert "kept up" in reasons["linear.accel_m_s2"]
@@ -120,12 +131,12 @@ def test_a_robot_that_follows_its_plan_shows_no_limits() -> None:
         _open_loop(truth_preset("ideal"), EXPERIMENTS["line3m"], ATOM_GEN2), GEO, Dof.ANGULAR
     )
     assert {r.reason for r in angular.refusals} == {"did not move"}
-    with pytest.raises(NotIdentifiable, match="angular.accel_deg_s2: not identifiable: did not move"):
+    with pytest.raises(NotIdentifiable, match=r"angular\.accel_deg_s2: not identifiable: did not move"):
         angular.require("accel")
 
 
 def test_run_log_is_validated() -> None:
-    t = np.arange(30) * 0.033
+    t = np.arange(30, dtype=np.float64) * 0.033
     duty = np.zeros((30, 4))
     with pytest.raises(InvalidParameter, match=r"log\.x_m"):
         RunLog(t, duty, t, np.full(30, np.nan), t, t)
@@ -195,7 +206,8 @@ def test_probes_command_more_than_the_assumed_limits(vmax: float, acc: float, de
     v = sched.vx_m_s
     assert v[0] == 0.0 and v[-1] == 0.0 and v.max() == pytest.approx(1.5 * vmax)
     rate = np.diff(v) / 0.02
-    assert rate.max() >= 0.9 * exc * acc and -rate.min() >= 0.9 * exc * dec
+    # At least as fast as the excitation asks (a ramp shorter than a setpoint is one step).
+    assert rate.max() >= exc * acc * (1 - 1e-9) and -rate.min() >= exc * dec * (1 - 1e-9)
     assert (np.abs(sched.duty) <= 1.0).all() and np.all(sched.wz_rad_s == 0.0)
 
 
@@ -253,6 +265,21 @@ def test_calibration_can_be_cancelled(tmp_path: Path) -> None:
     assert db.get_calibration_session(result.session_id).status is CalibrationStatus.ABORTED
     assert [p.provenance for p in db.list_param_sets()] == [Provenance.FACTORY]
     db.close()
+
+
+def test_calibration_config_from_an_api_body() -> None:
+    cfg = config_from_json({"experiments": ["rotate90"], "repeat": 3, "threshold_cm": 1.5}, ATOM)
+    assert cfg.experiments == ("rotate90",) and cfg.repeat == 3 and cfg.probes == 3
+    assert cfg.threshold_m == pytest.approx(0.015) and cfg.truth is ATOM
+    assert config_from_json({}, ATOM).experiments == tuple(EXPERIMENTS)
+    for body, field in (
+        ({"repeats": 3}, "repeats"), ({"repeat": "3"}, "repeat"), ({"probe_repeat": True}, "probe_repeat"),
+        ({"experiments": "rotate90"}, "experiments"), ({"threshold_deg": float("nan")}, "threshold_deg"),
+        ({"geometry": "hexagon"}, "geometry"), ({"seed": -1}, "seed"), ({"name": ""}, "name"),
+    ):  # fmt: skip
+        with pytest.raises(InvalidParameter) as info:
+            config_from_json(body, ATOM)
+        assert info.value.field == field
 
 
 def test_calibration_config_is_validated() -> None:

@@ -25,19 +25,29 @@ def test_one_step_respects_the_two_limits(
     lin, ang = P.linear, P.angular
     cur = Twist2D(vx, vy, w)
     nxt = limit_twist(cur, Twist2D(tx, ty, tw), P, dt)
-    step = math.hypot(nxt.vx_m_s - vx, nxt.vy_m_s - vy)
-    # The step's length is bounded by accel when the speed grows, by decel when it shrinks.
-    grows = math.hypot(nxt.vx_m_s, nxt.vy_m_s) > math.hypot(vx, vy) + 1e-12
-    # (A target no longer than the current speed lies inside its circle, so a growing speed
-    # means the limiter was speeding up.)
-    assert step <= (lin.accel if grows else max(lin.accel, lin.decel)) * dt + 1e-12
-    if math.hypot(vx, vy) <= lin.max_speed:
-        assert math.hypot(nxt.vx_m_s, nxt.vy_m_s) <= lin.max_speed + 1e-12
-    dw = abs(nxt.wz_rad_s - w)
-    if abs(nxt.wz_rad_s) > abs(w) and nxt.wz_rad_s * w >= 0:
-        assert dw <= ang.accel * dt + 1e-12
-    else:
-        assert dw <= max(ang.accel, ang.decel) * dt + 1e-12
+    tol = 1e-12
+    # Speed may grow by at most accel·dt and shrink by at most decel·dt in one step; a step
+    # that first slows then speeds up (through a turn or through zero) splits dt between the
+    # two, so the velocity change is at most max(accel, decel)·dt.
+    s0, s1 = math.hypot(vx, vy), math.hypot(nxt.vx_m_s, nxt.vy_m_s)
+    assert s1 - s0 <= lin.accel * dt + tol
+    assert s0 - s1 <= lin.decel * dt + tol
+    assert math.hypot(nxt.vx_m_s - vx, nxt.vy_m_s - vy) <= max(lin.accel, lin.decel) * dt + tol
+    if s0 <= lin.max_speed:
+        assert s1 <= lin.max_speed + tol
+    w0, w1 = abs(w), abs(nxt.wz_rad_s)
+    assert w1 - w0 <= ang.accel * dt + tol
+    assert w0 - w1 <= ang.decel * dt + tol
+    assert abs(nxt.wz_rad_s - w) <= max(ang.accel, ang.decel) * dt + tol
+
+
+def test_reversal_through_zero_slows_at_decel_then_speeds_at_accel() -> None:
+    # 0.005 rad/s reversing to -1 rad/s with dt = 10 ms: 0.005/decel s to reach zero, the rest
+    # of the step speeding up at accel (the case where one rate for the whole step was wrong).
+    ang = P.angular
+    nxt = limit_twist(Twist2D(0.0, 0.0, 0.005), Twist2D(0.0, 0.0, -1.0), P, 0.01)
+    expected = -ang.accel * (0.01 - 0.005 / ang.decel)
+    assert nxt.wz_rad_s == pytest.approx(expected, rel=1e-12)
 
 
 def test_ramp_up_and_down_take_the_expected_times() -> None:

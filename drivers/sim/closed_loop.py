@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from drivers.pose_source import PoseSample
+from drivers.pose_source import PoseSample, PoseSource
 from drivers.protocol import ControllerState
 from drivers.sim.lockstep import ExecutionResult, LockstepLink
 from planner.calibrate import RunLog
@@ -148,13 +148,16 @@ def execute_closed_loop(
     settle_window_s: float = 0.5,
     latency_s: float = 0.0,
     compensate_latency: bool = True,
+    pose_source: PoseSource | None = None,
 ) -> ClosedLoopResult:
     """Run ``plan`` closed loop: every ``dt_s`` (default ``plan.dt_s``) one ``track_step`` on
     the newest camera pose, then ``rest_s`` s holding the last waypoint under control, DISARM.
 
     ``limits`` (default ``plan.params``) bound the commanded twist's accel, decel and speed;
     ``latency_s`` is latency beyond the camera's capture stamps; ``compensate_latency=False``
-    feeds the measured pose back as if it were current (for comparison). The final errors use the mean
+    feeds the measured pose back as if it were current (for comparison). The feedback reads
+    ``pose_source`` (default the link's camera; stamps on the link's clock); the final errors
+    always use the link's camera. The final errors use the mean
     camera pose of the last ``settle_window_s`` of the hold, as ``execute_open_loop`` does.
     """
     dt = _check_dt(plan.dt_s if dt_s is None else dt_s, link)
@@ -164,6 +167,7 @@ def execute_closed_loop(
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
             raise InvalidParameter(name, value, "must be > 0 and finite")
     g = gains or TrackingGains()
+    source = link.camera if pose_source is None else pose_source
     lim = limits or plan.params
     t0 = _start(link, Pose2D(float(plan.x[0]), float(plan.y[0]), float(plan.theta[0])))
     sent0 = link.setpoints_sent
@@ -176,7 +180,7 @@ def execute_closed_loop(
     limited = 0
     for k in range(steps):
         t = k * dt
-        newest = link.camera.latest()
+        newest = source.latest()
         fresh = newest is not None and newest.t_s > t0
         state, out = track_step(
             state,

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p = sub.add_parser("experiment", help="run a paper experiment (or a path) N times on the simulated robot")
     p.add_argument(
         "experiment",
-        help=f"{' | '.join(EXPERIMENTS)} | a waypoints JSON file | path:ID (a stored path)",
+        help=f"{' | '.join(EXPERIMENTS)} | all (the three) | a waypoints JSON file | path:ID (a stored path)",
     )
     p.add_argument("--repeat", type=int, default=5, help="runs (default 5, as in the paper)")
     p.add_argument("--closed-loop", action="store_true", help="close the loop on the camera pose")
@@ -84,29 +84,50 @@ def run(args: argparse.Namespace) -> int:
         )
     db = open_db(args.db)
     try:
-        name, waypoints = resolve_waypoints(db, args.experiment)
+        targets = (
+            list(EXPERIMENTS.items())
+            if args.experiment == "all"
+            else [resolve_waypoints(db, args.experiment)]
+        )
         active = ensure_param_set(db)
         model = model_from_json(active.params, geometry)
-        summary = run_experiment(
-            db, name, waypoints, model, truth, repeat=args.repeat, closed_loop=args.closed_loop,
-            seed=truth.seed, param_set_id=active.id,
-        )  # fmt: skip
+        summaries = [
+            run_experiment(
+                db,
+                name,
+                waypoints,
+                model,
+                truth,
+                repeat=args.repeat,
+                closed_loop=args.closed_loop,
+                seed=truth.seed,
+                param_set_id=active.id,
+            )
+            for name, waypoints in targets
+        ]
     except StorageError as exc:
         raise UsageError(f"--db = {args.db!r}: {exc}") from None
     finally:
         db.close()
     if args.json:
-        out = {"truth": truth.name, "param_set_id": active.id, "param_set": active.name, **summary.to_json()}
-        json.dump(out, sys.stdout, indent=2)
+        head = {"truth": truth.name, "param_set_id": active.id, "param_set": active.name}
+        body = (
+            {"experiments": [s.to_json() for s in summaries]}
+            if len(summaries) > 1
+            else summaries[0].to_json()
+        )
+        json.dump({**head, **body}, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
     print(f"parameter set {active.id} ({active.name}, {active.provenance.value})")
-    print(format_table([summary], truth.name))
-    gap = 100.0 * (summary.planned_s / summary.time_optimal_s - 1.0) if summary.time_optimal_s > 0 else 0.0
-    print(
-        f"planned {summary.planned_s:.3f} s; the same legs at the same limits take at least "
-        f"{summary.time_optimal_s:.3f} s (heading turned while driving, rest at corners): +{gap:.1f} %"
-    )
-    ids = [r.run_id for r in summary.runs]
+    print(format_table(summaries, truth.name))
+    for s in summaries:
+        if s.time_optimal_s > 0 and s.planned_s > s.time_optimal_s + 1e-6:
+            gap = 100.0 * (s.planned_s / s.time_optimal_s - 1.0)
+            print(
+                f"{s.name}: planned {s.planned_s:.3f} s; the same legs at the same limits take at least "
+                f"{s.time_optimal_s:.3f} s (heading turned while driving, rest at corners): +{gap:.1f} %"
+            )
+    ids = [r.run_id for s in summaries for r in s.runs]
     print(f"stored runs {ids[0]}..{ids[-1]} (kind experiment) in {args.db}")
     return 0

@@ -17,6 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from server.api import router
+from server.calibration_api import calibration_router
 from server.security import install, load_or_create_token
 from server.service import ConsoleService
 from server.settings import Settings
@@ -87,6 +88,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
 
     app.include_router(router)
     app.include_router(ws_router)
+    app.include_router(calibration_router)
 
     @app.get("/pad", response_class=HTMLResponse, include_in_schema=False)
     def pad(client: str = Query("api", max_length=64), key: str = Query("", max_length=64)) -> HTMLResponse:

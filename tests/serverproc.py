@@ -32,7 +32,8 @@ class ServerProc:
     log: Path
 
     def client(self, **kw: object) -> httpx.Client:
-        return httpx.Client(base_url=self.base, timeout=10.0, **kw)  # type: ignore[arg-type]
+        kw.setdefault("timeout", 10.0)
+        return httpx.Client(base_url=self.base, **kw)  # type: ignore[arg-type]
 
     def stop(self) -> int:
         if self.proc.poll() is None:

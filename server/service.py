@@ -13,7 +13,7 @@ import json
 import math
 import secrets
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -26,6 +26,8 @@ from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import Plan, WaypointMode, plan_path
 from planner.state import wrap_angle
 from planner.waypoints import Waypoint, waypoints_from_json
+from server.calibration import accept_calibration, reject_calibration
+from server.calibration_jobs import CalibrationJobs, CalibrationRefused
 from server.control_host import ControlHost, ProcessHost, ThreadHost
 from server.control_loop import EndStatus, LoopBusy
 from server.metrics import sample_columns
@@ -79,6 +81,7 @@ class ConsoleService:
         self._message = ""
         self._last_link: LinkState | None = None
         self.ownership = Ownership(self._ownership_event)
+        self.calibrations = CalibrationJobs()
         host_cls = ProcessHost if settings.control == "process" else ThreadHost
         self.host: ControlHost = host_cls(
             settings, self._geometry, self.jog_limits(), self._rows, self._run_finished
@@ -490,6 +493,38 @@ class ConsoleService:
             self.db.activate_param_set(param_set_id)
         except StorageError as exc:
             raise Rejected(str(exc)) from None
+
+    # -- calibration (the Table I loop, on the simulator) ------------------------------------
+
+    def start_calibration(self, config: Mapping[str, Any], client: str) -> int:
+        self._require_owner(client)
+        try:
+            return self.calibrations.start(self.settings, self.db, self.host, dict(config)).job_id
+        except CalibrationRefused as exc:
+            raise Rejected(str(exc)) if exc.status == 422 else Busy(str(exc)) from None
+
+    def calibration(self, job_id: int | None = None) -> dict[str, Any] | None:
+        job = self.calibrations.latest() if job_id is None else self.calibrations.get(job_id)
+        return job.to_json() if job is not None else None
+
+    def cancel_calibration(self, job_id: int, client: str) -> None:
+        self._require_owner(client)
+        job = self.calibrations.get(job_id)
+        if job is not None:
+            job.cancel.set()
+
+    def decide_calibration(self, job_id: int, accept: bool, client: str) -> None:
+        self._require_owner(client)
+        job = self.calibrations.get(job_id)
+        if job is None or job.result is None:
+            raise Rejected(f"calibration {job_id} has no result to decide on")
+        if job.decision is not None:
+            raise Rejected(f"calibration {job_id} was already {job.decision}")
+        if accept:
+            accept_calibration(self.db, job.result)
+        else:
+            reject_calibration(self.db, job.result)
+        job.decision = "accepted" if accept else "rejected"
 
     def camera_frame(self) -> npt.NDArray[np.uint8] | None:
         """The newest camera frame (RGB preview with detections), or None without a camera."""

@@ -8,9 +8,9 @@ message fit for the operator.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -159,6 +159,25 @@ class RobotService(Protocol):
         ...
 
     def export_url(self, run_id: int, fmt: str) -> str: ...
+    def start_calibration(self, config: Mapping[str, Any], client: str) -> int:
+        """Start the Table I loop (config keys: experiments, repeat, max_iterations,
+        threshold_cm, threshold_deg, seed); returns the job id. Busy if one runs already."""
+        ...
+
+    def calibration(self, job_id: int | None = None) -> dict[str, Any] | None:
+        """A job as JSON (the newest if ``job_id`` is None): ``id``, ``status`` (running,
+        converged, stable, max_iterations, aborted, failed), ``progress`` (iteration,
+        max_iterations, stage, runs_done, runs_max, message, residual_m, residual_deg,
+        params), ``history`` (one point per iteration: residual_m, residual_deg, params),
+        ``result`` (with ``diff``: name, old, new, sigma, change_pct; ``new_param_set_id``),
+        ``decision`` (None, accepted, rejected), ``error``."""
+        ...
+
+    def cancel_calibration(self, job_id: int, client: str) -> None: ...
+    def decide_calibration(self, job_id: int, accept: bool, client: str) -> None:
+        """Accept (activate the new parameter set) or reject it."""
+        ...
+
     def camera_frame(self) -> npt.NDArray[np.uint8] | None:
         """The newest camera frame with detections (RGB, small), or None without a camera."""
         ...

@@ -1,0 +1,114 @@
+"""Calibration jobs: at most one Table I loop at a time, in a thread, with its progress kept
+for the API and the page (both reach it through ``ConsoleService.calibrations``)."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from dataclasses import asdict
+from typing import Any
+
+from planner.errors import InvalidParameter
+from server.calibration import CalibrationProgress, CalibrationResult, config_from_json, run_calibration
+from server.control_host import ControlHost
+from server.hardware import load_truth
+from server.settings import RobotKind, Settings
+from server.storage import Database
+
+
+class CalibrationRefused(Exception):
+    """A job cannot start: ``status`` is the HTTP status, ``detail`` the reason."""
+
+    def __init__(self, status: int, detail: object) -> None:
+        super().__init__(str(detail))
+        self.status = status
+        self.detail = detail
+
+
+class CalibrationJob:
+    def __init__(self, job_id: int) -> None:
+        self.job_id = job_id
+        self.status = "running"
+        self.progress: CalibrationProgress | None = None
+        self.result: CalibrationResult | None = None
+        self.error: str | None = None
+        self.decision: str | None = None
+        self.cancel = threading.Event()
+        self.history: dict[int, dict[str, Any]] = {}
+
+    def to_json(self) -> dict[str, Any]:
+        prog = asdict(self.progress) if self.progress is not None else None
+        if prog is not None:
+            prog["stage"] = str(prog["stage"])
+        return {
+            "id": self.job_id,
+            "status": self.status,
+            "session_id": self.progress.session_id if self.progress else None,
+            "progress": prog,
+            "result": self.result.to_json() if self.result is not None else None,
+            "error": self.error,
+            "decision": self.decision,
+            "history": [self.history[k] for k in sorted(self.history)],
+        }
+
+
+class CalibrationJobs:
+    """At most one calibration at a time, in a thread of its own."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._jobs: dict[int, CalibrationJob] = {}
+        self._ids = itertools.count(1)
+
+    def running(self) -> CalibrationJob | None:
+        with self._lock:
+            return next((j for j in self._jobs.values() if j.status == "running"), None)
+
+    def get(self, job_id: int) -> CalibrationJob | None:
+        with self._lock:
+            return self._jobs.get(job_id)
+
+    def latest(self) -> CalibrationJob | None:
+        with self._lock:
+            return self._jobs[max(self._jobs)] if self._jobs else None
+
+    def start(
+        self, settings: Settings, db: Database, host: ControlHost, body: dict[str, Any]
+    ) -> CalibrationJob:
+        """Start a job; CalibrationRefused (with an HTTP status) if it cannot start now."""
+        if settings.robot is not RobotKind.SIM:
+            raise CalibrationRefused(409, "calibration runs on the simulated robot only (--robot sim)")
+        try:
+            config = config_from_json(body, load_truth(settings))
+        except InvalidParameter as exc:
+            raise CalibrationRefused(
+                422, [{"loc": ["body", exc.field], "msg": str(exc), "type": "value_error"}]
+            ) from None
+        with self._lock:
+            if any(j.status == "running" for j in self._jobs.values()):
+                raise CalibrationRefused(409, "a calibration is already running")
+            if host.snapshot().run_id is not None:
+                raise CalibrationRefused(409, "a run is in progress; calibrate when the robot is idle")
+            job = CalibrationJob(next(self._ids))
+            self._jobs[job.job_id] = job
+
+        def progress(p: CalibrationProgress) -> None:
+            job.progress = p
+            if p.residual_m is not None:
+                # One point per iteration for the convergence chart (the newest wins).
+                job.history[p.iteration] = {
+                    "iteration": p.iteration,
+                    "residual_m": p.residual_m,
+                    "residual_deg": p.residual_deg,
+                    "params": p.params,
+                }
+
+        def work() -> None:
+            try:
+                job.result = run_calibration(db, config, progress, cancelled=job.cancel.is_set)
+                job.status = job.result.outcome.value
+            except Exception as exc:
+                job.status, job.error = "failed", f"{type(exc).__name__}: {exc}"
+
+        threading.Thread(target=work, name=f"omniball-calibration-{job.job_id}", daemon=True).start()
+        return job

@@ -385,3 +385,46 @@ def test_second_client_is_read_only(server: ServerProc, pw: Any, console: Any) -
     finally:
         other.close()
     assert console.get_by_role("button", name="Release control").is_visible()  # still the owner
+
+
+def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc, console: Any) -> None:
+    page = console
+    _tab(page, "Calibrate")
+    for name in ("line3m", "lpath"):
+        page.get_by_label(name, exact=True).uncheck()
+    for label in ("Repeat", "Max iterations"):
+        field = page.get_by_label(label, exact=True)
+        field.fill("1")
+        field.press("Tab")
+    page.get_by_role("button", name="Start calibration").click()
+    status = page.get_by_text(re.compile(r"Calibration #\d+: ")).first
+    status.wait_for()
+    found = re.search(r"#(\d+)", status.inner_text())
+    assert found is not None
+    url = f"{server.base}/api/calibrations/{found[1]}"
+    job = lambda: httpx.get(url, timeout=5.0).json()  # noqa: E731
+    body = _wait(lambda: (b := job())["status"] != "running" and b, 60.0, "the calibration to finish")
+    assert body["status"] in ("converged", "stable", "max_iterations"), body
+    result = body["result"]
+    # The tab's inputs reached the server: one iteration of rotate90, run once.
+    (iteration,) = result["iterations"]
+    assert [(e["experiment"], e["repeat"]) for e in iteration["experiments"]] == [("rotate90", 1)]
+    table = page.locator("table").filter(has_text="linear.max_speed_m_s")
+    table.wait_for()
+    text = table.inner_text()
+    assert "±σ" in text and "change %" in text
+    assert all(f"{c['new']:.4g}" in text for c in result["diff"])
+    page.get_by_role("button", name="Accept (activate)").wait_for()
+    # The tab is taller than the viewport: grow it for the shot so the charts and diff show.
+    size = page.viewport_size
+    page.set_viewport_size({"width": 1280, "height": 1800})
+    page.evaluate(FIVE_FRAMES_JS)
+    shutil.copy(_shot(page, "7-calibrate"), ROOT / "docs" / "screenshots" / "calibrate.png")
+    page.set_viewport_size(size)
+    page.get_by_role("button", name="Accept (activate)").click()
+    new_id = result["new_param_set_id"]
+    params = lambda: httpx.get(server.base + "/api/params", timeout=5.0).json()  # noqa: E731
+    _wait(lambda: any(p["active"] and p["id"] == new_id for p in params()), 10.0, "the new set to be active")
+    page.get_by_text("New parameter set accepted").wait_for()
+    _tab(page, "Params")
+    page.get_by_text(f"Active: #{new_id}").first.wait_for()  # the Params tab refreshed

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from planner.errors import InfeasibleProfile, InvalidParameter
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.profile import (
+    EPS,
     Profile,
     ProfileCase,
     ProfileSamples,
@@ -138,7 +139,9 @@ def test_general_boundary_speeds(d: float, lim: DofLimits, f0: float, ff: float,
     ) < d
     assert (p.case is ProfileCase.TRAPEZOID) == fits
     stop_dist = (v0 * v0 - vf * vf) / (2.0 * lim.decel)
-    if v0 > vf and stop_dist > d:
+    # Speeds and distances below EPS (1e-12) are zero by contract: such a "profile" is NONE.
+    moving = d > EPS or v0 > EPS or vf > EPS
+    if moving and v0 > vf and stop_dist > d:
         # Too fast to slow to v_final within d: reported, never hidden.
         assert p.case is ProfileCase.BRAKE and p.braked and not p.final_speed_reached
         assert p.v_final > vf

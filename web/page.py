@@ -33,6 +33,8 @@ UPDATE_HZ = 30.0
 GUI_EVERY_TICKS = 6
 #: Camera preview at about 2 Hz (the image is resent whole each time).
 CAMERA_EVERY_TICKS = 15
+#: Calibration job progress at about 2 Hz (the service call is cheap; unchanged jobs are not resent).
+CALIBRATION_EVERY_TICKS = 15
 #: Every ~10 s: renew connected owners' leases (the service lets an idle lease lapse).
 LEASE_RENEW_TICKS = 300
 #: Every ~1 s: notice a geometry change made outside this page.
@@ -314,6 +316,8 @@ class ConsolePage:
             s.tick_replay(dt)
         if tick % CAMERA_EVERY_TICKS == 0:
             self._show_camera()
+        if tick % CALIBRATION_EVERY_TICKS == 0:
+            self._show_calibration()
         if status is None or tick % GUI_EVERY_TICKS:
             return
         if tick % LEASE_RENEW_TICKS == 0:
@@ -339,6 +343,16 @@ class ConsolePage:
             self._camera_image = self.server.gui.add_image(frame, label="Overhead camera", format="jpeg")
         else:
             self._camera_image.image = frame
+
+    def _show_calibration(self) -> None:
+        """The newest calibration job in every session's Calibrate tab."""
+        try:
+            job = self.service.calibration()
+        except ServiceError as exc:
+            log.warning("calibration(): %s", exc)
+            return
+        for s in self.sessions():
+            s.show_calibration(job)
 
     def _show_plan(self, result: PlanResult) -> None:
         if self._scene is not None:

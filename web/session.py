@@ -22,6 +22,7 @@ from web.service import ConsoleStatus, RunSummary, ServiceError
 
 if TYPE_CHECKING:
     from web.page import ConsolePage
+    from web.panels_calibrate import CalibratePanel
     from web.panels_jog import JogPanel
     from web.panels_params import ParamsPanel
     from web.panels_path import PathPanel
@@ -91,6 +92,7 @@ class ClientSession:
 
     # ----- build
     def build(self, snap: PathSnapshot, plan: PlanResult) -> None:
+        from web.panels_calibrate import CalibratePanel
         from web.panels_jog import JogPanel
         from web.panels_params import ParamsPanel
         from web.panels_path import PathPanel
@@ -135,6 +137,8 @@ class ClientSession:
                 self.runs: RunsPanel = RunsPanel(self)
             with tabs.add_tab("Params", viser.Icon.ADJUSTMENTS):
                 self.params: ParamsPanel = ParamsPanel(self)
+            with tabs.add_tab("Calibrate", viser.Icon.TARGET):
+                self.calibrate: CalibratePanel = CalibratePanel(self)
         self.apply_ownership()
         self.show_path(snap)
         self.show_plan(plan)
@@ -218,6 +222,9 @@ class ClientSession:
     def show_params(self) -> None:
         self.params.refresh()
         self.jog.refresh_limits()
+
+    def show_calibration(self, job: dict[str, Any] | None) -> None:
+        self.calibrate.show(job)
 
     def tick_replay(self, dt_s: float) -> None:
         self.runs.tick(dt_s)

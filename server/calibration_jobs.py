@@ -48,7 +48,7 @@ class CalibrationJob:
             "result": self.result.to_json() if self.result is not None else None,
             "error": self.error,
             "decision": self.decision,
-            "history": [self.history[k] for k in sorted(self.history)],
+            "history": [v for _, v in sorted(self.history.items()) if "residual_m" in v],
         }
 
 
@@ -94,14 +94,12 @@ class CalibrationJobs:
 
         def progress(p: CalibrationProgress) -> None:
             job.progress = p
+            # One point per iteration for the convergence chart: the limits the iteration
+            # ran with (its first report; its last one already carries the updated set) and
+            # its newest residual.
+            point = job.history.setdefault(p.iteration, {"iteration": p.iteration, "params": p.params})
             if p.residual_m is not None:
-                # One point per iteration for the convergence chart (the newest wins).
-                job.history[p.iteration] = {
-                    "iteration": p.iteration,
-                    "residual_m": p.residual_m,
-                    "residual_deg": p.residual_deg,
-                    "params": p.params,
-                }
+                point["residual_m"], point["residual_deg"] = p.residual_m, p.residual_deg
 
         def work() -> None:
             try:

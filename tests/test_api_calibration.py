@@ -31,10 +31,10 @@ def test_calibration_job_progress_result_and_accept(tmp_path: Path) -> None:
             assert seen and seen[-1]["runs_done"] >= 1
             result = body["result"]
             assert result["new_param_set_id"] is not None and result["diff"]
-            before = [p for p in c.get("/api/params").json() if p["active"]][0]
+            before = next(p for p in c.get("/api/params").json() if p["active"])
             acc = c.post(f"/api/calibrations/{job}/accept")
             assert acc.status_code == 200 and acc.json()["decision"] == "accepted"
-            after = [p for p in c.get("/api/params").json() if p["active"]][0]
+            after = next(p for p in c.get("/api/params").json() if p["active"])
             assert after["id"] == result["new_param_set_id"] != before["id"]
             assert after["provenance"] == "calibration"
             assert c.post(f"/api/calibrations/{job}/reject").status_code == 409  # decided already

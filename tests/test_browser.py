@@ -329,13 +329,25 @@ def test_jog_key_i_moves_and_release_stops(server: ServerProc, console: Any) -> 
     forward = (x1 - x0) * math.cos(heading) + (y1 - y0) * math.sin(heading)
     assert forward > 0.04, (x0, y0, x1, y1)
 
-    def settled() -> bool:
-        a = _pose(server)
-        time.sleep(0.4)
-        b = _pose(server)
-        return math.dist(a[:2], b[:2]) < 0.003
+    # Key-up: the command ramps to zero and the controller applies zero duty...
+    def zero_duty() -> bool:
+        st = _status(server)
+        return all(d == 0.0 for d in st["duty"]) and all(d == 0.0 for d in (st["applied_duty"] or [1.0]))
 
-    _wait(settled, 10.0, "the robot to stop after key-up")
+    _wait(zero_duty, 10.0, "zero duty after key-up")
+
+    # ...and the robot stays put: the mean of ten camera poses (σ 5 mm each) does not move.
+    def mean_xy() -> tuple[float, float]:
+        pts = []
+        for _ in range(10):
+            pts.append(_pose(server)[:2])
+            time.sleep(0.04)
+        return sum(p[0] for p in pts) / 10, sum(p[1] for p in pts) / 10
+
+    a = mean_xy()
+    time.sleep(0.3)
+    b = mean_xy()
+    assert math.dist(a, b) < 0.01, (a, b)
 
 
 def test_estop_during_run(server: ServerProc, console: Any) -> None:

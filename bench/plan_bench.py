@@ -107,13 +107,16 @@ def _at(p: _Prof, tau: float) -> tuple[float, float, float]:
 
 
 def reference_plan(
-    wps: Sequence[Waypoint], params: MotionParams, geometry: DriveGeometry, dt: float, blend: bool
+    wps: Sequence[Waypoint], params: MotionParams, geometry: DriveGeometry, dt: float, blend: Sequence[bool]
 ) -> dict[str, list[float] | list[list[float]]]:
-    """The planner's algorithm in plain Python, one loop iteration per output sample."""
+    """The planner's algorithm in plain Python, one loop iteration per output sample.
+
+    ``blend[k]`` says whether segment k blends into k + 1; the planner decides that (it stops
+    at corners that would exceed a limit), the reference reproduces the sampling."""
     segs = []
     start = 0.0
     heading = wps[0].heading_rad
-    for a, b in itertools.pairwise(wps):
+    for k, (a, b) in enumerate(itertools.pairwise(wps)):
         dx, dy = b.x_m - a.x_m, b.y_m - a.y_m
         length = math.hypot(dx, dy)
         ux, uy = (dx / length, dy / length) if length > 0.0 else (0.0, 0.0)
@@ -124,7 +127,7 @@ def reference_plan(
         lin, ang = _rest_profile(length, params.linear), _rest_profile(abs(dth), params.angular)
         T = max(lin.t1 + lin.t2 + lin.t3, ang.t1 + ang.t2 + ang.t3)
         lin, ang = _stretch(lin, T), _stretch(ang, T)
-        if blend:
+        if blend[k]:
             go = [p.t1 + p.t2 for p in (lin, ang) if p.d > 0.0]
             advance = max(go) if go else 0.0
         else:
@@ -168,7 +171,7 @@ def reference_plan(
         vxw, vyw, wz = ux * v, uy * v, sg * w
         j = k - 1
         # Earlier segments still slowing down; a short one may end before a longer one.
-        while blend and j >= 0 and t < latest_end[j]:
+        while any(blend) and j >= 0 and t < latest_end[j]:
             p0, p_end, _, _, _, pux, puy, psg, plin, pang = segs[j]
             if t < p_end:
                 s, v, _a = _at(plin, t - p0)
@@ -329,7 +332,7 @@ def bench_case(moves: int, dt: float, mode: WaypointMode, reps: int, with_python
     )
     row = Row(moves, dt, mode, n, t_plan, cpu_plan)
     if with_python:
-        blend = mode is WaypointMode.BLEND
+        blend = [bool(b) for b in plan.table.blended]
         ref = reference_plan(wps, params, geometry, dt, blend)
         row.max_diff = max_difference(plan, ref)
         row.t_python = median_time(

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 import threading
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -238,6 +239,9 @@ _ROW_FLUSH_S = 0.02  # rows and status to the parent at 50 Hz
 
 def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limits: MotionParams) -> None:
     """Entry point of the control process: serve commands until told to stop or the pipe closes."""
+    # Ctrl-C reaches the whole process group; the server stops this process through the pipe
+    # (zero duty, disarm), so the child must not die half-way on the same signal.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     send_lock = threading.Lock()
     rows: dict[int, list[npt.NDArray[np.float64]]] = {}
     rows_lock = threading.Lock()

@@ -18,13 +18,13 @@ import numpy.typing as npt
 
 from drivers.pose_source import PoseSample, PoseSource
 from drivers.protocol import ControllerState
-from drivers.sim.lockstep import ExecutionResult, LockstepLink
+from drivers.sim.lockstep import ExecutionResult, LockstepLink, measured_result
 from planner.calibrate import RunLog
 from planner.calibrate_update import CommandSchedule
 from planner.errors import InvalidParameter
 from planner.params import MotionParams
 from planner.plan import Plan
-from planner.state import Pose2D, tracking_error
+from planner.state import Pose2D
 from planner.tracking import TrackerState, TrackingGains, reference_at, track_step
 
 FloatArray = npt.NDArray[np.float64]
@@ -211,56 +211,20 @@ def execute_closed_loop(
         np.arange(steps, dtype=np.float64) * dt, np.array(duty_rows), tw[:, 0], tw[:, 1], tw[:, 2],
         np.array(sat, dtype=np.bool_), tm, mx, my, mth,
     )  # fmt: skip
-    result = _execution(plan, log, t_end, link, link.setpoints_sent - sent0, settle_window_s)
+    result = measured_result(
+        plan,
+        log.t_meas_s,
+        log.meas_x_m,
+        log.meas_y_m,
+        log.meas_heading_rad,
+        t_end,
+        link,
+        link.setpoints_sent - sent0,
+        settle_window_s,
+    )
     return ClosedLoopResult(result, log, int(np.sum(log.saturated)), limited)
 
 
 def _wrap(a: FloatArray) -> FloatArray:
     out: FloatArray = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
     return out
-
-
-def _execution(
-    plan: Plan, log: StreamLog, t_end: float, link: LockstepLink, sent: int, settle_window_s: float
-) -> ExecutionResult:
-    t, mx, my, mth = log.t_meas_s, log.meas_x_m, log.meas_y_m, log.meas_heading_rad
-    px, py = np.interp(t, plan.t, plan.x), np.interp(t, plan.t, plan.y)
-    pth = np.interp(t, plan.t, plan.theta)
-    pos_err = np.hypot(mx - px, my - py)
-    head_err = _wrap(mth - pth)
-    goal = Pose2D(float(plan.x[-1]), float(plan.y[-1]), float(plan.theta[-1]))
-    last = t >= t_end - settle_window_s
-    if not last.any():
-        last = t >= t[-1]
-    final = Pose2D(
-        float(mx[last].mean()),
-        float(my[last].mean()),
-        goal.heading_rad + float(_wrap(mth[last] - goal.heading_rad).mean()),
-    )
-    e_xy, e_th = tracking_error(final, goal)
-    true_final = link.robot.true_pose()
-    te_xy, te_th = tracking_error(true_final, goal)
-    for a in (px, py, pth, pos_err, head_err):
-        a.setflags(write=False)
-    return ExecutionResult(
-        duration_s=plan.duration_s,
-        final_position_error_m=e_xy,
-        final_heading_error_deg=math.degrees(e_th),
-        rms_position_error_m=float(np.sqrt(np.mean(pos_err * pos_err))),
-        max_position_error_m=float(pos_err.max()),
-        true_final_position_error_m=te_xy,
-        true_final_heading_error_deg=math.degrees(te_th),
-        final_pose=final,
-        true_final_pose=true_final,
-        setpoints_sent=sent,
-        telemetry_frames=link.telemetry_frames,
-        t_s=t,
-        measured_x_m=mx,
-        measured_y_m=my,
-        measured_heading_rad=mth,
-        planned_x_m=px,
-        planned_y_m=py,
-        planned_heading_rad=pth,
-        position_error_m=pos_err,
-        heading_error_rad=head_err,
-    )

@@ -294,6 +294,25 @@ def execute_open_loop(
     mx = np.array([s.pose.x_m for s in samples])
     my = np.array([s.pose.y_m for s in samples])
     mth = np.array([s.pose.heading_rad for s in samples])
+    for a in (t, mx, my, mth):
+        a.setflags(write=False)
+    return measured_result(plan, t, mx, my, mth, t_end, link, link.setpoints_sent - sent0, settle_window_s)
+
+
+def measured_result(
+    plan: Plan,
+    t: FloatArray,
+    mx: FloatArray,
+    my: FloatArray,
+    mth: FloatArray,
+    t_end: float,
+    link: LockstepLink,
+    sent: int,
+    settle_window_s: float,
+) -> ExecutionResult:
+    """Metrics of a run from its camera samples (time since start (s), x, y (m), heading
+    (rad)) against the plan: eq. 5 and 6 on the mean pose of the last ``settle_window_s``,
+    and RMS/max position error at the capture times. Shared by open and closed loop."""
     px, py = np.interp(t, plan.t, plan.x), np.interp(t, plan.t, plan.y)
     pth = np.interp(t, plan.t, plan.theta)
     pos_err = np.hypot(mx - px, my - py)
@@ -310,8 +329,7 @@ def execute_open_loop(
     e_xy, e_th = tracking_error(final, goal)
     true_final = link.robot.true_pose()
     te_xy, te_th = tracking_error(true_final, goal)
-    arrays = (t, mx, my, mth, px, py, pth, pos_err, head_err)
-    for a in arrays:
+    for a in (px, py, pth, pos_err, head_err):
         a.setflags(write=False)
     return ExecutionResult(
         duration_s=plan.duration_s,
@@ -323,7 +341,7 @@ def execute_open_loop(
         true_final_heading_error_deg=math.degrees(te_th),
         final_pose=final,
         true_final_pose=true_final,
-        setpoints_sent=link.setpoints_sent - sent0,
+        setpoints_sent=sent,
         telemetry_frames=link.telemetry_frames,
         t_s=t,
         measured_x_m=mx,

@@ -10,15 +10,15 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Header, HTTPException, Request
+from fastapi import APIRouter, Body, HTTPException, Request
 
 from planner.errors import InvalidParameter
+from server.api import ClientId
 from server.calibration_jobs import CalibrationJob, CalibrationJobs, CalibrationRefused
 from server.service import ConsoleService
 from web.service import ServiceError
 
 calibration_router = APIRouter(prefix="/api/calibrations")
-ClientId = Annotated[str, Header(alias="X-Client-Id", max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")]
 
 
 def _jobs(request: Request) -> CalibrationJobs:

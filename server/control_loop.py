@@ -26,7 +26,7 @@ from planner.geometry import DriveGeometry, mix
 from planner.limiter import limit_twist
 from planner.params import DofLimits, MotionParams
 from planner.plan import Plan
-from planner.state import Pose2D, Twist2D
+from planner.state import Pose2D, Twist2D, propagate
 from server.metrics import RunRecorder
 
 
@@ -397,8 +397,6 @@ class ControlLoop:
     def _integrate_planned(self, dt: float) -> None:
         # A jog has no plan; its "planned" pose is the commanded twist integrated from the
         # pose where the jog began, so operator runs compare like planned ones.
-        from planner.state import propagate
-
         base = self._planned_pose or self._measured or Pose2D(0.0, 0.0, 0.0)
         self._planned_pose = propagate(base, self._cmd, dt)
 

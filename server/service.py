@@ -13,8 +13,7 @@ import json
 import math
 import secrets
 import threading
-from collections.abc import Mapping, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -26,24 +25,21 @@ from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import Plan, WaypointMode, plan_path
 from planner.state import wrap_angle
 from planner.waypoints import Waypoint, waypoints_from_json
-from server.calibration import accept_calibration, reject_calibration
-from server.calibration_jobs import CalibrationJobs, CalibrationRefused
-from server.control_host import ControlHost, ProcessHost, ThreadHost
+from server.calibration_jobs import CalibrationJobs
+from server.control_host import ControlHost, ThreadHost
 from server.control_loop import EndStatus, LoopBusy
+from server.control_process import ProcessHost
 from server.metrics import sample_columns
 from server.ownership import NotOwnerError, Ownership
+from server.service_records import RecordsMixin, waypoints_json
 from server.settings import Settings
 from server.storage import Database, EventKind, NotFound, Provenance, RunKind, RunStatus, StorageError
 from web.service import (
     Busy,
     ConsoleStatus,
     NotOwner,
-    ParamSetInfo,
-    PathInfo,
     Rejected,
     RunProgress,
-    RunSummary,
-    RunTrace,
 )
 
 #: A run starts with a lead-in from the measured pose when it is farther than this from the
@@ -59,11 +55,7 @@ _END_TO_STATUS = {
 }
 
 
-def _wp_json(waypoints: Sequence[Waypoint]) -> list[dict[str, float]]:
-    return [w.to_json() for w in waypoints]
-
-
-class ConsoleService:
+class ConsoleService(RecordsMixin):
     """See module docstring. ``api_base`` is the HTTP base URL the browser can reach."""
 
     def __init__(self, settings: Settings, db: Database, *, api_base: str) -> None:
@@ -218,7 +210,7 @@ class ConsoleService:
             raise Rejected(str(exc)) from None
 
     def _adhoc_path(self, waypoints: Sequence[Waypoint]) -> tuple[int, int]:
-        data = _wp_json(waypoints)
+        data = waypoints_json(waypoints)
         digest = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
         name = f"unsaved {digest}"
         for p in self.db.list_paths():
@@ -264,7 +256,7 @@ class ConsoleService:
                         "mode": plan.mode.value,
                         "dt_s": plan.dt_s,
                         "planned_duration_s": plan.duration_s,
-                        "waypoints": _wp_json(waypoints),
+                        "waypoints": waypoints_json(waypoints),
                         "lead_in_from_pose": lead_in,
                         "params": plan.params.to_json(),
                     },
@@ -379,152 +371,6 @@ class ConsoleService:
 
     def is_owner(self, client: str) -> bool:
         return self.ownership.is_owner(client)
-
-    # -- runs --------------------------------------------------------------------------------
-
-    def list_runs(self, limit: int = 50) -> Sequence[RunSummary]:
-        names = {p.path_id: p.name for p in self.db.list_paths(include_deleted=True)}
-        out = []
-        for r in self.db.list_runs(limit=limit):
-            m = {k: float(v) for k, v in r.metrics.items() if isinstance(v, int | float)}
-            out.append(
-                RunSummary(
-                    run_id=r.id,
-                    kind=r.kind.value,
-                    status=r.status.value,
-                    started_at=r.started_at,
-                    ended_at=r.ended_at,
-                    path_name=names.get(r.path_id) if r.path_id else None,
-                    param_set_id=r.param_set_id,
-                    duration_s=m.get("duration_s"),
-                    planned_s=m.get("planned_duration_s"),
-                    metrics=m,
-                )
-            )
-        return out
-
-    def run_trace(self, run_id: int) -> RunTrace:
-        try:
-            table = self.db.load_samples(run_id)
-        except NotFound:
-            raise Rejected(f"run_id = {run_id}: no such run") from None
-        cols = {c: i for i, c in enumerate(table.columns)}
-        d = table.data
-
-        def col(name: str) -> Any:
-            return d[:, cols[name]] if name in cols and len(d) else d[:0, 0] if d.ndim == 2 else d
-
-        return RunTrace(
-            run_id=run_id,
-            t=col("t_s"),
-            planned_x=col("plan_x_m"),
-            planned_y=col("plan_y_m"),
-            planned_theta=col("plan_heading_rad"),
-            measured_x=col("meas_x_m"),
-            measured_y=col("meas_y_m"),
-            measured_theta=col("meas_heading_rad"),
-        )
-
-    # -- paths -------------------------------------------------------------------------------
-
-    def _path_info(self, pv: Any) -> PathInfo:
-        return PathInfo(pv.path_id, pv.version, pv.name, waypoints_from_json({"waypoints": pv.waypoints}))
-
-    def list_paths(self) -> Sequence[PathInfo]:
-        return [self._path_info(p) for p in self.db.list_paths() if not p.name.startswith("unsaved ")]
-
-    def save_path(
-        self, name: str, waypoints: Sequence[Waypoint], client: str, path_id: int | None = None
-    ) -> PathInfo:
-        self._require_owner(client)
-        try:
-            if path_id is None:
-                pv = self.db.create_path(name, _wp_json(waypoints))
-            else:
-                pv = self.db.update_path(path_id, name, _wp_json(waypoints))
-        except StorageError as exc:
-            raise Rejected(str(exc)) from None
-        return self._path_info(pv)
-
-    def load_path(self, path_id: int) -> PathInfo:
-        try:
-            return self._path_info(self.db.get_path(path_id))
-        except StorageError as exc:
-            raise Rejected(str(exc)) from None
-
-    # -- parameter sets ----------------------------------------------------------------------
-
-    def _param_info(self, ps: Any) -> ParamSetInfo:
-        return ParamSetInfo(
-            ps.id,
-            ps.name,
-            MotionParams.from_json(ps.params),
-            ps.provenance.value,
-            ps.parent_id,
-            ps.created_at,
-            ps.active,
-        )
-
-    def active_params(self) -> ParamSetInfo:
-        ps = self.db.active_param_set()
-        if ps is None:
-            raise Rejected("no active parameter set")
-        return self._param_info(ps)
-
-    def list_param_sets(self) -> Sequence[ParamSetInfo]:
-        return [self._param_info(p) for p in self.db.list_param_sets()]
-
-    def save_params(
-        self, params: MotionParams, name: str, client: str, provenance: Provenance = Provenance.MANUAL
-    ) -> ParamSetInfo:
-        self._require_owner(client)
-        parent = self.db.active_param_set()
-        try:
-            ps = self.db.create_param_set(
-                name, params.to_json(), provenance, parent_id=parent.id if parent else None
-            )
-        except StorageError as exc:
-            raise Rejected(str(exc)) from None
-        return self._param_info(ps)
-
-    def activate_params(self, param_set_id: int, client: str) -> None:
-        self._require_owner(client)
-        try:
-            self.db.activate_param_set(param_set_id)
-        except StorageError as exc:
-            raise Rejected(str(exc)) from None
-
-    # -- calibration (the Table I loop, on the simulator) ------------------------------------
-
-    def start_calibration(self, config: Mapping[str, Any], client: str) -> int:
-        self._require_owner(client)
-        try:
-            return self.calibrations.start(self.settings, self.db, self.host, dict(config)).job_id
-        except CalibrationRefused as exc:
-            raise Rejected(str(exc)) if exc.status == 422 else Busy(str(exc)) from None
-
-    def calibration(self, job_id: int | None = None) -> dict[str, Any] | None:
-        job = self.calibrations.latest() if job_id is None else self.calibrations.get(job_id)
-        return job.to_json() if job is not None else None
-
-    def cancel_calibration(self, job_id: int, client: str) -> None:
-        self._require_owner(client)
-        job = self.calibrations.get(job_id)
-        if job is not None:
-            job.cancel.set()
-
-    def decide_calibration(self, job_id: int, accept: bool, client: str) -> None:
-        self._require_owner(client)
-        job = self.calibrations.get(job_id)
-        if job is None or job.result is None:
-            raise Rejected(f"calibration {job_id} has no result to decide on")
-        if job.decision is not None:
-            raise Rejected(f"calibration {job_id} was already {job.decision}")
-        if accept:
-            accept_calibration(self.db, job.result)
-        else:
-            reject_calibration(self.db, job.result)
-        job.decision = "accepted" if accept else "rejected"
 
     def camera_frame(self) -> npt.NDArray[np.uint8] | None:
         """The newest camera frame (RGB preview with detections), or None without a camera."""

@@ -223,8 +223,3 @@ def execute_closed_loop(
         settle_window_s,
     )
     return ClosedLoopResult(result, log, int(np.sum(log.saturated)), limited)
-
-
-def _wrap(a: FloatArray) -> FloatArray:
-    out: FloatArray = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
-    return out

@@ -272,7 +272,8 @@ def _run_out(r: Any) -> dict[str, Any]:
 
 @router.post("/runs", status_code=201)
 def create_run(body: RunRequest, request: Request, client: ClientId = "api") -> dict[str, Any]:
-    """Start a run from ``waypoints`` or a stored ``path_id``; 409 while another is running."""
+    """Start a run from ``waypoints`` or a stored ``path_id``, open loop (the paper's way) or
+    ``closed_loop`` on the measured pose; 409 while another is running."""
     if (body.waypoints is None) == (body.path_id is None):
         raise _field_error("waypoints", "give exactly one of waypoints or path_id")
     svc = _svc(request)
@@ -282,6 +283,7 @@ def create_run(body: RunRequest, request: Request, client: ClientId = "api") -> 
             WaypointMode(body.mode),
             client,
             path_id=body.path_id,
+            closed_loop=body.closed_loop,
         )
     except Rejected as exc:
         if body.path_id is not None and "no such path" in str(exc):

@@ -54,6 +54,7 @@ class RunRequest(_Strict):
     waypoints: Waypoints | None = None
     path_id: Annotated[int, Field(ge=1)] | None = None
     mode: Literal["stop", "blend"] = "stop"
+    closed_loop: bool = False
 
 
 class PathIn(_Strict):

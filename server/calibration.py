@@ -27,10 +27,6 @@ from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
-import numpy as np
-
-from drivers.sim.closed_loop import stream_schedule
-from drivers.sim.lockstep import LockstepLink
 from drivers.sim.truth import TruthParams, truth_preset
 from planner.calibrate import Dof, DofEstimate, Estimate, estimate_dof
 from planner.calibrate_update import (
@@ -44,20 +40,16 @@ from planner.calibrate_update import (
 from planner.errors import InvalidParameter
 from planner.geometry import preset
 from planner.params import require_finite
+from server.executors import Cancelled, Executor, LockstepExecutor, RunContext
 from server.experiments import (
     EXPERIMENTS,
-    SIM_TELEMETRY_PERIOD_S,
     ExperimentRun,
     ParamChange,
-    RobotModel,
     diff_models,
-    ensure_geometry,
     ensure_param_set,
-    model_from_json,
-    model_to_json,
     run_experiment,
-    store_run,
 )
+from server.robot_model import RobotModel, model_from_json, model_to_json
 from server.storage import CalibrationStatus, Database, ParamSet, Provenance, RunKind
 
 _DEG = math.degrees(1.0)
@@ -90,7 +82,8 @@ class Outcome(StrEnum):
 class CalibrationConfig:
     """Experiments to validate with, repeats (probes default to the same), iteration limit,
     residual thresholds (m, deg), the relative limit change that counts as settled, the
-    simulated robot and the base seed, the planner geometry preset, probe settings."""
+    simulated robot of the virtual clock (None: runs on the console's robot) and the base
+    seed, the planner geometry preset, probe settings."""
 
     experiments: tuple[str, ...] = ("rotate90", "line3m", "lpath")
     repeat: int = 5
@@ -99,7 +92,7 @@ class CalibrationConfig:
     threshold_m: float = 0.02
     threshold_deg: float = 1.0
     param_tolerance: float = 0.02
-    truth: TruthParams = field(default_factory=lambda: truth_preset("atom"))
+    truth: TruthParams | None = field(default_factory=lambda: truth_preset("atom"))
     seed: int = 0
     geometry: str = "diamond-4"
     probe: ProbeSettings = field(default_factory=ProbeSettings)
@@ -130,7 +123,8 @@ class CalibrationConfig:
             "experiments": list(self.experiments), "repeat": self.repeat, "probe_repeat": self.probes,
             "max_iterations": self.max_iterations, "threshold_m": self.threshold_m,
             "threshold_deg": self.threshold_deg, "param_tolerance": self.param_tolerance,
-            "truth": self.truth.to_json(), "seed": self.seed, "geometry": self.geometry,
+            "truth": self.truth.to_json() if self.truth is not None else None, "seed": self.seed,
+            "geometry": self.geometry,
             "probe": {"levels": list(self.probe.levels), "excitation": self.probe.excitation,
                       "plateau_s": self.probe.plateau_s, "rest_s": self.probe.rest_s},
         }  # fmt: skip
@@ -144,10 +138,11 @@ _BODY_KEYS = ("experiments", "repeat", "probe_repeat", "max_iterations", "thresh
               "seed", "geometry", "name")  # fmt: skip
 
 
-def config_from_json(data: object, truth: TruthParams) -> CalibrationConfig:
+def config_from_json(data: object, truth: TruthParams | None) -> CalibrationConfig:
     """A request body (every key optional: ``experiments`` list, ``repeat``, ``probe_repeat``,
     ``max_iterations``, ``threshold_cm``, ``threshold_deg``, ``seed``, ``geometry``, ``name``)
-    → config on ``truth``. Unknown keys and bad values raise InvalidParameter naming them."""
+    → config on ``truth`` (None: the console's robot). Unknown keys and bad values raise
+    InvalidParameter naming them."""
     if not isinstance(data, Mapping):
         raise InvalidParameter("body", data, "must be an object")
     for key in data:
@@ -166,7 +161,7 @@ def config_from_json(data: object, truth: TruthParams) -> CalibrationConfig:
         kw["threshold_deg"] = require_finite("threshold_deg", data["threshold_deg"])
     if "geometry" in data:
         kw["geometry"] = str(data["geometry"])
-    seed = data.get("seed", truth.seed)
+    seed = data.get("seed", truth.seed if truth is not None else 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
         raise InvalidParameter("seed", seed, "must be an integer within [0, 2**31)")
     return CalibrationConfig(truth=truth, seed=seed, **kw)
@@ -257,16 +252,24 @@ def run_calibration(
     progress: Callable[[CalibrationProgress], None] | None = None,
     *,
     cancelled: Callable[[], bool] | None = None,
+    executor: Executor | None = None,
 ) -> CalibrationResult:
-    """Run the loop (module doc) and store the session, its runs and the new parameter set
-    (inactive). ``progress`` is called after every run; ``cancelled`` is polled before each
-    run and, once true, ends the session ``aborted`` with no new set. Any other error marks
-    the session ``failed`` and is raised again."""
+    """Run the loop (module doc) on ``executor`` (default: the virtual clock on
+    ``config.truth``) and store the session, its runs and the new parameter set (inactive).
+    ``progress`` is called after every run; ``cancelled`` is polled before each run (and by a
+    live executor during it) and, once true, ends the session ``aborted`` with no new set.
+    Any other error marks the session ``failed`` and is raised again."""
+    if executor is None:
+        if config.truth is None:
+            raise InvalidParameter("truth", None, "is needed to calibrate on the virtual clock")
+        executor = LockstepExecutor(config.truth)
     active = ensure_param_set(db)
     base = preset(config.geometry)
     model = model_from_json(active.params, base)
     start = model
-    session = db.create_calibration_session({**config.to_json(), "start_param_set_id": active.id})
+    session = db.create_calibration_session(
+        {**config.to_json(), "start_param_set_id": active.id, "executor": executor.label}
+    )
     sid = session.id
     per_iteration = len(config.experiments) * config.repeat + 2 * config.probes
     done = 0
@@ -274,13 +277,12 @@ def run_calibration(
     estimates: dict[Dof, list[DofEstimate]] = {Dof.LINEAR: [], Dof.ANGULAR: []}
     residual: tuple[float, float] | None = None
     pooled: dict[Dof, PooledDof] = {}
-    geometry_id = ensure_geometry(db, model.geometry)
 
     def tick(it: int, stage: Stage, msg: str) -> None:
         nonlocal done
         done += 1
         if cancelled is not None and cancelled():
-            raise _Cancelled
+            raise Cancelled
         if progress is not None:
             res_m, res_deg = residual if residual is not None else (None, None)
             total = per_iteration * config.max_iterations
@@ -290,7 +292,7 @@ def run_calibration(
     outcome, final = Outcome.MAX_ITERATIONS, model
     try:
         if cancelled is not None and cancelled():
-            raise _Cancelled
+            raise Cancelled
         for it in range(1, config.max_iterations + 1):
             seed = config.seed + 1000 * it
             meta = {"iteration": it, "role": "validation"}
@@ -301,7 +303,7 @@ def run_calibration(
                     tick(it, Stage.VALIDATING, f"{n} run {r.run_id}")
 
                 summaries.append(run_experiment(
-                    db, name, EXPERIMENTS[name], model, config.truth, repeat=config.repeat, closed_loop=False,
+                    db, name, EXPERIMENTS[name], model, executor, repeat=config.repeat, closed_loop=False,
                     seed=seed, param_set_id=active.id, kind=RunKind.CALIBRATION, session_id=sid, meta=meta,
                     on_run=on_run,
                 ))  # fmt: skip
@@ -318,7 +320,7 @@ def run_calibration(
             for dof in (Dof.LINEAR, Dof.ANGULAR):
                 for r in range(config.probes):
                     estimates[dof].append(
-                        _probe(db, config, model, dof, seed + 500 + r, sid, it, geometry_id, active)
+                        _probe(db, executor, config, model, dof, seed + 500 + r, sid, it, active)
                     )
                     tick(it, Stage.PROBING, f"{dof.value} probe {r + 1}")
             pooled = {dof: pool(dof, est) for dof, est in estimates.items()}
@@ -337,7 +339,7 @@ def run_calibration(
                 outcome = Outcome.STABLE
                 break
             model = candidate
-    except _Cancelled:
+    except Cancelled:
         db.flush_samples()
         db.update_calibration_session(
             sid, status=CalibrationStatus.ABORTED, report={"iterations": iterations}
@@ -349,7 +351,7 @@ def run_calibration(
         db.update_calibration_session(sid, status=CalibrationStatus.FAILED, report={"error": str(exc)})
         raise
     db.flush_samples()
-    name = config.name or f"calibration {sid} ({config.truth.name}, {outcome.value})"
+    name = config.name or f"calibration {sid} ({executor.label}, {outcome.value})"
     new_json = model_to_json(final)
     ps = db.create_param_set(name, new_json, Provenance.CALIBRATION, calibration_id=sid, parent_id=active.id)
     diff = diff_models(start, final, _sigmas(pooled))
@@ -367,33 +369,24 @@ def run_calibration(
     return result
 
 
-class _Cancelled(Exception):
-    pass
-
-
 def _probe(
-    db: Database, config: CalibrationConfig, model: RobotModel, dof: Dof, seed: int,
-    sid: int, it: int, geometry_id: int, active: ParamSet,
+    db: Database, executor: Executor, config: CalibrationConfig, model: RobotModel, dof: Dof, seed: int,
+    sid: int, it: int, active: ParamSet,
 ) -> DofEstimate:  # fmt: skip
     # Probes are mixed with the uncorrected preset geometry, so that the gain and deadband
     # every iteration measures are relative to the same model and pool.
     base = preset(config.geometry)
     sched = probe_schedule(dof, model.limits, base, settings=config.probe)
-    log = stream_schedule(
-        sched, LockstepLink(config.truth, seed=seed, telemetry_period_s=SIM_TELEMETRY_PERIOD_S)
-    )
-    est = estimate_dof(log.run_log(), base, dof)
-
-    def ref(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[type-arg]
-        return (np.interp(t, sched.t_s, sched.x_m), np.interp(t, sched.t_s, sched.y_m),
-                np.interp(t, sched.t_s, sched.heading_rad))  # fmt: skip
-
-    metrics = {q: getattr(est, q).value for q in ("max_speed", "accel", "decel", "gain", "latency_s")
-               if getattr(est, q) is not None}  # fmt: skip
-    meta = {"iteration": it, "role": "probe", "dof": dof.value, "seed": seed, "truth": config.truth.name,
-            "refusals": [[r.parameter, r.reason] for r in est.refusals]}  # fmt: skip
-    store_run(db, RunKind.CALIBRATION, log, ref, meta=meta, metrics=metrics, param_set_id=active.id,
-              geometry_id=geometry_id, session_id=sid)  # fmt: skip
+    meta = {"iteration": it, "role": "probe", "dof": dof.value}
+    ctx = RunContext(RunKind.CALIBRATION, active.id, sid, meta, seed)
+    out = executor.run_schedule(db, sched, replace(model, geometry=base), ctx)
+    est = estimate_dof(out.log.run_log(), base, dof)
+    metrics: dict[str, object] = {
+        q: getattr(est, q).value for q in ("max_speed", "accel", "decel", "gain", "latency_s")
+        if getattr(est, q) is not None
+    }  # fmt: skip
+    metrics["refusals"] = [[r.parameter, r.reason] for r in est.refusals]
+    db.add_run_metrics(out.run_id, metrics)
     return est
 
 

@@ -1,9 +1,9 @@
 """HTTP surface of the Table I calibration loop: start a job, poll its progress, then accept
 (activate) or reject the parameter set it produced.
 
-Calibration runs the experiments on the simulated robot's virtual clock (``server.calibration``)
-and stores its sessions and runs in the console's database; on ``--robot serial`` it is
-refused until experiments can drive the live robot.
+Calibration runs the experiments on the simulated robot's virtual clock or, with
+``"executor": "live"`` (the default on ``--robot serial``), on the console's robot in real
+time (``server.calibration_jobs``); sessions and runs are stored in the console's database.
 """
 
 from __future__ import annotations
@@ -48,11 +48,13 @@ def start_calibration(
     body: Annotated[dict[str, Any], Body()] = {},  # noqa: B006 - FastAPI copies it
     client: ClientId = "api",
 ) -> dict[str, Any]:
-    """Start the loop. Body keys (all optional): ``experiments``, ``repeat``, ``probe_repeat``,
-    ``max_iterations``, ``threshold_cm``, ``threshold_deg``, ``seed``, ``geometry``, ``name``."""
+    """Start the loop. Body keys (all optional): ``executor`` (``virtual`` | ``live``),
+    ``experiments``, ``repeat``, ``probe_repeat``, ``max_iterations``, ``threshold_cm``,
+    ``threshold_deg``, ``seed``, ``geometry``, ``name``."""
     svc = _owner(request, client)
     try:
-        return svc.calibrations.start(svc.settings, svc.db, svc.host, body).to_json()
+        job = svc.calibrations.start(svc.settings, svc.db, svc.host, body, svc.live_executor_factory(client))
+        return job.to_json()
     except CalibrationRefused as exc:
         raise HTTPException(exc.status, detail=exc.detail) from None
 

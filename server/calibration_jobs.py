@@ -1,16 +1,22 @@
 """Calibration jobs: at most one Table I loop at a time, in a thread, with its progress kept
-for the API and the page (both reach it through ``ConsoleService.calibrations``)."""
+for the API and the page (both reach it through ``ConsoleService.calibrations``).
+
+A job runs on the simulated robot's virtual clock (``executor: "virtual"``, the default with
+``--robot sim``: minutes of runs in seconds) or on the console's robot in real time
+(``"live"``, the default with ``--robot serial``; needs a measured pose)."""
 
 from __future__ import annotations
 
 import itertools
 import threading
+from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
 from planner.errors import InvalidParameter
 from server.calibration import CalibrationProgress, CalibrationResult, config_from_json, run_calibration
 from server.control_host import ControlHost
+from server.executors import Executor, LockstepExecutor
 from server.hardware import load_truth
 from server.settings import RobotKind, Settings
 from server.storage import Database
@@ -23,6 +29,10 @@ class CalibrationRefused(Exception):
         super().__init__(str(detail))
         self.status = status
         self.detail = detail
+
+
+def _field(name: str, msg: str) -> list[dict[str, Any]]:
+    return [{"loc": ["body", name], "msg": msg, "type": "value_error"}]
 
 
 class CalibrationJob:
@@ -73,17 +83,34 @@ class CalibrationJobs:
             return self._jobs[max(self._jobs)] if self._jobs else None
 
     def start(
-        self, settings: Settings, db: Database, host: ControlHost, body: dict[str, Any]
+        self,
+        settings: Settings,
+        db: Database,
+        host: ControlHost,
+        body: dict[str, Any],
+        live: Callable[[Callable[[], bool]], Executor],
     ) -> CalibrationJob:
-        """Start a job; CalibrationRefused (with an HTTP status) if it cannot start now."""
-        if settings.robot is not RobotKind.SIM:
-            raise CalibrationRefused(409, "calibration runs on the simulated robot only (--robot sim)")
-        try:
-            config = config_from_json(body, load_truth(settings))
-        except InvalidParameter as exc:
+        """Start a job; CalibrationRefused (with an HTTP status) if it cannot start now.
+        ``live(cancelled)`` makes the executor for ``"executor": "live"``."""
+        body = dict(body)
+        sim = settings.robot is RobotKind.SIM
+        target = body.pop("executor", "virtual" if sim else "live")
+        if target not in ("virtual", "live"):
+            msg = f"executor = {target!r}: must be 'virtual' or 'live'"
+            raise CalibrationRefused(422, _field("executor", msg))
+        if target == "virtual" and not sim:
             raise CalibrationRefused(
-                422, [{"loc": ["body", exc.field], "msg": str(exc), "type": "value_error"}]
-            ) from None
+                422,
+                _field("executor", "executor = 'virtual': the virtual clock needs --robot sim; use 'live'"),
+            )
+        if target == "live" and host.snapshot().measured_pose is None:
+            raise CalibrationRefused(
+                409, f"executor = 'live': no measured pose (--pose {settings.pose}); calibration needs one"
+            )
+        try:
+            config = config_from_json(body, load_truth(settings) if target == "virtual" else None)
+        except InvalidParameter as exc:
+            raise CalibrationRefused(422, _field(exc.field, str(exc))) from None
         with self._lock:
             if any(j.status == "running" for j in self._jobs.values()):
                 raise CalibrationRefused(409, "a calibration is already running")
@@ -103,7 +130,11 @@ class CalibrationJobs:
 
         def work() -> None:
             try:
-                job.result = run_calibration(db, config, progress, cancelled=job.cancel.is_set)
+                truth = config.truth
+                executor = LockstepExecutor(truth) if truth is not None else live(job.cancel.is_set)
+                job.result = run_calibration(
+                    db, config, progress, cancelled=job.cancel.is_set, executor=executor
+                )
                 job.status = job.result.outcome.value
             except Exception as exc:
                 job.status, job.error = "failed", f"{type(exc).__name__}: {exc}"

@@ -21,10 +21,10 @@ import numpy.typing as npt
 from drivers.motor_driver import DriverStatus
 from planner.geometry import DriveGeometry
 from planner.params import MotionParams
-from planner.plan import Plan
 from server.control_loop import ControlLoop, EndStatus, LoopSnapshot
 from server.hardware import Hardware, build_hardware, camera_layout
 from server.metrics import RunRecorder
+from server.run_sources import PlanRun, RunSpec
 from server.settings import Settings
 
 RowsCallback = Callable[[int, npt.NDArray[np.float64]], None]
@@ -43,7 +43,7 @@ class ControlHost(Protocol):
     def snapshot(self) -> LoopSnapshot: ...
     def driver_status(self) -> DriverStatus: ...
     def arm(self) -> None: ...
-    def start_plan(self, plan: Plan, run_id: int, kind: str) -> None: ...
+    def start_run(self, spec: RunSpec, run_id: int, kind: str) -> None: ...
     def start_jog(self, run_id: int, params: MotionParams) -> None: ...
     def jog(self, vx: float, vy: float, wz: float) -> bool: ...
     def jog_release(self) -> None: ...
@@ -94,13 +94,13 @@ class LoopCore:
             rate_hz=settings.loop_hz,
         )
 
-    def recorder(self, run_id: int, plan: Plan | None) -> RunRecorder:
+    def recorder(self, run_id: int, spec: RunSpec | None) -> RunRecorder:
         sink = self._on_rows
 
         def append(row: npt.NDArray[np.float64]) -> None:
             sink(run_id, row)
 
-        return RunRecorder(self.motor_count, append, plan)
+        return RunRecorder(self.motor_count, append, spec.plan if isinstance(spec, PlanRun) else None)
 
     def call(self, name: str, args: tuple[Any, ...]) -> Any:
         loop = self.loop
@@ -110,9 +110,9 @@ class LoopCore:
             return self.hardware.driver.status()
         if name == "arm":
             return arm_driver(self.hardware)
-        if name == "start_plan":
-            plan, run_id, kind = args
-            return loop.start_plan(plan, run_id, self.recorder(run_id, plan), kind=kind)
+        if name == "start_run":
+            spec, run_id, kind = args
+            return loop.start_run(spec, run_id, self.recorder(run_id, spec), kind=kind)
         if name == "start_jog":
             run_id, params = args
             return loop.start_jog(run_id, self.recorder(run_id, None), params)
@@ -189,8 +189,8 @@ class ThreadHost:
     def arm(self) -> None:
         self._call("arm")
 
-    def start_plan(self, plan: Plan, run_id: int, kind: str) -> None:
-        self._call("start_plan", plan, run_id, kind)
+    def start_run(self, spec: RunSpec, run_id: int, kind: str) -> None:
+        self._call("start_run", spec, run_id, kind)
 
     def start_jog(self, run_id: int, params: MotionParams) -> None:
         self._call("start_jog", run_id, params)

@@ -17,17 +17,16 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-import numpy.typing as npt
 
 from drivers.motor_driver import LinkState, MotorDriver
-from drivers.pose_source import PoseSource
+from drivers.pose_source import PoseSample, PoseSource
 from drivers.protocol import ControllerState
 from planner.geometry import DriveGeometry, mix
 from planner.limiter import limit_twist
 from planner.params import DofLimits, MotionParams
-from planner.plan import Plan
 from planner.state import Pose2D, Twist2D, propagate
 from server.metrics import RunRecorder
+from server.run_sources import RunSource, RunSpec, make_source
 
 
 class LoopMode(StrEnum):
@@ -74,6 +73,7 @@ JOG_DEADMAN_S = 0.25
 LINK_LOSS_S = 0.2
 JOG_IDLE_END_S = 2.0
 SETTLE_S = 0.6
+"""After an abort or e-stop, the run ends this long after the command reached zero (s)."""
 
 
 class ControlLoop:
@@ -105,7 +105,7 @@ class ControlLoop:
         self._estopped = False
         self._run_id: int | None = None
         self._run_kind: str | None = None
-        self._plan: Plan | None = None
+        self._source: RunSource | None = None
         self._params: MotionParams = jog_limits
         self._t0 = 0.0
         self._end_at: float | None = None
@@ -162,17 +162,19 @@ class ControlLoop:
 
     # -- commands ----------------------------------------------------------------------------
 
-    def start_plan(self, plan: Plan, run_id: int, recorder: RunRecorder, kind: str = "plan") -> None:
+    def start_run(self, spec: RunSpec, run_id: int, recorder: RunRecorder, kind: str = "plan") -> None:
+        """Stream ``spec`` (an open- or closed-loop plan, or a duty schedule) as run ``run_id``."""
         with self._lock:
             self._require_free()
-            self._plan = plan
-            self._params = plan.params
+            source = make_source(spec, self._geometry.motor_count)
+            self._source = source
+            self._params = source.params
             self._begin(run_id, kind, recorder, LoopMode.RUN)
 
     def start_jog(self, run_id: int, recorder: RunRecorder, params: MotionParams) -> None:
         with self._lock:
             self._require_free()
-            self._plan = None
+            self._source = None
             self._params = params
             self._jog_zero_since = None
             self._begin(run_id, "jog", recorder, LoopMode.JOG)
@@ -239,7 +241,7 @@ class ControlLoop:
                 run_id=self._run_id,
                 run_kind=self._run_kind,
                 elapsed_s=elapsed,
-                planned_s=self._plan.duration_s if self._plan is not None else 0.0,
+                planned_s=self._source.duration_s if self._source is not None else 0.0,
                 planned_pose=self._planned_pose if self._run_id is not None else None,
                 measured_pose=self._measured,
                 command=self._cmd,
@@ -293,7 +295,11 @@ class ControlLoop:
             errs.append(abs(lateness))
             if len(errs) > 20000:
                 del errs[:10000]
-            duty = self._compute_duty(now)
+        # The pose is read before the command is computed: a closed-loop run feeds it back.
+        sample = self._pose.latest()
+        with self._lock:
+            self._measured = sample.pose if sample is not None else None
+            duty = self._compute_duty(now, sample)
             self._duty = duty
         if self._estopped:
             self._driver.stop()
@@ -304,10 +310,8 @@ class ControlLoop:
                 self._jog_probe = False
                 self._jog_writes.append(self._clock())
                 del self._jog_writes[:-1000]
-        sample = self._pose.latest()
         status = self._driver.status()
         with self._lock:
-            self._measured = sample.pose if sample is not None else None
             if self._run_id is None or self._recorder is None:
                 return
             self._recorder.record(
@@ -334,36 +338,21 @@ class ControlLoop:
             self._end_status, self._end_at = EndStatus.FAULTED, now
             self._duty = (0.0,) * self._geometry.motor_count
 
-    def _compute_duty(self, now: float) -> tuple[float, ...]:
+    def _compute_duty(self, now: float, sample: PoseSample | None) -> tuple[float, ...]:
         zero = (0.0,) * self._geometry.motor_count
         if self._estopped or self._run_id is None:
             self._cmd = Twist2D(0.0, 0.0, 0.0)
             return zero
         dt = self._period
-        if self._mode is LoopMode.RUN and self._plan is not None:
-            plan = self._plan
+        if self._mode is LoopMode.RUN and self._source is not None:
+            src = self._source
             elapsed = now - self._t0
-            k = min(int(elapsed / plan.dt_s + 1e-9), plan.sample_count - 1)
-            self._planned_pose = Pose2D(float(plan.x[k]), float(plan.y[k]), float(plan.theta[k]))
-            if elapsed >= plan.duration_s:
-                self._cmd = Twist2D(0.0, 0.0, 0.0)
-                if self._end_at is None:
-                    self._end_at = self._t0 + plan.duration_s + SETTLE_S
-                return zero
-            # The drive ramps toward a commanded speed at its acceleration limit, so it is told
-            # the plan's state at the END of this period (as drivers.sim.lockstep does too).
-            lead = min(elapsed + dt, plan.duration_s)
-            j = min(int(lead / plan.dt_s), plan.sample_count - 2) if plan.sample_count > 1 else 0
-            span = plan.t[j + 1] - plan.t[j] if plan.sample_count > 1 else 0.0
-            f = float(min(max((lead - plan.t[j]) / span, 0.0), 1.0)) if span > 0 else 0.0
-            j1 = min(j + 1, plan.sample_count - 1)
-
-            def at(a: npt.NDArray[np.float64]) -> float:
-                return float(a[j] + (a[j1] - a[j]) * f)
-
-            self._cmd = Twist2D(at(plan.vx), at(plan.vy), at(plan.wz))
-            d0, d1 = plan.duty[j], plan.duty[j1]
-            return tuple(float(d0[i] + (d1[i] - d0[i]) * f) for i in range(len(d0)))
+            step = src.step(elapsed, dt, sample, self._t0)
+            self._planned_pose = step.planned
+            self._cmd = step.command
+            if elapsed >= src.duration_s and self._end_at is None:
+                self._end_at = self._t0 + src.duration_s + src.hold_s
+            return step.duty
         if self._mode is LoopMode.JOG:
             target = self._jog_target
             if now - self._jog_last_msg > JOG_DEADMAN_S:
@@ -402,17 +391,17 @@ class ControlLoop:
 
     def _finish(self, status: EndStatus) -> None:
         run_id, recorder = self._run_id, self._recorder
-        plan = self._plan
+        source = self._source
         self._run_id = None
         self._recorder = None
         self._mode = LoopMode.IDLE
         self._end_at = None
-        self._plan = None
+        self._source = None
         self._cmd = Twist2D(0.0, 0.0, 0.0)
         self._planned_pose = None
         if run_id is None or recorder is None:
             return
-        planned_s = plan.duration_s if plan is not None else None
+        planned_s = source.duration_s if source is not None else None
         self._finisher.submit(lambda: self._on_finish(run_id, status, recorder.metrics(planned_s), recorder))
 
 

@@ -22,7 +22,7 @@ from server.control_host import ControlHostError, FinishCallback, LoopCore, Rows
 from server.control_loop import EndStatus, LoopBusy, LoopSnapshot
 from server.settings import Settings
 
-_MUTATING = frozenset({"arm", "start_plan", "start_jog", "abort", "estop", "clear_estop", "set_geometry"})
+_MUTATING = frozenset({"arm", "start_run", "start_jog", "abort", "estop", "clear_estop", "set_geometry"})
 _FRAME_EVERY = 25  # camera preview to the parent every 25 pumps = 2 Hz
 _ROW_FLUSH_S = 0.02  # rows and status to the parent at 50 Hz
 

@@ -1,15 +1,10 @@
-"""The paper's experiments (§VI) on the simulated robot, repeated and stored as runs.
+"""The paper's experiments (§VI), repeated and stored as runs, and their summary table.
 
 ``rotate90`` (90° in place), ``line3m`` (3 m straight) and ``lpath`` (3 m, a 90° turn in place,
-3 m) or any waypoint list, each run N times open loop (as in the paper) or closed loop, on the
-lockstep virtual clock. Every run is stored (kind ``experiment``, or ``calibration`` inside a
-calibration session) with its samples in the console's layout (``server.metrics.sample_columns``):
-one row per setpoint; the ``meas_*`` columns hold the camera frame captured during that
-setpoint's interval (``meas_t_s`` its capture time), NaN where none was.
-
-The robot model comes from a parameter set's JSON: ``linear``/``angular`` limits as
-``MotionParams``, and two optional sections, ``drive`` (calibrated per-ball gains and
-deadbands, the measured latency) and ``tracking`` (``TrackingGains``).
+3 m) or any waypoint list, each run N times open loop (as in the paper) or closed loop on an
+``Executor``: the lockstep virtual clock or the console's robot in real time. Every run is
+stored (kind ``experiment``, or ``calibration`` inside a calibration session) with its samples
+in the console's layout (``server.metrics.sample_columns``).
 """
 
 from __future__ import annotations
@@ -22,19 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from drivers.sim.closed_loop import StreamLog, execute_closed_loop, open_loop_log
-from drivers.sim.lockstep import LockstepLink, execute_open_loop
-from drivers.sim.truth import TruthParams
 from planner.calibrate import RunLog
 from planner.errors import InvalidParameter
-from planner.geometry import Ball, DriveGeometry, preset
-from planner.params import ATOM_GEN2, DofLimits, MotionParams, require_finite
-from planner.plan import Plan, WaypointMode, plan_path
+from planner.params import ATOM_GEN2, MotionParams
 from planner.profile import solve_min_time
 from planner.tracking import TrackingGains
 from planner.waypoints import Waypoint
-from server.metrics import sample_columns
-from server.storage import Database, ParamSet, Provenance, RunKind, RunStatus, SampleTable
+from server.executors import Executor, RunContext, plan_for
+from server.robot_model import RobotModel
+from server.storage import Database, ParamSet, Provenance, RunKind, SampleTable
 
 _D = math.radians
 EXPERIMENTS: dict[str, tuple[Waypoint, ...]] = {
@@ -53,74 +44,7 @@ PAPER = {
     "line3m": {"position_cm": (12.0, 3.0)},
     "lpath": {"heading_deg": (4.5, 1.5), "y_error_cm": (15.0, 6.0)},
 }
-DEFAULT_GAINS = TrackingGains()
 FACTORY_NAME = "ATOM gen-2 (paper §VI)"
-SIM_TELEMETRY_PERIOD_S = 0.1
-"""Experiments use no telemetry: the simulated controller sends it at 10 Hz (its protocol
-work is half the cost of a simulated run at 100 Hz)."""
-CLOSED_LOOP_HEADROOM = 0.85
-"""Closed-loop plans use this fraction of every limit; the feedback gets the rest."""
-
-
-@dataclass(frozen=True, slots=True)
-class RobotModel:
-    """What the planner assumes: limits, drive geometry, tracking gains, latency (s)."""
-
-    limits: MotionParams
-    geometry: DriveGeometry
-    tracking: TrackingGains = DEFAULT_GAINS
-    latency_s: float = 0.0
-
-
-def model_from_json(data: Mapping[str, Any], base: DriveGeometry | None = None) -> RobotModel:
-    """A parameter set's JSON → model. ``drive.balls`` override the gain and deadband of the
-    named balls of ``base`` (default: the preset ``drive.geometry``, else ``diamond-4``); a set
-    whose ``drive.geometry`` is another preset than ``base`` is refused."""
-    limits = MotionParams.from_json(data)
-    drive = data.get("drive", {})
-    if not isinstance(drive, Mapping):
-        raise InvalidParameter("drive", drive, "must be an object")
-    geometry = base or preset(str(drive.get("geometry", "diamond-4")))
-    if "geometry" in drive and drive["geometry"] != geometry.name:
-        raise InvalidParameter(
-            "drive.geometry", drive["geometry"], f"was calibrated for, not {geometry.name!r}"
-        )
-    raw = drive.get("balls", [])
-    if not isinstance(raw, list):
-        raise InvalidParameter("drive.balls", raw, "must be a list")
-    overrides = {}
-    for i, b in enumerate(raw):
-        if not isinstance(b, Mapping) or not isinstance(b.get("name"), str):
-            raise InvalidParameter(f"drive.balls[{i}]", b, "must be an object with a name")
-        overrides[b["name"]] = b
-    names = {b.name for b in geometry.balls}
-    for name in overrides:
-        if name not in names:
-            raise InvalidParameter("drive.balls", name, f"is not a ball of {geometry.name}: {sorted(names)}")
-    balls = []
-    for b in geometry.balls:
-        o = overrides.get(b.name, {})
-        gain = o.get("gain_duty_per_m_s", b.gain_duty_per_m_s)
-        dead = o.get("deadband_duty", b.deadband_duty)
-        balls.append(Ball(b.name, b.px_m, b.py_m, b.dir_x, b.dir_y, gain, b.sign, dead))
-    tracking = TrackingGains.from_json(data["tracking"]) if "tracking" in data else TrackingGains()
-    latency = require_finite("drive.latency_s", drive.get("latency_s", 0.0))
-    return RobotModel(limits, DriveGeometry(geometry.name, tuple(balls)), tracking, latency)
-
-
-def model_to_json(model: RobotModel) -> dict[str, Any]:
-    """The model as a parameter set's JSON (``MotionParams.from_json`` reads its limits)."""
-    out: dict[str, Any] = dict(model.limits.to_json())
-    out["drive"] = {
-        "geometry": model.geometry.name,
-        "latency_s": model.latency_s,
-        "balls": [
-            {"name": b.name, "gain_duty_per_m_s": b.gain_duty_per_m_s, "deadband_duty": b.deadband_duty}
-            for b in model.geometry.balls
-        ],
-    }
-    out["tracking"] = model.tracking.to_json()
-    return out
 
 
 def ensure_param_set(db: Database) -> ParamSet:
@@ -129,20 +53,6 @@ def ensure_param_set(db: Database) -> ParamSet:
     if active is not None:
         return active
     return db.create_param_set(FACTORY_NAME, ATOM_GEN2.to_json(), Provenance.FACTORY, activate=True)
-
-
-def ensure_geometry(db: Database, geometry: DriveGeometry) -> int:
-    for g in db.list_geometries():
-        if g.geometry == geometry.to_json():
-            return g.id
-    return db.create_geometry(geometry.name, geometry.to_json()).id
-
-
-def derated(params: MotionParams, fraction: float) -> MotionParams:
-    def d(lim: DofLimits) -> DofLimits:
-        return DofLimits(lim.max_speed * fraction, lim.accel * fraction, lim.decel * fraction)
-
-    return MotionParams(d(params.linear), d(params.angular))
 
 
 def time_optimal_s(waypoints: Sequence[Waypoint], params: MotionParams) -> float:
@@ -169,7 +79,8 @@ def time_optimal_s(waypoints: Sequence[Waypoint], params: MotionParams) -> float
 @dataclass(frozen=True, slots=True)
 class ExperimentRun:
     """One repeat: stored run id, seed, final errors from the camera (eq. 5 m, eq. 6 deg,
-    signed world x and y error m) and the simulator's true final errors."""
+    signed x and y error m in the experiment's frame) and, on the virtual clock only, the
+    simulator's true final errors."""
 
     run_id: int
     seed: int
@@ -178,8 +89,8 @@ class ExperimentRun:
     x_error_m: float
     y_error_m: float
     rms_position_error_m: float
-    true_position_error_m: float
-    true_heading_error_deg: float
+    true_position_error_m: float | None
+    true_heading_error_deg: float | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -224,43 +135,6 @@ class ExperimentSummary:
         }
 
 
-def store_run(
-    db: Database,
-    kind: RunKind,
-    log: StreamLog,
-    pose_ref: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],  # type: ignore[type-arg]
-    *,
-    meta: Mapping[str, object],
-    metrics: Mapping[str, object],
-    param_set_id: int | None,
-    geometry_id: int | None,
-    session_id: int | None = None,
-) -> int:
-    """Store one finished run and its samples; ``pose_ref(t)`` gives the planned pose (x, y, θ)."""
-    n = log.duty.shape[1]
-    cols = sample_columns(n)
-    rows = np.full((log.t_cmd_s.shape[0], len(cols)), np.nan)
-    rows[:, 0] = log.t_cmd_s
-    rows[:, 1], rows[:, 2], rows[:, 3] = pose_ref(log.t_cmd_s)
-    rows[:, 4], rows[:, 5], rows[:, 6] = log.cmd_vx_m_s, log.cmd_vy_m_s, log.cmd_wz_rad_s
-    rows[:, 7 : 7 + n] = log.duty
-    slot = np.searchsorted(log.t_cmd_s, log.t_meas_s, side="right") - 1
-    ok = slot >= 0
-    # At 30 Hz against 100 Hz setpoints a slot holds at most one frame; the newest wins.
-    j = 7 + n
-    rows[slot[ok], j : j + 4] = np.column_stack(
-        [log.meas_x_m, log.meas_y_m, log.meas_heading_rad, log.t_meas_s]
-    )[ok]
-    rows[:, cols.index("link_code")] = 2.0
-    run = db.start_run(
-        kind, sample_columns=cols, param_set_id=param_set_id, geometry_id=geometry_id,
-        calibration_session_id=session_id, meta=dict(meta),
-    )  # fmt: skip
-    db.append_samples(run.id, rows)
-    db.finish_run(run.id, RunStatus.COMPLETED, dict(metrics))
-    return run.id
-
-
 def run_log_from_samples(table: SampleTable) -> RunLog:
     """The estimator's log from a stored run's samples (each camera frame once)."""
     n = sum(1 for c in table.columns if c.startswith("duty_"))
@@ -274,74 +148,46 @@ def run_log_from_samples(table: SampleTable) -> RunLog:
     )  # fmt: skip
 
 
-def plan_for(
-    waypoints: Sequence[Waypoint], model: RobotModel, *, closed_loop: bool, dt_s: float = 0.01
-) -> Plan:
-    limits = derated(model.limits, CLOSED_LOOP_HEADROOM) if closed_loop else model.limits
-    return plan_path(waypoints, limits, model.geometry, dt_s, WaypointMode.STOP)
-
-
 def run_experiment(
     db: Database,
     name: str,
     waypoints: Sequence[Waypoint],
     model: RobotModel,
-    truth: TruthParams,
+    executor: Executor,
     *,
     repeat: int,
     closed_loop: bool,
     seed: int,
     param_set_id: int | None,
+    relative: bool = True,
     kind: RunKind = RunKind.EXPERIMENT,
     session_id: int | None = None,
     meta: Mapping[str, object] | None = None,
     on_run: Callable[[ExperimentRun], None] | None = None,
     logs: list[RunLog] | None = None,
 ) -> ExperimentSummary:
-    """Plan ``waypoints`` with ``model``, run it ``repeat`` times on ``truth`` (seeds ``seed``,
-    ``seed + 1``, …), store every run, and summarise. ``logs`` (if given) collects each run's log."""
+    """Plan ``waypoints`` with ``model``, run it ``repeat`` times on ``executor`` (virtual
+    seeds ``seed``, ``seed + 1``, …), store every run, and summarise. ``relative``: the
+    waypoints are in the experiment's frame (see ``Executor.run_plan``). ``logs`` (if given)
+    collects each run's log."""
     if not 1 <= repeat <= 1000:
         raise InvalidParameter("repeat", repeat, "must be within [1, 1000]")
     plan = plan_for(waypoints, model, closed_loop=closed_loop)
-    geometry_id = ensure_geometry(db, model.geometry)
-    goal = waypoints[-1]
     runs = []
     for i in range(repeat):
-        link = LockstepLink(truth, seed=seed + i, telemetry_period_s=SIM_TELEMETRY_PERIOD_S)
-        if closed_loop:
-            res = execute_closed_loop(
-                plan, link, gains=model.tracking, limits=model.limits, latency_s=model.latency_s
-            )
-            ex, log = res.execution, res.log
-        else:
-            ex = execute_open_loop(plan, link)
-            log = open_loop_log(plan, ex)
-        xe, ye = ex.final_pose.x_m - goal.x_m, ex.final_pose.y_m - goal.y_m
-        metrics = {**ex.summary(), "x_error_m": xe, "y_error_m": ye,
-                   "true_final_position_error_m": ex.true_final_position_error_m}  # fmt: skip
         run_meta = {
-            "experiment": name, "repeat_index": i, "seed": seed + i, "truth": truth.name,
-            "closed_loop": closed_loop, "waypoints": [w.to_json() for w in waypoints], **(meta or {}),
+            "experiment": name, "repeat_index": i, "closed_loop": closed_loop,
+            "waypoints": [w.to_json() for w in waypoints], **(meta or {}),
         }  # fmt: skip
-
-        def ref(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[type-arg]
-            return (
-                np.interp(t, plan.t, plan.x),
-                np.interp(t, plan.t, plan.y),
-                np.interp(t, plan.t, plan.theta),
-            )
-
-        run_id = store_run(
-            db, kind, log, ref, meta=run_meta, metrics=metrics, param_set_id=param_set_id,
-            geometry_id=geometry_id, session_id=session_id,
-        )  # fmt: skip
+        ctx = RunContext(kind, param_set_id, session_id, run_meta, seed + i)
+        out = executor.run_plan(db, waypoints, model, closed_loop=closed_loop, relative=relative, ctx=ctx)
         run = ExperimentRun(
-            run_id, seed + i, ex.final_position_error_m, ex.final_heading_error_deg, xe, ye,
-            ex.rms_position_error_m, ex.true_final_position_error_m, ex.true_final_heading_error_deg,
+            out.run_id, seed + i, out.position_error_m, out.heading_error_deg, out.x_error_m,
+            out.y_error_m, out.rms_position_error_m, out.true_position_error_m, out.true_heading_error_deg,
         )  # fmt: skip
         runs.append(run)
         if logs is not None:
-            logs.append(log.run_log())
+            logs.append(out.log.run_log())
         if on_run is not None:
             on_run(run)
     db.flush_samples()
@@ -349,13 +195,13 @@ def run_experiment(
     return ExperimentSummary(name, closed_loop, plan.duration_s, bound, tuple(runs))
 
 
-def format_table(summaries: Sequence[ExperimentSummary], truth_name: str) -> str:
+def format_table(summaries: Sequence[ExperimentSummary], robot: str) -> str:
     """The paper-style table: mean ± sd over the repeats, and the paper's figures."""
     head = (
         f"{'experiment':<10} {'loop':<6} {'runs':>4} | {'position cm':>13} {'heading deg':>13} "
         f"{'y error cm':>13} | {'paper':<28} | {'plan s':>6} {'optimal s':>9}"
     )
-    lines = [f"truth {truth_name}: final errors from the camera (eq. 5, 6), mean ± sd", head, "-" * len(head)]
+    lines = [f"{robot}: final errors from the camera (eq. 5, 6), mean ± sd", head, "-" * len(head)]
     for s in summaries:
         pm, ps = s.stat("position_error_m")
         hm, hs = s.stat("heading_error_deg")

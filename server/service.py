@@ -13,13 +13,13 @@ import json
 import math
 import secrets
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import numpy.typing as npt
 
 from drivers.motor_driver import LinkState
-from planner.errors import PlannerError
+from planner.errors import InvalidParameter, PlannerError
 from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import Plan, WaypointMode, plan_path
@@ -29,8 +29,12 @@ from server.calibration_jobs import CalibrationJobs
 from server.control_host import ControlHost, ThreadHost
 from server.control_loop import EndStatus, LoopBusy
 from server.control_process import ProcessHost
+from server.executors import Executor
+from server.live_executor import LiveExecutor
 from server.metrics import sample_columns
 from server.ownership import NotOwnerError, Ownership
+from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated, model_from_json
+from server.run_sources import PlanRun, RunSpec, Tracking
 from server.service_records import RecordsMixin, waypoints_json
 from server.settings import Settings
 from server.storage import Database, EventKind, NotFound, Provenance, RunKind, RunStatus, StorageError
@@ -70,6 +74,8 @@ class ConsoleService(RecordsMixin):
         self._geometry_id = self._ensure_geometry(self._geometry)
         self._ensure_factory_params()
         self._last_run_id: int | None = None
+        self._ended = threading.Condition(self._lock)
+        self._end_status: dict[int, RunStatus] = {}
         self._message = ""
         self._last_link: LinkState | None = None
         self.ownership = Ownership(self._ownership_event)
@@ -192,6 +198,29 @@ class ConsoleService(RecordsMixin):
             ),
         )
 
+    def drive_model(self) -> RobotModel:
+        """The active parameter set as a model of this console's geometry: its limits, its
+        calibrated per-ball gains and deadbands (when calibrated for this geometry), its
+        tracking gains and latency."""
+        ps = self.db.active_param_set()
+        if ps is None:
+            raise Rejected("no active parameter set")
+        geometry = self.geometry()
+        try:
+            return model_from_json(ps.params, geometry)
+        except InvalidParameter:
+            # A set calibrated for another geometry preset: its limits still apply.
+            return RobotModel(MotionParams.from_json(ps.params), geometry)
+
+    def closed_loop_tracking(self, model: RobotModel) -> Tracking:
+        """Closed-loop settings from ``model``; Rejected without a measured pose now."""
+        if self.host.snapshot().measured_pose is None:
+            raise Rejected(
+                "closed_loop = true: needs a measured pose and the pose source has none "
+                f"(--pose {self.settings.pose}); run open loop, or start with --pose camera"
+            )
+        return Tracking(model.tracking, model.limits, model.latency_s)
+
     # -- planning and runs -------------------------------------------------------------------
 
     def plan(
@@ -204,7 +233,8 @@ class ConsoleService(RecordsMixin):
         p = params if params is not None else self.active_params().params
         try:
             return plan_path(
-                waypoints, p, self.geometry(), dt_s or 1.0 / self.settings.loop_hz, WaypointMode(mode)
+                waypoints, p, self.drive_model().geometry, dt_s or 1.0 / self.settings.loop_hz,
+                WaypointMode(mode),
             )
         except PlannerError as exc:
             raise Rejected(str(exc)) from None
@@ -225,8 +255,12 @@ class ConsoleService(RecordsMixin):
         mode: WaypointMode,
         client: str,
         path_id: int | None = None,
+        closed_loop: bool = False,
         kind: RunKind = RunKind.PLAN,
     ) -> int:
+        """Plan and start a run from the measured pose (a lead-in if the robot is away from
+        the first waypoint); open loop as in the paper, or ``closed_loop`` on the measured
+        pose at 85 % of the limits (the feedback gets the rest)."""
         self._require_owner(client)
         if self.host.snapshot().estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
@@ -239,10 +273,45 @@ class ConsoleService(RecordsMixin):
             path_version = pv.version
         else:
             path_id, path_version = self._adhoc_path(waypoints)
+        model = self.drive_model()
+        tracking = self.closed_loop_tracking(model) if closed_loop else None
         waypoints, lead_in = self._lead_in(waypoints)
-        plan = self.plan(waypoints, mode)
+        limits = derated(model.limits, CLOSED_LOOP_HEADROOM) if closed_loop else model.limits
+        plan = self.plan(waypoints, mode, params=limits)
+        meta = {
+            "mode": plan.mode.value,
+            "dt_s": plan.dt_s,
+            "planned_duration_s": plan.duration_s,
+            "waypoints": waypoints_json(waypoints),
+            "lead_in_from_pose": lead_in,
+            "closed_loop": closed_loop,
+            "params": plan.params.to_json(),
+        }
+        return self.start_spec(
+            PlanRun(plan, tracking), kind, client, meta=meta, path_id=path_id, path_version=path_version
+        )
+
+    def start_spec(
+        self,
+        spec: RunSpec,
+        kind: RunKind,
+        client: str,
+        *,
+        meta: Mapping[str, object],
+        path_id: int | None = None,
+        path_version: int | None = None,
+        session_id: int | None = None,
+        param_set_id: int | None = None,
+    ) -> int:
+        """Arm and start streaming ``spec`` as a new stored run; its id. ``param_set_id``
+        defaults to the active set."""
+        self._require_owner(client)
+        if self.host.snapshot().estopped:
+            raise Busy("the robot is e-stopped; clear the e-stop first")
         self._arm()
-        active = self.db.active_param_set()
+        if param_set_id is None:
+            active = self.db.active_param_set()
+            param_set_id = active.id if active else None
         with self._lock:
             try:
                 run = self.db.start_run(
@@ -250,26 +319,30 @@ class ConsoleService(RecordsMixin):
                     sample_columns=sample_columns(self._geometry.motor_count),
                     path_id=path_id,
                     path_version=path_version,
-                    param_set_id=active.id if active else None,
-                    geometry_id=self._geometry_id,
-                    meta={
-                        "mode": plan.mode.value,
-                        "dt_s": plan.dt_s,
-                        "planned_duration_s": plan.duration_s,
-                        "waypoints": waypoints_json(waypoints),
-                        "lead_in_from_pose": lead_in,
-                        "params": plan.params.to_json(),
-                    },
+                    param_set_id=param_set_id,
+                    geometry_id=self._ensure_geometry(self.drive_model().geometry),
+                    calibration_session_id=session_id,
+                    meta=dict(meta),
                 )
             except StorageError as exc:
                 raise Busy(str(exc)) from None
             try:
-                self.host.start_plan(plan, run.id, kind.value)
+                self.host.start_run(spec, run.id, kind.value)
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {"error": 1.0})
                 raise Busy(str(exc)) from None
         self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
         return run.id
+
+    def wait_run(self, run_id: int, timeout_s: float) -> RunStatus | None:
+        """Block until run ``run_id`` has ended and its samples are stored; its status, or
+        None on timeout."""
+        with self._ended:
+            self._ended.wait_for(lambda: run_id in self._end_status, timeout=timeout_s)
+            status = self._end_status.get(run_id)
+        if status is not None:
+            self.db.flush_samples()
+        return status
 
     def _lead_in(self, waypoints: Sequence[Waypoint]) -> tuple[list[Waypoint], bool]:
         """Start from where the robot is: if the measured pose is away from the first waypoint
@@ -300,8 +373,12 @@ class ConsoleService(RecordsMixin):
             if status is EndStatus.FAULTED:
                 self.db.add_event(EventKind.FAULT, {"detail": self.host.snapshot().last_fault}, run_id=run_id)
         finally:
-            with self._lock:
+            with self._ended:
                 self._last_run_id = run_id
+                self._end_status[run_id] = _END_TO_STATUS[status]
+                if len(self._end_status) > 1000:
+                    del self._end_status[min(self._end_status)]
+                self._ended.notify_all()
 
     def abort_run(self, client: str) -> None:
         self._require_owner(client)
@@ -371,6 +448,14 @@ class ConsoleService(RecordsMixin):
 
     def is_owner(self, client: str) -> bool:
         return self.ownership.is_owner(client)
+
+    def live_executor_factory(self, client: str) -> Callable[[Callable[[], bool]], Executor]:
+        """Makes executors that run experiments on this console's robot as ``client``."""
+
+        def make(cancelled: Callable[[], bool]) -> Executor:
+            return LiveExecutor(self, client, cancelled=cancelled)
+
+        return make
 
     def camera_frame(self) -> npt.NDArray[np.uint8] | None:
         """The newest camera frame (RGB preview with detections), or None without a camera."""

@@ -4,7 +4,7 @@ settings, the control host and the lease check."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from planner.params import MotionParams
@@ -12,6 +12,7 @@ from planner.waypoints import Waypoint, waypoints_from_json
 from server.calibration import accept_calibration, reject_calibration
 from server.calibration_jobs import CalibrationJobs, CalibrationRefused
 from server.control_host import ControlHost
+from server.executors import Executor
 from server.settings import Settings
 from server.storage import Database, NotFound, Provenance, StorageError
 from web.service import Busy, ParamSetInfo, PathInfo, Rejected, RunSummary, RunTrace
@@ -29,6 +30,9 @@ class RecordsMixin:
     calibrations: CalibrationJobs
 
     def _require_owner(self, client: str) -> None:
+        raise NotImplementedError
+
+    def live_executor_factory(self, client: str) -> Callable[[Callable[[], bool]], Executor]:
         raise NotImplementedError
 
     # -- runs --------------------------------------------------------------------------------
@@ -130,9 +134,11 @@ class RecordsMixin:
     ) -> ParamSetInfo:
         self._require_owner(client)
         parent = self.db.active_param_set()
+        # Edited limits keep the parent's calibrated drive and tracking sections.
+        kept = {k: v for k, v in (parent.params if parent else {}).items() if k in ("drive", "tracking")}
         try:
             ps = self.db.create_param_set(
-                name, params.to_json(), provenance, parent_id=parent.id if parent else None
+                name, {**kept, **params.to_json()}, provenance, parent_id=parent.id if parent else None
             )
         except StorageError as exc:
             raise Rejected(str(exc)) from None
@@ -150,7 +156,9 @@ class RecordsMixin:
     def start_calibration(self, config: Mapping[str, Any], client: str) -> int:
         self._require_owner(client)
         try:
-            return self.calibrations.start(self.settings, self.db, self.host, dict(config)).job_id
+            return self.calibrations.start(
+                self.settings, self.db, self.host, dict(config), self.live_executor_factory(client)
+            ).job_id
         except CalibrationRefused as exc:
             raise Rejected(str(exc)) if exc.status == 422 else Busy(str(exc)) from None
 

@@ -19,14 +19,8 @@ from planner.geometry import DriveGeometry, preset
 from planner.params import ATOM_GEN2, MotionParams
 from planner.tracking import TrackingGains
 from server.cli import main
-from server.experiments import (
-    EXPERIMENTS,
-    PAPER,
-    RobotModel,
-    model_from_json,
-    model_to_json,
-    run_log_from_samples,
-)
+from server.experiments import EXPERIMENTS, PAPER, run_log_from_samples
+from server.robot_model import RobotModel, model_from_json, model_to_json
 from server.storage import Provenance, RunKind, open_database
 
 ATOM = truth_preset("atom")

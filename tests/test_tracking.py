@@ -29,7 +29,8 @@ from planner.tracking import (
     reference_at,
     track_step,
 )
-from server.experiments import CLOSED_LOOP_HEADROOM, EXPERIMENTS, derated
+from server.experiments import EXPERIMENTS
+from server.robot_model import CLOSED_LOOP_HEADROOM, derated
 
 GEO = preset("diamond-4")
 REST = Reference(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -207,10 +207,10 @@ class ConsolePage:
         self._show_path(self.path.set_loaded(info), rebuild=False)
         return info
 
-    def start_run(self, key: str) -> int:
+    def start_run(self, key: str, closed_loop: bool = False) -> int:
         snap = self.path.snapshot()
         path_id = snap.path.path_id if snap.path and snap.path.waypoints == snap.waypoints else None
-        return self.service.start_run(snap.waypoints, snap.mode, key, path_id)
+        return self.service.start_run(snap.waypoints, snap.mode, key, path_id, closed_loop=closed_loop)
 
     def geometry_changed(self) -> None:
         geometry = self.service.geometry()

@@ -32,6 +32,14 @@ class RunPanel:
         gui = session.gui
         self.mode = session.owned(gui.add_dropdown("Waypoints", tuple(MODE_LABELS.values())))
         session.on_user_update(self.mode, self._on_mode)
+        self.closed_loop = session.owned(
+            gui.add_checkbox(
+                "Closed loop",
+                False,
+                hint="Feed the measured pose back (PI on the pose error, at 85 % of the limits); "
+                "off: open loop, as in the paper",
+            )
+        )
         self.plan_line = gui.add_markdown("_no plan yet_")
         self.start_note = gui.add_markdown("")
         self.start = session.owned(
@@ -49,8 +57,9 @@ class RunPanel:
         self.s.page.set_mode(self.s.key, MODE_BY_LABEL[self.mode.value])
 
     def _run(self) -> None:
-        run_id = self.s.page.start_run(self.s.key)
-        self.s.notify("Run started", f"run #{run_id}", error=False)
+        closed = bool(self.closed_loop.value)
+        run_id = self.s.page.start_run(self.s.key, closed_loop=closed)
+        self.s.notify("Run started", f"run #{run_id} ({'closed' if closed else 'open'} loop)", error=False)
 
     def show_mode(self, snap: PathSnapshot) -> None:
         set_value(self.mode, MODE_LABELS[snap.mode])

@@ -1,5 +1,6 @@
 """``omniball calibrate``: the paper's iterative empirical calibration (Table I) on the simulated
-robot, from the active parameter set; stores the session, its runs and a new parameter set,
+robot's virtual clock, or with ``--live`` on the configured robot in real time, from the
+active parameter set; stores the session, its runs and a new parameter set,
 prints the convergence and the diff, and activates the new set with ``--accept`` (or when the
 operator says so at the prompt)."""
 
@@ -20,16 +21,18 @@ from server.calibration import (
     reject_calibration,
     run_calibration,
 )
-from server.commands.experiment_cmd import open_db
+from server.commands.experiment_cmd import executor_for, open_db
+from server.commands.live import add_live_flags, check_live_flags
 from server.commands.simulate_cmd import load_truth
 from server.errors import UsageError
+from server.executors import Cancelled, ExecutorError
 from server.experiments import EXPERIMENTS
 from server.storage import StorageError
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:
     p = sub.add_parser(
-        "calibrate", help="iterative calibration of the limits (paper Table I) on the simulator"
+        "calibrate", help="iterative calibration of the limits (paper Table I), virtual or --live"
     )
     p.add_argument(
         "--experiments", default=",".join(EXPERIMENTS), help="comma-separated validation experiments"
@@ -51,6 +54,7 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     )
     p.add_argument("--seed", type=int, default=None, help="base noise seed (default: the truth's)")
     p.add_argument("--geometry", default="diamond-4", choices=sorted(PRESETS), help="planner geometry")
+    add_live_flags(p)
     p.set_defaults(handler=run)
 
 
@@ -59,7 +63,7 @@ def _config(args: argparse.Namespace) -> CalibrationConfig:
     for n in names:
         if n not in EXPERIMENTS:
             raise UsageError(f"--experiments = {args.experiments!r}: {n!r} is not one of {list(EXPERIMENTS)}")
-    truth = load_truth(args)
+    truth = None if args.live else load_truth(args)
     checks = (
         ("--repeat", args.repeat, 1, 100),
         ("--max-iterations", args.max_iterations, 1, 50),
@@ -74,7 +78,8 @@ def _config(args: argparse.Namespace) -> CalibrationConfig:
     return CalibrationConfig(
         experiments=names, repeat=args.repeat, probe_repeat=args.probe_repeat,
         max_iterations=args.max_iterations, threshold_m=args.threshold_cm / 100.0,
-        threshold_deg=args.threshold_deg, truth=truth, seed=truth.seed, geometry=args.geometry,
+        threshold_deg=args.threshold_deg, truth=truth, seed=truth.seed if truth else 0,
+        geometry=args.geometry,
     )  # fmt: skip
 
 
@@ -106,10 +111,12 @@ def format_result(result: CalibrationResult) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_live_flags(args)
     config = _config(args)
     db = open_db(args.db)
     try:
-        result = run_calibration(db, config, None if args.json else _progress)
+        with executor_for(args, db) as (executor, _robot):
+            result = run_calibration(db, config, None if args.json else _progress, executor=executor)
         decision = "pending"
         if args.accept:
             accept_calibration(db, result)
@@ -124,6 +131,11 @@ def run(args: argparse.Namespace) -> int:
                 decision = "rejected"
     except StorageError as exc:
         raise UsageError(f"--db = {args.db!r}: {exc}") from None
+    except ExecutorError as exc:
+        raise UsageError(f"calibration: {exc}") from None
+    except (Cancelled, KeyboardInterrupt):
+        print("interrupted: the robot was stopped; the session is stored as failed", file=sys.stderr)
+        return 130
     finally:
         db.close()
     if args.json:

@@ -1,30 +1,36 @@
 """``omniball experiment rotate90|line3m|lpath|PATH``: one of the paper's experiments (§VI), or
-any path, repeated N times on the simulated robot (lockstep virtual clock), every run stored;
-prints the paper-style table of final errors (mean ± sd)."""
+any path, repeated N times on the simulated robot's virtual clock (default) or, with
+``--live``, on the configured robot in real time; every run stored; prints the paper-style
+table of final errors (mean ± sd)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from planner.geometry import PRESETS, preset
 from planner.waypoints import Waypoint, waypoints_from_json
+from server.commands.live import add_live_flags, check_live_flags, live_session
 from server.commands.simulate_cmd import load_truth
 from server.errors import UsageError
-from server.experiments import EXPERIMENTS, ensure_param_set, format_table, model_from_json, run_experiment
+from server.executors import Cancelled, Executor, ExecutorError, LockstepExecutor
+from server.experiments import EXPERIMENTS, ensure_param_set, format_table, run_experiment
 from server.inputs import load_json_file
+from server.robot_model import model_from_json
 from server.storage import Database, NotFound, StorageError, open_database
 
 MAX_REPEAT = 1000
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("experiment", help="run a paper experiment (or a path) N times on the simulated robot")
+    p = sub.add_parser("experiment", help="run a paper experiment (or a path) N times, every run stored")
     p.add_argument(
         "experiment",
         help=f"{' | '.join(EXPERIMENTS)} | all (the three) | a waypoints JSON file | path:ID (a stored path)",
@@ -42,7 +48,26 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     )
     p.add_argument("--seed", type=int, default=None, help="noise seed of the first run (then +1 per run)")
     p.add_argument("--geometry", default="diamond-4", choices=sorted(PRESETS), help="planner geometry")
+    add_live_flags(p)
     p.set_defaults(handler=run)
+
+
+@contextlib.contextmanager
+def executor_for(args: argparse.Namespace, db: Database) -> Iterator[tuple[Executor, str]]:
+    """The virtual clock on the truth of --preset/--truth, or with --live the configured
+    robot; and its name for the table."""
+    if args.live:
+        with live_session(args, db) as (_service, live):
+            yield live, live.label
+        return
+    truth = load_truth(args)
+    geometry = preset(args.geometry)
+    if geometry.motor_count != truth.motor_count:
+        raise UsageError(
+            f"--geometry = {args.geometry!r}: has {geometry.motor_count} motors, "
+            f"the simulated robot {truth.motor_count}"
+        )
+    yield LockstepExecutor(truth), f"truth {truth.name} (virtual clock)"
 
 
 def open_db(path: str) -> Database:
@@ -52,65 +77,70 @@ def open_db(path: str) -> Database:
         raise UsageError(f"--db = {path!r}: {exc}") from None
 
 
-def resolve_waypoints(db: Database, spec: str) -> tuple[str, tuple[Waypoint, ...]]:
-    """An experiment name, ``path:ID`` of a stored path, or a waypoints JSON file."""
+def resolve_waypoints(db: Database, spec: str) -> tuple[str, tuple[Waypoint, ...], bool]:
+    """An experiment name, ``path:ID`` of a stored path, or a waypoints JSON file; and whether
+    its waypoints are relative (the paper's experiments: from where the robot stands) rather
+    than world coordinates (paths)."""
     if spec in EXPERIMENTS:
-        return spec, EXPERIMENTS[spec]
+        return spec, EXPERIMENTS[spec], True
     m = re.fullmatch(r"path:(\d+)", spec)
     if m:
         try:
             stored = db.get_path(int(m.group(1)))
         except (NotFound, StorageError) as exc:
             raise UsageError(f"experiment = {spec!r}: {exc}") from None
-        return f"path {stored.path_id} v{stored.version} ({stored.name})", waypoints_from_json(
-            stored.waypoints
-        )
+        name = f"path {stored.path_id} v{stored.version} ({stored.name})"
+        return name, waypoints_from_json(stored.waypoints), False
     if not Path(spec).exists():
         raise UsageError(
             f"experiment = {spec!r}: not one of {list(EXPERIMENTS)}, a stored path:ID or an existing file"
         )
-    return Path(spec).stem, waypoints_from_json(load_json_file(spec, "experiment"))
+    return Path(spec).stem, waypoints_from_json(load_json_file(spec, "experiment")), False
 
 
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.repeat <= MAX_REPEAT:
         raise UsageError(f"--repeat = {args.repeat!r}: must be within [1, {MAX_REPEAT}]")
-    truth = load_truth(args)
-    geometry = preset(args.geometry)
-    if geometry.motor_count != truth.motor_count:
-        raise UsageError(
-            f"--geometry = {args.geometry!r}: has {geometry.motor_count} motors, "
-            f"the simulated robot {truth.motor_count}"
-        )
+    check_live_flags(args)
     db = open_db(args.db)
     try:
         targets = (
-            list(EXPERIMENTS.items())
+            [(name, wps, True) for name, wps in EXPERIMENTS.items()]
             if args.experiment == "all"
             else [resolve_waypoints(db, args.experiment)]
         )
         active = ensure_param_set(db)
-        model = model_from_json(active.params, geometry)
-        summaries = [
-            run_experiment(
-                db,
-                name,
-                waypoints,
-                model,
-                truth,
-                repeat=args.repeat,
-                closed_loop=args.closed_loop,
-                seed=truth.seed,
-                param_set_id=active.id,
-            )
-            for name, waypoints in targets
-        ]
+        model = model_from_json(active.params, preset(args.geometry))
+        with executor_for(args, db) as (executor, robot):
+            seed = args.seed if args.seed is not None else 0
+            if isinstance(executor, LockstepExecutor):
+                seed = executor.truth.seed
+            summaries = [
+                run_experiment(
+                    db,
+                    name,
+                    waypoints,
+                    model,
+                    executor,
+                    repeat=args.repeat,
+                    closed_loop=args.closed_loop,
+                    seed=seed,
+                    param_set_id=active.id,
+                    relative=relative,
+                )
+                for name, waypoints, relative in targets
+            ]
     except StorageError as exc:
         raise UsageError(f"--db = {args.db!r}: {exc}") from None
+    except ExecutorError as exc:
+        raise UsageError(f"experiment {args.experiment!r}: {exc}") from None
+    except (Cancelled, KeyboardInterrupt):
+        print("interrupted: the robot was stopped; runs so far are stored", file=sys.stderr)
+        return 130
     finally:
         db.close()
     if args.json:
-        head = {"truth": truth.name, "param_set_id": active.id, "param_set": active.name}
+        head = {"robot": robot, "param_set_id": active.id, "param_set": active.name}
         body = (
             {"experiments": [s.to_json() for s in summaries]}
             if len(summaries) > 1
@@ -120,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 0
     print(f"parameter set {active.id} ({active.name}, {active.provenance.value})")
-    print(format_table(summaries, truth.name))
+    print(format_table(summaries, robot))
     for s in summaries:
         if s.time_optimal_s > 0 and s.planned_s > s.time_optimal_s + 1e-6:
             gap = 100.0 * (s.planned_s / s.time_optimal_s - 1.0)

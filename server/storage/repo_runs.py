@@ -152,6 +152,24 @@ class RunRepo(DatabaseCore):
             row = conn.execute(f"SELECT {_COLS} FROM runs WHERE id = ?", (run_id,)).fetchone()
         return _run(row)
 
+    def add_run_metrics(self, run_id: int, metrics: Mapping[str, object]) -> Run:
+        """Merge ``metrics`` into an ended run's metrics (analysis after the run, e.g. the
+        experiment's errors in its own frame). Conflict while the run is still running."""
+        run_id = require_id("run_id", run_id)
+        json_dict_text("metrics", metrics)
+        with self._write() as conn:
+            row = conn.execute("SELECT status, metrics_json FROM runs WHERE id = ?", (run_id,)).fetchone()
+            if row is None:
+                raise NotFound("run", run_id)
+            if row[0] == RunStatus.RUNNING.value:
+                raise Conflict(f"run {run_id} is still running")
+            merged = {**(json.loads(row[1]) if row[1] else {}), **metrics}
+            conn.execute(
+                "UPDATE runs SET metrics_json = ? WHERE id = ?", (json_dict_text("metrics", merged), run_id)
+            )
+            row = conn.execute(f"SELECT {_COLS} FROM runs WHERE id = ?", (run_id,)).fetchone()
+        return _run(row)
+
     def get_run(self, run_id: int) -> Run:
         """The run with this id; NotFound otherwise."""
         run_id = require_id("run_id", run_id)

@@ -1,0 +1,79 @@
+"""``--live`` for ``omniball experiment`` and ``omniball calibrate``: run on the robot the
+console is configured for (``--robot``/``--device``/``--pose``, ``OMNIBALL_*``, ``--config``,
+as ``omniball serve`` reads them), in real time through the control loop, instead of the
+simulator's virtual clock.
+
+The console must not be running on the same robot (one process owns the serial port).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+from server.errors import UsageError
+from server.executors import ExecutorError
+from server.live_executor import LiveExecutor
+from server.service import ConsoleService
+from server.settings import SettingsError, load_settings
+from server.storage import Database
+
+CLI_CLIENT = "cli"
+_ROBOT_FLAGS = ("config", "robot", "device", "baud", "pose", "camera_device", "camera_replay", "layout")
+
+
+def add_live_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("live robot (with --live)")
+    g.add_argument(
+        "--live",
+        action="store_true",
+        help="run on the configured robot in real time (default: the simulator's virtual clock)",
+    )
+    g.add_argument("--config", help="TOML settings file, as for serve (also OMNIBALL_CONFIG)")
+    g.add_argument("--robot", choices=["sim", "serial"], help="sim (default): simulator on a pty; serial")
+    g.add_argument("--device", help="serial device or pyserial URL for --robot serial")
+    g.add_argument("--baud", type=int, help="serial baud rate (default 115200)")
+    g.add_argument("--pose", choices=["auto", "camera", "none"], help="measured pose source (default auto)")
+    g.add_argument("--camera-device", help="camera for --pose camera: an index or a device path")
+    g.add_argument("--camera-replay", help="recorded session, video or image folder for --pose camera")
+    g.add_argument("--layout", help="ground-marker layout JSON for --pose camera")
+
+
+def check_live_flags(args: argparse.Namespace) -> None:
+    """Robot flags only make sense with --live; the virtual clock has its own (--seed)."""
+    if args.live:
+        if args.seed is not None:
+            raise UsageError("--seed: the live robot has no noise seed; drop --seed or --live")
+        return
+    for name in _ROBOT_FLAGS:
+        if getattr(args, name) is not None:
+            flag = "--" + name.replace("_", "-")
+            raise UsageError(f"{flag} = {getattr(args, name)!r}: only with --live (the configured robot)")
+
+
+@contextlib.contextmanager
+def live_session(args: argparse.Namespace, db: Database) -> Iterator[tuple[ConsoleService, LiveExecutor]]:
+    """The console's robot service on ``db`` (no HTTP, no page), holding control as ``cli``,
+    and an executor on it; stopped (zero duty, disarmed) on exit, Ctrl-C included."""
+    flags: dict[str, Any] = {k: getattr(args, k) for k in _ROBOT_FLAGS if k != "config"}
+    flags.update(db=args.db, preset=args.preset, truth=args.truth, geometry=args.geometry, viser=False)
+    try:
+        settings = load_settings(flags, config=args.config)
+    except SettingsError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        service = ConsoleService(settings, db, api_base="http://127.0.0.1")
+    except Exception as exc:
+        raise UsageError(f"robot {settings.robot.value} ({settings.device}): {exc}") from None
+    try:
+        service.start()
+        service.take_control(CLI_CLIENT)
+        try:
+            executor = LiveExecutor(service, CLI_CLIENT)
+        except ExecutorError as exc:
+            raise UsageError(str(exc)) from None
+        yield service, executor
+    finally:
+        service.close()

@@ -42,7 +42,7 @@ from server.executors import (
 )
 from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
 from server.run_sources import CLOSED_LOOP_HOLD_S, PlanRun, RunSpec, ScheduleRun, Tracking
-from server.storage import Database, RunKind, RunStatus, SampleTable
+from server.storage import Database, RunStatus, SampleTable
 from web.service import ServiceError
 
 if TYPE_CHECKING:

@@ -13,7 +13,7 @@ from server.calibration import accept_calibration, reject_calibration
 from server.calibration_jobs import CalibrationJobs, CalibrationRefused
 from server.control_host import ControlHost
 from server.executors import Executor
-from server.settings import Settings
+from server.settings import RobotKind, Settings
 from server.storage import Database, NotFound, Provenance, StorageError
 from web.service import Busy, ParamSetInfo, PathInfo, Rejected, RunSummary, RunTrace
 
@@ -152,6 +152,10 @@ class RecordsMixin:
             raise Rejected(str(exc)) from None
 
     # -- calibration (the Table I loop, on the simulator) ------------------------------------
+
+    def calibration_executors(self) -> Sequence[str]:
+        # The virtual clock steps the simulator's own plant, so only a simulated console has it.
+        return ("virtual", "live") if self.settings.robot is RobotKind.SIM else ("live",)
 
     def start_calibration(self, config: Mapping[str, Any], client: str) -> int:
         self._require_owner(client)

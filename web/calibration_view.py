@@ -31,6 +31,16 @@ LIMITS = (
     ("ang d", "angular", "decel_deg_s2"),
 )
 NONE = "–"
+#: The tab's label for each executor a calibration may run on (the config's ``executor``).
+EXECUTOR_LABELS = {"virtual": "virtual simulator (fast)", "live": "robot, real time"}
+EXECUTOR_BY_LABEL = {v: k for k, v in EXECUTOR_LABELS.items()}
+_EXECUTOR_NOTES = {
+    "virtual": "Runs on the simulator's virtual clock: minutes of runs take seconds. "
+    "The robot must be idle.",
+    "live": "Runs on the robot in real time: it drives the experiments and probes and returns to "
+    "its start between runs. Needs free floor: 3 m × 3 m, and about 11 m straight ahead at the "
+    "factory limits. The robot must be idle.",
+}
 
 
 class JobPhase(Enum):
@@ -59,10 +69,13 @@ def calibration_config(
     max_iterations: float,
     threshold_cm: float,
     threshold_deg: float,
+    executor: str,
 ) -> dict[str, Any]:
     """The ``start_calibration`` config from the tab's inputs; InvalidParameter names a bad one.
 
     The number inputs deliver floats, so whole numbers are required for the counts.
+    ``executor`` is a key of :data:`EXECUTOR_LABELS`; whether this console offers it is the
+    server's check.
     """
     chosen = [name for name in EXPERIMENTS if experiments.get(name)]
     if not chosen:
@@ -75,13 +88,21 @@ def calibration_config(
     for field, value in (("threshold_cm", threshold_cm), ("threshold_deg", threshold_deg)):
         if not math.isfinite(value) or value <= 0.0:
             raise InvalidParameter(field, value, "must be > 0 and finite")
+    if executor not in EXECUTOR_LABELS:
+        raise InvalidParameter("executor", executor, f"must be one of {list(EXECUTOR_LABELS)}")
     return {
         "experiments": chosen,
         "repeat": counts["repeat"],
         "max_iterations": counts["max_iterations"],
         "threshold_cm": float(threshold_cm),
         "threshold_deg": float(threshold_deg),
+        "executor": executor,
     }
+
+
+def executor_note_md(executor: str) -> str:
+    """What running on ``executor`` means for the operator (time, floor space, idle robot)."""
+    return _EXECUTOR_NOTES.get(executor, f"_unknown executor {executor!r}_")
 
 
 def progress_value(job: Mapping[str, Any] | None) -> float:
@@ -105,7 +126,7 @@ def _residual_text(prog: Mapping[str, Any]) -> str:
 def job_status_md(job: Mapping[str, Any] | None) -> str:
     """One line: job id and status, iteration, stage, runs, newest residual, message or error."""
     if job is None:
-        return "_no calibration yet (runs on the simulated robot only)_"
+        return "_no calibration yet_"
     text = f"**Calibration #{job.get('id')}: {job.get('status')}**"
     prog = job.get("progress")
     if prog:

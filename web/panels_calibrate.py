@@ -1,7 +1,8 @@
-"""The Calibrate tab: start the Table I loop on the simulated robot (experiments, repeats,
-iteration limit, residual thresholds in cm and deg), follow its progress and convergence,
-then accept (activate) or reject the new parameter set. Start, Cancel, Accept and Reject are
-owner-only. The page feeds the newest job in at about 2 Hz (:meth:`CalibratePanel.show`)."""
+"""The Calibrate tab: start the Table I loop (on the simulator's virtual clock or on the robot
+in real time; experiments, repeats, iteration limit, residual thresholds in cm and deg), follow
+its progress and convergence, then accept (activate) or reject the new parameter set. Run on,
+Start, Cancel, Accept and Reject are owner-only. The page feeds the newest job in at about
+2 Hz (:meth:`CalibratePanel.show`)."""
 
 from __future__ import annotations
 
@@ -13,12 +14,15 @@ import viser
 import viser.uplot as uplot
 
 from web.calibration_view import (
+    EXECUTOR_BY_LABEL,
+    EXECUTOR_LABELS,
     EXPERIMENTS,
     LIMITS,
     ConvergenceSeries,
     JobPhase,
     calibration_config,
     convergence_series,
+    executor_note_md,
     job_phase,
     job_status_md,
     progress_value,
@@ -52,7 +56,12 @@ class CalibratePanel:
         gui = session.gui
         self._job_id: int | None = None
         self._shown: tuple[Any, ...] | None = None
-        gui.add_markdown("Runs on the simulated robot; the robot must be idle.")
+        executors = tuple(session.service.calibration_executors())
+        self.executor = session.owned(
+            gui.add_dropdown("Run on", tuple(EXECUTOR_LABELS[e] for e in executors))
+        )
+        self.executor_note = gui.add_markdown(executor_note_md(executors[0]))
+        session.on_user_update(self.executor, self._on_executor)
         with gui.add_folder("Settings"):
             self.experiments = {name: session.owned(gui.add_checkbox(name, True)) for name in EXPERIMENTS}
             self.repeat = session.owned(gui.add_number("Repeat", 5, min=1, max=100, step=1))
@@ -115,9 +124,16 @@ class CalibratePanel:
             float(self.max_iterations.value),
             float(self.threshold_cm.value),
             float(self.threshold_deg.value),
+            self._executor(),
         )
         self._job_id = self.s.service.start_calibration(config, self.s.key)
         self.refresh()
+
+    def _executor(self) -> str:
+        return EXECUTOR_BY_LABEL[str(self.executor.value)]
+
+    def _on_executor(self) -> None:
+        self.executor_note.content = executor_note_md(self._executor())
 
     def _require_job(self) -> int:
         if self._job_id is None:

@@ -164,9 +164,17 @@ class RobotService(Protocol):
         ...
 
     def export_url(self, run_id: int, fmt: str) -> str: ...
+    def calibration_executors(self) -> Sequence[str]:
+        """The executors a calibration may run on, the default first: ``("virtual", "live")``
+        with ``--robot sim`` (the simulator's virtual clock; the console's robot in real time),
+        ``("live",)`` with ``--robot serial``."""
+        ...
+
     def start_calibration(self, config: Mapping[str, Any], client: str) -> int:
         """Start the Table I loop (config keys: experiments, repeat, max_iterations,
-        threshold_cm, threshold_deg, seed); returns the job id. Busy if one runs already."""
+        threshold_cm, threshold_deg, seed, executor: one of :meth:`calibration_executors`);
+        returns the job id. Busy if one runs already or (``"live"``) there is no measured
+        pose; Rejected for a bad key or an executor this console does not offer."""
         ...
 
     def calibration(self, job_id: int | None = None) -> dict[str, Any] | None:

@@ -9,22 +9,18 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import hmac
-import json
 import math
 import secrets
 import threading
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
 
 from drivers.motor_driver import LinkState
-from planner.errors import InvalidParameter, PlannerError
+from planner.errors import PlannerError
 from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.plan import Plan, WaypointMode, plan_path
-from planner.state import wrap_angle
-from planner.waypoints import Waypoint, waypoints_from_json
 from server.calibration_jobs import CalibrationJobs
 from server.control_host import ControlHost, ThreadHost
 from server.control_loop import EndStatus, LoopBusy
@@ -33,11 +29,10 @@ from server.executors import Executor
 from server.live_executor import LiveExecutor
 from server.metrics import sample_columns
 from server.ownership import NotOwnerError, Ownership
-from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated, model_from_json
-from server.run_sources import PlanRun, RunSpec, Tracking
-from server.service_records import RecordsMixin, waypoints_json
+from server.service_records import RecordsMixin
+from server.service_runs import RunsMixin
 from server.settings import Settings
-from server.storage import Database, EventKind, NotFound, Provenance, RunKind, RunStatus, StorageError
+from server.storage import Database, EventKind, Provenance, RunKind, RunStatus, StorageError
 from web.service import (
     Busy,
     ConsoleStatus,
@@ -45,11 +40,6 @@ from web.service import (
     Rejected,
     RunProgress,
 )
-
-#: A run starts with a lead-in from the measured pose when it is farther than this from the
-#: first waypoint (3 cm, 3°: well above the camera's 5 mm / 0.5° noise).
-LEAD_IN_M = 0.03
-LEAD_IN_DEG = 3.0
 
 _END_TO_STATUS = {
     EndStatus.COMPLETED: RunStatus.COMPLETED,
@@ -59,7 +49,7 @@ _END_TO_STATUS = {
 }
 
 
-class ConsoleService(RecordsMixin):
+class ConsoleService(RunsMixin, RecordsMixin):
     """See module docstring. ``api_base`` is the HTTP base URL the browser can reach."""
 
     def __init__(self, settings: Settings, db: Database, *, api_base: str) -> None:
@@ -197,173 +187,6 @@ class ConsoleService(RecordsMixin):
                 active.angular.decel,
             ),
         )
-
-    def drive_model(self) -> RobotModel:
-        """The active parameter set as a model of this console's geometry: its limits, its
-        calibrated per-ball gains and deadbands (when calibrated for this geometry), its
-        tracking gains and latency."""
-        ps = self.db.active_param_set()
-        if ps is None:
-            raise Rejected("no active parameter set")
-        geometry = self.geometry()
-        try:
-            return model_from_json(ps.params, geometry)
-        except InvalidParameter:
-            # A set calibrated for another geometry preset: its limits still apply.
-            return RobotModel(MotionParams.from_json(ps.params), geometry)
-
-    def closed_loop_tracking(self, model: RobotModel) -> Tracking:
-        """Closed-loop settings from ``model``; Rejected without a measured pose now."""
-        if self.host.snapshot().measured_pose is None:
-            raise Rejected(
-                "closed_loop = true: needs a measured pose and the pose source has none "
-                f"(--pose {self.settings.pose}); run open loop, or start with --pose camera"
-            )
-        return Tracking(model.tracking, model.limits, model.latency_s)
-
-    # -- planning and runs -------------------------------------------------------------------
-
-    def plan(
-        self,
-        waypoints: Sequence[Waypoint],
-        mode: WaypointMode,
-        params: MotionParams | None = None,
-        dt_s: float | None = None,
-    ) -> Plan:
-        p = params if params is not None else self.active_params().params
-        try:
-            return plan_path(
-                waypoints, p, self.drive_model().geometry, dt_s or 1.0 / self.settings.loop_hz,
-                WaypointMode(mode),
-            )
-        except PlannerError as exc:
-            raise Rejected(str(exc)) from None
-
-    def _adhoc_path(self, waypoints: Sequence[Waypoint]) -> tuple[int, int]:
-        data = waypoints_json(waypoints)
-        digest = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
-        name = f"unsaved {digest}"
-        for p in self.db.list_paths():
-            if p.name == name:
-                return p.path_id, p.version
-        pv = self.db.create_path(name, data)
-        return pv.path_id, pv.version
-
-    def start_run(
-        self,
-        waypoints: Sequence[Waypoint],
-        mode: WaypointMode,
-        client: str,
-        path_id: int | None = None,
-        closed_loop: bool = False,
-        kind: RunKind = RunKind.PLAN,
-    ) -> int:
-        """Plan and start a run from the measured pose (a lead-in if the robot is away from
-        the first waypoint); open loop as in the paper, or ``closed_loop`` on the measured
-        pose at 85 % of the limits (the feedback gets the rest)."""
-        self._require_owner(client)
-        if self.host.snapshot().estopped:
-            raise Busy("the robot is e-stopped; clear the e-stop first")
-        if path_id is not None:
-            try:
-                pv = self.db.get_path(path_id)
-            except NotFound:
-                raise Rejected(f"path_id = {path_id}: no such path") from None
-            waypoints = waypoints_from_json({"waypoints": pv.waypoints})
-            path_version = pv.version
-        else:
-            path_id, path_version = self._adhoc_path(waypoints)
-        model = self.drive_model()
-        tracking = self.closed_loop_tracking(model) if closed_loop else None
-        waypoints, lead_in = self._lead_in(waypoints)
-        limits = derated(model.limits, CLOSED_LOOP_HEADROOM) if closed_loop else model.limits
-        plan = self.plan(waypoints, mode, params=limits)
-        meta = {
-            "mode": plan.mode.value,
-            "dt_s": plan.dt_s,
-            "planned_duration_s": plan.duration_s,
-            "waypoints": waypoints_json(waypoints),
-            "lead_in_from_pose": lead_in,
-            "closed_loop": closed_loop,
-            "params": plan.params.to_json(),
-        }
-        return self.start_spec(
-            PlanRun(plan, tracking), kind, client, meta=meta, path_id=path_id, path_version=path_version
-        )
-
-    def start_spec(
-        self,
-        spec: RunSpec,
-        kind: RunKind,
-        client: str,
-        *,
-        meta: Mapping[str, object],
-        path_id: int | None = None,
-        path_version: int | None = None,
-        session_id: int | None = None,
-        param_set_id: int | None = None,
-    ) -> int:
-        """Arm and start streaming ``spec`` as a new stored run; its id. ``param_set_id``
-        defaults to the active set."""
-        self._require_owner(client)
-        if self.host.snapshot().estopped:
-            raise Busy("the robot is e-stopped; clear the e-stop first")
-        self._arm()
-        if param_set_id is None:
-            active = self.db.active_param_set()
-            param_set_id = active.id if active else None
-        with self._lock:
-            try:
-                run = self.db.start_run(
-                    kind,
-                    sample_columns=sample_columns(self._geometry.motor_count),
-                    path_id=path_id,
-                    path_version=path_version,
-                    param_set_id=param_set_id,
-                    geometry_id=self._ensure_geometry(self.drive_model().geometry),
-                    calibration_session_id=session_id,
-                    meta=dict(meta),
-                )
-            except StorageError as exc:
-                raise Busy(str(exc)) from None
-            try:
-                self.host.start_run(spec, run.id, kind.value)
-            except LoopBusy as exc:
-                self.db.finish_run(run.id, RunStatus.ABORTED, {"error": 1.0})
-                raise Busy(str(exc)) from None
-        self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
-        return run.id
-
-    def wait_run(self, run_id: int, timeout_s: float) -> RunStatus | None:
-        """Block until run ``run_id`` has ended and its samples are stored; its status, or
-        None on timeout."""
-        with self._ended:
-            self._ended.wait_for(lambda: run_id in self._end_status, timeout=timeout_s)
-            status = self._end_status.get(run_id)
-        if status is not None:
-            self.db.flush_samples()
-        return status
-
-    def _lead_in(self, waypoints: Sequence[Waypoint]) -> tuple[list[Waypoint], bool]:
-        """Start from where the robot is: if the measured pose is away from the first waypoint
-        (beyond the camera's noise), the run first drives there. Without a pose source the
-        robot is assumed to stand on the first waypoint, as the operator placed it."""
-        wps = list(waypoints)
-        pose = self.host.snapshot().measured_pose
-        if pose is None or not wps:
-            return wps, False
-        first = wps[0]
-        far = math.hypot(pose.x_m - first.x_m, pose.y_m - first.y_m) > LEAD_IN_M
-        turned = abs(wrap_angle(pose.heading_rad - first.heading_rad)) > math.radians(LEAD_IN_DEG)
-        if not (far or turned):
-            return wps, False
-        return [Waypoint(pose.x_m, pose.y_m, pose.heading_rad), *wps], True
-
-    def _arm(self) -> None:
-        try:
-            self.host.arm()
-        except Exception as exc:
-            raise Busy(f"cannot arm the controller: {exc}") from None
 
     def _run_finished(self, run_id: int, status: EndStatus, metrics: dict[str, float]) -> None:
         clean = {k: v for k, v in metrics.items() if math.isfinite(v)}

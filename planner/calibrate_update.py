@@ -12,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from planner.calibrate import Dof, DofEstimate, Estimate, Refusal, edge_name
+from planner.calibrate_drift import HeadingDrift, SpinDrift, drift_rows, heading_row
 from planner.errors import InvalidParameter
 from planner.geometry import Ball, DriveGeometry, MixTable, mix
 from planner.params import DofLimits, MotionParams
@@ -166,16 +167,22 @@ def updated_params(
 
 
 def corrected_geometry(
-    base: DriveGeometry, linear: PooledDof | None, angular: PooledDof | None
+    base: DriveGeometry,
+    linear: PooledDof | None,
+    angular: PooledDof | None,
+    spin: SpinDrift | None = None,
+    heading: HeadingDrift | None = None,
 ) -> DriveGeometry:
     """``base`` with each ball's gain and deadband corrected so that the planner's model
     reproduces the measured per-DOF gain and deadband. Each DOF gives one linear condition on
     the per-ball gain ratios c (twist = pinv(M)·diag(c)·M·command) and one on the deadband
-    offsets; the smallest change from ``base`` meeting them is taken (minimum norm)."""
+    offsets; the spin drift and the heading drift (``planner.calibrate_drift``), if given,
+    three more on c. Each condition is weighted by its 1-σ; the smallest change from ``base``
+    meeting them (weighted least squares where they are more than c has entries) is taken."""
     m = base.kinematic_matrix()
     pinv = np.linalg.pinv(m)
     table = MixTable.of(base)
-    w_rows, k_vals, q_rows, b_vals = [], [], [], []
+    w_rows, k_vals, k_sig, q_rows, b_vals = [], [], [], [], []
     for pooled in (linear, angular):
         if pooled is None or pooled.gain is None:
             continue
@@ -188,13 +195,24 @@ def corrected_geometry(
         k = g_model / pooled.gain.value
         w_rows.append((u @ pinv) * (m @ u))
         k_vals.append(k)
+        k_sig.append(max(k * pooled.gain.sigma / pooled.gain.value, 1e-9))
         if pooled.deadband_duty is not None:
             q_rows.append((u @ pinv) * np.sign(m @ u))
             b_vals.append((pooled.deadband_duty.value - db_model) / pooled.gain.value)
+    if w_rows and spin is not None:
+        rows = drift_rows(base)
+        w_rows += [rows[0], rows[1]]
+        k_vals += [spin.rho_x.value, spin.rho_y.value]
+        k_sig += [max(spin.rho_x.sigma, 1e-9), max(spin.rho_y.sigma, 1e-9)]
+    if w_rows and heading is not None:
+        w_rows.append(heading_row(base, heading.direction))
+        k_vals.append(heading.kappa.value)
+        k_sig.append(max(heading.kappa.sigma, 1e-9))
     if not w_rows:
         return base
-    w = np.array(w_rows)
-    c = 1.0 + np.linalg.pinv(w) @ (np.array(k_vals) - w @ np.ones(m.shape[0]))
+    sig = np.array(k_sig)
+    w = np.array(w_rows) / sig[:, None]
+    c = 1.0 + np.linalg.pinv(w) @ (np.array(k_vals) / sig - w @ np.ones(m.shape[0]))
     beta = np.linalg.pinv(np.array(q_rows)) @ np.array(b_vals) if q_rows else np.zeros(m.shape[0])
     balls = []
     for b, ci, bi in zip(base.balls, c, beta, strict=True):

@@ -28,7 +28,15 @@ from enum import StrEnum
 from typing import Any
 
 from drivers.sim.truth import TruthParams, truth_preset
-from planner.calibrate import Dof, DofEstimate, Estimate, estimate_dof
+from planner.calibrate import Dof, DofEstimate, Estimate, NotIdentifiable, estimate_dof
+from planner.calibrate_drift import (
+    HeadingDrift,
+    SpinDrift,
+    estimate_heading_drift,
+    estimate_spin_drift,
+    pool_drift,
+    pool_heading,
+)
 from planner.calibrate_update import (
     PooledDof,
     ProbeSettings,
@@ -276,6 +284,8 @@ def run_calibration(
     iterations: list[dict[str, Any]] = []
     estimates: dict[Dof, list[DofEstimate]] = {Dof.LINEAR: [], Dof.ANGULAR: []}
     residual: tuple[float, float] | None = None
+    drifts: list[SpinDrift] = []
+    headings: list[HeadingDrift] = []
     pooled: dict[Dof, PooledDof] = {}
 
     def tick(it: int, stage: Stage, msg: str) -> None:
@@ -319,16 +329,28 @@ def run_calibration(
                 break
             for dof in (Dof.LINEAR, Dof.ANGULAR):
                 for r in range(config.probes):
-                    estimates[dof].append(
-                        _probe(db, executor, config, model, dof, seed + 500 + r, sid, it, active)
-                    )
+                    est, drift = _probe(db, executor, config, model, dof, seed + 500 + r, sid, it, active)
+                    estimates[dof].append(est)
+                    if isinstance(drift, SpinDrift):
+                        drifts.append(drift)
+                    elif isinstance(drift, HeadingDrift):
+                        headings.append(drift)
                     tick(it, Stage.PROBING, f"{dof.value} probe {r + 1}")
             pooled = {dof: pool(dof, est) for dof, est in estimates.items()}
-            candidate = _candidate(model, base, pooled)
+            spin, heading = pool_drift(drifts), pool_heading(headings)
+            candidate = _candidate(model, base, pooled, spin, heading)
             change = _max_change(model, candidate)
             moved = _significant(model, candidate, pooled, config.param_tolerance)
             report.update(
                 estimates={d.value: _pooled_json(p) for d, p in pooled.items()},
+                spin_drift=None if spin is None else {
+                    "rho_x_m_per_rad": _edge(spin.rho_x, 1.0), "rho_y_m_per_rad": _edge(spin.rho_y, 1.0),
+                    "frames": spin.frames,
+                },
+                heading_drift=None if heading is None else {
+                    "kappa_rad_per_m": _edge(heading.kappa, 1.0), "direction": list(heading.direction),
+                    "frames": heading.frames,
+                },
                 max_change=change,
                 moved=moved,
             )
@@ -372,7 +394,9 @@ def run_calibration(
 def _probe(
     db: Database, executor: Executor, config: CalibrationConfig, model: RobotModel, dof: Dof, seed: int,
     sid: int, it: int, active: ParamSet,
-) -> DofEstimate:  # fmt: skip
+) -> tuple[DofEstimate, SpinDrift | HeadingDrift | None]:  # fmt: skip
+    """One probe run: its estimate and its drift (angular: the spin drift, linear: the heading
+    drift; None if it cannot be identified: the reason goes to the run's metrics)."""
     # Probes are mixed with the uncorrected preset geometry, so that the gain and deadband
     # every iteration measures are relative to the same model and pool.
     base = preset(config.geometry)
@@ -385,15 +409,33 @@ def _probe(
         q: getattr(est, q).value for q in ("max_speed", "accel", "decel", "gain", "latency_s")
         if getattr(est, q) is not None
     }  # fmt: skip
-    metrics["refusals"] = [[r.parameter, r.reason] for r in est.refusals]
+    refusals = [[r.parameter, r.reason] for r in est.refusals]
+    drift: SpinDrift | HeadingDrift | None = None
+    lat = est.latency_s.value if est.latency_s is not None else 0.0
+    try:
+        if dof is Dof.ANGULAR:
+            drift = estimate_spin_drift(out.log.run_log(), base, lat)
+            metrics["spin_drift_m_per_rad"] = [drift.rho_x.value, drift.rho_y.value]
+        else:
+            drift = estimate_heading_drift(out.log.run_log(), base, lat)
+            metrics["heading_drift_rad_per_m"] = drift.kappa.value
+    except NotIdentifiable as exc:
+        refusals.append([exc.parameter, exc.reason])
+    metrics["refusals"] = refusals
     db.add_run_metrics(out.run_id, metrics)
-    return est
+    return est, drift
 
 
-def _candidate(model: RobotModel, base: Any, pooled: dict[Dof, PooledDof]) -> RobotModel:
+def _candidate(
+    model: RobotModel,
+    base: Any,
+    pooled: dict[Dof, PooledDof],
+    spin: SpinDrift | None,
+    heading: HeadingDrift | None,
+) -> RobotModel:
     lin, ang = pooled.get(Dof.LINEAR), pooled.get(Dof.ANGULAR)
     limits = updated_params(model.limits, lin, ang)
-    geometry = corrected_geometry(base, lin, ang)
+    geometry = corrected_geometry(base, lin, ang, spin, heading)
     lat = [p.latency_s for p in (lin, ang) if p is not None and p.latency_s is not None]
     latency = model.latency_s
     if lat:

@@ -71,10 +71,20 @@ def test_calibration_recovers_every_limit_within_5_percent_in_3_iterations(
     assert diff["linear.max_speed_m_s"]["sigma"] > 0.0
 
 
+def test_calibration_separates_every_ball_gain(calibrated: tuple[Path, dict[str, Any]]) -> None:
+    # The spin and heading drifts split front from rear and left from right (the per-DOF
+    # gains alone give the side pair and the front/rear mean only).
+    balls = {b["name"]: b["gain_duty_per_m_s"] for b in calibrated[1]["new_params"]["drive"]["balls"]}
+    for b in ATOM.geometry.balls:
+        assert balls[b.name] == pytest.approx(b.gain_duty_per_m_s, rel=0.01), (b.name, balls)
+
+
 def _paper_checks(name: str, out: dict[str, Any]) -> None:
     mean_abs_heading = out["mean_abs_heading_error_deg"]
     if name == "rotate90":
         assert mean_abs_heading <= PAPER["rotate90"]["heading_deg"][0]
+        # With the front/rear gains apart the spin was a 2.3 cm circle; calibrated, well under 1 cm.
+        assert out["position_error_m"]["mean"] <= 0.01
     elif name == "line3m":
         assert out["position_error_m"]["mean"] * 100 <= PAPER["line3m"]["position_cm"][0]
     else:

@@ -7,7 +7,7 @@ plant) in a child process (``server.control_process.ProcessHost``). :class:`Thre
 the same code in a thread, for tests that need to reach the emulator directly.
 
 Both call ``on_rows(run_id, block)`` with recorded sample rows and ``on_finish(run_id,
-status, metrics)`` when a run ends, on a thread of their own.
+status, metrics, reason)`` when a run ends, on a thread of their own.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from server.run_sources import PlanRun, RunSpec
 from server.settings import Settings
 
 RowsCallback = Callable[[int, npt.NDArray[np.float64]], None]
-FinishCallback = Callable[[int, EndStatus, dict[str, float]], None]
+FinishCallback = Callable[[int, EndStatus, dict[str, float], str | None], None]
 
 
 class ControlHostError(Exception):
@@ -82,8 +82,10 @@ class LoopCore:
         self.motor_count = geometry.motor_count
         self._on_rows = on_rows
 
-        def finished(run_id: int, status: EndStatus, metrics: dict[str, float], _rec: RunRecorder) -> None:
-            on_finish(run_id, status, metrics)
+        def finished(
+            run_id: int, status: EndStatus, metrics: dict[str, float], _rec: RunRecorder, reason: str | None
+        ) -> None:
+            on_finish(run_id, status, metrics, reason)
 
         self.loop = ControlLoop(
             self.hardware.driver,

@@ -20,7 +20,7 @@ import numpy as np
 
 from drivers.motor_driver import LinkState, MotorDriver
 from drivers.pose_source import PoseSample, PoseSource
-from drivers.protocol import ControllerState
+from drivers.protocol import ControllerState, Fault
 from planner.geometry import DriveGeometry, mix
 from planner.limiter import limit_twist
 from planner.params import DofLimits, MotionParams
@@ -65,7 +65,9 @@ class LoopSnapshot:
     last_fault: str | None
 
 
-FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder], None]
+FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder, str | None], None]
+"""``(run_id, status, metrics, recorder, reason)``; ``reason`` says why a run ended faulted or
+e-stopped (None otherwise)."""
 
 JOG_DEADMAN_S = 0.25
 #: Telemetry stale for longer than this (the firmware watchdog) counts as link loss mid-run;
@@ -221,6 +223,7 @@ class ControlLoop:
             self._cmd = Twist2D(0.0, 0.0, 0.0)
         self._driver.estop()
         with self._lock:
+            self._last_fault = "e-stop pressed"
             if self._run_id is not None and self._end_at is None:
                 self._end_status = EndStatus.ESTOPPED
                 self._mode = LoopMode.ABORTING
@@ -317,11 +320,14 @@ class ControlLoop:
             self._recorder.record(
                 now - self._t0, self._planned_pose, self._cmd, duty, sample, status, self._t0
             )
-            self._check_link(now, status.link, status.state)
+            faults = status.telemetry.faults if status.telemetry is not None else None
+            self._check_link(now, status.link, status.state, faults)
             if self._end_at is not None and now >= self._end_at:
                 self._finish(self._end_status)
 
-    def _check_link(self, now: float, link: LinkState, state: ControllerState | None) -> None:
+    def _check_link(
+        self, now: float, link: LinkState, state: ControllerState | None, faults: Fault | None = None
+    ) -> None:
         if link is LinkState.STALE:
             if self._stale_since is None:
                 self._stale_since = now
@@ -331,10 +337,14 @@ class ControlLoop:
             return  # already ending for a reason of its own
         stale_too_long = self._stale_since is not None and now - self._stale_since > LINK_LOSS_S
         if self._estopped or state is ControllerState.ESTOP:
-            self._last_fault = "controller reports ESTOP"
+            self._last_fault = "e-stop pressed" if self._estopped else "controller reports ESTOP"
             self._end_status, self._end_at = EndStatus.ESTOPPED, now
         elif link is LinkState.DISCONNECTED or stale_too_long or state is ControllerState.FAULT:
-            self._last_fault = f"link {link.value}, controller {state.name if state else 'unknown'}"
+            flags = f" (faults {faults.name})" if faults else ""
+            quiet = now - self._stale_since if self._stale_since is not None else None
+            stale = f", no telemetry for {quiet:.2f} s" if quiet is not None else ""
+            ctrl = state.name if state else "unknown"
+            self._last_fault = f"link {link.value}{stale}, controller {ctrl}{flags}"
             self._end_status, self._end_at = EndStatus.FAULTED, now
             self._duty = (0.0,) * self._geometry.motor_count
 
@@ -402,7 +412,10 @@ class ControlLoop:
         if run_id is None or recorder is None:
             return
         planned_s = source.duration_s if source is not None else None
-        self._finisher.submit(lambda: self._on_finish(run_id, status, recorder.metrics(planned_s), recorder))
+        reason = self._last_fault if status in (EndStatus.FAULTED, EndStatus.ESTOPPED) else None
+        self._finisher.submit(
+            lambda: self._on_finish(run_id, status, recorder.metrics(planned_s), recorder, reason)
+        )
 
 
 class _Finisher:

@@ -52,9 +52,9 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
         for run_id, block in batch.items():
             send(("rows", run_id, block))
 
-    def on_finish(run_id: int, status: EndStatus, metrics: dict[str, float]) -> None:
+    def on_finish(run_id: int, status: EndStatus, metrics: dict[str, float], reason: str | None) -> None:
         flush_rows()  # every row reaches the parent before the run is closed
-        send(("finished", run_id, status.value, metrics))
+        send(("finished", run_id, status.value, metrics, reason))
 
     try:
         # Run ahead of the web server when the CPU is contended; allowed for root only.
@@ -184,7 +184,7 @@ class ProcessHost(ThreadHost):
             elif kind == "rows":
                 self._on_rows(msg[1], msg[2])
             elif kind == "finished":
-                self._on_finish(msg[1], EndStatus(msg[2]), msg[3])
+                self._on_finish(msg[1], EndStatus(msg[2]), msg[3], msg[4])
             elif kind in ("ok", "err"):
                 with self._lock:
                     waiter = self._pending.pop(msg[1], None)

@@ -182,7 +182,7 @@ class LiveExecutor:
                 self._svc.wait_run(run_id, 10.0)
                 raise ExecutorError(f"run {run_id} did not end within {timeout_s:.0f} s")
         if status is not RunStatus.COMPLETED:
-            detail = self._svc.host.snapshot().last_fault
+            detail = self._svc.end_reason(run_id)
             raise ExecutorError(f"run {run_id} ended {status.value}" + (f": {detail}" if detail else ""))
         return run_id
 

@@ -66,6 +66,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
         self._last_run_id: int | None = None
         self._ended = threading.Condition(self._lock)
         self._end_status: dict[int, RunStatus] = {}
+        self._end_reason: dict[int, str | None] = {}
         self._message = ""
         self._last_link: LinkState | None = None
         self.ownership = Ownership(self._ownership_event)
@@ -188,19 +189,23 @@ class ConsoleService(RunsMixin, RecordsMixin):
             ),
         )
 
-    def _run_finished(self, run_id: int, status: EndStatus, metrics: dict[str, float]) -> None:
+    def _run_finished(
+        self, run_id: int, status: EndStatus, metrics: dict[str, float], reason: str | None
+    ) -> None:
         clean = {k: v for k, v in metrics.items() if math.isfinite(v)}
         try:
             self.db.finish_run(run_id, _END_TO_STATUS[status], clean)
-            self.db.add_event(EventKind.RUN, {"status": status.value}, run_id=run_id)
+            self.db.add_event(EventKind.RUN, {"status": status.value, "reason": reason}, run_id=run_id)
             if status is EndStatus.FAULTED:
-                self.db.add_event(EventKind.FAULT, {"detail": self.host.snapshot().last_fault}, run_id=run_id)
+                self.db.add_event(EventKind.FAULT, {"detail": reason}, run_id=run_id)
         finally:
             with self._ended:
                 self._last_run_id = run_id
                 self._end_status[run_id] = _END_TO_STATUS[status]
+                self._end_reason[run_id] = reason
                 if len(self._end_status) > 1000:
-                    del self._end_status[min(self._end_status)]
+                    oldest = min(self._end_status)
+                    del self._end_status[oldest], self._end_reason[oldest]
                 self._ended.notify_all()
 
     def abort_run(self, client: str) -> None:

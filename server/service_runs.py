@@ -41,6 +41,7 @@ class RunsMixin:
     _lock: threading.RLock
     _ended: threading.Condition
     _end_status: dict[int, RunStatus]
+    _end_reason: dict[int, str | None]
     _geometry: DriveGeometry
 
     if TYPE_CHECKING:
@@ -185,6 +186,11 @@ class RunsMixin:
                 raise Busy(str(exc)) from None
         self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
         return run.id
+
+    def end_reason(self, run_id: int) -> str | None:
+        """Why run ``run_id`` ended faulted or e-stopped (None otherwise, or not ended here)."""
+        with self._ended:
+            return self._end_reason.get(run_id)
 
     def wait_run(self, run_id: int, timeout_s: float) -> RunStatus | None:
         """Block until run ``run_id`` has ended and its samples are stored; its status, or

@@ -152,7 +152,7 @@ def test_estop_during_an_experiment_ends_it_with_the_reason(console: ConsoleServ
     svc.estop("anyone")
     t.join(timeout=10.0)
     assert len(errors) == 1 and isinstance(errors[0], ExecutorError)
-    assert "estopped" in str(errors[0])
+    assert "estopped: e-stop pressed" in str(errors[0])
     svc.clear_estop("op")
 
 

@@ -28,7 +28,7 @@ from planner.plan import Plan, WaypointMode, plan_path
 from planner.waypoints import Waypoint
 from server.metrics import sample_columns
 from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
-from server.storage import Database, RunKind, RunStatus
+from server.storage import Database, RunKind, RunStatus, SampleTable
 
 FloatArray = npt.NDArray[np.float64]
 SIM_TELEMETRY_PERIOD_S = 0.1
@@ -239,6 +239,22 @@ class LockstepExecutor:
             geometry_id=ensure_geometry(db, model.geometry), session_id=ctx.session_id,
         )  # fmt: skip
         return ScheduleOutcome(run_id, log)
+
+
+def log_from_samples(table: SampleTable) -> StreamLog:
+    """The run's log from its stored samples: every control tick (its duty held until the
+    next) and every camera frame once, at capture time."""
+    n = sum(1 for c in table.columns if c.startswith("duty_"))
+    duty = np.column_stack([table.column(f"duty_{i}") for i in range(n)])
+    mt = table.column("meas_t_s")
+    _, first = np.unique(np.where(np.isfinite(mt), mt, np.inf), return_index=True)
+    keep = np.sort(first[np.isfinite(mt[first])])
+    return StreamLog(
+        table.column("t_s"), duty, table.column("cmd_vx_m_s"), table.column("cmd_vy_m_s"),
+        table.column("cmd_wz_rad_s"), np.abs(duty).max(axis=1) >= 1.0 - 1e-9, mt[keep],
+        table.column("meas_x_m")[keep], table.column("meas_y_m")[keep],
+        table.column("meas_heading_rad")[keep],
+    )  # fmt: skip
 
 
 def circular_mean(angles: FloatArray) -> float:

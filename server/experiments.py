@@ -25,7 +25,7 @@ from planner.tracking import TrackingGains
 from planner.waypoints import Waypoint
 from server.executors import Executor, RunContext, plan_for
 from server.robot_model import RobotModel
-from server.storage import Database, ParamSet, Provenance, RunKind, SampleTable
+from server.storage import Database, ParamSet, Provenance, RunKind
 
 _D = math.radians
 EXPERIMENTS: dict[str, tuple[Waypoint, ...]] = {
@@ -133,19 +133,6 @@ class ExperimentSummary:
                 for r in self.runs
             ],
         }
-
-
-def run_log_from_samples(table: SampleTable) -> RunLog:
-    """The estimator's log from a stored run's samples (each camera frame once)."""
-    n = sum(1 for c in table.columns if c.startswith("duty_"))
-    duty = np.column_stack([table.column(f"duty_{i}") for i in range(n)])
-    mt = table.column("meas_t_s")
-    _, first = np.unique(np.where(np.isfinite(mt), mt, np.inf), return_index=True)
-    keep = np.sort(first[np.isfinite(mt[first])])
-    return RunLog(
-        table.column("t_s"), duty, mt[keep], table.column("meas_x_m")[keep],
-        table.column("meas_y_m")[keep], table.column("meas_heading_rad")[keep],
-    )  # fmt: skip
 
 
 def run_experiment(

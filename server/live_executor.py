@@ -38,11 +38,12 @@ from server.executors import (
     RunOutcome,
     ScheduleOutcome,
     circular_mean,
+    log_from_samples,
     plan_for,
 )
 from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
 from server.run_sources import CLOSED_LOOP_HOLD_S, PlanRun, RunSpec, ScheduleRun, Tracking
-from server.storage import Database, RunStatus, SampleTable
+from server.storage import Database, RunStatus
 from web.service import ServiceError
 
 if TYPE_CHECKING:
@@ -76,22 +77,6 @@ def inverse(a: Pose2D) -> Pose2D:
 
 def _as_pose(w: Waypoint) -> Pose2D:
     return Pose2D(w.x_m, w.y_m, w.heading_rad)
-
-
-def log_from_samples(table: SampleTable) -> StreamLog:
-    """The run's log from its stored samples: every control tick (its duty held until the
-    next) and every camera frame once, at capture time."""
-    n = sum(1 for c in table.columns if c.startswith("duty_"))
-    duty = np.column_stack([table.column(f"duty_{i}") for i in range(n)])
-    mt = table.column("meas_t_s")
-    _, first = np.unique(np.where(np.isfinite(mt), mt, np.inf), return_index=True)
-    keep = np.sort(first[np.isfinite(mt[first])])
-    return StreamLog(
-        table.column("t_s"), duty, table.column("cmd_vx_m_s"), table.column("cmd_vy_m_s"),
-        table.column("cmd_wz_rad_s"), np.abs(duty).max(axis=1) >= 1.0 - 1e-9, mt[keep],
-        table.column("meas_x_m")[keep], table.column("meas_y_m")[keep],
-        table.column("meas_heading_rad")[keep],
-    )  # fmt: skip
 
 
 def final_pose(log: StreamLog, window_s: float = FINAL_WINDOW_S) -> Pose2D:

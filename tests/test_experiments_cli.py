@@ -19,7 +19,8 @@ from planner.geometry import DriveGeometry, preset
 from planner.params import ATOM_GEN2, MotionParams
 from planner.tracking import TrackingGains
 from server.cli import main
-from server.experiments import EXPERIMENTS, PAPER, run_log_from_samples
+from server.executors import log_from_samples
+from server.experiments import EXPERIMENTS, PAPER
 from server.robot_model import RobotModel, model_from_json, model_to_json
 from server.storage import Provenance, RunKind, open_database
 
@@ -104,7 +105,7 @@ def test_after_calibration_open_loop_errors_are_at_or_below_the_papers(
     with open_database(db_path) as db:
         run = db.get_run(out["runs"][0]["run_id"])
         assert run.kind is RunKind.EXPERIMENT and run.meta["experiment"] == name
-        log = run_log_from_samples(db.load_samples(run.id))
+        log = log_from_samples(db.load_samples(run.id)).run_log()
         assert log.t_meas_s.shape[0] > 50  # every camera frame of the run, once
 
 

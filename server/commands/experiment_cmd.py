@@ -18,7 +18,7 @@ from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from planner.geometry import PRESETS, preset
 from planner.waypoints import Waypoint, waypoints_from_json
 from server.commands.live import add_live_flags, check_live_flags, live_session
-from server.commands.simulate_cmd import load_truth
+from server.commands.simulate_cmd import geometry_for, load_truth
 from server.errors import UsageError
 from server.executors import Cancelled, Executor, ExecutorError, LockstepExecutor
 from server.experiments import EXPERIMENTS, ensure_param_set, format_table, run_experiment
@@ -61,12 +61,7 @@ def executor_for(args: argparse.Namespace, db: Database) -> Iterator[tuple[Execu
             yield live, live.label
         return
     truth = load_truth(args)
-    geometry = preset(args.geometry)
-    if geometry.motor_count != truth.motor_count:
-        raise UsageError(
-            f"--geometry = {args.geometry!r}: has {geometry.motor_count} motors, "
-            f"the simulated robot {truth.motor_count}"
-        )
+    geometry_for(args.geometry, truth)
     yield LockstepExecutor(truth), f"truth {truth.name} (virtual clock)"
 
 

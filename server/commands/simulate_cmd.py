@@ -10,7 +10,7 @@ from typing import Any
 
 from drivers.sim.lockstep import LockstepLink, execute_open_loop
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
-from planner.geometry import PRESETS, preset
+from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.plan import WaypointMode, plan_path
 from planner.waypoints import waypoints_from_json
 from server.commands.plan_cmd import load_params
@@ -52,6 +52,17 @@ def load_truth(args: argparse.Namespace) -> TruthParams:
     return truth
 
 
+def geometry_for(name: str, truth: TruthParams) -> DriveGeometry:
+    """The ``--geometry`` preset, refused unless it drives as many motors as ``truth``."""
+    geometry = preset(name)
+    if geometry.motor_count != truth.motor_count:
+        raise UsageError(
+            f"--geometry = {name!r}: has {geometry.motor_count} motors, "
+            f"the simulated robot {truth.motor_count}"
+        )
+    return geometry
+
+
 def run(args: argparse.Namespace) -> int:
     # 1 ms .. 150 ms: finer is pointless for a 1 kHz plant, coarser would trip the 200 ms
     # setpoint watchdog of the controller.
@@ -60,12 +71,7 @@ def run(args: argparse.Namespace) -> int:
     waypoints = waypoints_from_json(load_json_file(args.waypoints, "waypoints"))
     params = load_params(args.params)
     truth = load_truth(args)
-    geometry = preset(args.geometry)
-    if geometry.motor_count != truth.motor_count:
-        raise UsageError(
-            f"--geometry = {args.geometry!r}: has {geometry.motor_count} motors, "
-            f"the simulated robot {truth.motor_count}"
-        )
+    geometry = geometry_for(args.geometry, truth)
     plan = plan_path(waypoints, params, geometry, args.dt_ms / 1000.0, WaypointMode(args.mode))
     result = execute_open_loop(plan, LockstepLink(truth))
     if args.json:

@@ -34,8 +34,6 @@ FloatArray = npt.NDArray[np.float64]
 SIM_TELEMETRY_PERIOD_S = 0.1
 """Virtual runs use little telemetry: the simulated controller sends it at 10 Hz (its protocol
 work is half the cost of a simulated run at 100 Hz)."""
-FINAL_WINDOW_S = 0.5
-"""Final errors use the mean measured pose over the last this-many seconds of the run."""
 
 
 class ExecutorError(Exception):

@@ -27,11 +27,10 @@ import numpy as np
 from drivers.sim.closed_loop import StreamLog
 from planner.calibrate_update import CommandSchedule
 from planner.errors import PlannerError
-from planner.plan import WaypointMode, plan_path
+from planner.plan import Plan, WaypointMode, plan_path
 from planner.state import Pose2D, wrap_angle
 from planner.waypoints import Waypoint
 from server.executors import (
-    FINAL_WINDOW_S,
     Cancelled,
     ExecutorError,
     RunContext,
@@ -41,6 +40,7 @@ from server.executors import (
     log_from_samples,
     plan_for,
 )
+from server.metrics import FINAL_WINDOW_S
 from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
 from server.run_sources import CLOSED_LOOP_HOLD_S, PlanRun, RunSpec, ScheduleRun, Tracking
 from server.storage import Database, RunStatus
@@ -141,9 +141,29 @@ class LiveExecutor:
 
     # -- runs --------------------------------------------------------------------------------
 
+    def _check_arena(self, spec: RunSpec, what: str) -> None:
+        """Refuse a run whose planned (or, for a probe, ideal) path leaves the arena."""
+        half = self._svc.settings.arena_half_size_m
+        if isinstance(spec, PlanRun):
+            xs, ys = spec.plan.x, spec.plan.y
+        else:
+            s, o = spec.schedule, spec.origin
+            c, sn = math.cos(o.heading_rad), math.sin(o.heading_rad)
+            xs, ys = o.x_m + c * s.x_m - sn * s.y_m, o.y_m + sn * s.x_m + c * s.y_m
+        out = np.nonzero((np.abs(xs) > half) | (np.abs(ys) > half))[0]
+        if out.size:
+            i = int(out[0])
+            raise ExecutorError(
+                f"{what} would leave the arena: ({float(xs[i]):.2f}, {float(ys[i]):.2f}) m is outside "
+                f"±{half:g} m (arena_half_size_m); start nearer the middle or enlarge the arena"
+            )
+
     def _stream(self, spec: RunSpec, ctx: RunContext, meta: dict[str, object], timeout_s: float) -> int:
         if self._cancelled():
             raise Cancelled
+        # Every streamed run is checked, the returns included.
+        what = str(meta.get("role") or meta.get("experiment") or "the run")
+        self._check_arena(spec, what if "dof" not in meta else f"the {meta['dof']} probe")
         try:
             run_id = self._svc.start_spec(
                 spec, ctx.kind, self._client, meta=meta, session_id=ctx.session_id,
@@ -212,13 +232,22 @@ class LiveExecutor:
     ) -> RunOutcome:
         frame = self.home if relative else Pose2D(0.0, 0.0, 0.0)
         first = _as_pose(waypoints[0])
+        name = str((ctx.meta or {}).get("experiment", "the run"))
+        dt = 1.0 / self._svc.settings.loop_hz
+
+        def planned(anchor: Pose2D) -> tuple[list[Waypoint], Plan]:
+            world = [compose(anchor, _as_pose(w)) for w in waypoints]
+            wps = [Waypoint(p.x_m, p.y_m, p.heading_rad) for p in world]
+            plan = plan_for(wps, model, closed_loop=closed_loop, dt_s=dt)
+            self._check_arena(PlanRun(plan), name)
+            return wps, plan
+
+        planned(frame)  # refuse before driving anywhere
         start = self._return_to(compose(frame, first), model, ctx)
         # The run is anchored at the measured start: T maps the path's frame to the world
         # with waypoint 0 exactly where the robot stands.
         anchor = compose(start, inverse(first))
-        world = [compose(anchor, _as_pose(w)) for w in waypoints]
-        wps = [Waypoint(p.x_m, p.y_m, p.heading_rad) for p in world]
-        plan = plan_for(wps, model, closed_loop=closed_loop, dt_s=1.0 / self._svc.settings.loop_hz)
+        wps, plan = planned(anchor)
         tracking = Tracking(model.tracking, model.limits, model.latency_s) if closed_loop else None
         hold = CLOSED_LOOP_HOLD_S if closed_loop else OPEN_LOOP_HOLD_S
         meta: dict[str, object] = {
@@ -244,6 +273,8 @@ class LiveExecutor:
     def run_schedule(
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
     ) -> ScheduleOutcome:
+        what = f"the {(ctx.meta or {}).get('dof', '')} probe"
+        self._check_arena(ScheduleRun(schedule, model.limits, origin=self.home), what)
         start = self._return_to(self.home, model, ctx)
         meta: dict[str, object] = {**(ctx.meta or {}), "executor": self.label,
                                    "origin": [start.x_m, start.y_m, start.heading_rad]}  # fmt: skip

@@ -21,6 +21,10 @@ _LINK_CODE = {
 }
 
 
+FINAL_WINDOW_S = 0.5
+"""The final errors use the mean measured pose over the last this-many seconds of frames."""
+
+
 def sample_columns(motor_count: int) -> tuple[str, ...]:
     """Column names of a run's sample table; units in the names, time relative to the start."""
     cols = ["t_s", "plan_x_m", "plan_y_m", "plan_heading_rad", "cmd_vx_m_s", "cmd_vy_m_s", "cmd_wz_rad_s"]
@@ -82,8 +86,10 @@ class RunRecorder:
         self._sink(row[None, :])
 
     def metrics(self, planned_s: float | None) -> dict[str, float]:
-        """Final position (m) and heading (deg) error, RMS and max position error (m) of the
-        measured pose against the plan at the capture time, actual and planned duration (s)."""
+        """Final position (m) and heading (deg) error (the mean pose of the last
+        ``FINAL_WINDOW_S`` of frames against the last planned pose), RMS and max position
+        error (m) of the measured pose against the plan at the capture time, actual and
+        planned duration (s)."""
         if not self._rows:
             return {"samples": 0.0}
         data = np.vstack(self._rows)
@@ -120,9 +126,18 @@ class RunRecorder:
             target = Pose2D(float(data[k, 1]), float(data[k, 2]), float(data[k, 3]))
         err = np.hypot(mx[ok] - px, my[ok] - py)
         err = err[np.isfinite(err)]
-        i = int(np.nonzero(ok)[0][-1])
-        out["final_position_error_m"] = math.hypot(float(mx[i]) - target.x_m, float(my[i]) - target.y_m)
-        out["final_heading_error_deg"] = math.degrees(wrap_angle(float(mth[i]) - target.heading_rad))
+        # The final pose is the mean of the frames of the last FINAL_WINDOW_S (the robot is at
+        # rest by then): one frame carries the camera's whole noise.
+        idx = np.nonzero(ok)[0]
+        t_last = float(mt[idx[-1]])
+        _, first = np.unique(mt[idx], return_index=True)
+        frames = idx[first]
+        frames = frames[mt[frames] >= t_last - FINAL_WINDOW_S]
+        fx, fy = float(mx[frames].mean()), float(my[frames].mean())
+        fth = math.atan2(float(np.sin(mth[frames]).mean()), float(np.cos(mth[frames]).mean()))
+        out["final_position_error_m"] = math.hypot(fx - target.x_m, fy - target.y_m)
+        out["final_heading_error_deg"] = math.degrees(wrap_angle(fth - target.heading_rad))
+        out["final_frames"] = float(frames.shape[0])
         if err.size:
             out["rms_position_error_m"] = float(np.sqrt(np.mean(err * err)))
             out["max_position_error_m"] = float(err.max())

@@ -151,7 +151,7 @@ class RecordsMixin:
         except StorageError as exc:
             raise Rejected(str(exc)) from None
 
-    # -- calibration (the Table I loop, on the simulator) ------------------------------------
+    # -- calibration (the Table I loop, virtual or live) ---------------------------------------
 
     def calibration_executors(self) -> Sequence[str]:
         # The virtual clock steps the simulator's own plant, so only a simulated console has it.

@@ -1,8 +1,8 @@
 """The operator page in a real headless Chromium against the real ``omniball serve --robot sim``.
 
 One server and one browser for the module; the tests run in file order and build on each
-other (waypoints → run → jog → e-stop → second read-only client). Screenshots of every step go
-to ``test-artifacts/``.
+other (waypoints → run → jog → e-stop → second read-only client → closed-loop run →
+calibration). Screenshots of every step go to ``test-artifacts/``.
 """
 
 from __future__ import annotations
@@ -399,6 +399,39 @@ def test_second_client_is_read_only(server: ServerProc, pw: Any, console: Any) -
     assert console.get_by_role("button", name="Release control").is_visible()  # still the owner
 
 
+def test_closed_loop_run_from_the_run_tab_ends_on_the_goal(server: ServerProc, console: Any) -> None:
+    page = console
+    _wait(lambda: _status(server)["active_run"] is None, 15.0, "the robot to be idle")
+    # A short path from where the robot stands (0.6 m along +x: clear of waypoint 0's gizmo),
+    # so that the run takes a few seconds.
+    _tab(page, "Path")
+    page.get_by_role("button", name="Clear all").click()
+    _wait(lambda: not _node(page, "/wp/0"), 10.0, "the path to clear")
+    x, y, _ = _pose(server)
+    for i, (px, py) in enumerate(page.evaluate(PROJECT_JS, [[x, y], [x + 0.6, y]])):
+        page.mouse.click(px, py)
+        page.wait_for_function("(n) => !!window.__viserSceneTree.getState()[n]", arg=f"/wp/{i}")
+    assert not _node(page, "/wp/2")
+    goal = _node_xy(page, "/wp/1")
+    assert goal is not None and math.dist(goal, (x + 0.6, y)) < 0.08, goal
+    _tab(page, "Run")
+    closed = page.get_by_label("Closed loop", exact=True)
+    closed.check()
+    assert closed.is_checked()
+    page.get_by_role("button", name="Run", exact=True).click()
+    page.get_by_text("(closed loop)").first.wait_for()  # the Run notification
+    st = _wait(lambda: (s := _status(server))["active_run"] and s, 15.0, "the run to start")
+    run_id = st["active_run"]["id"]
+    _wait(lambda: _status(server)["active_run"] is None, 30.0, "the run to end")
+    run = httpx.get(f"{server.base}/api/runs/{run_id}", timeout=5.0).json()
+    assert run["status"] == "completed", f"{run}\n{_run_events(server, run_id)}"
+    assert run["meta"]["closed_loop"] is True, run["meta"]
+    # Closed loop ends on the goal (the open-loop run above is allowed 35 cm).
+    assert run["metrics"]["final_position_error_m"] <= 0.02, run["metrics"]
+    page.get_by_text(f"Run #{run_id}").first.wait_for()
+    _shot(page, "8-closed-loop")
+
+
 def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc, console: Any) -> None:
     page = console
     _tab(page, "Calibrate")
@@ -408,6 +441,22 @@ def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc,
         field = page.get_by_label(label, exact=True)
         field.fill("1")
         field.press("Tab")
+    # Both executors are offered with --robot sim; the note follows the choice, and the job
+    # runs on the one chosen (the virtual clock: the whole job takes seconds).
+    run_on = page.get_by_label("Run on", exact=True)
+    assert run_on.input_value() == "virtual simulator (fast)"  # the default with --robot sim
+    page.get_by_text("simulator's virtual clock").first.wait_for()
+    for label, note in (
+        ("robot, real time", "11 m straight ahead"),
+        ("virtual simulator (fast)", "virtual clock"),
+    ):
+        run_on.click()
+        options = page.get_by_role("option")
+        options.first.wait_for()
+        assert options.all_inner_texts() == ["virtual simulator (fast)", "robot, real time"]
+        page.get_by_role("option", name=label, exact=True).click()
+        _wait(lambda: run_on.input_value() == label, 10.0, f"Run on = {label}")  # noqa: B023
+        page.get_by_text(note).first.wait_for()
     page.get_by_role("button", name="Start calibration").click()
     status = page.get_by_text(re.compile(r"Calibration #\d+: ")).first
     status.wait_for()
@@ -421,6 +470,9 @@ def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc,
     # The tab's inputs reached the server: one iteration of rotate90, run once.
     (iteration,) = result["iterations"]
     assert [(e["experiment"], e["repeat"]) for e in iteration["experiments"]] == [("rotate90", 1)]
+    (run,) = iteration["experiments"][0]["runs"]
+    stored = httpx.get(f"{server.base}/api/runs/{run['run_id']}", timeout=5.0).json()
+    assert stored["meta"]["executor"].startswith("virtual "), stored["meta"]
     table = page.locator("table").filter(has_text="linear.max_speed_m_s")
     table.wait_for()
     text = table.inner_text()

@@ -101,6 +101,17 @@ def test_live_experiment_returns_to_the_start_between_repeats(console: ConsoleSe
     assert len(returns) >= 1 and all(r.status is RunStatus.COMPLETED for r in returns)
 
 
+def test_a_run_that_would_leave_the_arena_is_refused(tmp_path: Path) -> None:
+    for svc in _console(tmp_path, arena_half_size_m=2.0):
+        ex = LiveExecutor(svc, "op")
+        model = model_from_json(ensure_param_set(svc.db).params, svc.geometry())
+        with pytest.raises(ExecutorError, match=r"line3m would leave the arena: \(2\.0\d, .* ±2 m"):
+            run_experiment(svc.db, "line3m", LINE, model, ex, repeat=1, closed_loop=False, seed=0,
+                           param_set_id=None)  # fmt: skip
+        assert svc.db.list_runs(kind=RunKind.EXPERIMENT) == []
+        assert svc.host.snapshot().run_id is None
+
+
 def _in_thread(fn: Callable[[], None]) -> tuple[threading.Thread, list[BaseException]]:
     errors: list[BaseException] = []
 

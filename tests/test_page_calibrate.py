@@ -13,12 +13,17 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from planner.errors import InvalidParameter
+from server.service_records import RecordsMixin
+from server.settings import RobotKind, Settings
 from web.calibration_view import (
+    EXECUTOR_BY_LABEL,
+    EXECUTOR_LABELS,
     LIMITS,
     JobPhase,
     calibration_config,
     convergence_series,
     diff_table_md,
+    executor_note_md,
     job_phase,
     job_status_md,
     progress_value,
@@ -74,10 +79,11 @@ def test_phase_follows_status_result_and_decision() -> None:
 
 # ----- config from the inputs
 def test_config_keeps_ticked_experiments_in_order_and_converts_counts() -> None:
-    cfg = calibration_config({"lpath": True, "rotate90": True, "line3m": False}, 1.0, 3.0, 2.0, 1.0)
+    ticked = {"lpath": True, "rotate90": True, "line3m": False}
+    cfg = calibration_config(ticked, 1.0, 3.0, 2.0, 1.0, "virtual")
     assert cfg == {
         "experiments": ["rotate90", "lpath"], "repeat": 1, "max_iterations": 3,
-        "threshold_cm": 2.0, "threshold_deg": 1.0,
+        "threshold_cm": 2.0, "threshold_deg": 1.0, "executor": "virtual",
     }  # fmt: skip
     assert isinstance(cfg["repeat"], int) and isinstance(cfg["max_iterations"], int)
 
@@ -85,19 +91,50 @@ def test_config_keeps_ticked_experiments_in_order_and_converts_counts() -> None:
 @pytest.mark.parametrize(
     ("args", "field"),
     [
-        (({"rotate90": False}, 5, 5, 2, 1), "experiments"),
-        ((ALL, 0, 5, 2, 1), "repeat"),
-        ((ALL, 2.5, 5, 2, 1), "repeat"),
-        ((ALL, 5, 51, 2, 1), "max_iterations"),
-        ((ALL, 5, math.nan, 2, 1), "max_iterations"),
-        ((ALL, 5, 5, 0.0, 1), "threshold_cm"),
-        ((ALL, 5, 5, 2, math.inf), "threshold_deg"),
+        (({"rotate90": False}, 5, 5, 2, 1, "virtual"), "experiments"),
+        ((ALL, 0, 5, 2, 1, "virtual"), "repeat"),
+        ((ALL, 2.5, 5, 2, 1, "virtual"), "repeat"),
+        ((ALL, 5, 51, 2, 1, "virtual"), "max_iterations"),
+        ((ALL, 5, math.nan, 2, 1, "virtual"), "max_iterations"),
+        ((ALL, 5, 5, 0.0, 1, "virtual"), "threshold_cm"),
+        ((ALL, 5, 5, 2, math.inf, "virtual"), "threshold_deg"),
+        ((ALL, 5, 5, 2, 1, "sim"), "executor"),
+        ((ALL, 5, 5, 2, 1, "virtual simulator (fast)"), "executor"),  # a label, not the key
     ],
 )
 def test_config_rejects_bad_inputs_naming_the_field(args: tuple[Any, ...], field: str) -> None:
     with pytest.raises(InvalidParameter) as err:
         calibration_config(*args)
     assert err.value.field == field and field in str(err.value)
+
+
+def test_config_passes_either_executor_and_the_labels_map_back_to_it() -> None:
+    assert set(EXECUTOR_LABELS) == {"virtual", "live"}
+    for key, label in EXECUTOR_LABELS.items():
+        assert EXECUTOR_BY_LABEL[label] == key
+        assert calibration_config(ALL, 5, 5, 2, 1, key)["executor"] == key
+    with pytest.raises(InvalidParameter) as err:
+        calibration_config(ALL, 5, 5, 2, 1, "sim")
+    assert "'virtual'" in str(err.value) and "'live'" in str(err.value)  # the rule lists the choices
+
+
+@pytest.mark.parametrize(
+    ("robot", "offered"), [(RobotKind.SIM, ("virtual", "live")), (RobotKind.SERIAL, ("live",))]
+)
+def test_console_offers_the_virtual_clock_only_with_the_simulator(
+    robot: RobotKind, offered: tuple[str, ...]
+) -> None:
+    records = RecordsMixin()
+    records.settings = Settings(robot=robot)  # the only state calibration_executors reads
+    assert tuple(records.calibration_executors()) == offered
+    assert all(e in EXECUTOR_LABELS for e in offered)  # the tab has a label for each
+
+
+def test_executor_note_says_what_each_executor_means() -> None:
+    virtual, live = executor_note_md("virtual"), executor_note_md("live")
+    assert "virtual clock" in virtual and "idle" in virtual
+    for part in ("real time", "returns to its start", "3 m × 3 m", "11 m straight ahead", "idle"):
+        assert part in live, (part, live)
 
 
 # ----- progress and status

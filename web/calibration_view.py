@@ -35,8 +35,7 @@ NONE = "–"
 EXECUTOR_LABELS = {"virtual": "virtual simulator (fast)", "live": "robot, real time"}
 EXECUTOR_BY_LABEL = {v: k for k, v in EXECUTOR_LABELS.items()}
 _EXECUTOR_NOTES = {
-    "virtual": "Runs on the simulator's virtual clock: minutes of runs take seconds. "
-    "The robot must be idle.",
+    "virtual": "Runs on the simulator's virtual clock: minutes of runs take seconds. The robot must be idle.",
     "live": "Runs on the robot in real time: it drives the experiments and probes and returns to "
     "its start between runs. Needs free floor: 3 m × 3 m, and about 11 m straight ahead at the "
     "factory limits. The robot must be idle.",

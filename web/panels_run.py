@@ -83,7 +83,7 @@ class RunPanel:
     def show_start_offset(self, offset_m: float | None) -> None:
         """Say so when the robot is away from waypoint 0: the run first drives there."""
         text = (
-            f"ⓘ The robot is **{offset_m:.2f} m** from waypoint 0; the run first drives there."
+            f"**Note:** the robot is **{offset_m:.2f} m** from waypoint 0; the run first drives there."
             if offset_m is not None and offset_m > START_OFFSET_WARN_M
             else ""
         )

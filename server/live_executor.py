@@ -10,7 +10,9 @@ Between runs the robot drives back (closed loop) to where the run starts, so tha
 start alike, as the paper's operator placed the robot before each run. An experiment's
 waypoints are in its own frame; that frame's origin is the robot's pose when the executor was
 created (where the session started), so the robot needs free floor ahead of it and to its
-left (the L path: 3 m by 3 m; a linear probe: about 11 m straight ahead at the factory limits).
+left (the L path: 3 m by 3 m). A straight probe is centred on that pose: at the factory limits
+it runs about 11 m, from 5.5 m behind the start to 5.5 m ahead. Every run is checked against
+the arena (``arena_half_size_m``) before the robot moves.
 Each run is anchored at the measured start pose (mean of 0.4 s of frames): the errors are
 those of the run, not of the return.
 """
@@ -274,8 +276,12 @@ class LiveExecutor:
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
     ) -> ScheduleOutcome:
         what = f"the {(ctx.meta or {}).get('dof', '')} probe"
-        self._check_arena(ScheduleRun(schedule, model.limits, origin=self.home), what)
-        start = self._return_to(self.home, model, ctx)
+        # A straight probe is centred on the session's start (half of it behind, half ahead),
+        # so it needs half the room ahead; a turn in place starts there.
+        ahead = Pose2D(-0.5 * float(schedule.x_m[-1]), -0.5 * float(schedule.y_m[-1]), 0.0)
+        origin = compose(self.home, ahead)
+        self._check_arena(ScheduleRun(schedule, model.limits, origin=origin), what)
+        start = self._return_to(origin, model, ctx)
         meta: dict[str, object] = {**(ctx.meta or {}), "executor": self.label,
                                    "origin": [start.x_m, start.y_m, start.heading_rad]}  # fmt: skip
         spec = ScheduleRun(schedule, model.limits, origin=start)

@@ -38,7 +38,7 @@ _EXECUTOR_NOTES = {
     "virtual": "Runs on the simulator's virtual clock: minutes of runs take seconds. The robot must be idle.",
     "live": "Runs on the robot in real time: it drives the experiments and probes and returns to "
     "its start between runs. Needs free floor: 3 m × 3 m, and about 11 m straight ahead at the "
-    "factory limits. The robot must be idle.",
+    "factory limits (from 5.5 m behind the start to 5.5 m ahead). The robot must be idle.",
 }
 
 

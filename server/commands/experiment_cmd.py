@@ -10,7 +10,7 @@ import contextlib
 import json
 import re
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,7 @@ from server.commands.live import add_live_flags, check_live_flags, live_session
 from server.commands.simulate_cmd import geometry_for, load_truth
 from server.errors import UsageError
 from server.executors import Cancelled, Executor, ExecutorError, LockstepExecutor
-from server.experiments import EXPERIMENTS, ensure_param_set, format_table, run_experiment
+from server.experiments import EXPERIMENTS, ExperimentRun, ensure_param_set, format_table, run_experiment
 from server.inputs import load_json_file
 from server.robot_model import model_from_json
 from server.storage import Database, NotFound, StorageError, open_database
@@ -93,6 +93,21 @@ def resolve_waypoints(db: Database, spec: str) -> tuple[str, tuple[Waypoint, ...
     return Path(spec).stem, waypoints_from_json(load_json_file(spec, "experiment")), False
 
 
+def _progress(name: str, repeat: int) -> Callable[[ExperimentRun], None]:
+    """One line per finished run on stderr (a live run takes seconds each)."""
+    done = [0]
+
+    def show(r: ExperimentRun) -> None:
+        done[0] += 1
+        print(
+            f"[{name} {done[0]}/{repeat}] run {r.run_id}: position {r.position_error_m * 100:.2f} cm, "
+            f"heading {r.heading_error_deg:+.2f}°",
+            file=sys.stderr,
+        )
+
+    return show
+
+
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.repeat <= MAX_REPEAT:
         raise UsageError(f"--repeat = {args.repeat!r}: must be within [1, {MAX_REPEAT}]")
@@ -122,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
                     seed=seed,
                     param_set_id=active.id,
                     relative=relative,
+                    on_run=None if args.json else _progress(name, args.repeat),
                 )
                 for name, waypoints, relative in targets
             ]

@@ -61,6 +61,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
         #: The access token off loopback (None on loopback); added to page URLs.
         self.access_token: str | None = None
         self._geometry = preset(settings.geometry)
+        self._loop_geometry = self._geometry
         self._geometry_id = self._ensure_geometry(self._geometry)
         self._ensure_factory_params()
         self._last_run_id: int | None = None
@@ -170,6 +171,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
             raise Busy(str(exc)) from None
         with self._lock:
             self._geometry = g
+            self._loop_geometry = g
             self._geometry_id = self._ensure_geometry(g)
 
     def arena_half_size_m(self) -> float:
@@ -253,6 +255,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
             except StorageError as exc:
                 raise Busy(str(exc)) from None
             try:
+                self._sync_loop_geometry()
                 self.host.start_jog(run.id, self.active_params().params)
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {})

@@ -43,6 +43,7 @@ class RunsMixin:
     _end_status: dict[int, RunStatus]
     _end_reason: dict[int, str | None]
     _geometry: DriveGeometry
+    _loop_geometry: DriveGeometry
 
     if TYPE_CHECKING:
         # Provided by ConsoleService and RecordsMixin (stubs here would shadow them).
@@ -180,12 +181,24 @@ class RunsMixin:
             except StorageError as exc:
                 raise Busy(str(exc)) from None
             try:
+                self._sync_loop_geometry()
                 self.host.start_run(spec, run.id, kind.value)
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {"error": 1.0})
                 raise Busy(str(exc)) from None
         self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
         return run.id
+
+    def _sync_loop_geometry(self) -> None:
+        """Give the loop the active set's calibrated balls: it mixes jog and abort ramps
+        itself. LoopBusy while the robot moves."""
+        g = self.drive_model().geometry
+        with self._lock:
+            if g == self._loop_geometry:
+                return
+        self.host.set_geometry(g)
+        with self._lock:
+            self._loop_geometry = g
 
     def end_reason(self, run_id: int) -> str | None:
         """Why run ``run_id`` ended faulted or e-stopped (None otherwise, or not ended here)."""

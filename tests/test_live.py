@@ -5,6 +5,7 @@ CLI tests run the control loop in its child process, as ``omniball serve`` does.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -17,16 +18,17 @@ from pathlib import Path
 import pytest
 
 from drivers.sim.truth import truth_preset
+from planner.geometry import DriveGeometry
 from planner.params import MotionParams
 from planner.plan import WaypointMode
 from planner.waypoints import Waypoint
 from server.executors import Cancelled, ExecutorError, RunContext
 from server.experiments import EXPERIMENTS, ensure_param_set, run_experiment
 from server.live_executor import LiveExecutor
-from server.robot_model import CLOSED_LOOP_HEADROOM, model_from_json
+from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, model_from_json, model_to_json
 from server.service import ConsoleService
 from server.settings import Settings
-from server.storage import RunKind, RunStatus, open_database
+from server.storage import Provenance, RunKind, RunStatus, open_database
 from tests.serverproc import ROOT, wait_for
 from web.service import Rejected
 
@@ -65,6 +67,25 @@ def test_closed_loop_console_run_ends_on_the_goal(console: ConsoleService) -> No
     # The atom robot ends a 3 m line 13 ± 4 cm off open loop (virtual clock); closed loop ≤ 2 cm.
     assert run.metrics["final_position_error_m"] <= 0.02, run.metrics
     assert abs(run.metrics["final_heading_error_deg"]) <= 1.0, run.metrics  # type: ignore[arg-type]
+
+
+def test_runs_and_jog_mix_with_the_active_sets_calibrated_balls(console: ConsoleService) -> None:
+    svc = console
+    base = svc.geometry()
+    balls = tuple(
+        dataclasses.replace(b, gain_duty_per_m_s=0.5) if b.name == "front" else b for b in base.balls
+    )
+    model = RobotModel(svc.drive_model().limits, DriveGeometry(base.name, balls))
+    svc.db.create_param_set("front ball slow", model_to_json(model), Provenance.MANUAL, activate=True)
+    assert svc.drive_model().geometry.balls[0].gain_duty_per_m_s == 0.5
+    # Sideways the front and rear balls drive: the front one needs 0.5/0.625 of the rear's duty.
+    svc.jog(0.0, 1.0, 0.0, "op")
+    assert wait_for(lambda: abs(svc.host.snapshot().duty[2]) > 0.05, 2.0)
+    front, _, rear, _ = svc.host.snapshot().duty
+    svc.jog_release("op")
+    assert abs(front) / abs(rear) == pytest.approx(0.5 / 0.625, rel=1e-6)
+    plan = svc.plan(LINE, WaypointMode.STOP)
+    assert plan.geometry.balls[0].gain_duty_per_m_s == 0.5
 
 
 def test_closed_loop_is_refused_without_a_pose_source(tmp_path: Path) -> None:

@@ -274,6 +274,9 @@ class ConsoleService(RunsMixin, RecordsMixin):
     def take_control(self, client: str) -> None:
         self.ownership.take(client)
 
+    def renew_control(self, client: str) -> None:
+        self.ownership.renew(client)
+
     def release_control(self, client: str) -> None:
         self.ownership.release(client)
 

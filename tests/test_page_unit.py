@@ -435,3 +435,20 @@ def test_teleop_source_carries_the_socket_url_and_the_script() -> None:
 def test_pad_iframe_escapes_the_url() -> None:
     html = pad_iframe_html('http://h/pad?client=a&key="x"')
     assert 'src="http://h/pad?client=a&amp;key=&quot;x&quot;"' in html and "data-omniball-pad" in html
+
+
+def test_lease_renewal_never_takes_control_back() -> None:
+    from server.ownership import Ownership
+
+    now = [0.0]
+    events: list[tuple[str | None, str | None, str]] = []
+    lease = Ownership(lambda a, b, why: events.append((a, b, why)), ttl_s=30.0, clock=lambda: now[0])
+    lease.take("page-a")
+    now[0] = 20.0
+    lease.renew("page-a")  # the page's periodic renewal keeps its lease alive past the TTL
+    now[0] = 45.0
+    assert lease.owner() == "page-a"
+    lease.take("page-b")  # a takeover lands between two renewals
+    lease.renew("page-a")
+    assert lease.owner() == "page-b"
+    assert events == [(None, "page-a", "takeover"), ("page-a", "page-b", "takeover")]

@@ -131,16 +131,11 @@ class ConsolePage:
             return list(self._sessions.values())
 
     def _renew_leases(self) -> None:
-        """Keep a connected owner's lease alive (the service lets an idle lease lapse).
-
-        RobotService has no renew call, so this re-takes a lease the client already holds;
-        a takeover landing between the check and the call would be undone (proposed fix: a
-        ``renew_control`` method on the service).
-        """
+        """Keep a connected owner's lease alive (the service lets an idle lease lapse). A
+        renewal never takes the lease back from a client that took it over meanwhile."""
         for s in self.sessions():
             try:
-                if self.service.is_owner(s.key):
-                    self.service.take_control(s.key)
+                self.service.renew_control(s.key)
             except ServiceError as exc:
                 log.warning("lease renewal for %s: %s", s.key, exc)
 

@@ -14,7 +14,8 @@ from dataclasses import asdict
 from typing import Any
 
 from planner.errors import InvalidParameter
-from server.calibration import CalibrationProgress, CalibrationResult, config_from_json, run_calibration
+from server.calibration import run_calibration
+from server.calibration_config import CalibrationProgress, CalibrationResult, config_from_json
 from server.control_host import ControlHost
 from server.executors import Executor, LockstepExecutor
 from server.hardware import load_truth

@@ -255,7 +255,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
             except StorageError as exc:
                 raise Busy(str(exc)) from None
             try:
-                self._sync_loop_geometry()
+                self._sync_loop_geometry(self.drive_model().geometry)
                 self.host.start_jog(run.id, self.active_params().params)
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {})

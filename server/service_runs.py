@@ -166,6 +166,7 @@ class RunsMixin:
         if param_set_id is None:
             active = self.db.active_param_set()
             param_set_id = active.id if active else None
+        geometry = self.drive_model().geometry
         with self._lock:
             try:
                 run = self.db.start_run(
@@ -174,14 +175,14 @@ class RunsMixin:
                     path_id=path_id,
                     path_version=path_version,
                     param_set_id=param_set_id,
-                    geometry_id=self._ensure_geometry(self.drive_model().geometry),
+                    geometry_id=self._ensure_geometry(geometry),
                     calibration_session_id=session_id,
                     meta=dict(meta),
                 )
             except StorageError as exc:
                 raise Busy(str(exc)) from None
             try:
-                self._sync_loop_geometry()
+                self._sync_loop_geometry(geometry)
                 self.host.start_run(spec, run.id, kind.value)
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {"error": 1.0})
@@ -189,10 +190,9 @@ class RunsMixin:
         self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
         return run.id
 
-    def _sync_loop_geometry(self) -> None:
-        """Give the loop the active set's calibrated balls: it mixes jog and abort ramps
-        itself. LoopBusy while the robot moves."""
-        g = self.drive_model().geometry
+    def _sync_loop_geometry(self, g: DriveGeometry) -> None:
+        """Give the loop ``g`` (the active set's calibrated balls): it mixes jog and abort
+        ramps itself. LoopBusy while the robot moves."""
         with self._lock:
             if g == self._loop_geometry:
                 return

@@ -23,13 +23,13 @@ from planner.geometry import DriveGeometry, mix, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
 from planner.plan import plan_path
 from planner.waypoints import Waypoint
-from server.calibration import (
+from server.calibration import run_calibration
+from server.calibration_config import (
     CalibrationConfig,
     CalibrationProgress,
     Outcome,
     Stage,
     config_from_json,
-    run_calibration,
 )
 from server.experiments import EXPERIMENTS
 from server.storage import CalibrationStatus, Provenance, RunKind, open_database

@@ -13,14 +13,8 @@ from typing import Any
 
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from planner.geometry import PRESETS
-from server.calibration import (
-    CalibrationConfig,
-    CalibrationProgress,
-    CalibrationResult,
-    accept_calibration,
-    reject_calibration,
-    run_calibration,
-)
+from server.calibration import accept_calibration, reject_calibration, run_calibration
+from server.calibration_config import CalibrationConfig, CalibrationProgress, CalibrationResult
 from server.commands.experiment_cmd import executor_for, open_db
 from server.commands.live import add_live_flags, check_live_flags
 from server.commands.simulate_cmd import load_truth

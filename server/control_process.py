@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.motor_driver import DriverStatus
+from drivers.realtime import raise_priority
 from planner.geometry import DriveGeometry
 from planner.params import MotionParams
 from server.control_host import ControlHostError, FinishCallback, LoopCore, RowsCallback, ThreadHost
@@ -56,11 +57,9 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
         flush_rows()  # every row reaches the parent before the run is closed
         send(("finished", run_id, status.value, metrics, reason))
 
-    try:
-        # Run ahead of the web server when the CPU is contended; allowed for root only.
-        os.nice(-10)
-    except OSError:
-        pass
+    # Run ahead of the web server, the page and other work when the CPU is contended, before
+    # any thread starts (the loop, the serial reader and the pump inherit the policy).
+    print(f"omniball control process (pid {os.getpid()}): {raise_priority()}", flush=True)
     try:
         core = LoopCore(settings, geometry, jog_limits, on_rows, on_finish)
     except Exception as exc:

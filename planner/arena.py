@@ -1,0 +1,189 @@
+"""The arena: a square of ±``half_size_m`` around the world origin that the robot never leaves.
+
+The robot's footprint is a disc of :func:`robot_radius_m` around its centre, so its centre
+must stay within ±(half_size_m − radius) on both axes. Two rules use that:
+
+* **Before a run** (:meth:`Arena.check_waypoints`, :meth:`Arena.check_samples`,
+  :meth:`Arena.check_plan`): every waypoint and every sample of the planned path is inside,
+  else :class:`OutsideArena` names the first one outside.
+* **While moving** (:func:`bound_twist`): the commanded world-frame velocity toward each wall
+  is at most what the deceleration limit can stop in the room left, so the command goes to
+  zero at the boundary; motion away from or along a wall is untouched.
+
+Pure: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+from planner.errors import InvalidParameter
+from planner.geometry import DriveGeometry
+from planner.params import require_positive_finite
+from planner.state import Pose2D, Twist2D
+from planner.waypoints import Waypoint
+
+if TYPE_CHECKING:
+    from planner.plan import Plan
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Sampled paths may round a hair past a waypoint on the boundary (m).
+TOLERANCE_M = 1e-9
+
+
+class OutsideArena(InvalidParameter):
+    """A waypoint, a pose or a sample is outside the arena. ``field`` is ``waypoints[i]`` for
+    a waypoint, ``waypoints`` for a sample of the path, ``pose`` for the measured pose; the
+    message is one line naming it, e.g. ``waypoint 2 (100.00, 0.00) m is outside the arena
+    (±10 m less the robot's 0.25 m radius)``."""
+
+    def __init__(self, field: str, value: object, rule: str, message: str) -> None:
+        super().__init__(field, value, rule)
+        self.args = (message,)
+
+
+def robot_radius_m(geometry: DriveGeometry) -> float:
+    """Radius (m) of the robot's footprint: the farthest ball centre from the robot's centre.
+    (A :class:`~planner.geometry.Ball` has no radius of its own, so none is added.)"""
+    return max(math.hypot(b.px_m, b.py_m) for b in geometry.balls)
+
+
+@dataclass(frozen=True, slots=True)
+class Arena:
+    """The square ±``half_size_m`` (m) on x and y around the world origin."""
+
+    half_size_m: float
+
+    def __post_init__(self) -> None:
+        require_positive_finite("arena_half_size_m", self.half_size_m)
+
+    def centre_limit_m(self, radius_m: float) -> float:
+        """How far (m) from the origin, on each axis, the centre of a robot of ``radius_m`` may go."""
+        return self.half_size_m - radius_m
+
+    def describe(self, radius_m: float) -> str:
+        return f"the arena (±{self.half_size_m:g} m less the robot's {radius_m:.2f} m radius)"
+
+    def first_outside(self, x_m: FloatArray, y_m: FloatArray, radius_m: float) -> int | None:
+        """Index of the first point (x, y) whose robot footprint is outside (NaN counts as
+        outside), or None if all are inside."""
+        lim = self.centre_limit_m(radius_m) + TOLERANCE_M
+        x, y = np.asarray(x_m, dtype=np.float64), np.asarray(y_m, dtype=np.float64)
+        inside = (np.abs(x) <= lim) & (np.abs(y) <= lim)
+        if bool(inside.all()):
+            return None
+        return int(np.argmin(inside))
+
+    def check_waypoints(
+        self, waypoints: Sequence[Waypoint], radius_m: float, *, first_index: int = 0
+    ) -> None:
+        """Raise :class:`OutsideArena` for the first waypoint outside; waypoint ``k`` is
+        named ``waypoints[k + first_index]`` (the caller's numbering)."""
+        x = np.array([w.x_m for w in waypoints], dtype=np.float64)
+        y = np.array([w.y_m for w in waypoints], dtype=np.float64)
+        i = self.first_outside(x, y, radius_m)
+        if i is None:
+            return
+        k = i + first_index
+        xy = (float(x[i]), float(y[i]))
+        where = self.describe(radius_m)
+        raise OutsideArena(
+            f"waypoints[{k}]", xy, f"is outside {where}",
+            f"waypoint {k} ({xy[0]:.2f}, {xy[1]:.2f}) m is outside {where}",
+        )  # fmt: skip
+
+    def check_pose(self, pose: Pose2D, radius_m: float, what: str = "the robot's measured pose") -> None:
+        """Raise :class:`OutsideArena` (field ``pose``) if ``pose`` is outside."""
+        if self.first_outside(np.array([pose.x_m]), np.array([pose.y_m]), radius_m) is None:
+            return
+        where = self.describe(radius_m)
+        raise OutsideArena(
+            "pose", (pose.x_m, pose.y_m), f"is outside {where}",
+            f"{what} ({pose.x_m:.2f}, {pose.y_m:.2f}) m is outside {where}; jog it back first",
+        )  # fmt: skip
+
+    def check_samples(
+        self, t_s: FloatArray, x_m: FloatArray, y_m: FloatArray, radius_m: float, what: str = ""
+    ) -> None:
+        """Raise :class:`OutsideArena` (field ``waypoints``) for the first sample outside;
+        ``what`` (e.g. ``the linear probe``) prefixes the message."""
+        i = self.first_outside(x_m, y_m, radius_m)
+        if i is None:
+            return
+        t, x, y = float(t_s[i]), float(x_m[i]), float(y_m[i])
+        where = self.describe(radius_m)
+        prefix = f"{what}: " if what else ""
+        raise OutsideArena(
+            "waypoints", (t, x, y), f"the path is outside {where}",
+            f"{prefix}sample at t = {t:.2f} s ({x:.2f}, {y:.2f}) m is outside {where}",
+        )  # fmt: skip
+
+    def check_plan(self, plan: Plan, *, lead_in: bool = False, what: str = "") -> None:
+        """The whole plan inside (robot radius from ``plan.geometry``): its waypoints, then
+        every sample. With ``lead_in`` the plan's first waypoint is the measured pose (named
+        so) and the others are numbered from 0, as the caller gave them."""
+        r = robot_radius_m(plan.geometry)
+        wps = list(plan.waypoints)
+        if lead_in and wps:
+            self.check_pose(Pose2D(wps[0].x_m, wps[0].y_m, wps[0].heading_rad), r)
+            wps = wps[1:]
+        try:
+            self.check_waypoints(wps, r)
+        except OutsideArena as exc:
+            if what:
+                exc.args = (f"{what}: {exc.args[0]}",)
+            raise
+        self.check_samples(plan.t, plan.x, plan.y, r, what)
+
+
+def _room_speed(room_m: float, decel_m_s2: float, dt_s: float) -> float:
+    """The fastest speed (m/s) toward a wall ``room_m`` away that decelerating at
+    ``decel_m_s2`` stops in time: √(2·a·d) in continuous time (``dt_s`` = 0); for a loop of
+    period ``dt_s`` the discrete form v² + a·dt·v = 2·a·d (along the stopping path it drops by
+    exactly a·dt per period), and never more than d/dt, so one period cannot cross the wall."""
+    if room_m <= 0.0:
+        return 0.0
+    a = decel_m_s2
+    if dt_s <= 0.0:
+        return math.sqrt(2.0 * a * room_m)
+    v = 0.5 * (math.sqrt(a * a * dt_s * dt_s + 8.0 * a * room_m) - a * dt_s)
+    return min(v, room_m / dt_s)
+
+
+def _bound_axis(v: float, pos: float, lim: float, decel: float, dt: float) -> float:
+    hi = _room_speed(lim - pos, decel, dt)
+    lo = -_room_speed(lim + pos, decel, dt)
+    return hi if v > hi else (lo if v < lo else v)
+
+
+def bound_twist(
+    pose: Pose2D,
+    twist: Twist2D,
+    arena: Arena,
+    radius_m: float,
+    decel_m_s2: float,
+    dt_s: float = 0.0,
+) -> Twist2D:
+    """``twist`` (body frame) with its world-frame velocity toward each wall limited so the
+    robot at ``pose`` can stop at ``decel_m_s2`` before its footprint reaches the wall (zero
+    at the boundary, see :func:`_room_speed`); then back to the body frame. Motion away from
+    or along a wall, and the yaw rate, are untouched; the speed never grows. With ``dt_s`` > 0
+    the world frame is taken at the heading of mid-period (the twist is held for ``dt_s``, as
+    :func:`planner.state.propagate` integrates it), which makes the bound exact per period."""
+    th = pose.heading_rad + 0.5 * twist.wz_rad_s * max(dt_s, 0.0)
+    c, s = math.cos(th), math.sin(th)
+    vx, vy = twist.vx_m_s, twist.vy_m_s
+    wx, wy = c * vx - s * vy, s * vx + c * vy
+    lim = arena.centre_limit_m(radius_m)
+    bx = _bound_axis(wx, pose.x_m, lim, decel_m_s2, dt_s)
+    by = _bound_axis(wy, pose.y_m, lim, decel_m_s2, dt_s)
+    if bx == wx and by == wy:
+        return twist
+    return Twist2D(c * bx + s * by, -s * bx + c * by, twist.wz_rad_s)

@@ -6,11 +6,9 @@ thread-safe: FastAPI handlers and viser callbacks (a thread pool) call it concur
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
-import hmac
+import functools
+import logging
 import math
-import secrets
 import threading
 from collections.abc import Callable, Sequence
 
@@ -25,21 +23,32 @@ from server.calibration_jobs import CalibrationJobs
 from server.control_host import ControlHost, ThreadHost
 from server.control_loop import EndStatus, LoopBusy
 from server.control_process import ProcessHost
+from server.event_log import EventLog, LinkWatch
 from server.executors import Executor
 from server.live_executor import LiveExecutor
 from server.metrics import sample_columns
-from server.ownership import NotOwnerError, Ownership
+from server.ownership import NotOwnerError, Ownership, UnknownLeaseError
+from server.service_events import FaultEvents
 from server.service_records import RecordsMixin
 from server.service_runs import RunsMixin
 from server.settings import Settings
 from server.storage import Database, EventKind, Provenance, RunKind, RunStatus, StorageError
+from server.storage.lock import acquire as acquire_db_lock
 from web.service import (
     Busy,
+    ClientInfo,
     ConsoleStatus,
+    EventInfo,
+    FaultInfo,
     NotOwner,
+    OwnerInfo,
     Rejected,
     RunProgress,
+    Takeover,
+    UnknownLease,
 )
+
+_log = logging.getLogger("omniball.service")
 
 _END_TO_STATUS = {
     EndStatus.COMPLETED: RunStatus.COMPLETED,
@@ -53,11 +62,14 @@ class ConsoleService(RunsMixin, RecordsMixin):
     """See module docstring. ``api_base`` is the HTTP base URL the browser can reach."""
 
     def __init__(self, settings: Settings, db: Database, *, api_base: str) -> None:
+        # One console per database, before anything here writes to it or touches the robot;
+        # DatabaseInUse (a StorageError) when another process runs a console on this file.
+        self._db_lock = acquire_db_lock(db.path)
         self.settings = settings
         self.db = db
+        self._events = EventLog(db)
         self._api_base = api_base.rstrip("/")
         self._lock = threading.RLock()
-        self._secret = secrets.token_bytes(32)
         #: The access token off loopback (None on loopback); added to page URLs.
         self.access_token: str | None = None
         self._geometry = preset(settings.geometry)
@@ -69,25 +81,41 @@ class ConsoleService(RunsMixin, RecordsMixin):
         self._end_status: dict[int, RunStatus] = {}
         self._end_reason: dict[int, str | None] = {}
         self._message = ""
-        self._last_link: LinkState | None = None
         self.ownership = Ownership(self._ownership_event)
         self.calibrations = CalibrationJobs()
         host_cls = ProcessHost if settings.control == "process" else ThreadHost
-        self.host: ControlHost = host_cls(
-            settings, self._geometry, self.jog_limits(), self._rows, self._run_finished
-        )
+        try:
+            self.host: ControlHost = host_cls(
+                settings, self._geometry, self.jog_limits(), self._rows, self._run_finished
+            )
+        except BaseException:
+            self._db_lock.release()
+            raise
+        self._link_watch = LinkWatch(self.host.driver_status, self._link_changed)
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     def start(self) -> None:
+        # Only under the database lock (taken in __init__): a run still `running` then belongs
+        # to a console that is gone, never to one that is live.
         interrupted = self.db.mark_interrupted_runs()
         for rid in interrupted:
             self.db.add_event(EventKind.RUN, {"status": "interrupted"}, run_id=rid)
         self.host.start()
+        self._link_watch.start()
 
     def close(self) -> None:
-        self.host.stop()
-        self.db.flush_samples()
+        self._link_watch.stop()
+        try:
+            self.host.stop()
+            self.db.flush_samples()
+        finally:
+            self._events.close()
+            self._db_lock.release()
+
+    def _link_changed(self, up: bool, link: LinkState) -> None:
+        """LinkWatch: the link went up or down (debounced); log it once."""
+        self._events.add(EventKind.LINK_UP if up else EventKind.LINK_DOWN, {"link": link.value})
 
     def _rows(self, run_id: int, block: npt.NDArray[np.float64]) -> None:
         self.db.append_samples(run_id, block)
@@ -106,26 +134,32 @@ class ConsoleService(RunsMixin, RecordsMixin):
                 "ATOM gen-2 (paper §VI)", ATOM_GEN2.to_json(), Provenance.FACTORY, activate=True
             )
 
-    def _ownership_event(self, old: str | None, new: str | None, why: str) -> None:
-        self.db.add_event(EventKind.OWNERSHIP, {"from": old, "to": new, "why": why})
+    def _ownership_event(self, old: ClientInfo | None, new: ClientInfo | None, why: str) -> None:
+        # Readable labels only: the event log is public, the secrets are credentials.
+        detail = {"from": old.label if old else None, "to": new.label if new else None, "why": why}
+        self.db.add_event(EventKind.OWNERSHIP, detail)
 
     def _require_owner(self, client: str) -> None:
         try:
             self.ownership.require(client)
+        except UnknownLeaseError as exc:
+            raise UnknownLease(str(exc)) from None
         except NotOwnerError as exc:
             raise NotOwner(str(exc)) from None
+
+    def client_label(self, client: str) -> str:
+        """The readable name of session ``client``; any other string is a name the server
+        chose itself (an API e-stop without a lease) and is returned as is."""
+        info = self.ownership.info(client)
+        return info.label if info is not None else client
 
     # -- status ------------------------------------------------------------------------------
 
     def status(self) -> ConsoleStatus:
         snap = self.host.snapshot()
+        owner = self.ownership.owner()
+        # A pure read of cached values: link changes are logged by the link watch, once each.
         drv = self.host.driver_status()
-        if drv.link is not self._last_link:
-            if self._last_link is not None:
-                kind = EventKind.LINK_UP if drv.link is LinkState.CONNECTED else EventKind.LINK_DOWN
-                with contextlib.suppress(StorageError):
-                    self.db.add_event(kind, {"link": drv.link.value})
-            self._last_link = drv.link
         run = None
         if snap.run_id is not None:
             run = RunProgress(
@@ -138,7 +172,8 @@ class ConsoleService(RunsMixin, RecordsMixin):
             estopped=snap.estopped,
             pose=snap.measured_pose,
             run=run,
-            owner=self.ownership.owner(),
+            owner=owner.client.label if owner is not None else None,
+            owner_since_s=owner.since_s if owner is not None else None,
             rtt_ms=drv.stats.rtt_ms_p50,
             crc_errors=drv.stats.crc_errors,
             frames_sent=drv.stats.frames_sent,
@@ -200,6 +235,9 @@ class ConsoleService(RunsMixin, RecordsMixin):
             self.db.add_event(EventKind.RUN, {"status": status.value, "reason": reason}, run_id=run_id)
             if status is EndStatus.FAULTED:
                 self.db.add_event(EventKind.FAULT, {"detail": reason}, run_id=run_id)
+        except Exception as exc:
+            # Bookkeeping only: the robot has stopped either way. Waiters are still told below.
+            _log.error("run %d ended %s but its record was not updated: %s", run_id, status.value, exc)
         finally:
             with self._ended:
                 self._last_run_id = run_id
@@ -216,8 +254,16 @@ class ConsoleService(RunsMixin, RecordsMixin):
             raise Rejected("no run is in progress")
 
     def estop(self, client: str) -> None:
-        self.host.estop()
-        self.db.add_event(EventKind.ESTOP, {"client": client})
+        """Stop now, whatever else has failed: the control host first (it zeroes the duty and
+        latches the e-stop, and answers within 100 ms; see ProcessHost.estop), then the event,
+        queued for the event thread (best effort), so a failing database cannot delay or fail it."""
+        try:
+            self.host.estop()
+        except Exception as exc:
+            # ThreadHost: the duty is zeroed before the controller's ESTOP is confirmed, so an
+            # unconfirmed ESTOP (a bad link) still leaves the robot stopped; say so in the log.
+            _log.error("e-stop: %s", exc)
+        self._events.add(EventKind.ESTOP, {"client": self.client_label(client)})
 
     def clear_estop(self, client: str) -> None:
         self._require_owner(client)
@@ -225,14 +271,16 @@ class ConsoleService(RunsMixin, RecordsMixin):
             self.host.clear_estop()
         except Exception as exc:
             raise Busy(f"cannot clear the e-stop: {exc}") from None
-        self.db.add_event(EventKind.ESTOP_CLEAR, {"client": client})
+        self.db.add_event(EventKind.ESTOP_CLEAR, {"client": self.client_label(client)})
 
-    def jog(self, vx: float, vy: float, wz: float, client: str) -> None:
+    def jog(self, vx: float, vy: float, wz: float, client: str, *, received_s: float | None = None) -> None:
+        """Jog input, each in [-1, 1]; the first non-zero input opens a jog run. ``received_s``:
+        when the input reached the server (time.monotonic()); the dead-man counts from it."""
         for name, v in (("vx", vx), ("vy", vy), ("wz", wz)):
             if not (isinstance(v, int | float) and math.isfinite(v) and -1.0 <= v <= 1.0):
                 raise Rejected(f"{name} = {v!r}: must be a number in [-1, 1]")
         self._require_owner(client)
-        if self.host.jog(vx, vy, wz):
+        if self.host.jog(vx, vy, wz, received_s):
             return
         if vx == 0 and vy == 0 and wz == 0:
             return
@@ -250,7 +298,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
                     sample_columns=sample_columns(self._geometry.motor_count),
                     param_set_id=active.id if active else None,
                     geometry_id=self._geometry_id,
-                    meta={"client": client},
+                    meta={"client": self.client_label(client)},
                 )
             except StorageError as exc:
                 raise Busy(str(exc)) from None
@@ -260,7 +308,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
             except LoopBusy as exc:
                 self.db.finish_run(run.id, RunStatus.ABORTED, {})
                 raise Busy(str(exc)) from None
-        self.host.jog(vx, vy, wz)
+        self.host.jog(vx, vy, wz, received_s)
 
     def jog_release(self, client: str) -> None:
         if self.ownership.is_owner(client):
@@ -268,11 +316,23 @@ class ConsoleService(RunsMixin, RecordsMixin):
 
     # -- ownership ---------------------------------------------------------------------------
 
-    def owner(self) -> str | None:
+    def open_session(self, info: ClientInfo) -> str:
+        return self.ownership.open(info)
+
+    def close_session(self, client: str) -> None:
+        self.ownership.close(client)
+
+    def has_session(self, client: str) -> bool:
+        return self.ownership.info(client) is not None
+
+    def owner(self) -> OwnerInfo | None:
         return self.ownership.owner()
 
     def take_control(self, client: str) -> None:
-        self.ownership.take(client)
+        try:
+            self.ownership.take(client)
+        except UnknownLeaseError as exc:
+            raise UnknownLease(str(exc)) from None
 
     def renew_control(self, client: str) -> None:
         self.ownership.renew(client)
@@ -282,6 +342,9 @@ class ConsoleService(RunsMixin, RecordsMixin):
 
     def is_owner(self, client: str) -> bool:
         return self.ownership.is_owner(client)
+
+    def taken_from(self, client: str) -> Takeover | None:
+        return self.ownership.taken_from(client)
 
     def live_executor_factory(self, client: str) -> Callable[[Callable[[], bool]], Executor]:
         """Makes executors that run experiments on this console's robot as ``client``."""
@@ -297,24 +360,33 @@ class ConsoleService(RunsMixin, RecordsMixin):
 
     # -- URLs --------------------------------------------------------------------------------
 
-    def client_key(self, client: str) -> str:
-        return hmac.new(self._secret, client.encode(), hashlib.sha256).hexdigest()[:32]
-
-    def check_client_key(self, client: str, key: str) -> bool:
-        return hmac.compare_digest(self.client_key(client), key)
-
     def api_base_url(self) -> str:
         return self._api_base
 
     def jog_socket_url(self, client: str) -> str:
         ws = self._api_base.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
-        return f"{ws}/api/jog?client={client}&key={self.client_key(client)}{self._token_q()}"
+        return f"{ws}/api/jog?lease={client}{self._token_q()}"
 
     def pad_url(self, client: str) -> str:
-        return f"{self._api_base}/pad?client={client}&key={self.client_key(client)}{self._token_q()}"
+        return f"{self._api_base}/pad?lease={client}{self._token_q()}"
 
     def _token_q(self) -> str:
         return f"&token={self.access_token}" if self.access_token else ""
 
     def export_url(self, run_id: int, fmt: str) -> str:
         return f"{self._api_base}/api/runs/{run_id}/export?format={fmt}{self._token_q()}"
+
+    # -- faults and the safety event log (server/service_events.py) ---------------------------
+
+    @functools.cached_property
+    def fault_events(self) -> FaultEvents:
+        return FaultEvents(self.host, self.db, self._require_owner, self.clear_estop)
+
+    def fault(self) -> FaultInfo | None:
+        return self.fault_events.fault()
+
+    def clear_fault(self, client: str) -> None:
+        self.fault_events.clear_fault(client)
+
+    def events(self, limit: int = 50) -> Sequence[EventInfo]:
+        return self.fault_events.events(limit)

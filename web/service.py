@@ -1,13 +1,16 @@
 """The robot-service Protocol the page talks to. ``server/`` implements it; ``web/`` never
 imports FastAPI or the server. Every method is thread-safe (viser callbacks run in a pool).
 
-``client`` arguments are opaque client keys such as ``"viser-3"``; ownership (the control
-lease) is per key. Methods that change state raise :class:`ServiceError` subclasses with a
-message fit for the operator.
+``client`` arguments are lease secrets the service issued with
+:meth:`RobotService.open_session` (one per browser tab or API client), never a name the client
+chose; ownership (the control lease) is per secret. A secret is never shown: owners are shown
+by their :class:`ClientInfo` label. Methods that change state raise :class:`ServiceError`
+subclasses with a message fit for the operator.
 """
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -32,12 +35,58 @@ class NotOwner(ServiceError):
     """The client does not hold the control lease."""
 
 
+class UnknownLease(NotOwner):
+    """The secret is no open session of this console (never issued, closed or expired)."""
+
+
 class Busy(ServiceError):
     """A run is already in progress, or the robot is e-stopped/faulted."""
 
 
 class Rejected(ServiceError):
     """Invalid input (the message names the field, the value and the rule)."""
+
+
+class ClientKind(enum.Enum):
+    """Who a control session belongs to: a browser tab of the page, an HTTP API client, or the
+    ``omniball`` command line (``experiment``/``calibrate --live``)."""
+
+    PAGE = "page"
+    API = "api"
+    CLI = "cli"
+
+
+@dataclass(frozen=True, slots=True)
+class ClientInfo:
+    """The readable identity of a control session (shown to operators; never a credential).
+    ``name`` is ``browser 2``, an API client's own name or its User-Agent; ``address`` the
+    remote IP when known."""
+
+    name: str
+    kind: ClientKind
+    address: str | None = None
+
+    @property
+    def label(self) -> str:
+        """``browser 2 (127.0.0.1)``, ``API client curl/8.5 (127.0.0.1)``."""
+        who = f"API client {self.name}" if self.kind is ClientKind.API else self.name
+        return f"{who} ({self.address})" if self.address else who
+
+
+@dataclass(frozen=True, slots=True)
+class OwnerInfo:
+    """The holder of the control lease and since when (UNIX time, s)."""
+
+    client: ClientInfo
+    since_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Takeover:
+    """Why a session lost control: ``by`` took it over at ``at_s`` (UNIX time, s)."""
+
+    by: ClientInfo
+    at_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,6 +117,8 @@ class ConsoleStatus:
     duty: tuple[float, ...]
     last_run_id: int | None
     message: str
+    #: UNIX time (s) the current owner took control; None when nobody holds it.
+    owner_since_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,13 +190,33 @@ class RobotService(Protocol):
     def clear_estop(self, client: str) -> None: ...
     def jog(self, vx: float, vy: float, wz: float, client: str) -> None: ...
     def jog_limits(self) -> MotionParams: ...
-    def owner(self) -> str | None: ...
-    def take_control(self, client: str) -> None: ...
+    def open_session(self, info: ClientInfo) -> str:
+        """Open a control session for ``info``; returns its secret (the ``client`` argument
+        of every other method). It holds no control until it takes it."""
+        ...
+
+    def close_session(self, client: str) -> None:
+        """Forget the session (its secret is refused afterwards); releases its lease."""
+        ...
+
+    def owner(self) -> OwnerInfo | None:
+        """The lease holder's readable identity and since when; None if free or lapsed."""
+        ...
+
+    def take_control(self, client: str) -> None:
+        """Take the lease, from its holder if need be (logged). UnknownLease for a bad secret."""
+        ...
+
     def renew_control(self, client: str) -> None:
         """Renew ``client``'s lease if it still holds it; never takes it from another."""
         ...
     def release_control(self, client: str) -> None: ...
     def is_owner(self, client: str) -> bool: ...
+    def taken_from(self, client: str) -> Takeover | None:
+        """Who took control from ``client`` and when, while that takeover is the reason it
+        does not hold control; None otherwise."""
+        ...
+
     def list_runs(self, limit: int = 50) -> Sequence[RunSummary]: ...
     def run_trace(self, run_id: int) -> RunTrace: ...
     def list_paths(self) -> Sequence[PathInfo]: ...
@@ -159,11 +230,11 @@ class RobotService(Protocol):
     def activate_params(self, param_set_id: int, client: str) -> None: ...
     def api_base_url(self) -> str: ...
     def jog_socket_url(self, client: str) -> str:
-        """``ws://host:port/api/jog?client=…&key=…``: a socket URL bound to this client key."""
+        """``ws://host:port/api/jog?lease=…``: the jog socket of this session."""
         ...
 
     def pad_url(self, client: str) -> str:
-        """URL of the on-screen joystick page (served by the API) bound to this client key."""
+        """URL of the on-screen joystick page (served by the API) for this session."""
         ...
 
     def export_url(self, run_id: int, fmt: str) -> str: ...
@@ -197,3 +268,48 @@ class RobotService(Protocol):
     def camera_frame(self) -> npt.NDArray[np.uint8] | None:
         """The newest camera frame with detections (RGB, small), or None without a camera."""
         ...
+
+    # -- faults and the event log (helper D; implemented in server/service_events.py) -------
+    def fault(self) -> FaultInfo | None:
+        """Why the robot cannot move now (controller FAULT or ESTOP, e-stop latched, link not
+        connected), or None when nothing is wrong."""
+        ...
+
+    def clear_fault(self, client: str) -> None:
+        """Clear a latched controller fault (owner only): the controller goes to DISARMED and
+        the next run or jog arms it again. Busy if the link is down or the fault persists."""
+        ...
+
+    def events(self, limit: int = 50) -> Sequence[EventInfo]:
+        """The newest ``limit`` link, fault, e-stop and ownership events, newest first."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class FaultInfo:
+    """Why the robot is stopped. ``flags`` are the controller's latched fault names (``LINK``,
+    ``ESTOP``, ``OVERCURRENT``, ...); ``link`` and ``controller`` as in :class:`ConsoleStatus`;
+    ``since_s`` is the UNIX time (s) the console first saw this fault; ``clearable`` says
+    whether :meth:`RobotService.clear_fault` can clear it (a latched controller fault or
+    e-stop on a live link)."""
+
+    flags: tuple[str, ...]
+    link: str
+    controller: str | None
+    estopped: bool
+    since_s: float
+    message: str
+    clearable: bool
+
+
+@dataclass(frozen=True, slots=True)
+class EventInfo:
+    """One entry of the event log: ``t_s`` UNIX time (s), ``kind`` one of ``link_up``,
+    ``link_down``, ``fault``, ``estop``, ``estop_clear``, ``ownership``; ``text`` a one-line
+    summary for the operator."""
+
+    event_id: int
+    t_s: float
+    kind: str
+    run_id: int | None
+    text: str

@@ -18,10 +18,11 @@ from fastapi.responses import HTMLResponse, JSONResponse
 
 from server.api import router
 from server.calibration_api import calibration_router
-from server.security import install, load_or_create_token
+from server.security import ACCESS_RESPONSES, AccessPolicy, install, load_or_create_token
 from server.service import ConsoleService
 from server.settings import Settings
 from server.storage import open_database
+from server.viser_guard import guarded_start
 from server.ws import ws_router
 
 STATIC = Path(__file__).resolve().parent.parent / "web" / "static"
@@ -32,7 +33,8 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
     if not settings.is_loopback:
         token, created = load_or_create_token(settings.token_path)
         if created and announce:
-            print(f"access token (shown once, stored in {settings.token_path}): {token}", flush=True)
+            print(f"access token (created, stored in {settings.token_path}): {token}", flush=True)
+    policy = AccessPolicy.from_settings(settings, token)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -49,15 +51,17 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 from web.page import ConsolePage
 
                 page = ConsolePage(service, host=settings.host, port=settings.viser_port)
-                page.start()
+                # The page's port answers only through the access policy (server/viser_guard.py).
+                guarded_start(page.start, policy.decide)
                 app.state.page = page
-                app.state.origins |= {
-                    f"http://{h}:{page.port}" for h in ("127.0.0.1", "localhost", settings.host)
-                }
+                policy.set_page_port(page.port)
             if announce:
                 viser_url = f"http://{host}:{page.port}/" if page else "(viser disabled)"
                 print(f"omniball console: {viser_url}", flush=True)
                 print(f"API docs:         http://{host}:{settings.http_port}/docs", flush=True)
+                if token is not None:
+                    link = viser_url if page else f"http://{host}:{settings.http_port}/docs"
+                    print(f"open with token:  {link}?token={token}", flush=True)
                 print(f"robot:            {settings.robot.value} on {service.host.device}", flush=True)
         except Exception as exc:
             eprint(f"error: cannot start the console: {exc}")
@@ -69,7 +73,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
             _shutdown(page, service, db)
 
     app = FastAPI(title="omniball console API", version="0.1.0", lifespan=lifespan)
-    install(app, settings, token)
+    install(app, policy)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -86,13 +90,16 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
         ]
         return JSONResponse({"detail": detail}, status_code=422)
 
-    app.include_router(router)
+    app.include_router(router, responses=ACCESS_RESPONSES)
     app.include_router(ws_router)
-    app.include_router(calibration_router)
+    app.include_router(calibration_router, responses=ACCESS_RESPONSES)
 
     @app.get("/pad", response_class=HTMLResponse, include_in_schema=False)
-    def pad(client: str = Query("api", max_length=64), key: str = Query("", max_length=64)) -> HTMLResponse:
-        """The on-screen joystick page; it reads its socket parameters from its own URL."""
+    def pad(request: Request, lease: str = Query("", max_length=128)) -> HTMLResponse:
+        """The on-screen joystick page of one page session (``?lease=``, as its jog socket);
+        it reads its socket parameters from its own URL."""
+        if not request.app.state.service.has_session(lease):
+            return HTMLResponse("<p>unknown lease: open the console page</p>", status_code=403)
         path = STATIC / "pad.html"
         if not path.exists():
             return HTMLResponse("<p>pad page missing</p>", status_code=404)

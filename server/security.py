@@ -1,19 +1,33 @@
-"""Access control: loopback needs nothing; on any other address every state-changing request
-and every websocket needs the access token (``Authorization: Bearer …`` or ``?token=``).
-Websockets also check ``Origin``. CORS is off (no CORS middleware is installed)."""
+"""Access control on the API port: the access token file and a pure ASGI middleware that runs
+:func:`server.access_policy.decide` on every ``http`` and ``websocket`` scope before any route.
+A refused websocket gets an HTTP error during the handshake (never accepted). The 3D page's
+port runs the same policy through ``server/viser_guard.py``."""
 
 from __future__ import annotations
 
-import hmac
 import os
 import secrets
-from collections.abc import Awaitable, Callable
+import threading
+from collections.abc import Awaitable, Callable, MutableMapping
 from pathlib import Path
+from typing import Any
 
-from fastapi import Request, WebSocket
-from fastapi.responses import JSONResponse, Response
-
+from server.access_policy import AccessConfig, Allow, Decision, Incoming, Reply, decide
 from server.settings import Settings
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+#: OpenAPI ``responses`` every route may give because of the access policy.
+ACCESS_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"description": "Off loopback: the access token is missing or wrong"},
+    403: {"description": "Origin is not this console's page (cross-site request)"},
+    415: {"description": "A mutating request whose body or Content-Type is not application/json"},
+    421: {"description": "Host is not this console's (DNS rebinding); see --allow-host"},
+}
 
 
 def load_or_create_token(path: Path) -> tuple[str, bool]:
@@ -28,55 +42,126 @@ def load_or_create_token(path: Path) -> tuple[str, bool]:
     return token, True
 
 
-def _presented(headers: dict[str, str] | object, query: dict[str, str] | object) -> str | None:
-    auth = getattr(headers, "get", lambda _k: None)("authorization")
-    if isinstance(auth, str) and auth.lower().startswith("bearer "):
-        return auth[7:].strip()
-    tok = getattr(query, "get", lambda _k: None)("token")
-    return tok if isinstance(tok, str) else None
+class AccessPolicy:
+    """The console's :class:`AccessConfig`, shared by both ports. Thread-safe: the config is
+    immutable and replaced whole (the page's port is known only once viser has bound it)."""
 
+    def __init__(self, config: AccessConfig) -> None:
+        self._config = config
+        self._lock = threading.Lock()
 
-def _token_ok(expected: str | None, presented: str | None) -> bool:
-    if expected is None:
-        return True
-    return presented is not None and hmac.compare_digest(expected, presented)
-
-
-def allowed_origins(settings: Settings, extra: list[str]) -> set[str]:
-    hosts = {settings.host}
-    if settings.is_loopback:
-        hosts |= {"127.0.0.1", "localhost"}
-    ports = {settings.http_port, settings.viser_port}
-    out = {f"http://{h}:{p}" for h in hosts for p in ports}
-    return out | set(extra)
-
-
-def install(app: object, settings: Settings, token: str | None) -> None:
-    """Attach the token check to ``app`` (a FastAPI app)."""
-    from fastapi import FastAPI
-
-    assert_app: FastAPI = app  # type: ignore[assignment]
-    assert_app.state.token = token
-    assert_app.state.origins = allowed_origins(settings, [])
-
-    @assert_app.middleware("http")
-    async def check_token(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        if request.method in ("POST", "PUT", "DELETE", "PATCH") and not _token_ok(
-            request.app.state.token, _presented(request.headers, request.query_params)
-        ):
-            return JSONResponse(
-                {"detail": "access token required (Authorization: Bearer <token>)"}, status_code=401
+    @classmethod
+    def from_settings(cls, settings: Settings, token: str | None) -> AccessPolicy:
+        return cls(
+            AccessConfig(
+                bound_host=settings.host,
+                http_port=settings.http_port,
+                page_port=settings.viser_port if settings.viser else None,
+                token=None if settings.is_loopback else token,
+                extra_hosts=frozenset(settings.allowed_hosts),
             )
-        return await call_next(request)
+        )
+
+    @property
+    def config(self) -> AccessConfig:
+        return self._config
+
+    def set_page_port(self, port: int | None) -> None:
+        with self._lock:
+            self._config = self._config.with_page_port(port)
+
+    def decide(self, req: Incoming) -> Decision:
+        return decide(self._config, req)
 
 
-async def ws_allowed(ws: WebSocket) -> bool:
-    """Check Origin and token before accepting; closes the socket (4403/4401) when refused."""
-    origin = ws.headers.get("origin")
-    if origin is not None and origin not in ws.app.state.origins:
-        await ws.close(code=4403, reason="origin not allowed")
-        return False
-    if not _token_ok(ws.app.state.token, _presented(ws.headers, ws.query_params)):
-        await ws.close(code=4401, reason="access token required")
-        return False
-    return True
+class AccessMiddleware:
+    """Pure ASGI middleware: the policy first, then the app (routes, docs, websockets)."""
+
+    def __init__(self, app: ASGIApp, policy: AccessPolicy) -> None:
+        self.app = app
+        self.policy = policy
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        decision = self.policy.decide(incoming_from_asgi(scope))
+        if isinstance(decision, Reply):
+            if scope["type"] == "http":
+                await _send_http(send, decision)
+            else:
+                await _refuse_websocket(scope, send, decision)
+            return
+        if scope["type"] == "http" and decision.cors_headers:
+            send = _with_headers(send, decision)
+        await self.app(scope, receive, send)
+
+
+def incoming_from_asgi(scope: Scope) -> Incoming:
+    """The policy's view of an ASGI ``http``/``websocket`` scope."""
+    headers: dict[str, str] = {}
+    for raw_name, raw_value in scope.get("headers", []):
+        name = raw_name.decode("latin-1").lower()
+        value = raw_value.decode("latin-1")
+        sep = "; " if name == "cookie" else ", "
+        headers[name] = headers[name] + sep + value if name in headers else value
+    server = scope.get("server") or ("", 0)
+    raw_path = scope.get("raw_path")
+    path = raw_path.decode("latin-1") if isinstance(raw_path, bytes) else str(scope.get("path", "/"))
+    length = headers.get("content-length", "0").strip()
+    has_body = "transfer-encoding" in headers or (length not in ("", "0"))
+    websocket = scope["type"] == "websocket"
+    return Incoming(
+        method="GET" if websocket else str(scope.get("method", "GET")).upper(),
+        path=path,
+        query=bytes(scope.get("query_string", b"")).decode("latin-1"),
+        headers=headers,
+        websocket=websocket,
+        local_host=str(server[0]),
+        local_port=int(server[1] or 0),
+        has_body=has_body,
+    )
+
+
+def _encoded(reply: Reply) -> tuple[bytes, list[tuple[bytes, bytes]]]:
+    body, ctype = reply.payload()
+    headers = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in reply.headers]
+    if body or reply.status not in (204, 303):
+        headers.append((b"content-type", ctype.encode("latin-1")))
+    headers.append((b"content-length", str(len(body)).encode()))
+    return body, headers
+
+
+async def _send_http(send: Send, reply: Reply) -> None:
+    body, headers = _encoded(reply)
+    await send({"type": "http.response.start", "status": reply.status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+async def _refuse_websocket(scope: Scope, send: Send, reply: Reply) -> None:
+    # An HTTP answer during the handshake (the socket is never accepted); servers without the
+    # websocket.http.response extension answer a pre-accept close with 403.
+    if "websocket.http.response" in scope.get("extensions", {}):
+        body, headers = _encoded(reply)
+        await send({"type": "websocket.http.response.start", "status": reply.status, "headers": headers})
+        await send({"type": "websocket.http.response.body", "body": body})
+        return
+    await send({"type": "websocket.close", "code": 1008, "reason": reply.reason[:120]})
+
+
+def _with_headers(send: Send, decision: Allow) -> Send:
+    extra = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in decision.cors_headers]
+
+    async def wrapped(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            message = dict(message)
+            message["headers"] = [*message.get("headers", []), *extra]
+        await send(message)
+
+    return wrapped
+
+
+def install(app: Any, policy: AccessPolicy) -> None:
+    """Put the access middleware in front of every route of ``app`` (a FastAPI app)."""
+    app.state.access = policy
+    app.add_middleware(AccessMiddleware, policy=policy)

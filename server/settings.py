@@ -39,6 +39,10 @@ class Settings:
     loop_hz: float = 100.0
     token_file: str | None = None
     arena_half_size_m: float = 10.0
+    #: The longest planned duration a run may have (s); longer plans are refused.
+    max_run_duration_s: float = 300.0
+    #: The most samples one plan may have (``/api/plan`` and every run); refused before sampling.
+    max_plan_samples: int = 200_000
     jog_max_speed_m_s: float = 0.5
     jog_max_speed_deg_s: float = 60.0
     seed: int = 0
@@ -51,6 +55,9 @@ class Settings:
     camera_device: str | None = None
     camera_replay: str | None = None
     layout: str | None = None
+    #: Extra names the console answers to (Host and Origin), beside the bound address and
+    #: loopback: e.g. the machine's DNS name. TOML list, or a comma list in env/flags.
+    allowed_hosts: tuple[str, ...] = ()
 
     def validated(self) -> Settings:
         s = replace(self, robot=_enum("robot", self.robot, RobotKind))
@@ -83,6 +90,11 @@ class Settings:
             v = getattr(s, name)
             if not (isinstance(v, int | float) and 0 < v < 1e4):
                 raise SettingsError(f"{name} = {v!r}: must be > 0 and < 10000")
+        if not (isinstance(s.max_run_duration_s, int | float) and 1.0 <= s.max_run_duration_s <= 86400.0):
+            raise SettingsError(f"max_run_duration_s = {s.max_run_duration_s!r}: must be within [1, 86400] s")
+        mps = s.max_plan_samples
+        if isinstance(mps, bool) or not isinstance(mps, int) or not 1000 <= mps <= 20_000_000:
+            raise SettingsError(f"max_plan_samples = {mps!r}: must be an integer within [1000, 20000000]")
         if s.control not in ("process", "thread"):
             raise SettingsError(f"control = {s.control!r}: must be 'process' or 'thread'")
         if s.pose not in ("auto", "camera", "none"):
@@ -96,6 +108,7 @@ class Settings:
                 )
         if not s.db:
             raise SettingsError("db = '': must be a file path")
+        s = replace(s, allowed_hosts=tuple(_host_name(h) for h in s.allowed_hosts))
         return s
 
     @property
@@ -107,6 +120,29 @@ class Settings:
     @property
     def token_path(self) -> Path:
         return Path(self.token_file) if self.token_file else Path(self.db).with_suffix(".token")
+
+
+_HOST_CHARS = frozenset("abcdefghijklmnopqrstuvwxyz0123456789-.:")
+
+
+def _host_name(raw: object) -> str:
+    """An ``allowed_hosts`` entry: a DNS name or an IP address, no scheme, port or path."""
+    name = str(raw).strip().lower().rstrip(".")
+    if name.startswith("[") and name.endswith("]"):
+        name = name[1:-1]
+    if not name or len(name) > 253 or not set(name) <= _HOST_CHARS or (":" in name and not _is_ip(name)):
+        raise SettingsError(
+            f"allowed_hosts: {raw!r}: must be a host name or IP address (no scheme, port or path)"
+        )
+    return name
+
+
+def _is_ip(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _port(name: str, v: int) -> None:
@@ -135,6 +171,11 @@ def _coerce(name: str, raw: object) -> object:
         raise SettingsError(f"{name} = {raw!r}: must be true or false")
     if isinstance(default, StrEnum):
         return str(raw)
+    if isinstance(default, tuple):
+        items = raw.split(",") if isinstance(raw, str) else raw
+        if not isinstance(items, list | tuple) or not all(isinstance(i, str) for i in items):
+            raise SettingsError(f"{name} = {raw!r}: must be a list of strings (a comma list in env/flags)")
+        return tuple(i.strip() for i in items if i.strip())
     try:
         if kind is int:
             if isinstance(raw, (float, bool)):

@@ -1,11 +1,13 @@
 """Websockets: ``/api/telemetry`` (status at 30 Hz, orjson) and ``/api/jog`` (teleop input).
 
-Both check ``Origin`` (CORS does not cover websockets) and, off loopback, the access token.
+Host, Origin and (off loopback) the access token are checked before the handshake by the
+access middleware (``server/security.py``), as for every route.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 
@@ -13,7 +15,6 @@ import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from server.api import status_dict
-from server.security import ws_allowed
 from server.service import ConsoleService
 from web.service import ServiceError
 
@@ -28,8 +29,6 @@ def _svc(ws: WebSocket) -> ConsoleService:
 
 @ws_router.websocket("/api/telemetry")
 async def telemetry(ws: WebSocket) -> None:
-    if not await ws_allowed(ws):
-        return
     await ws.accept()
     svc = _svc(ws)
     period = 1.0 / TELEMETRY_HZ
@@ -45,43 +44,92 @@ async def telemetry(ws: WebSocket) -> None:
 
 
 def _client_for(ws: WebSocket, svc: ConsoleService) -> str | None:
-    client = ws.query_params.get("client", "api")
-    key = ws.query_params.get("key")
-    # A page client must prove it is that client: the key is bound to it by the server.
-    if client.startswith("viser-") and (key is None or not svc.check_client_key(client, key)):
-        return None
-    if len(client) > 64:
-        return None
-    return client
+    """The session secret from ``?lease=`` or header ``X-Control-Lease``, if the server
+    issued it (``POST /api/control`` or a page session); None otherwise."""
+    lease = ws.query_params.get("lease") or ws.headers.get("x-control-lease")
+    return lease if lease and svc.has_session(lease) else None
 
 
 @ws_router.websocket("/api/jog")
 async def jog(ws: WebSocket) -> None:
-    """Messages ``{"vx","vy","wz"}`` each in [-1, 1] (scaled by the jog limits). Silence for
-    250 ms ramps the robot to zero (in the control loop); closing the socket does too."""
-    if not await ws_allowed(ws):
-        return
+    """Text messages ``{"vx","vy","wz"}`` each in [-1, 1] (scaled by the jog limits). 250 ms
+    after the last message was received (or when the socket closes) the control loop stops the
+    robot as hard as an e-stop does, whatever the message rate; see ``_jog_messages``."""
     svc = _svc(ws)
     client = _client_for(ws, svc)
     if client is None:
-        await ws.close(code=4403, reason="bad client key")
+        await ws.close(code=4403, reason="unknown lease: get one with POST /api/control")
         return
     await ws.accept()
     try:
-        while True:
-            raw = await ws.receive_text()
-            try:
-                msg = orjson.loads(raw)
-                vals = [msg.get(k, 0.0) for k in ("vx", "vy", "wz")] if isinstance(msg, dict) else None
-                if vals is None or not all(
-                    isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in vals
-                ):
-                    raise ValueError("expected {'vx','vy','wz'} numbers in [-1, 1]")
-                svc.jog(float(vals[0]), float(vals[1]), float(vals[2]), client)
-                await ws.send_text('{"ok":true}')
-            except (ValueError, orjson.JSONDecodeError, ServiceError) as exc:
-                await ws.send_text(orjson.dumps({"ok": False, "error": str(exc)}).decode())
+        await _jog_messages(ws, svc, client)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
         svc.jog_release(client)
+
+
+def _parse_jog(raw: str) -> tuple[float, float, float]:
+    """``(vx, vy, wz)`` of one jog message; ValueError naming the rule otherwise."""
+    msg = orjson.loads(raw)
+    vals = [msg.get(k, 0.0) for k in ("vx", "vy", "wz")] if isinstance(msg, dict) else None
+    if vals is None or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in vals
+    ):
+        raise ValueError("expected {'vx','vy','wz'} numbers in [-1, 1]")
+    return float(vals[0]), float(vals[1]), float(vals[2])
+
+
+async def _jog_messages(ws: WebSocket, svc: ConsoleService, client: str) -> None:
+    """Receive jog input until the socket closes; forward only the newest message.
+
+    Each message is stamped with ``time.monotonic()`` as it is received and the control loop's
+    dead-man counts from that stamp. Receiving goes on while a forward is in flight (it runs in
+    a worker thread), so a backlog is drained and coalesced rather than applied late: an invalid
+    message is answered at once, a valid one when it is forwarded; one superseded before it was
+    forwarded gets no answer. A binary frame closes the socket with 1003 (unsupported data).
+    """
+    newest: list[tuple[float, float, float, float]] = []
+    ready = asyncio.Event()
+    closing = False
+
+    async def forward() -> None:
+        while True:
+            await ready.wait()
+            ready.clear()
+            if closing or not newest:
+                return
+            vx, vy, wz, stamp = newest.pop()
+            try:
+                await asyncio.to_thread(svc.jog, vx, vy, wz, client, received_s=stamp)
+                reply = '{"ok":true}'
+            except ServiceError as exc:
+                reply = orjson.dumps({"ok": False, "error": str(exc)}).decode()
+            await ws.send_text(reply)
+
+    task = asyncio.create_task(forward())
+    try:
+        while not task.done():
+            msg = await ws.receive()
+            stamp = time.monotonic()
+            if msg["type"] == "websocket.disconnect":
+                return
+            text = msg.get("text")
+            if text is None:
+                await ws.close(code=1003, reason="jog messages are JSON text")
+                return
+            try:
+                vals = _parse_jog(text)
+            except ValueError as exc:
+                await ws.send_text(orjson.dumps({"ok": False, "error": str(exc)}).decode())
+                continue
+            newest[:] = [(*vals, stamp)]
+            ready.set()
+        task.result()  # the forwarder stopped on an error (the socket went away): raise it
+    finally:
+        # Let a forward in flight finish before the caller releases the jog, so a late input
+        # cannot land after the release.
+        closing = True
+        ready.set()
+        with contextlib.suppress(Exception):
+            await task

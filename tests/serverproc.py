@@ -14,6 +14,8 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parent.parent
+#: The header that carries the server-issued control lease.
+LEASE = "X-Control-Lease"
 
 
 def free_port() -> int:
@@ -31,9 +33,22 @@ class ServerProc:
     db: Path
     log: Path
 
-    def client(self, **kw: object) -> httpx.Client:
+    def client(self, *, lease: bool = False, name: str | None = None, **kw: object) -> httpx.Client:
+        """An HTTP client of the server. ``lease=True``: it first takes the control lease
+        (``POST /api/control`` with takeover, named ``name``) and sends header
+        ``X-Control-Lease`` with every request; the secret is ``client.headers[LEASE]``."""
         kw.setdefault("timeout", 10.0)
-        return httpx.Client(base_url=self.base, **kw)  # type: ignore[arg-type]
+        c = httpx.Client(base_url=self.base, **kw)  # type: ignore[arg-type]
+        if lease:
+            body: dict[str, object] = {"takeover": True}
+            if name is not None:
+                body["name"] = name
+            r = c.post("/api/control", json=body)
+            if r.status_code != 200:
+                c.close()
+                raise RuntimeError(f"POST /api/control: {r.status_code} {r.text}")
+            c.headers[LEASE] = r.json()["lease"]
+        return c
 
     def stop(self) -> int:
         if self.proc.poll() is None:
@@ -51,6 +66,16 @@ class ServerProc:
 
     def output(self) -> str:
         return self.log.read_text(errors="replace")
+
+    @property
+    def token(self) -> str | None:
+        """The access token (off loopback; the file next to the database), else None."""
+        return _read_token(self.db)
+
+
+def _read_token(db: Path) -> str | None:
+    path = db.with_suffix(".token")
+    return path.read_text().strip() if path.exists() else None
 
 
 def start_server(
@@ -90,7 +115,10 @@ def start_server(
         if proc.poll() is not None:
             raise RuntimeError(f"server exited with {proc.returncode}: {log.read_text()}")
         try:
-            r = httpx.get(base + "/api/status", timeout=1.0)
+            # Off loopback every request needs the token (written at start next to the DB).
+            token = _read_token(db)
+            auth = {"Authorization": f"Bearer {token}"} if token else {}
+            r = httpx.get(base + "/api/status", timeout=1.0, headers=auth)
             if r.status_code == 200 and r.json()["link"] == "connected":
                 return ServerProc(proc, base, http_port, viser_port, db, log)
         except httpx.HTTPError:

@@ -27,6 +27,12 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--viser-port", type=int, help="3D page port (default 8080)")
     p.add_argument("--no-viser", action="store_true", help="API only, no 3D page")
     p.add_argument(
+        "--allow-host",
+        action="append",
+        metavar="NAME",
+        help="another name the console answers to (Host/Origin), e.g. its DNS name; repeatable",
+    )
+    p.add_argument(
         "--pose",
         choices=["auto", "camera", "none"],
         help="measured pose: auto (simulated camera in sim), camera (OpenCV ArUco), none",
@@ -80,9 +86,20 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.no_viser:
         flags["viser"] = False
+    if args.allow_host:
+        flags["allowed_hosts"] = list(args.allow_host)
     try:
         settings = load_settings(flags, config=args.config)
     except SettingsError as exc:
+        raise UsageError(str(exc)) from None
+    from server.storage import StorageError
+    from server.storage.lock import acquire
+
+    try:
+        # One console per database, decided before anything touches the db, a file or a port;
+        # held until this process exits (the kernel drops it then, even on SIGKILL).
+        db_lock = acquire(settings.db)
+    except StorageError as exc:
         raise UsageError(str(exc)) from None
     import uvicorn
 
@@ -97,4 +114,6 @@ def run(args: argparse.Namespace) -> int:
         server.run()
     except KeyboardInterrupt:
         pass  # Ctrl-C is the normal way to stop the console
+    finally:
+        db_lock.release()
     return 0 if server.started else 2

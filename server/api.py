@@ -1,5 +1,6 @@
 """HTTP routes of the console (OpenAPI at /docs). State-changing routes need the control lease
-(header ``X-Client-Id`` names the client, default ``api``); e-stop never does."""
+(header ``X-Control-Lease``, issued by ``POST /api/control``, see ``server.api_control``);
+e-stop never does."""
 
 from __future__ import annotations
 
@@ -7,22 +8,23 @@ import math
 from typing import Annotated, Any
 
 import orjson
-from fastapi import APIRouter, Header, HTTPException, Query, Request, Response
+from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.responses import PlainTextResponse
 
 from planner.errors import InvalidParameter
 from planner.params import MotionParams
 from planner.plan import WaypointMode
 from planner.waypoints import Waypoint
-from server.api_models import ParamSetIn, ParamsIn, PathIn, PlanRequest, RunRequest, TakeControl, WaypointIn
+from server.api_control import LEASE_RESPONSES, Lease, LeaseHeader, caller, control_router
+from server.api_models import ParamSetIn, ParamsIn, PathIn, PlanRequest, RunRequest, WaypointIn
 from server.export import columns_dict, run_csv, run_mcap
 from server.plan_json import plan_summary
 from server.service import ConsoleService
+from server.service_runs import FieldRejected
 from server.storage import NotFound, StorageError
-from web.service import Busy, NotOwner, Rejected, ServiceError
+from web.service import Busy, NotOwner, Rejected, ServiceError, UnknownLease
 
 router = APIRouter(prefix="/api")
-ClientId = Annotated[str, Header(alias="X-Client-Id", max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")]
 
 
 def _svc(request: Request) -> ConsoleService:
@@ -44,12 +46,14 @@ def _field_error(field: str, msg: str, status: int = 422) -> HTTPException:
 
 
 def service_errors(exc: Exception) -> HTTPException:
+    if isinstance(exc, UnknownLease):
+        return HTTPException(403, detail=str(exc))
     if isinstance(exc, NotOwner):
         return HTTPException(409, detail=str(exc))
     if isinstance(exc, Busy):
         return HTTPException(409, detail=str(exc))
     if isinstance(exc, Rejected | InvalidParameter):
-        if isinstance(exc, InvalidParameter):
+        if isinstance(exc, InvalidParameter | FieldRejected):
             return _field_error(exc.field, str(exc))
         return HTTPException(422, detail=str(exc))
     if isinstance(exc, NotFound):
@@ -95,6 +99,7 @@ def status_dict(svc: ConsoleService) -> dict[str, Any]:
             "planned_pose": _pose(st.run.planned_pose),
         },
         "owner": st.owner,
+        "owner_since_s": st.owner_since_s,
         "link_stats": {
             "rtt_ms": st.rtt_ms,
             "crc_errors": st.crc_errors,
@@ -112,7 +117,16 @@ def get_status(request: Request) -> dict[str, Any]:
     return status_dict(_svc(request))
 
 
-@router.post("/plan")
+#: 422s of a plan beyond what this console's robot may do (``detail[0].loc`` names the field).
+PLAN_REFUSALS: dict[int | str, dict[str, Any]] = {
+    422: {"description": "a waypoint (loc body.waypoints.i) or a sample of the path (body.waypoints) "
+          "outside the arena less the robot's radius, a plan longer than max_run_duration_s "
+          "(body.duration_s) or one needing more than max_plan_samples samples (body.dt_s); "
+          "or a malformed body"},
+}  # fmt: skip
+
+
+@router.post("/plan", responses=PLAN_REFUSALS)
 def post_plan(body: PlanRequest, request: Request) -> Response:
     """Plan waypoints; returns the segment table of ``omniball plan --json`` plus sampled arrays."""
     svc = _svc(request)
@@ -157,8 +171,8 @@ def list_paths(request: Request) -> list[dict[str, Any]]:
     return [_path_out(p) for p in _svc(request).db.list_paths()]
 
 
-@router.post("/paths", status_code=201)
-def create_path(body: PathIn, request: Request, client: ClientId = "api") -> dict[str, Any]:
+@router.post("/paths", status_code=201, responses=LEASE_RESPONSES)
+def create_path(body: PathIn, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
     try:
         info = svc.save_path(body.name, _waypoints(body.waypoints), client)
@@ -175,8 +189,8 @@ def get_path(path_id: int, request: Request) -> dict[str, Any]:
         raise HTTPException(404, detail=str(exc)) from None
 
 
-@router.put("/paths/{path_id}")
-def put_path(path_id: int, body: PathIn, request: Request, client: ClientId = "api") -> dict[str, Any]:
+@router.put("/paths/{path_id}", responses=LEASE_RESPONSES)
+def put_path(path_id: int, body: PathIn, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
     try:
         svc.db.get_path(path_id)
@@ -188,8 +202,8 @@ def put_path(path_id: int, body: PathIn, request: Request, client: ClientId = "a
         raise service_errors(exc) from None
 
 
-@router.delete("/paths/{path_id}", status_code=204)
-def delete_path(path_id: int, request: Request, client: ClientId = "api") -> Response:
+@router.delete("/paths/{path_id}", status_code=204, responses=LEASE_RESPONSES)
+def delete_path(path_id: int, request: Request, client: Lease) -> Response:
     svc = _svc(request)
     try:
         svc._require_owner(client)
@@ -224,8 +238,8 @@ def list_params(request: Request) -> list[dict[str, Any]]:
     return [_ps_out(p) for p in _svc(request).db.list_param_sets()]
 
 
-@router.post("/params", status_code=201)
-def create_params(body: ParamSetIn, request: Request, client: ClientId = "api") -> dict[str, Any]:
+@router.post("/params", status_code=201, responses=LEASE_RESPONSES)
+def create_params(body: ParamSetIn, request: Request, client: Lease) -> dict[str, Any]:
     """Store a new immutable version (never an overwrite); optionally activate it."""
     svc = _svc(request)
     params = _params(body.params)
@@ -238,8 +252,8 @@ def create_params(body: ParamSetIn, request: Request, client: ClientId = "api") 
         raise service_errors(exc) from None
 
 
-@router.post("/params/{param_set_id}/activate")
-def activate_params(param_set_id: int, request: Request, client: ClientId = "api") -> dict[str, Any]:
+@router.post("/params/{param_set_id}/activate", responses=LEASE_RESPONSES)
+def activate_params(param_set_id: int, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
     try:
         svc.db.get_param_set(param_set_id)
@@ -270,8 +284,8 @@ def _run_out(r: Any) -> dict[str, Any]:
     }
 
 
-@router.post("/runs", status_code=201)
-def create_run(body: RunRequest, request: Request, client: ClientId = "api") -> dict[str, Any]:
+@router.post("/runs", status_code=201, responses={**LEASE_RESPONSES, **PLAN_REFUSALS})
+def create_run(body: RunRequest, request: Request, client: Lease) -> dict[str, Any]:
     """Start a run from ``waypoints`` or a stored ``path_id``, open loop (the paper's way) or
     ``closed_loop`` on the measured pose; 409 while another is running."""
     if (body.waypoints is None) == (body.path_id is None):
@@ -321,8 +335,8 @@ def get_samples(run_id: int, request: Request) -> Response:
     return Response(orjson.dumps(columns_dict(table)), media_type="application/json")
 
 
-@router.post("/runs/{run_id}/abort")
-def abort_run(run_id: int, request: Request, client: ClientId = "api") -> dict[str, Any]:
+@router.post("/runs/{run_id}/abort", responses=LEASE_RESPONSES)
+def abort_run(run_id: int, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
     try:
         svc.db.get_run(run_id)
@@ -360,33 +374,20 @@ def export_run(
 
 
 @router.post("/estop")
-def estop(request: Request, client: ClientId = "api") -> dict[str, Any]:
-    """Zero duty and latched ESTOP to the controller; allowed for every client."""
-    _svc(request).estop(client)
+def estop(request: Request, lease: LeaseHeader = None) -> dict[str, Any]:
+    """Zero duty and latched ESTOP to the controller; allowed for every client, with or
+    without a lease (header ``X-Control-Lease`` only names who pressed it in the log)."""
+    _svc(request).estop(caller(request, lease))
     return {"estopped": True}
 
 
-@router.post("/estop/clear")
-def estop_clear(request: Request, client: ClientId = "api") -> dict[str, Any]:
+@router.post("/estop/clear", responses=LEASE_RESPONSES)
+def estop_clear(request: Request, client: Lease) -> dict[str, Any]:
     try:
         _svc(request).clear_estop(client)
     except ServiceError as exc:
         raise service_errors(exc) from None
     return {"estopped": False}
-
-
-@router.post("/control")
-def take_control(body: TakeControl, request: Request, client: ClientId = "api") -> dict[str, Any]:
-    """Acquire the control lease; with ``takeover`` take it from another client (logged)."""
-    svc = _svc(request)
-    if body.takeover:
-        svc.take_control(client)
-    else:
-        try:
-            svc._require_owner(client)
-        except ServiceError as exc:
-            raise service_errors(exc) from None
-    return {"owner": svc.owner()}
 
 
 @router.get("/events")
@@ -395,3 +396,6 @@ def list_events(request: Request, limit: Annotated[int, Query(ge=1, le=10000)] =
         {"id": e.id, "t": e.t, "kind": e.kind.value, "run_id": e.run_id, "detail": e.detail}
         for e in _svc(request).db.list_events(limit=limit)
     ]
+
+
+router.include_router(control_router)

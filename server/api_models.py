@@ -69,4 +69,8 @@ class ParamSetIn(_Strict):
 
 
 class TakeControl(_Strict):
+    """``takeover``: take control from its holder (the API's confirmation); ``name``: how
+    status and the event log show this client (default: its User-Agent)."""
+
     takeover: bool = False
+    name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9 ._/()+:,@-]+$")] | None = None

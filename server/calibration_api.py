@@ -13,7 +13,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, HTTPException, Request
 
 from planner.errors import InvalidParameter
-from server.api import ClientId
+from server.api import service_errors
+from server.api_control import LEASE_RESPONSES, Lease
 from server.calibration_jobs import CalibrationJob, CalibrationJobs, CalibrationRefused
 from server.service import ConsoleService
 from web.service import ServiceError
@@ -31,7 +32,7 @@ def _owner(request: Request, client: str) -> ConsoleService:
     try:
         svc._require_owner(client)
     except ServiceError as exc:
-        raise HTTPException(409, detail=str(exc)) from None
+        raise service_errors(exc) from None
     return svc
 
 
@@ -42,11 +43,11 @@ def _get(request: Request, job_id: int) -> CalibrationJob:
     return job
 
 
-@calibration_router.post("", status_code=202)
+@calibration_router.post("", status_code=202, responses=LEASE_RESPONSES)
 def start_calibration(
     request: Request,
+    client: Lease,
     body: Annotated[dict[str, Any], Body()] = {},  # noqa: B006 - FastAPI copies it
-    client: ClientId = "api",
 ) -> dict[str, Any]:
     """Start the loop. Body keys (all optional): ``executor`` (``virtual`` | ``live``),
     ``experiments``, ``repeat``, ``probe_repeat``, ``max_iterations``, ``threshold_cm``,
@@ -65,18 +66,16 @@ def get_calibration(job_id: int, request: Request) -> dict[str, Any]:
     return _get(request, job_id).to_json()
 
 
-@calibration_router.post("/{job_id}/cancel")
-def cancel_calibration(job_id: int, request: Request, client: ClientId = "api") -> dict[str, Any]:
+@calibration_router.post("/{job_id}/cancel", responses=LEASE_RESPONSES)
+def cancel_calibration(job_id: int, request: Request, client: Lease) -> dict[str, Any]:
     _owner(request, client)
     job = _get(request, job_id)
     job.cancel.set()
     return job.to_json()
 
 
-@calibration_router.post("/{job_id}/{decision}")
-def decide_calibration(
-    job_id: int, decision: str, request: Request, client: ClientId = "api"
-) -> dict[str, Any]:
+@calibration_router.post("/{job_id}/{decision}", responses=LEASE_RESPONSES)
+def decide_calibration(job_id: int, decision: str, request: Request, client: Lease) -> dict[str, Any]:
     """``accept`` activates the new parameter set; ``reject`` leaves it inactive."""
     if decision not in ("accept", "reject"):
         raise HTTPException(404, detail=f"unknown action {decision!r}: accept or reject")

@@ -43,9 +43,10 @@ class ServerProc:
             body: dict[str, object] = {"takeover": True}
             if name is not None:
                 body["name"] = name
-            r = c.post("/api/control", json=body)
+            # A client cannot be used before its ``with`` opens it: take the lease with another.
+            with httpx.Client(base_url=self.base, **kw) as first:  # type: ignore[arg-type]
+                r = first.post("/api/control", json=body)
             if r.status_code != 200:
-                c.close()
                 raise RuntimeError(f"POST /api/control: {r.status_code} {r.text}")
             c.headers[LEASE] = r.json()["lease"]
         return c

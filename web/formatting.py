@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from planner.params import MotionParams
 from planner.plan import DofSegment, Plan
 from planner.profile import ProfileCase
-from web.service import ConsoleStatus, ParamSetInfo, RunSummary
+from web.service import ConsoleStatus, OwnerInfo, ParamSetInfo, RunSummary, Takeover
 
 _CASE_TEXT = {
     ProfileCase.TRAPEZOID: "I",
@@ -72,14 +72,36 @@ def _fmt_opt(value: float | None, fmt: str, unit: str) -> str:
     return "–" if value is None else f"{value:{fmt}} {unit}"
 
 
-def status_md(status: ConsoleStatus, me: str) -> str:
-    """The status block shown above the tabs: link health, controller, mode, owner."""
+def clock_hms(t_s: float) -> str:
+    """UNIX time ``t_s`` (s) as local wall-clock ``HH:MM:SS``."""
+    return time.strftime("%H:%M:%S", time.localtime(t_s))
+
+
+def _code(text: str) -> str:
+    # A client-supplied name is shown verbatim, never as markdown.
+    return "`" + text.replace("`", "'") + "`"
+
+
+def holder_text(owner: OwnerInfo) -> str:
+    """``browser 2 (127.0.0.1) holds control since 10:31:02``."""
+    return f"{owner.client.label} holds control since {clock_hms(owner.since_s)}"
+
+
+def taken_text(taken: Takeover) -> str:
+    """``Control taken by API client curl/8.5 (127.0.0.1) at 10:31:02``."""
+    return f"Control taken by {taken.by.label} at {clock_hms(taken.at_s)}"
+
+
+def status_md(status: ConsoleStatus, mine: bool, taken: Takeover | None = None) -> str:
+    """The status block shown above the tabs: link health, controller, mode, owner. ``mine``:
+    this page holds control; ``taken``: the takeover that took it from this page."""
+    since = f" since {clock_hms(status.owner_since_s)}" if status.owner_since_s is not None else ""
     if status.owner is None:
         owner = "nobody (take control to operate)"
-    elif status.owner == me:
-        owner = "**you**"
+    elif mine:
+        owner = f"**you**{since}"
     else:
-        owner = f"`{status.owner}` (read-only here)"
+        owner = f"{_code(status.owner)}{since} (read-only here)"
     estop = " — **E-STOPPED**" if status.estopped else ""
     pose = "–"
     if status.pose is not None:
@@ -91,6 +113,8 @@ def status_md(status: ConsoleStatus, me: str) -> str:
         f"**Controller** {status.controller or '–'} · **mode** {status.mode}{estop}",
         f"**Pose** {pose} · **owner** {owner}",
     ]
+    if taken is not None and not mine:
+        lines.append(f"**Control taken by {_code(taken.by.label)} at {clock_hms(taken.at_s)}**")
     if status.message:
         lines.append(f"_{status.message}_")
     return "  \n".join(lines)

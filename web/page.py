@@ -10,6 +10,7 @@ it also replans the preview (throttled) and refreshes the GUI text at ~5 Hz.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import threading
@@ -21,8 +22,17 @@ import viser
 
 from planner.plan import WaypointMode
 from web.editing import PRESETS, EditRefused, WaypointList, ground_hit, nearest_waypoint, yaw_from_wxyz
+from web.panels_events import SafetyFeed
 from web.scene import SceneView
-from web.service import ConsoleStatus, PathInfo, RobotService, RunSummary, ServiceError
+from web.service import (
+    ClientInfo,
+    ClientKind,
+    ConsoleStatus,
+    PathInfo,
+    RobotService,
+    RunSummary,
+    ServiceError,
+)
 from web.session import ClientSession
 from web.shared_path import KEEP, Keep, PathSnapshot, PlanResult, SharedPath
 
@@ -43,9 +53,15 @@ GEOMETRY_CHECK_TICKS = 30
 TRACE_RESEND_S = 0.25
 
 
-def client_key(client_id: int) -> str:
-    """The opaque key the service knows this browser by."""
-    return f"viser-{client_id}"
+def remote_address(client: viser.ClientHandle) -> str | None:
+    """The browser's IP address from viser's websocket connection (private in viser 1.1.1;
+    None if it is not exposed, e.g. behind a proxy that hides it)."""
+    try:
+        conns = client._viser_server._websock_server._live_connections
+        addr = conns[client.client_id].remote_address
+    except (AttributeError, KeyError, TypeError):
+        return None
+    return str(addr[0]) if isinstance(addr, tuple) and addr else None
 
 
 class ConsolePage:
@@ -66,9 +82,12 @@ class ConsolePage:
         self._trace: list[tuple[float, float]] = []
         self._trace_sent = 0.0
         self._last_run_id: int | None = None
-        self._owner: str | None = None
+        self._owner: tuple[str | None, float | None] = (None, None)
+        self._browsers = itertools.count(1)
         self._geometry_name = ""
         self._camera_image: viser.GuiImageHandle | None = None
+        #: The fault and the event log, polled once for every session.
+        self.safety = SafetyFeed(service)
 
     # ----- lifecycle
     @property
@@ -96,7 +115,7 @@ class ConsolePage:
         self._scene = SceneView(server.scene, geometry, self.path.half_size_m)
         status = self._status()
         self._last_run_id = status.last_run_id if status else None
-        self._owner = status.owner if status else None
+        self._owner = (status.owner, status.owner_since_s) if status else (None, None)
         server.scene.on_click()(self._on_ground_click)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -111,7 +130,10 @@ class ConsolePage:
             self._server.stop()
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        session = ClientSession(self, client, client_key(client.client_id))
+        # Each tab gets its own server-issued lease secret; it is never shown, only sent to
+        # this browser inside its jog socket and pad URLs.
+        info = ClientInfo(f"browser {next(self._browsers)}", ClientKind.PAGE, remote_address(client))
+        session = ClientSession(self, client, self.service.open_session(info))
         session.build(self.path.snapshot(), self.path.plan_result())
         with self._lock:
             self._sessions[client.client_id] = session
@@ -119,12 +141,12 @@ class ConsolePage:
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             session = self._sessions.pop(client.client_id, None)
-        # A reload is a new client key, so a closed tab's lease can never be used again.
+        # A reload is a new session, so a closed tab's lease secret is refused from now on.
         if session is not None:
             try:
-                self.service.release_control(session.key)
+                self.service.close_session(session.key)
             except ServiceError as exc:
-                log.warning("release_control(%s): %s", session.key, exc)
+                log.warning("close_session: %s", exc)
 
     def sessions(self) -> list[ClientSession]:
         with self._lock:
@@ -137,7 +159,7 @@ class ConsolePage:
             try:
                 self.service.renew_control(s.key)
             except ServiceError as exc:
-                log.warning("lease renewal for %s: %s", s.key, exc)
+                log.warning("lease renewal: %s", exc)
 
     # ----- shared path (owner only) → scene + every session
     def require_owner(self, key: str) -> None:
@@ -319,8 +341,8 @@ class ConsolePage:
             self._renew_leases()
         if tick % GEOMETRY_CHECK_TICKS == 0 and self.service.geometry().name != self._geometry_name:
             self.geometry_changed()
-        if status.owner != self._owner:
-            self._owner = status.owner
+        if (status.owner, status.owner_since_s) != self._owner:
+            self._owner = (status.owner, status.owner_since_s)
             for s in self.sessions():
                 s.apply_ownership()
         if status.last_run_id != self._last_run_id:
@@ -328,6 +350,7 @@ class ConsolePage:
             self._run_finished(status.last_run_id)
         for s in self.sessions():
             s.show_status(status)
+        self.safety.tick(self.sessions())
 
     def _show_camera(self) -> None:
         """The newest overhead-camera frame with detections (only when a camera is in use)."""

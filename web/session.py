@@ -8,6 +8,7 @@ the control lease. The e-stop works for everyone.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
@@ -16,9 +17,9 @@ import viser
 
 from planner.errors import PlannerError
 from web.editing import EditRefused
-from web.formatting import progress_text, status_md
+from web.formatting import holder_text, progress_text, status_md, taken_text
 from web.gui_util import set_value
-from web.service import ConsoleStatus, RunSummary, ServiceError
+from web.service import ConsoleStatus, OwnerInfo, RunSummary, ServiceError, Takeover
 
 if TYPE_CHECKING:
     from web.page import ConsolePage
@@ -52,6 +53,9 @@ class ClientSession:
         self.gui = client.gui
         self.key = key
         self.is_owner = False
+        #: The takeover that took control from this page (shown until it holds control again).
+        self.taken: Takeover | None = None
+        self._taken_lock = threading.Lock()
         self._owner_only: list[_Disableable] = []
         self._last_status_md = ""
         self._status_sent = -float("inf")
@@ -154,8 +158,34 @@ class ClientSession:
 
     # ----- control lease
     def _take(self) -> None:
+        """Take control; when another client holds it, ask first (a modal)."""
+        holder = self.service.owner()
+        if holder is None or self.service.is_owner(self.key):
+            self._take_now()
+        else:
+            self._confirm_takeover(holder)
+
+    def _take_now(self) -> None:
         self.service.take_control(self.key)
         self.page_ownership_changed()
+
+    def _confirm_takeover(self, holder: OwnerInfo) -> None:
+        with self.gui.add_modal("Take control?") as modal:
+            self.gui.add_markdown(f"{holder_text(holder)}. Take over?")
+            yes = self.gui.add_button("Take over", color="red", icon=viser.Icon.STEERING_WHEEL)
+            no = self.gui.add_button("Cancel", color="gray")
+
+        def take_over() -> None:
+            modal.close()
+            now = self.service.owner()
+            # Someone else took control while the dialog was open: ask again about them.
+            if now is not None and now != holder and not self.service.is_owner(self.key):
+                self._confirm_takeover(now)
+            else:
+                self._take_now()
+
+        self.on_click(yes, take_over, "Take control failed")
+        no.on_click(lambda _ev: modal.close())
 
     def _release(self) -> None:
         self.service.release_control(self.key)
@@ -172,6 +202,7 @@ class ClientSession:
         except ServiceError:
             owner = False
         self.is_owner = owner
+        self._notice_takeover(owner)
         with self.client.atomic():
             for h in self._owner_only:
                 h.disabled = not owner
@@ -179,9 +210,27 @@ class ClientSession:
             self.release.visible = owner
             self.jog.set_enabled(owner)
 
+    def _notice_takeover(self, owner: bool) -> None:
+        """Tell this page once who took control from it and when."""
+        if owner:
+            self.taken = None
+            return
+        try:
+            taken = self.service.taken_from(self.key)
+        except ServiceError:
+            return
+        with self._taken_lock:  # the page thread and callbacks both get here
+            new = taken is not None and taken != self.taken
+            if taken is not None:
+                self.taken = taken
+        if new and taken is not None:
+            self.client.add_notification(
+                "Control taken", f"{taken_text(taken)}.", auto_close_seconds=None, color="yellow"
+            )
+
     # ----- page → session updates
     def show_status(self, status: ConsoleStatus) -> None:
-        text = status_md(status, self.key)
+        text = status_md(status, self.is_owner, self.taken)
         now = time.monotonic()
         # RTT and frame counters change on every call; 2 Hz is plenty for reading them.
         if text != self._last_status_md and now - self._status_sent >= STATUS_MIN_INTERVAL_S:

@@ -19,8 +19,10 @@ from server.live_executor import LiveExecutor
 from server.service import ConsoleService
 from server.settings import SettingsError, load_settings
 from server.storage import Database
+from web.service import ClientInfo, ClientKind
 
-CLI_CLIENT = "cli"
+#: How the event log and run records name the command line as control client.
+CLI_CLIENT = ClientInfo("omniball CLI", ClientKind.CLI, "local")
 _ROBOT_FLAGS = ("config", "robot", "device", "baud", "pose", "camera_device", "camera_replay", "layout")
 
 
@@ -69,9 +71,10 @@ def live_session(args: argparse.Namespace, db: Database) -> Iterator[tuple[Conso
         raise UsageError(f"robot {settings.robot.value} ({settings.device}): {exc}") from None
     try:
         service.start()
-        service.take_control(CLI_CLIENT)
+        client = service.open_session(CLI_CLIENT)
+        service.take_control(client)
         try:
-            executor = LiveExecutor(service, CLI_CLIENT)
+            executor = LiveExecutor(service, client)
         except ExecutorError as exc:
             raise UsageError(str(exc)) from None
         yield service, executor

@@ -242,12 +242,17 @@ def plan_path(
     geometry: DriveGeometry,
     dt_s: float = 0.01,
     mode: WaypointMode = WaypointMode.STOP,
+    *,
+    max_duration_s: float = math.inf,
+    max_samples: int = MAX_SAMPLES,
 ) -> Plan:
     """Plan ``waypoints`` under ``params`` and sample it every ``dt_s`` seconds (plus the end).
 
     Raises InvalidParameter (naming the field) for fewer than 2 waypoints, a non-finite
-    waypoint value, ``dt_s`` outside [MIN_DT_S, MAX_DT_S], an unknown mode, or a plan that
-    would need more than MAX_SAMPLES samples.
+    waypoint value, ``dt_s`` outside [MIN_DT_S, MAX_DT_S], an unknown mode, a plan longer
+    than ``max_duration_s`` (field ``duration_s``) or one that would need more than
+    ``max_samples`` (at most MAX_SAMPLES) samples (field ``dt_s``). Both are refused from the
+    segment profiles' closed-form durations, before any sample array is allocated.
     """
     wp = _waypoint_array(waypoints)
     dt = _check_dt(dt_s)
@@ -259,9 +264,14 @@ def plan_path(
         if mode is WaypointMode.BLEND and path.starts.shape[0] > 1 and math.isfinite(path.total):
             path, blended = _safe_blend(wp, params, path)
     total = path.total
-    if not math.isfinite(total) or total / dt + 2.0 > MAX_SAMPLES:
+    if math.isfinite(total) and total > max_duration_s:
         raise InvalidParameter(
-            "dt_s", dt_s, f"the plan lasts {total:.6g} s, which needs more than {MAX_SAMPLES} samples"
+            "duration_s", total, f"the plan lasts {total:.6g} s, longer than {max_duration_s:g} s (the cap)"
+        )
+    cap = min(max_samples, MAX_SAMPLES)
+    if not math.isfinite(total) or total / dt + 2.0 > cap:
+        raise InvalidParameter(
+            "dt_s", dt_s, f"the plan lasts {total:.6g} s, which needs more than {cap} samples"
         )
     t = time_grid(total, dt)
     smp = sample(path, t, MixTable.of(geometry))

@@ -10,6 +10,7 @@ import threading
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
+from planner.arena import Arena, OutsideArena, robot_radius_m
 from planner.errors import InvalidParameter, PlannerError
 from planner.geometry import DriveGeometry
 from planner.params import MotionParams
@@ -30,6 +31,26 @@ from web.service import Busy, ParamSetInfo, Rejected
 #: first waypoint (3 cm, 3°: well above the camera's 5 mm / 0.5° noise).
 LEAD_IN_M = 0.03
 LEAD_IN_DEG = 3.0
+
+
+class FieldRejected(Rejected):
+    """Rejected input that names its field (``waypoints[2]``, ``duration_s``): the API answers
+    422 with that location."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _rejected(exc: PlannerError) -> Rejected:
+    if isinstance(exc, InvalidParameter):
+        # Name the setting behind a cap, so the operator knows what to change.
+        if exc.field == "duration_s":
+            return FieldRejected(exc.field, f"{exc} (setting max_run_duration_s)")
+        if exc.field == "dt_s" and "samples" in exc.rule:
+            return FieldRejected(exc.field, f"{exc} (setting max_plan_samples)")
+        return FieldRejected(exc.field, str(exc))
+    return Rejected(str(exc))
 
 
 class RunsMixin:
@@ -77,21 +98,54 @@ class RunsMixin:
 
     # -- planning and runs -------------------------------------------------------------------
 
+    def arena(self) -> Arena:
+        return Arena(self.settings.arena_half_size_m)
+
     def plan(
         self,
         waypoints: Sequence[Waypoint],
         mode: WaypointMode,
         params: MotionParams | None = None,
         dt_s: float | None = None,
+        *,
+        lead_in: bool = False,
     ) -> Plan:
+        """Plan for this console's robot: refused (FieldRejected naming the field) beyond
+        ``max_run_duration_s`` or ``max_plan_samples`` (before sampling), or when a waypoint
+        or a sample is outside the arena. ``lead_in``: waypoint 0 is the measured pose."""
         p = params if params is not None else self.active_params().params
+        s = self.settings
         try:
-            return plan_path(
-                waypoints, p, self.drive_model().geometry, dt_s or 1.0 / self.settings.loop_hz,
-                WaypointMode(mode),
-            )
+            plan = plan_path(
+                waypoints, p, self.drive_model().geometry, dt_s or 1.0 / s.loop_hz, WaypointMode(mode),
+                max_duration_s=s.max_run_duration_s, max_samples=s.max_plan_samples,
+            )  # fmt: skip
+            self.arena().check_plan(plan, lead_in=lead_in)
         except PlannerError as exc:
-            raise Rejected(str(exc)) from None
+            raise _rejected(exc) from None
+        return plan
+
+    def check_spec(self, spec: RunSpec, what: str = "") -> None:
+        """Refuse (FieldRejected) a run whose planned path (a schedule's ideal one) leaves the
+        arena or whose duration exceeds ``max_run_duration_s``: the one check before anything
+        moves, for runs from the API, the page, the CLI, experiments and calibration."""
+        arena, cap = self.arena(), self.settings.max_run_duration_s
+        prefix = f"{what}: " if what else ""
+        if spec.duration_s > cap:
+            raise FieldRejected(
+                "duration_s",
+                f"{prefix}the run lasts {spec.duration_s:.6g} s, longer than max_run_duration_s = {cap:g} s",
+            )
+        try:
+            if isinstance(spec, PlanRun):
+                arena.check_plan(spec.plan, what=what)
+                return
+            sched, o = spec.schedule, spec.origin
+            c, sn = math.cos(o.heading_rad), math.sin(o.heading_rad)
+            xs, ys = o.x_m + c * sched.x_m - sn * sched.y_m, o.y_m + sn * sched.x_m + c * sched.y_m
+            arena.check_samples(sched.t_s, xs, ys, robot_radius_m(self.geometry()), what)
+        except OutsideArena as exc:
+            raise _rejected(exc) from None
 
     def _adhoc_path(self, waypoints: Sequence[Waypoint]) -> tuple[int, int]:
         data = waypoints_json(waypoints)
@@ -127,11 +181,16 @@ class RunsMixin:
             path_version = pv.version
         else:
             path_id, path_version = self._adhoc_path(waypoints)
+        try:
+            # The caller's waypoints first, named by their own index (the lead-in shifts them).
+            self.arena().check_waypoints(waypoints, robot_radius_m(self.geometry()))
+        except OutsideArena as exc:
+            raise _rejected(exc) from None
         model = self.drive_model()
         tracking = self.closed_loop_tracking(model) if closed_loop else None
         waypoints, lead_in = self._lead_in(waypoints)
         limits = derated(model.limits, CLOSED_LOOP_HEADROOM) if closed_loop else model.limits
-        plan = self.plan(waypoints, mode, params=limits)
+        plan = self.plan(waypoints, mode, params=limits, lead_in=lead_in)
         meta = {
             "mode": plan.mode.value,
             "dt_s": plan.dt_s,
@@ -158,10 +217,11 @@ class RunsMixin:
         param_set_id: int | None = None,
     ) -> int:
         """Arm and start streaming ``spec`` as a new stored run; its id. ``param_set_id``
-        defaults to the active set."""
+        defaults to the active set. Refused (:meth:`check_spec`) before anything moves."""
         self._require_owner(client)
         if self.host.snapshot().estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
+        self.check_spec(spec)
         self._arm()
         if param_set_id is None:
             active = self.db.active_param_set()

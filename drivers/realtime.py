@@ -29,7 +29,7 @@ _POLICY_NAMES = {
 
 
 def _why(exc: OSError) -> str:
-    if exc.errno == errno.EPERM:
+    if exc.errno in (errno.EPERM, errno.EACCES):
         return "not permitted (needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO/RLIMIT_NICE allowance)"
     return f"{type(exc).__name__}: {exc.strerror or exc}"
 

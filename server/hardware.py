@@ -1,5 +1,11 @@
 """Builds the robot side for a setting: the real serial driver either to hardware or to the
-firmware emulator with the simulated robot on a pty. Both use the same ``SerialMotorDriver``."""
+firmware emulator with the simulated robot on a pty. Both use the same ``SerialMotorDriver``.
+
+In simulation the emulator and the plant run in a process of their own
+(:class:`drivers.sim.sim_process.SimProcess`) when the control loop does (``control =
+"process"``, what ``omniball serve`` uses), as a real controller runs on its own chip; with
+``control = "thread"`` (tests that reach the emulator to unplug it or inject faults) they run
+in a thread of this process, where ``Hardware.firmware`` and ``Hardware.robot`` are reachable."""
 
 from __future__ import annotations
 
@@ -14,10 +20,11 @@ from pathlib import Path
 from drivers.motor_driver import MotorDriver
 from drivers.pose_source import PoseSample, PoseSource
 from drivers.serial_driver import SerialMotorDriver
-from drivers.sim.camera import SimulatedCamera
+from drivers.sim.camera import SimulatedCamera, TruePoseSource
 from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
 from drivers.sim.pty_link import PtyFirmware
+from drivers.sim.sim_process import SimConfig, SimProcess
 from drivers.sim.truth import TruthParams, truth_preset
 from planner.geometry import DriveGeometry
 from server.inputs import load_json_file
@@ -37,7 +44,8 @@ class NoPoseSource:
 
 
 class RealtimeCamera:
-    """The simulated camera driven by the wall clock (the plant runs on the pty thread)."""
+    """The simulated camera driven by the wall clock (the plant runs on the pty thread, here
+    or in the simulator process)."""
 
     def __init__(self, camera: SimulatedCamera) -> None:
         self._camera = camera
@@ -54,13 +62,15 @@ class RealtimeCamera:
 
 @dataclass
 class Hardware:
-    """The driver, the pose source and, in simulation, the emulator on its pty."""
+    """The driver, the pose source and, in simulation, the emulator on its pty: in this
+    process (``firmware``, ``robot``) or in the simulator process (``sim``)."""
 
     driver: MotorDriver
     pose_source: PoseSource
     device: str
     firmware: PtyFirmware | None = None
     robot: SimulatedRobot | None = None
+    sim: SimProcess | None = None
     extras: list[object] = field(default_factory=list)
 
     def close(self) -> None:
@@ -70,6 +80,8 @@ class Hardware:
             self.pose_source.close()
             if self.firmware is not None:
                 self.firmware.stop()
+            if self.sim is not None:
+                self.sim.stop()
 
 
 def load_truth(settings: Settings) -> TruthParams:
@@ -98,28 +110,50 @@ def camera_layout(settings: Settings) -> object | None:
     return load_layout(settings.layout)
 
 
+def _sim_pose_source(settings: Settings, truth: TruePoseSource) -> PoseSource:
+    if settings.pose == "camera":
+        return open_camera(settings)
+    if settings.pose == "none":
+        return NoPoseSource()
+    return RealtimeCamera(SimulatedCamera(truth, seed=settings.seed))
+
+
+def _build_sim(settings: Settings, geometry: DriveGeometry) -> Hardware:
+    """The emulator and the plant on a fresh pty, in their own process or in a thread."""
+    truth = load_truth(settings)
+    # A stable name for this process's emulator, so a replug re-points it (tests use that).
+    link = str(Path(tempfile.gettempdir()) / f"omniball-sim-{os.getpid()}-{next(_SIM_IDS)}.pty")
+    sim: SimProcess | None = None
+    firmware: PtyFirmware | None = None
+    robot: SimulatedRobot | None = None
+    true_pose: TruePoseSource
+    if settings.control == "process":
+        config = SimConfig(truth, geometry.motor_count, settings.baud, link, f"{link}.pose", settings.seed)
+        sim = SimProcess(config)
+        device, true_pose = sim.device_path, sim.pose
+    else:
+        robot = SimulatedRobot(truth, motor_count=geometry.motor_count)
+        emulator = FirmwareEmulator(robot, seed=settings.seed)
+        firmware = PtyFirmware(emulator, baudrate=settings.baud, link_path=link)
+        firmware.start()
+        device, true_pose = firmware.device_path, robot
+    try:
+        driver = SerialMotorDriver(device, motor_count=geometry.motor_count, baudrate=settings.baud)
+        driver.connect()
+        pose = _sim_pose_source(settings, true_pose)
+    except Exception:
+        if sim is not None:
+            sim.stop()
+        if firmware is not None:
+            firmware.stop()
+        raise
+    return Hardware(driver, pose, device, firmware=firmware, robot=robot, sim=sim)
+
+
 def build_hardware(settings: Settings, geometry: DriveGeometry) -> Hardware:
     """Open the robot link; in sim mode first start the emulator on a fresh pty."""
     if settings.robot is RobotKind.SIM:
-        truth = load_truth(settings)
-        robot = SimulatedRobot(truth, motor_count=geometry.motor_count)
-        emulator = FirmwareEmulator(robot, seed=settings.seed)
-        # A stable name for this process's emulator, so a replug re-points it (tests use that).
-        link = str(Path(tempfile.gettempdir()) / f"omniball-sim-{os.getpid()}-{next(_SIM_IDS)}.pty")
-        firmware = PtyFirmware(emulator, baudrate=settings.baud, link_path=link)
-        firmware.start()
-        driver = SerialMotorDriver(
-            firmware.device_path, motor_count=geometry.motor_count, baudrate=settings.baud
-        )
-        driver.connect()
-        pose: PoseSource
-        if settings.pose == "camera":
-            pose = open_camera(settings)
-        elif settings.pose == "none":
-            pose = NoPoseSource()
-        else:
-            pose = RealtimeCamera(SimulatedCamera(robot, seed=settings.seed))
-        return Hardware(driver, pose, firmware.device_path, firmware=firmware, robot=robot)
+        return _build_sim(settings, geometry)
     pose = open_camera(settings) if settings.pose == "camera" else NoPoseSource()
     driver = SerialMotorDriver(settings.device, motor_count=geometry.motor_count, baudrate=settings.baud)
     try:

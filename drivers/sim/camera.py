@@ -1,4 +1,5 @@
-"""Simulated overhead camera (paper §VI): watches a :class:`SimulatedRobot` and implements
+"""Simulated overhead camera (paper §VI): watches a :class:`SimulatedRobot` (or anything with
+its ``true_pose()``, such as the pose the simulator process shares) and implements
 :class:`drivers.pose_source.PoseSource`.
 
 Frames are captured on a fixed schedule, ``first update + k / rate_hz``, and each is delivered
@@ -15,9 +16,9 @@ from __future__ import annotations
 import math
 import random
 from collections import deque
+from typing import Protocol
 
 from drivers.pose_source import PoseSample
-from drivers.sim.plant import SimulatedRobot
 from drivers.sim.truth import CameraSpec
 from planner.errors import InvalidParameter
 from planner.state import Pose2D, wrap_angle
@@ -25,12 +26,18 @@ from planner.state import Pose2D, wrap_angle
 _SLOT_EPS_S = 1e-9  # a call within 1 ns of a slot is at that slot (float time bases)
 
 
+class TruePoseSource(Protocol):
+    """What the camera watches: the plant's world pose now (m, m, rad)."""
+
+    def true_pose(self) -> Pose2D: ...
+
+
 class SimulatedCamera:
     """A camera over ``robot``; see the module docstring. Seeded: same calls, same noise."""
 
     def __init__(
         self,
-        robot: SimulatedRobot,
+        robot: TruePoseSource,
         *,
         rate_hz: float = 30.0,
         latency_s: float = 0.05,
@@ -55,7 +62,7 @@ class SimulatedCamera:
         self.frames_dropped = 0
 
     @staticmethod
-    def from_spec(robot: SimulatedRobot, spec: CameraSpec, *, seed: int = 0) -> SimulatedCamera:
+    def from_spec(robot: TruePoseSource, spec: CameraSpec, *, seed: int = 0) -> SimulatedCamera:
         return SimulatedCamera(
             robot,
             rate_hz=spec.rate_hz,

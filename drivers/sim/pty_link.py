@@ -88,7 +88,9 @@ class PtyFirmware:
     the emulator drops stale telemetry rather than delaying ACKs behind it.
     The thread sleeps until the emulator's next event (telemetry, watchdog deadline, delayed
     reply), the next byte's wire time or host input; poll_interval_s bounds the sleep, and
-    so how long unplug()/replug()/stop() wait for the thread.
+    so how long unplug()/replug()/stop() wait for the thread. on_step(now_s), if given, runs on
+    the I/O thread after each emulator step (the simulator process publishes the plant's
+    pose there, where nothing else moves the plant).
     """
 
     def __init__(
@@ -99,6 +101,7 @@ class PtyFirmware:
         link_path: str | None = None,
         tx_fifo_bytes: int = 16,
         poll_interval_s: float = 0.01,
+        on_step: Callable[[float], None] | None = None,
     ) -> None:
         if not (isinstance(baudrate, int) and 300 <= baudrate <= 20_000_000):
             raise ValueError(f"baudrate={baudrate!r}: must be an int in 300..20000000")
@@ -111,6 +114,7 @@ class PtyFirmware:
         self.link_path = link_path
         self._tx_cap = tx_fifo_bytes
         self._poll_s = poll_interval_s
+        self._on_step = on_step
         byte_s = BITS_PER_BYTE / baudrate
         self._tx = _WirePacer(byte_s)
         self._rx = _WirePacer(byte_s)
@@ -191,6 +195,11 @@ class PtyFirmware:
     def slave_path(self) -> str | None:
         """The current pty slave device, None while unplugged."""
         return self._slave_name
+
+    @property
+    def running(self) -> bool:
+        """The I/O thread is alive (False before start(), after stop() or if it failed)."""
+        return self._thread is not None and self._thread.is_alive()
 
     @property
     def plugged(self) -> bool:
@@ -297,6 +306,8 @@ class PtyFirmware:
             self.emulator.receive(incoming, now)
         else:
             self.emulator.advance(now)
+        if self._on_step is not None:
+            self._on_step(now)
         if master is None:
             self._n["tx_bytes_unplugged"] += len(self.emulator.take_output())
         elif len(self._tx.buf) < self._tx_cap:

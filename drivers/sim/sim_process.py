@@ -1,0 +1,235 @@
+"""The simulated controller in a process of its own: the firmware emulator and the plant
+behind a pty, as a real controller runs on its own chip, not under the control loop's GIL.
+
+:class:`SimProcess` (in the host, e.g. the control process) starts ``python -m
+drivers.sim.sim_process`` with the truth parameters on stdin, waits for the one ready line
+on its stdout (the pty device and the child's pid), and then talks to it only through the
+pty, like a host with a USB-serial adapter. The child serves :class:`PtyFirmware` until its
+stdin closes, which also happens when the host dies, so it never outlives the host.
+
+The plant's true pose crosses the process boundary in :class:`SharedPose`: a small
+memory-mapped file the child writes after every emulator step (on the pty thread, where the
+plant moves) under a sequence counter, and which the simulated camera reads in the host,
+so the camera's capture schedule, latency and noise model are unchanged.
+
+A subprocess rather than ``multiprocessing``: the control process is itself a daemonic
+multiprocessing child, and those may not start multiprocessing children.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import mmap
+import os
+import select
+import signal
+import struct
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from drivers.realtime import raise_priority
+from drivers.sim.firmware import FirmwareEmulator
+from drivers.sim.plant import SimulatedRobot
+from drivers.sim.pty_link import PtyFirmware
+from drivers.sim.truth import TruthParams
+from planner.state import Pose2D
+
+_LAYOUT = struct.Struct("<Qdddd")  # sequence, t_s, x_m, y_m, heading_rad
+_READ_TRIES = 1000
+
+
+class SimProcessError(RuntimeError):
+    """The simulator process failed to start or died."""
+
+
+class SharedPose:
+    """The plant's true pose in a shared memory-mapped file, single writer, many readers.
+
+    A seqlock: the writer makes the sequence odd, writes, and makes it even again; a reader
+    retries until it sees the same even sequence before and after its copy, so it never
+    returns a pose torn between two steps and never blocks the writer.
+    """
+
+    def __init__(self, path: str | Path, *, create: bool = False) -> None:
+        self.path = Path(path)
+        if create:
+            self.path.write_bytes(b"\0" * _LAYOUT.size)
+        fd = os.open(self.path, os.O_RDWR)
+        try:
+            self._map = mmap.mmap(fd, _LAYOUT.size)
+        finally:
+            os.close(fd)
+        self._seq = 0
+
+    def write(self, t_s: float, pose: Pose2D) -> None:
+        """Publish ``pose`` (m, m, rad) at ``t_s`` (writer side only)."""
+        m = self._map
+        self._seq += 1
+        struct.pack_into("<Q", m, 0, self._seq)
+        _LAYOUT.pack_into(m, 0, self._seq, t_s, pose.x_m, pose.y_m, pose.heading_rad)
+        self._seq += 1
+        struct.pack_into("<Q", m, 0, self._seq)
+
+    def read(self) -> tuple[int, float, Pose2D]:
+        """(sequence, t_s, pose) of the newest complete write; the sequence is even."""
+        m = self._map
+        for _ in range(_READ_TRIES):
+            seq, t_s, x, y, th = _LAYOUT.unpack_from(m, 0)
+            if seq % 2 == 0 and struct.unpack_from("<Q", m, 0)[0] == seq:
+                return seq, t_s, Pose2D(x, y, th)
+        raise SimProcessError(f"{self.path}: the pose is being rewritten faster than it can be read")
+
+    def true_pose(self) -> Pose2D:
+        """The plant's pose at its last step (what :class:`SimulatedCamera` captures)."""
+        return self.read()[2]
+
+    def close(self) -> None:
+        with contextlib.suppress(BufferError, ValueError):
+            self._map.close()
+
+
+@dataclass(frozen=True, slots=True)
+class SimConfig:
+    """What the child needs: the true robot, its motor count, the link and the seeds."""
+
+    truth: TruthParams
+    motor_count: int
+    baudrate: int
+    link_path: str
+    pose_path: str
+    seed: int = 0
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "truth": self.truth.to_json(),
+                "motor_count": self.motor_count,
+                "baudrate": self.baudrate,
+                "link_path": self.link_path,
+                "pose_path": self.pose_path,
+                "seed": self.seed,
+            }
+        )
+
+    @staticmethod
+    def from_json(text: str) -> SimConfig:
+        d = json.loads(text)
+        return SimConfig(
+            TruthParams.from_json(d["truth"]),
+            int(d["motor_count"]),
+            int(d["baudrate"]),
+            str(d["link_path"]),
+            str(d["pose_path"]),
+            int(d["seed"]),
+        )
+
+
+class SimProcess:
+    """Host side: start the simulator child, expose its pty and its shared true pose."""
+
+    def __init__(self, config: SimConfig, *, start_timeout_s: float = 30.0) -> None:
+        self.config = config
+        self.pose = SharedPose(config.pose_path, create=True)
+        root = Path(__file__).resolve().parents[2]  # `-m` from here imports this tree's drivers
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "drivers.sim.sim_process"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            cwd=root,
+        )
+        try:
+            ready = self._ready_line(start_timeout_s, config)
+        except BaseException:
+            self.stop()
+            raise
+        self.device_path = str(ready["device"])
+        self.pid = int(str(ready["pid"]))
+
+    def _ready_line(self, timeout_s: float, config: SimConfig) -> dict[str, object]:
+        stdin, stdout = self._proc.stdin, self._proc.stdout
+        assert stdin is not None and stdout is not None  # noqa: S101 (PIPE above)
+        stdin.write(config.to_json().encode() + b"\n")
+        stdin.flush()
+        ready, _, _ = select.select([stdout], [], [], timeout_s)
+        line = stdout.readline() if ready else b""
+        if not line:
+            code = self._proc.poll()
+            raise SimProcessError(f"the simulator process did not start (exit code {code})")
+        data: dict[str, object] = json.loads(line)
+        if "error" in data:
+            raise SimProcessError(f"the simulator process failed: {data['error']}")
+        return data
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Close the child's stdin (it stops the pty and exits); kill it if it does not. Idempotent."""
+        if self._proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                self._proc.stdin.close()
+        try:
+            self._proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        if self._proc.stdout is not None:
+            self._proc.stdout.close()
+        self.pose.close()
+        with contextlib.suppress(FileNotFoundError):
+            self.pose.path.unlink()
+
+
+def _serve(config: SimConfig) -> int:
+    """Child side: run the emulator and plant on the pty until stdin closes."""
+    try:
+        robot = SimulatedRobot(config.truth, motor_count=config.motor_count)
+        emulator = FirmwareEmulator(robot, seed=config.seed)
+        pose = SharedPose(config.pose_path)
+        pose.write(time.monotonic(), robot.true_pose())
+
+        def publish(now_s: float) -> None:
+            pose.write(now_s, robot.true_pose())
+
+        link = PtyFirmware(emulator, baudrate=config.baudrate, link_path=config.link_path, on_step=publish)
+        link.start()
+    except (OSError, ValueError) as exc:
+        print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
+        return 1
+    sched = raise_priority()  # inherited from the control process already when it has one
+    print(json.dumps({"device": link.device_path, "pid": os.getpid()}), flush=True)
+    print(
+        f"omniball simulated controller (emulator + plant, pid {os.getpid()}, own process): {sched}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        while link.running:
+            ready, _, _ = select.select([sys.stdin], [], [], 0.5)
+            if ready and not sys.stdin.buffer.readline():
+                break  # stdin closed: the host stopped us or died
+    finally:
+        link.stop()  # raises if the pty thread failed, so the exit code says so
+        pose.close()
+    return 0
+
+
+def main() -> int:
+    # Ctrl-C reaches the whole process group; the host stops us by closing stdin, after it
+    # has zeroed the duty, so the controller must not vanish first.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        config = SimConfig.from_json(sys.stdin.buffer.readline().decode())
+    except (ValueError, KeyError, TypeError) as exc:
+        print(json.dumps({"error": f"bad configuration: {exc}"}), flush=True)
+        return 2
+    return _serve(config)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""The control process's scheduling priority, and the simulated controller (firmware
+emulator + plant) in a process of its own behind the pty, through the real ``omniball serve``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+
+from drivers.sim.sim_process import SharedPose
+from planner.state import Pose2D
+from tests.serverproc import ROOT, ServerProc, start_server, wait_for
+
+LINE = {
+    "waypoints": [
+        {"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0},
+        {"x_m": 0.4, "y_m": 0.0, "heading_deg": 0.0},
+    ]
+}
+CONTROL_RE = re.compile(r"omniball control process \(pid (\d+)\): (.+)")
+SIM_RE = re.compile(r"omniball simulated controller \(emulator \+ plant, pid (\d+), own process\): (.+)")
+SETPRIV = "/usr/bin/setpriv"
+POLICIES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_RR: "SCHED_RR", os.SCHED_FIFO: "SCHED_FIFO"}
+
+
+def _log_pids(srv: ServerProc) -> tuple[int, str, int]:
+    logged = wait_for(lambda: SIM_RE.search(srv.output()) and CONTROL_RE.search(srv.output()), 10.0)
+    assert logged, srv.output()
+    control, sim = CONTROL_RE.search(srv.output()), SIM_RE.search(srv.output())
+    assert control is not None and sim is not None
+    return int(control.group(1)), control.group(2), int(sim.group(1))
+
+
+def _fd_targets(pid: int) -> set[str]:
+    out = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            out.add(os.readlink(f"/proc/{pid}/fd/{fd}"))
+        except OSError:
+            continue
+    return out
+
+
+def _ppid(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[1])
+
+
+def _lease(c: httpx.Client) -> dict[str, str]:
+    lease = c.post("/api/control", json={}).json().get("lease")
+    return {"X-Control-Lease": lease} if lease else {}
+
+
+def test_serve_logs_what_scheduling_the_control_process_got(tmp_path: Path) -> None:
+    srv = start_server(tmp_path, "--robot", "sim")
+    try:
+        control_pid, line, _ = _log_pids(srv)
+        # The line says what the process really has, checked against the kernel.
+        policy = os.sched_getscheduler(control_pid)
+        if policy in (os.SCHED_RR, os.SCHED_FIFO):
+            prio = os.sched_getparam(control_pid).sched_priority
+            assert line == f"scheduling {POLICIES[policy]} priority {prio}", line
+        else:
+            nice = os.getpriority(os.PRIO_PROCESS, control_pid)
+            assert f"{POLICIES.get(policy, policy)} nice {nice}" in line, line
+            assert nice < 0 or line.startswith("cannot raise scheduling priority: "), line
+    finally:
+        srv.stop()
+
+
+@pytest.mark.skipif(not Path(SETPRIV).exists(), reason=f"{SETPRIV} (util-linux) is not installed")
+def test_a_process_that_cannot_be_raised_says_so_and_why() -> None:
+    # Without CAP_SYS_NICE (and with the default zero RLIMIT_RTPRIO / RLIMIT_NICE) neither
+    # SCHED_RR nor a negative nice is allowed, whoever the user is.
+    code = "from drivers.realtime import raise_priority; print(raise_priority())"
+    drop = [SETPRIV, "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [*drop, "prlimit", "--rtprio=0", "--nice=0", sys.executable, "-c", code],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=60, check=True,
+    ).stdout.strip()
+    assert out.startswith("cannot raise scheduling priority: SCHED_RR 10 not permitted"), out
+    assert "nice -10 not permitted" in out and re.search(r"running at SCHED_OTHER nice \d+$", out), out
+
+
+def test_the_emulator_runs_in_its_own_process_behind_the_pty(tmp_path: Path) -> None:
+    srv = start_server(tmp_path, "--robot", "sim")
+    try:
+        control_pid, _, sim_pid = _log_pids(srv)
+        assert sim_pid not in (control_pid, srv.proc.pid, os.getpid())
+        assert _ppid(control_pid) == srv.proc.pid and _ppid(sim_pid) == control_pid
+        # The pty is the only byte path: the simulator holds the master, the control process
+        # (the serial driver) has the slave open, and neither holds the other end.
+        sim_fds, control_fds = _fd_targets(sim_pid), _fd_targets(control_pid)
+        assert "/dev/ptmx" in sim_fds and "/dev/ptmx" not in control_fds
+        slaves = {p for p in control_fds if p.startswith("/dev/pts/")}
+        assert slaves and slaves <= sim_fds, (slaves, sim_fds)
+        with srv.client(timeout=30.0) as c:
+            headers = _lease(c)
+            r = c.post("/api/runs", json=LINE, headers=headers)
+            assert r.status_code == 201, r.text
+            run_id = r.json()["id"]
+            assert wait_for(lambda: c.get(f"/api/runs/{run_id}").json()["status"] != "running", 60.0)
+            assert c.get(f"/api/runs/{run_id}").json()["status"] == "completed"
+            # The simulated camera in the control process saw the plant in the other process move.
+            pose = c.get("/api/status").json()["pose"]
+            assert pose is not None and pose["x_m"] == pytest.approx(0.4, abs=0.1), pose
+    finally:
+        srv.stop()
+    assert wait_for(lambda: not Path(f"/proc/{sim_pid}").exists(), 10.0), "the simulator outlived the console"
+
+
+def test_the_simulator_does_not_outlive_a_killed_control_process(tmp_path: Path) -> None:
+    srv = start_server(tmp_path, "--robot", "sim")
+    try:
+        control_pid, _, sim_pid = _log_pids(srv)
+        os.kill(control_pid, 9)
+        assert wait_for(lambda: not Path(f"/proc/{sim_pid}").exists() or _zombie(sim_pid), 10.0)
+    finally:
+        srv.kill()
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def test_shared_pose_reads_whole_writes_only(tmp_path: Path) -> None:
+    writer = SharedPose(tmp_path / "pose", create=True)
+    reader = SharedPose(tmp_path / "pose")
+    assert reader.read() == (0, 0.0, Pose2D(0.0, 0.0, 0.0))
+    writer.write(1.5, Pose2D(1.0, -2.0, 0.25))
+    assert reader.read() == (2, 1.5, Pose2D(1.0, -2.0, 0.25))
+    assert reader.true_pose() == Pose2D(1.0, -2.0, 0.25)
+    # A write caught half-way (odd sequence) is never returned, however long it lasts.
+    struct.pack_into("<Q", writer._map, 0, 3)
+    with pytest.raises(RuntimeError, match="being rewritten"):
+        reader.read()
+    writer.close()
+    reader.close()

@@ -22,7 +22,7 @@ from server.security import ACCESS_RESPONSES, AccessPolicy, install, load_or_cre
 from server.service import ConsoleService
 from server.settings import Settings
 from server.storage import open_database
-from server.viser_guard import guarded_start
+from server.viser_guard import check_pinned_viser, guarded_start
 from server.ws import ws_router
 
 STATIC = Path(__file__).resolve().parent.parent / "web" / "static"
@@ -42,6 +42,8 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
         page = None
         service = None
         try:
+            if settings.viser:
+                check_pinned_viser()  # before anything starts: the page must be guardable
             host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
             service = ConsoleService(settings, db, api_base=f"http://{host}:{settings.http_port}")
             service.access_token = token

@@ -57,7 +57,9 @@ def _port_free(host: str, port: int) -> bool:
 class _NoTraceback(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         # Startup failures are printed as one line by the lifespan; keep tracebacks out.
-        return not str(record.getMessage()).startswith("Traceback")
+        # "Application startup failed" repeats that one line.
+        text = str(record.getMessage())
+        return not (text.startswith("Traceback") or text.startswith("Application startup failed"))
 
 
 def _quiet_tracebacks() -> None:
@@ -110,10 +112,13 @@ def run(args: argparse.Namespace) -> int:
         app, host=settings.host, port=settings.http_port, log_level="warning", ws="websockets-sansio"
     )
     server = uvicorn.Server(config)
+    _quiet_tracebacks()
     try:
         server.run()
     except KeyboardInterrupt:
         pass  # Ctrl-C is the normal way to stop the console
+    except SystemExit:
+        pass  # uvicorn exits with 3 when the lifespan fails; that line is printed already: exit 2
     finally:
         db_lock.release()
     return 0 if server.started else 2

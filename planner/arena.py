@@ -8,7 +8,8 @@ must stay within ±(half_size_m − radius) on both axes. Two rules use that:
   else :class:`OutsideArena` names the first one outside.
 * **While moving** (:func:`bound_twist`): the commanded world-frame velocity toward each wall
   is at most what the deceleration limit can stop in the room left, so the command goes to
-  zero at the boundary; motion away from or along a wall is untouched.
+  zero at the boundary; motion away from or along a wall is untouched. The control loop
+  passes the decel limit times :data:`DECEL_HEADROOM` and the radius plus :data:`POSE_MARGIN_M`.
 
 Pure: no clock, no I/O.
 """
@@ -36,6 +37,15 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Sampled paths may round a hair past a waypoint on the boundary (m).
 TOLERANCE_M = 1e-9
+DECEL_HEADROOM = 0.7
+"""The control loop bounds at this fraction of the decel limit: a drive that brakes 10 %
+weaker and runs 10 % faster than its model still stops inside (1.1² / 0.9 = 1.34 < 1 / 0.7).
+The simulated atom robot brakes 8 % weaker and its ball gains are up to 7 % off; at the full
+limit it passed the wall by 3 cm from 0.5 m/s."""
+POSE_MARGIN_M = 0.015
+"""The control loop keeps this far (m) off the boundary: the measured pose it bounds on is
+noisy (the camera's σ is 5 mm; this is 3σ), and a reading short of the wall lets the robot
+creep on. Without it the simulated robot settled 5 mm past the boundary."""
 
 
 class OutsideArena(InvalidParameter):

@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.motor_driver import DriverStatus
+from planner.arena import Arena
 from planner.geometry import DriveGeometry
 from planner.params import MotionParams
 from server.control_loop import ControlLoop, EndStatus, LoopSnapshot
@@ -45,7 +46,7 @@ class ControlHost(Protocol):
     def arm(self) -> None: ...
     def start_run(self, spec: RunSpec, run_id: int, kind: str) -> None: ...
     def start_jog(self, run_id: int, params: MotionParams) -> None: ...
-    def jog(self, vx: float, vy: float, wz: float) -> bool: ...
+    def jog(self, vx: float, vy: float, wz: float, received_s: float | None = None) -> bool: ...
     def jog_release(self) -> None: ...
     def abort(self) -> bool: ...
     def estop(self) -> None: ...
@@ -94,6 +95,7 @@ class LoopCore:
             jog_limits,
             finished,
             rate_hz=settings.loop_hz,
+            arena=Arena(settings.arena_half_size_m),
         )
 
     def recorder(self, run_id: int, spec: RunSpec | None) -> RunRecorder:
@@ -197,8 +199,9 @@ class ThreadHost:
     def start_jog(self, run_id: int, params: MotionParams) -> None:
         self._call("start_jog", run_id, params)
 
-    def jog(self, vx: float, vy: float, wz: float) -> bool:
-        return bool(self._call("jog", vx, vy, wz))
+    def jog(self, vx: float, vy: float, wz: float, received_s: float | None = None) -> bool:
+        """``received_s``: when the input reached the server (time.monotonic()); see ControlLoop.jog."""
+        return bool(self._call("jog", vx, vy, wz, received_s))
 
     def jog_release(self) -> None:
         self._call("jog_release")

@@ -21,6 +21,7 @@ import numpy as np
 from drivers.motor_driver import LinkState, MotorDriver
 from drivers.pose_source import PoseSample, PoseSource
 from drivers.protocol import ControllerState, Fault
+from planner.arena import DECEL_HEADROOM, POSE_MARGIN_M, Arena, bound_twist, robot_radius_m
 from planner.geometry import DriveGeometry, mix
 from planner.limiter import limit_twist
 from planner.params import DofLimits, MotionParams
@@ -70,10 +71,15 @@ FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder, str | 
 e-stopped (None otherwise)."""
 
 JOG_DEADMAN_S = 0.25
+"""Jog input older than this (from its receive stamp) stops the robot: the command steps to zero,
+as an e-stop's zero duty does but without latching, so the robot stops at the deceleration its
+drive gives with zero duty (the hardest stop there is), not at the ordinary decel ramp."""
 #: Telemetry stale for longer than this (the firmware watchdog) counts as link loss mid-run;
 #: a shorter gap (3 missed periods is "stale") is tolerated on a loaded host.
 LINK_LOSS_S = 0.2
 JOG_IDLE_END_S = 2.0
+MAX_POSE_AGE_S = 0.3
+"""The arena bound carries a measured pose forward by its age, up to this (s)."""
 SETTLE_S = 0.6
 """After an abort or e-stop, the run ends this long after the command reached zero (s)."""
 
@@ -92,8 +98,11 @@ class ControlLoop:
         *,
         rate_hz: float = 100.0,
         clock: Callable[[], float] = time.monotonic,
+        arena: Arena | None = None,
     ) -> None:
         self._driver = driver
+        #: Jog and closed-loop commands are bounded at its walls (None: unbounded, for tests).
+        self._arena = arena
         self._pose = pose_source
         self._geometry = geometry
         self._jog_limits = jog_limits
@@ -168,7 +177,7 @@ class ControlLoop:
         """Stream ``spec`` (an open- or closed-loop plan, or a duty schedule) as run ``run_id``."""
         with self._lock:
             self._require_free()
-            source = make_source(spec, self._geometry.motor_count)
+            source = make_source(spec, self._geometry.motor_count, self._arena)
             self._source = source
             self._params = source.params
             self._begin(run_id, kind, recorder, LoopMode.RUN)
@@ -182,8 +191,12 @@ class ControlLoop:
             self._begin(run_id, "jog", recorder, LoopMode.JOG)
             self._planned_pose = self._measured
 
-    def jog(self, vx: float, vy: float, wz: float) -> bool:
-        """Set the normalised jog input (each in [-1, 1]). False if no jog session is active."""
+    def jog(self, vx: float, vy: float, wz: float, received_s: float | None = None) -> bool:
+        """Set the normalised jog input (each in [-1, 1]). False if no jog session is active.
+
+        ``received_s`` is when the message reached the server (``time.monotonic()``, the same
+        clock in every process on Linux); the dead-man counts from it, so a message that waited
+        in a queue does not extend it. None: now. A stamp in the future counts as now."""
         lim = self._jog_limits
         n = math.hypot(vx, vy)
         if n > 1.0:
@@ -196,13 +209,14 @@ class ControlLoop:
             self._jog_target = Twist2D(
                 vx * lim.linear.max_speed, vy * lim.linear.max_speed, wz * lim.angular.max_speed
             )
-            self._jog_last_msg = self._clock()
+            now = self._clock()
+            self._jog_last_msg = now if received_s is None else min(received_s, now)
             if was_zero and self._jog_target != Twist2D(0.0, 0.0, 0.0):
                 self._jog_probe = True
             return True
 
     def jog_release(self) -> None:
-        """The jog socket closed: ramp to zero now."""
+        """The jog socket closed: stop now, as the dead-man does."""
         with self._lock:
             self._jog_target = Twist2D(0.0, 0.0, 0.0)
             self._jog_last_msg = -math.inf
@@ -216,18 +230,37 @@ class ControlLoop:
             return False
 
     def estop(self) -> None:
-        """Zero duty and latched ESTOP now, from the caller's thread."""
+        """Zero duty and latched ESTOP now, from the caller's thread: :meth:`latch_estop`, then
+        the controller's ESTOP command (which waits for its ACK, retrying on a bad link)."""
+        self.latch_estop()
+        self._driver.estop()
+
+    def latch_estop(self) -> None:
+        """The half of the e-stop that never waits: latch it, zero the duty and the command,
+        write a zero setpoint, and let the active run settle. The loop holds zero from here on."""
         with self._lock:
             self._estopped = True
             self._duty = (0.0,) * self._geometry.motor_count
-            self._cmd = Twist2D(0.0, 0.0, 0.0)
-        self._driver.estop()
-        with self._lock:
             self._last_fault = "e-stop pressed"
-            if self._run_id is not None and self._end_at is None:
-                self._end_status = EndStatus.ESTOPPED
-                self._mode = LoopMode.ABORTING
-                self._end_at = self._clock() + SETTLE_S
+            # Before the ESTOP command's round trip, so the loop's next tick finds the run
+            # already settling instead of ending it on the e-stop tick.
+            self._settle_after_estop(self._clock())
+        self._driver.stop()
+
+    def _settle_after_estop(self, now: float) -> None:
+        """Zero the command and end the active run as e-stopped once the robot has come to rest:
+        the time the command would take to ramp to zero at the decel limits, plus SETTLE_S, so
+        the record (and its final error) covers the stop and the resting robot."""
+        cmd, self._cmd = self._cmd, Twist2D(0.0, 0.0, 0.0)
+        if self._run_id is None or (self._end_status is EndStatus.ESTOPPED and self._end_at is not None):
+            return
+        lim = self._params
+        stop_s = max(
+            math.hypot(cmd.vx_m_s, cmd.vy_m_s) / lim.linear.decel, abs(cmd.wz_rad_s) / lim.angular.decel
+        )
+        self._end_status = EndStatus.ESTOPPED
+        self._mode = LoopMode.ABORTING
+        self._end_at = now + stop_s + SETTLE_S
 
     def clear_estop(self) -> None:
         self._driver.clear_fault()
@@ -338,7 +371,7 @@ class ControlLoop:
         stale_too_long = self._stale_since is not None and now - self._stale_since > LINK_LOSS_S
         if self._estopped or state is ControllerState.ESTOP:
             self._last_fault = "e-stop pressed" if self._estopped else "controller reports ESTOP"
-            self._end_status, self._end_at = EndStatus.ESTOPPED, now
+            self._settle_after_estop(now)
         elif link is LinkState.DISCONNECTED or stale_too_long or state is ControllerState.FAULT:
             flags = f" (faults {faults.name})" if faults else ""
             quiet = now - self._stale_since if self._stale_since is not None else None
@@ -364,13 +397,16 @@ class ControlLoop:
                 self._end_at = self._t0 + src.duration_s + src.hold_s
             return step.duty
         if self._mode is LoopMode.JOG:
-            target = self._jog_target
-            if now - self._jog_last_msg > JOG_DEADMAN_S:
-                target = Twist2D(0.0, 0.0, 0.0)
-            self._cmd = limit_twist(self._cmd, target, self._jog_params(), dt)
+            quiet = now - self._jog_last_msg > JOG_DEADMAN_S
+            if quiet:
+                # The operator's input is gone: stop as hard as an e-stop (see JOG_DEADMAN_S).
+                self._cmd = Twist2D(0.0, 0.0, 0.0)
+            else:
+                self._cmd = limit_twist(self._cmd, self._jog_target, self._jog_params(), dt)
+            self._cmd = self._arena_bound(self._cmd, sample, now)
             self._integrate_planned(dt)
             moving = any(abs(c) > 1e-9 for c in (self._cmd.vx_m_s, self._cmd.vy_m_s, self._cmd.wz_rad_s))
-            if moving or now - self._jog_last_msg <= JOG_DEADMAN_S:
+            if moving or not quiet:
                 self._jog_zero_since = None
             elif self._jog_zero_since is None:
                 self._jog_zero_since = now
@@ -392,6 +428,20 @@ class ControlLoop:
             linear=DofLimits(lim.linear.max_speed, p.linear.accel, p.linear.decel),
             angular=DofLimits(lim.angular.max_speed, p.angular.accel, p.angular.decel),
         )
+
+    def _arena_bound(self, cmd: Twist2D, sample: PoseSample | None, now: float) -> Twist2D:
+        """``cmd`` bounded at the arena's walls (``planner.arena.bound_twist``: decel limit
+        times DECEL_HEADROOM, POSE_MARGIN_M off the boundary) on the measured pose carried
+        forward over its age with ``cmd``; without one, on the loop's estimate."""
+        if self._arena is None:
+            return cmd
+        if sample is not None:
+            pose = propagate(sample.pose, cmd, min(max(now - sample.t_s, 0.0), MAX_POSE_AGE_S))
+        else:
+            pose = self._planned_pose or Pose2D(0.0, 0.0, 0.0)
+        r = robot_radius_m(self._geometry) + POSE_MARGIN_M
+        decel = DECEL_HEADROOM * self._params.linear.decel
+        return bound_twist(pose, cmd, self._arena, r, decel, self._period)
 
     def _integrate_planned(self, dt: float) -> None:
         # A jog has no plan; its "planned" pose is the commanded twist integrated from the

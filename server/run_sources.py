@@ -9,15 +9,16 @@ which crosses the pipe to the control process; the loop turns it into a stateful
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from drivers.pose_source import PoseSample
+from planner.arena import DECEL_HEADROOM, POSE_MARGIN_M, Arena, bound_twist, robot_radius_m
 from planner.calibrate_update import CommandSchedule
-from planner.geometry import DriveGeometry
+from planner.geometry import DriveGeometry, mix
 from planner.params import MotionParams
 from planner.plan import Plan
 from planner.state import Pose2D, Twist2D, wrap_angle
@@ -96,9 +97,11 @@ class SpecMismatch(ValueError):
     """A run spec does not fit the robot (its motor count)."""
 
 
-def make_source(spec: RunSpec, motor_count: int) -> RunSource:
+def make_source(spec: RunSpec, motor_count: int, arena: Arena | None = None) -> RunSource:
     """The stateful source the loop steps for ``spec``, on a robot with ``motor_count`` motors.
-    A closed-loop plan mixes with the plan's own geometry (its calibrated ball gains)."""
+    A closed-loop plan mixes with the plan's own geometry (its calibrated ball gains); its
+    command is bounded at the walls of ``arena`` (if given). Open-loop plans and schedules
+    were checked against the arena whole before they started."""
     n = spec.schedule.duty.shape[1] if isinstance(spec, ScheduleRun) else spec.plan.geometry.motor_count
     if n != motor_count:
         raise SpecMismatch(f"the run drives {n} motors, the robot has {motor_count}")
@@ -106,7 +109,7 @@ def make_source(spec: RunSpec, motor_count: int) -> RunSource:
         return _ScheduleSource(spec)
     if spec.tracking is None:
         return _OpenLoopPlan(spec)
-    return _TrackedPlan(spec, spec.tracking, spec.plan.geometry)
+    return _TrackedPlan(spec, spec.tracking, spec.plan.geometry, arena)
 
 
 def _last_pose(plan: Plan) -> Pose2D:
@@ -146,9 +149,14 @@ class _OpenLoopPlan:
 
 class _TrackedPlan:
     """Feedforward plus PI feedback (``planner.tracking.track_step``) until the plan's end,
-    then the last waypoint held under control for ``hold_s``, then zero."""
+    then the last waypoint held under control for ``hold_s``, then zero. With ``arena`` the
+    command is bounded at its walls (``planner.arena.bound_twist``) on the latency-compensated
+    measured pose (the reference pose without one), and re-mixed."""
 
-    def __init__(self, spec: PlanRun, tracking: Tracking, geometry: DriveGeometry) -> None:
+    def __init__(
+        self, spec: PlanRun, tracking: Tracking, geometry: DriveGeometry, arena: Arena | None = None
+    ) -> None:
+        self._arena = arena
         self.plan: Plan | None = spec.plan
         self._p = spec.plan
         self._t = tracking
@@ -179,7 +187,20 @@ class _TrackedPlan:
             geometry=self._geometry,
             latency_s=self._t.latency_s,
         )
-        return SourceStep(out.twist, out.duty, planned)
+        if self._arena is None:
+            return SourceStep(out.twist, out.duty, planned)
+        pose = out.predicted or planned
+        r = robot_radius_m(self._geometry) + POSE_MARGIN_M
+        decel = DECEL_HEADROOM * self._t.limits.linear.decel
+        cmd = bound_twist(pose, out.twist, self._arena, r, decel, dt_s)
+        if cmd is out.twist:
+            return SourceStep(out.twist, out.duty, planned)
+        # The tracker's next step (its limiter, its latency compensation) starts from what was sent.
+        hist = self._state.history
+        sent = (elapsed_s, cmd.vx_m_s, cmd.vy_m_s, cmd.wz_rad_s)
+        self._state = replace(self._state, command=cmd, history=(*hist[:-1], sent))
+        m = mix(self._geometry, np.array([cmd.vx_m_s]), np.array([cmd.vy_m_s]), np.array([cmd.wz_rad_s]))
+        return SourceStep(cmd, tuple(float(d) for d in m.duty[0]), planned)
 
 
 class _ScheduleSource:

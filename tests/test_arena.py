@@ -66,7 +66,9 @@ def test_a_plan_is_checked_sample_by_sample_and_names_the_lead_in_pose() -> None
     # Samples alone: the first one past 4.75 m is named with its time.
     with pytest.raises(OutsideArena) as info:
         small.check_samples(plan.t, plan.x, plan.y, R, "the run")
-    t, x, _ = info.value.value  # type: ignore[misc]
+    value = info.value.value
+    assert isinstance(value, tuple)
+    t, x = float(value[0]), float(value[1])
     k = int(np.argmax(plan.x > 4.75 + 1e-9))
     assert (t, x) == (plan.t[k], plan.x[k])
     assert str(info.value).startswith(f"the run: sample at t = {t:.2f} s ({x:.2f}, 0.00) m is outside")

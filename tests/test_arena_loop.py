@@ -1,0 +1,127 @@
+"""The arena bound in the real control loop (ThreadHost: serial driver ↔ pty ↔ emulator ↔
+simulated atom robot, its simulated camera): jog and closed-loop runs stop inside the arena."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from planner.plan import WaypointMode
+from planner.state import Pose2D
+from planner.waypoints import Waypoint
+from server.service import ConsoleService
+from server.settings import Settings
+from server.storage import RunStatus, open_database
+from tests.lease_util import operator
+from tests.serverproc import wait_for
+
+HALF = 1.25  # the robot (0.25 m radius) starts at the origin, its edge 1 m from each wall
+RADIUS = 0.25
+#: The footprint may pass the boundary by this much (m): rounding, and the camera's noise
+#: (σ 5 mm) in a mean of 10 frames.
+SLACK_M = 0.005
+
+
+def _console(tmp_path: Path, **kw: object) -> Iterator[ConsoleService]:
+    settings = Settings(
+        db=str(tmp_path / "arena.db"),
+        control="thread",
+        viser=False,
+        arena_half_size_m=HALF,
+        **kw,  # type: ignore[arg-type]
+    ).validated()
+    db = open_database(settings.db)
+    svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
+    svc.start()
+    try:
+        yield svc
+    finally:
+        svc.close()
+        db.close()
+
+
+@pytest.fixture
+def console(tmp_path: Path) -> Iterator[ConsoleService]:
+    yield from _console(tmp_path)
+
+
+def _true_pose(svc: ConsoleService) -> Pose2D:
+    robot = svc.host.hardware.robot  # type: ignore[attr-defined]
+    pose: Pose2D = robot.true_pose()
+    return pose
+
+
+def _jog_for(
+    svc: ConsoleService, vx: float, vy: float, seconds: float, true: list[Pose2D] | None = None
+) -> list[Pose2D]:
+    """Hold the jog input for ``seconds`` (messages at 20 Hz); the measured poses seen (and
+    the simulated robot's true poses into ``true``)."""
+    op = operator(svc)
+    poses: list[Pose2D] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            svc.jog(vx, vy, 0.0, op)
+        except Exception as exc:
+            raise AssertionError(f"{exc}; loop: {svc.host.snapshot()}") from None
+        pose = svc.host.snapshot().measured_pose
+        if pose is not None:
+            poses.append(pose)
+        if true is not None:
+            true.append(_true_pose(svc))
+        time.sleep(0.05)
+    return poses
+
+
+def test_jog_toward_a_wall_stops_inside_and_jogging_away_still_works(console: ConsoleService) -> None:
+    svc = console
+    assert wait_for(lambda: svc.host.snapshot().measured_pose is not None, 3.0)
+    # Full jog speed (0.5 m/s) at the +x wall for 5 s: 2.5 m of travel without the bound.
+    true: list[Pose2D] = []
+    poses = _jog_for(svc, 1.0, 0.0, 5.0, true)
+    reach = max(p.x_m for p in true) + RADIUS
+    assert reach <= HALF + SLACK_M, f"the robot's edge reached x = {reach:.3f} m (wall at {HALF} m)"
+    stopped = sum(p.x_m for p in poses[-10:]) / 10  # measured, at rest against the wall
+    assert HALF - 0.1 <= stopped + RADIUS <= HALF + SLACK_M, stopped
+    # And sideways along the wall, then straight away from it: both still move.
+    along = _jog_for(svc, 0.0, 1.0, 1.5, true)
+    assert along[-1].y_m - along[0].y_m >= 0.2
+    assert max(p.x_m for p in true) + RADIUS <= HALF + SLACK_M
+    away = _jog_for(svc, -1.0, 0.0, 2.0)
+    assert stopped - away[-1].x_m >= 0.4, (stopped, away[-1])  # ~0.6 m after the turn
+
+
+def test_jog_without_a_pose_source_is_bounded_on_the_estimate(tmp_path: Path) -> None:
+    for svc in _console(tmp_path, pose="none"):
+        assert svc.host.snapshot().measured_pose is None
+        _jog_for(svc, 0.0, -1.0, 5.0)  # toward the -y wall
+        svc.jog_release(operator(svc))
+        assert wait_for(lambda s=svc: s.host.snapshot().mode.value == "idle", 5.0)
+        true = _true_pose(svc)
+        # The estimate stops at the boundary; the atom robot drives a few % off its command.
+        assert -true.y_m + RADIUS <= HALF + 0.05 * (HALF - RADIUS), true
+        assert -true.y_m + RADIUS >= HALF - 0.15, true
+
+
+def test_closed_loop_feedback_is_bounded_at_the_wall(tmp_path: Path) -> None:
+    """A closed-loop run to a goal on the boundary, with a feedback gain that overshoots: the
+    bound stops the overshoot at the wall (open loop, or without the bound, it goes past)."""
+    for svc in _console(tmp_path):
+        assert wait_for(lambda s=svc: s.host.snapshot().measured_pose is not None, 3.0)
+        op = operator(svc)
+        goal = HALF - RADIUS
+        run_id = svc.start_run(
+            [Waypoint(0.0, 0.0, 0.0), Waypoint(goal, 0.0, 0.0)], WaypointMode.STOP, op, closed_loop=True
+        )
+        xs: list[float] = []
+        while svc.wait_run(run_id, 0.02) is None:
+            pose = svc.host.snapshot().measured_pose
+            if pose is not None:
+                xs.append(pose.x_m)
+        assert svc.db.get_run(run_id).status is RunStatus.COMPLETED
+        assert max(xs) + RADIUS <= HALF + SLACK_M, max(xs)
+        assert math.isclose(xs[-1], goal, abs_tol=0.03), xs[-1]

@@ -168,3 +168,23 @@ def test_event_text_and_fault_flags() -> None:
     assert event_text(_event(EventKind.LINK_UP, {"link": "connected"})) == "link connected"
     assert event_text(_event(EventKind.ESTOP_CLEAR, {})) == "e-stop cleared by nobody"
     assert len(event_text(_event(EventKind.FAULT, {"detail": "x" * 500}))) == 160
+
+
+def test_page_fault_and_events_text() -> None:
+    from web.panels_events import age_text, events_md, fault_md
+    from web.service import EventInfo, FaultInfo
+
+    now = time.mktime((2026, 12, 17, 12, 0, 30, 0, 0, -1))
+    info = FaultInfo(("LINK",), "connected", "FAULT", False, now - 95.0, "controller FAULT", True)
+    text = fault_md(info, now, is_owner=True)
+    assert text.startswith("**⚠ CONTROLLER FAULT** since 11:58:55 (1 min 35 s ago)")
+    assert "`LINK` setpoint watchdog" in text and "**controller** FAULT" in text
+    assert "Only the client holding control" in fault_md(info, now, is_owner=False)
+    down = FaultInfo((), "disconnected", None, False, now - 2.0, "link disconnected: EIO", False)
+    assert fault_md(down, now, is_owner=True).startswith("**⚠ LINK DISCONNECTED**")
+    assert "Nothing to clear yet" in fault_md(down, now, is_owner=True)
+    assert age_text(-3.0) == "0 s" and age_text(7300.0) == "2 h 01 min"
+    rows = events_md([EventInfo(2, now - 1.0, "estop", None, "E-STOP pressed by a|b")], now).splitlines()
+    assert rows[2] == "| 12:00:29 | E-STOP | E-STOP pressed by a\\|b |"
+    yesterday = events_md([EventInfo(1, now - 86400.0, "link_up", None, "link connected")], now)
+    assert "2026-12-16 12:00:30" in yesterday

@@ -2,7 +2,9 @@
 
 World frame REP-103 (x forward, y left, z up), metres. Node names (the browser test reads them
 through ``window.__viserSceneTree``): ``/ground``, ``/world_axes``, ``/robot``, ``/ghost``,
-``/path/planned``, ``/path/measured``, ``/wp/<i>`` (gizmo) with ``/wp/<i>/ball`` and
+``/path/planned``, ``/path/measured``, ``/arena`` (the wall at ±arena_half_size_m) with
+``/arena/inner`` (the wall less the robot's radius: where its centre must stop) and
+``/arena/label``, ``/wp/<i>`` (gizmo) with ``/wp/<i>/ball`` and
 ``/wp/<i>/label``. Replays use ``/replay/...`` in a client's own scene.
 """
 
@@ -15,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 import viser
 
+from planner.arena import robot_radius_m
 from planner.geometry import DriveGeometry
 from planner.state import Pose2D
 from planner.waypoints import Waypoint
@@ -31,6 +34,8 @@ OVERLAY_COLOUR: Rgb = (150, 40, 180)
 WAYPOINT_COLOUR: Rgb = (250, 190, 20)
 SELECTED_COLOUR: Rgb = (230, 40, 40)
 BALL_COLOUR: Rgb = (200, 200, 210)
+ARENA_COLOUR: Rgb = (215, 38, 61)
+ARENA_INNER_COLOUR: Rgb = (235, 140, 150)
 #: Lines keep at most this many points (older trace points are thinned).
 MAX_LINE_POINTS = 2000
 
@@ -42,6 +47,12 @@ def polyline_segments(xy: FloatArray, z_m: float) -> FloatArray:
         return np.zeros((0, 2, 3))
     p3 = np.column_stack([pts, np.full(pts.shape[0], z_m)])
     return np.stack([p3[:-1], p3[1:]], axis=1)
+
+
+def square(half_size_m: float) -> FloatArray:
+    """The closed outline of the square ±half_size_m: (5, 2) corner points in m."""
+    h = half_size_m
+    return np.array([[h, h], [-h, h], [-h, -h], [h, -h], [h, h]])
 
 
 def thin(xy: FloatArray, max_points: int = MAX_LINE_POINTS) -> FloatArray:
@@ -148,10 +159,9 @@ class SceneView:
             if k == 0:
                 continue
             scene.add_label(f"/ground/tick_x{k}", f"{k} m", position=(float(k), -0.15, 0.0))
-        h = half_size_m
-        border = np.array([[h, h], [-h, h], [-h, -h], [h, -h], [h, h]])
-        scene.add_line_segments("/arena", polyline_segments(border, 0.005), (160, 60, 60), thickness=0.02)
+        self._add_boundary(half_size_m)
         self.geometry = geometry
+        self._show_inner_boundary(geometry)
         self.robot = add_robot(scene, "/robot", geometry, ROBOT_COLOUR, None)
         self.ghost = add_robot(scene, "/ghost", geometry, GHOST_COLOUR, 0.35)
         self.ghost.visible = False
@@ -169,9 +179,29 @@ class SceneView:
         self._balls: list[viser.IcosphereHandle] = []
         self._selected: int | None = None
 
+    def _add_boundary(self, half_size_m: float) -> None:
+        """The arena wall: a red square at ±half_size_m, labelled at one corner."""
+        h = half_size_m
+        self._scene.add_line_segments(
+            "/arena", polyline_segments(square(h), 0.006), ARENA_COLOUR, thickness=0.06
+        )
+        self._scene.add_label(
+            "/arena/label", f"arena ±{h:g} m", position=(h, h, 0.05), anchor="bottom-right"
+        )
+
+    def _show_inner_boundary(self, geometry: DriveGeometry) -> None:
+        """Where the robot's centre stops: the wall less the robot's radius (thin line)."""
+        inner = self._half - robot_radius_m(geometry)
+        if inner <= 0.0:
+            return
+        self._scene.add_line_segments(
+            "/arena/inner", polyline_segments(square(inner), 0.006), ARENA_INNER_COLOUR, thickness=0.015
+        )
+
     def set_geometry(self, geometry: DriveGeometry) -> None:
-        """Redraw robot and ghost for another ball layout."""
+        """Redraw robot and ghost (and the inner boundary) for another ball layout."""
         self.geometry = geometry
+        self._show_inner_boundary(geometry)
         pose_pos, pose_wxyz, ghost_visible = self.robot.position, self.robot.wxyz, self.ghost.visible
         self._ghost_pose = None
         self.robot.remove()

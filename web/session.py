@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import viser
@@ -20,15 +20,18 @@ from web.editing import EditRefused
 from web.formatting import holder_text, progress_text, status_md, taken_text
 from web.gui_util import set_value
 from web.service import ConsoleStatus, OwnerInfo, RunSummary, ServiceError, Takeover
+from web.teleop import estop_source, run_js
 
 if TYPE_CHECKING:
     from web.page import ConsolePage
     from web.panels_calibrate import CalibratePanel
+    from web.panels_events import EventsPanel, FaultPanel
     from web.panels_jog import JogPanel
     from web.panels_params import ParamsPanel
     from web.panels_path import PathPanel
     from web.panels_run import PreviewPanel, RunPanel
     from web.panels_runs import RunsPanel
+    from web.service import EventInfo, FaultInfo
     from web.shared_path import PathSnapshot, PlanResult
 
 
@@ -97,6 +100,7 @@ class ClientSession:
     # ----- build
     def build(self, snap: PathSnapshot, plan: PlanResult) -> None:
         from web.panels_calibrate import CalibratePanel
+        from web.panels_events import EventsPanel, FaultPanel
         from web.panels_jog import JogPanel
         from web.panels_params import ParamsPanel
         from web.panels_path import PathPanel
@@ -113,7 +117,8 @@ class ClientSession:
                 hint="Stop the robot now (anyone; also the space bar)",
             )
             self.on_click(self.estop, lambda: self.service.estop(self.key), "E-stop failed")
-            # The button scrolls with the panel; the space bar stops the robot from anywhere.
+            # The button scrolls with the panel; the pinned overlay (static/estop.js, injected
+            # below) and the space bar stop the robot from anywhere.
             self.estop_key = gui.add_command(
                 "E-STOP", description="Stop the robot now", hotkey="space", icon=viser.Icon.HAND_STOP
             )
@@ -128,6 +133,7 @@ class ClientSession:
             self.on_click(self.release, self._release)
             self.status = gui.add_markdown("_connecting…_")
             self.progress = gui.add_progress_bar(0.0, visible=False)
+            self.fault: FaultPanel = FaultPanel(self)
             tabs = gui.add_tab_group()
             with tabs.add_tab("Path", viser.Icon.ROUTE):
                 self.path: PathPanel = PathPanel(self)
@@ -143,10 +149,16 @@ class ClientSession:
                 self.params: ParamsPanel = ParamsPanel(self)
             with tabs.add_tab("Calibrate", viser.Icon.TARGET):
                 self.calibrate: CalibratePanel = CalibratePanel(self)
+            with tabs.add_tab("Events", viser.Icon.LIST_DETAILS):
+                self.events: EventsPanel = EventsPanel(self)
+        run_js(self.client, estop_source(self.service.api_base_url()))
         self.apply_ownership()
         self.show_path(snap)
         self.show_plan(plan)
         self.guard(self._show_stored_runs, "Runs unavailable")
+        now = time.time()
+        self.show_fault(self.page.safety.fault, now)
+        self.show_events(self.page.safety.events, now)
 
     def _show_stored_runs(self) -> None:
         runs = list(self.service.list_runs())
@@ -277,3 +289,9 @@ class ClientSession:
 
     def tick_replay(self, dt_s: float) -> None:
         self.runs.tick(dt_s)
+
+    def show_fault(self, info: FaultInfo | None, now_s: float) -> None:
+        self.fault.show(info, now_s)
+
+    def show_events(self, events: Sequence[EventInfo], now_s: float) -> None:
+        self.events.show(events, now_s)

@@ -1,8 +1,11 @@
-"""Keyboard/gamepad teleop injection and the on-screen pad iframe.
+"""Scripts injected into the viser client: keyboard/gamepad teleop, the pinned E-STOP, and the
+on-screen pad iframe.
 
-viser has no key-up or gamepad API, so ``static/teleop.js`` is run inside each client with
-viser's own RunJavascriptMessage (a private API, pinned to viser 1.1.1). It talks straight to
-the jog websocket of the API server; the pad is a separate page in an iframe.
+viser has no key-up or gamepad API and no way to pin a control outside its panel, so
+``static/teleop.js`` and ``static/estop.js`` are run inside each client with viser's own
+RunJavascriptMessage (:func:`run_js`; a private API, pinned to viser 1.1.1). teleop.js talks
+straight to the jog websocket of the API server, estop.js to ``POST /api/estop``; the pad is a
+separate page in an iframe.
 """
 
 from __future__ import annotations
@@ -29,6 +32,19 @@ def teleop_source(socket_url: str, scale: float, enabled: bool) -> str:
     """The script to inject: a config constant followed by ``teleop.js``."""
     cfg = json.dumps({"url": socket_url, "scale": float(scale), "enabled": bool(enabled)})
     return f"const __OMNIBALL_CFG = {cfg};\n{teleop_js()}"
+
+
+@cache
+def estop_js() -> str:
+    """The pinned E-STOP overlay script (without its config line)."""
+    return (STATIC_DIR / "estop.js").read_text(encoding="utf-8")
+
+
+def estop_source(api_base: str) -> str:
+    """The pinned E-STOP overlay to inject: a config constant followed by ``estop.js``.
+    ``api_base`` is the API server's base URL (``RobotService.api_base_url()``)."""
+    cfg = json.dumps({"api": api_base.rstrip("/")})
+    return f"const __OMNIBALL_ESTOP_CFG = {cfg};\n{estop_js()}"
 
 
 def set_scale_source(scale: float) -> str:

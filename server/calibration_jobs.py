@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
+from planner.arena import Arena
 from planner.errors import InvalidParameter
 from server.calibration import run_calibration
 from server.calibration_config import CalibrationProgress, CalibrationResult, config_from_json
@@ -132,7 +133,8 @@ class CalibrationJobs:
         def work() -> None:
             try:
                 truth = config.truth
-                executor = LockstepExecutor(truth) if truth is not None else live(job.cancel.is_set)
+                arena = Arena(settings.arena_half_size_m)
+                executor = LockstepExecutor(truth, arena) if truth is not None else live(job.cancel.is_set)
                 job.result = run_calibration(
                     db, config, progress, cancelled=job.cancel.is_set, executor=executor
                 )

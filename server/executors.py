@@ -22,9 +22,11 @@ import numpy.typing as npt
 from drivers.sim.closed_loop import StreamLog, execute_closed_loop, open_loop_log, stream_schedule
 from drivers.sim.lockstep import LockstepLink, execute_open_loop
 from drivers.sim.truth import TruthParams
+from planner.arena import Arena, OutsideArena, robot_radius_m
 from planner.calibrate_update import CommandSchedule
 from planner.geometry import DriveGeometry
 from planner.plan import Plan, WaypointMode, plan_path
+from planner.state import Pose2D
 from planner.waypoints import Waypoint
 from server.metrics import sample_columns
 from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
@@ -117,6 +119,12 @@ def plan_for(
     return plan_path(waypoints, limits, model.geometry, dt_s, WaypointMode.STOP)
 
 
+def probe_offset(schedule: CommandSchedule) -> Pose2D:
+    """Where a probe starts relative to the session's start: a straight probe is centred on it
+    (half of it behind, half ahead), so it needs half the room ahead; a turn starts there."""
+    return Pose2D(-0.5 * float(schedule.x_m[-1]), -0.5 * float(schedule.y_m[-1]), 0.0)
+
+
 def ensure_geometry(db: Database, geometry: DriveGeometry) -> int:
     for g in db.list_geometries():
         if g.geometry == geometry.to_json():
@@ -166,10 +174,13 @@ def store_run(
 
 class LockstepExecutor:
     """The simulated robot ``truth`` on the virtual clock; each run starts at rest on the
-    plan's first waypoint, with noise seed ``ctx.seed``."""
+    plan's first waypoint, with noise seed ``ctx.seed``. With ``arena``, a plan that leaves it
+    is refused (ExecutorError) as on the robot, and so is a probe that would not fit centred
+    on the start (``probe_offset``), as the live executor places it."""
 
-    def __init__(self, truth: TruthParams) -> None:
+    def __init__(self, truth: TruthParams, arena: Arena | None = None) -> None:
         self.truth = truth
+        self.arena = arena
         self.label = f"virtual {truth.name}"
 
     def _link(self, seed: int) -> LockstepLink:
@@ -186,6 +197,12 @@ class LockstepExecutor:
         ctx: RunContext,
     ) -> RunOutcome:
         plan = plan_for(waypoints, model, closed_loop=closed_loop)
+        name = str((ctx.meta or {}).get("experiment", ""))
+        try:
+            if self.arena is not None:
+                self.arena.check_plan(plan, what=name)
+        except OutsideArena as exc:
+            raise ExecutorError(str(exc)) from None
         link = self._link(ctx.seed)
         if closed_loop:
             res = execute_closed_loop(
@@ -221,6 +238,16 @@ class LockstepExecutor:
     def run_schedule(
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
     ) -> ScheduleOutcome:
+        if self.arena is not None:
+            o = probe_offset(schedule)
+            what = f"the {(ctx.meta or {}).get('dof', '')} probe"
+            try:
+                self.arena.check_samples(
+                    schedule.t_s, o.x_m + schedule.x_m, o.y_m + schedule.y_m,
+                    robot_radius_m(model.geometry), what,
+                )  # fmt: skip
+            except OutsideArena as exc:
+                raise ExecutorError(str(exc)) from None
         log = stream_schedule(schedule, self._link(ctx.seed))
 
         def ref(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -41,6 +41,7 @@ from server.executors import (
     circular_mean,
     log_from_samples,
     plan_for,
+    probe_offset,
 )
 from server.metrics import FINAL_WINDOW_S
 from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
@@ -144,21 +145,13 @@ class LiveExecutor:
     # -- runs --------------------------------------------------------------------------------
 
     def _check_arena(self, spec: RunSpec, what: str) -> None:
-        """Refuse a run whose planned (or, for a probe, ideal) path leaves the arena."""
-        half = self._svc.settings.arena_half_size_m
-        if isinstance(spec, PlanRun):
-            xs, ys = spec.plan.x, spec.plan.y
-        else:
-            s, o = spec.schedule, spec.origin
-            c, sn = math.cos(o.heading_rad), math.sin(o.heading_rad)
-            xs, ys = o.x_m + c * s.x_m - sn * s.y_m, o.y_m + sn * s.x_m + c * s.y_m
-        out = np.nonzero((np.abs(xs) > half) | (np.abs(ys) > half))[0]
-        if out.size:
-            i = int(out[0])
-            raise ExecutorError(
-                f"{what} would leave the arena: ({float(xs[i]):.2f}, {float(ys[i]):.2f}) m is outside "
-                f"±{half:g} m (arena_half_size_m); start nearer the middle or enlarge the arena"
-            )
+        """Refuse a run whose planned (or, for a probe, ideal) path leaves the arena, or that
+        lasts too long: the console's one check (``ConsoleService.check_spec``)."""
+        try:
+            self._svc.check_spec(spec, what)
+        except ServiceError as exc:
+            hint = "; start nearer the middle or enlarge the arena (arena_half_size_m)"
+            raise ExecutorError(f"{exc}{hint if 'arena' in str(exc) else ''}") from None
 
     def _stream(self, spec: RunSpec, ctx: RunContext, meta: dict[str, object], timeout_s: float) -> int:
         if self._cancelled():
@@ -276,10 +269,7 @@ class LiveExecutor:
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
     ) -> ScheduleOutcome:
         what = f"the {(ctx.meta or {}).get('dof', '')} probe"
-        # A straight probe is centred on the session's start (half of it behind, half ahead),
-        # so it needs half the room ahead; a turn in place starts there.
-        ahead = Pose2D(-0.5 * float(schedule.x_m[-1]), -0.5 * float(schedule.y_m[-1]), 0.0)
-        origin = compose(self.home, ahead)
+        origin = compose(self.home, probe_offset(schedule))
         self._check_arena(ScheduleRun(schedule, model.limits, origin=origin), what)
         start = self._return_to(origin, model, ctx)
         meta: dict[str, object] = {**(ctx.meta or {}), "executor": self.label,

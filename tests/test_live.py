@@ -29,6 +29,7 @@ from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, model_from_json
 from server.service import ConsoleService
 from server.settings import Settings
 from server.storage import Provenance, RunKind, RunStatus, open_database
+from tests.lease_util import operator
 from tests.serverproc import ROOT, wait_for
 from web.service import Rejected
 
@@ -41,7 +42,7 @@ def _console(tmp_path: Path, **kw: object) -> Iterator[ConsoleService]:
     db = open_database(settings.db)
     svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
     svc.start()
-    svc.take_control("op")
+    operator(svc)
     try:
         yield svc
     finally:
@@ -57,7 +58,7 @@ def console(tmp_path: Path) -> Iterator[ConsoleService]:
 def test_closed_loop_console_run_ends_on_the_goal(console: ConsoleService) -> None:
     svc = console
     assert wait_for(lambda: svc.host.snapshot().measured_pose is not None, 2.0)
-    run_id = svc.start_run(LINE, WaypointMode.STOP, "op", closed_loop=True)
+    run_id = svc.start_run(LINE, WaypointMode.STOP, operator(svc), closed_loop=True)
     assert svc.wait_run(run_id, 20.0) is RunStatus.COMPLETED
     run = svc.db.get_run(run_id)
     assert run.meta["closed_loop"] is True
@@ -79,10 +80,10 @@ def test_runs_and_jog_mix_with_the_active_sets_calibrated_balls(console: Console
     svc.db.create_param_set("front ball slow", model_to_json(model), Provenance.MANUAL, activate=True)
     assert svc.drive_model().geometry.balls[0].gain_duty_per_m_s == 0.5
     # Sideways the front and rear balls drive: the front one needs 0.5/0.625 of the rear's duty.
-    svc.jog(0.0, 1.0, 0.0, "op")
+    svc.jog(0.0, 1.0, 0.0, operator(svc))
     assert wait_for(lambda: abs(svc.host.snapshot().duty[2]) > 0.05, 2.0)
     front, _, rear, _ = svc.host.snapshot().duty
-    svc.jog_release("op")
+    svc.jog_release(operator(svc))
     assert abs(front) / abs(rear) == pytest.approx(0.5 / 0.625, rel=1e-6)
     plan = svc.plan(LINE, WaypointMode.STOP)
     assert plan.geometry.balls[0].gain_duty_per_m_s == 0.5
@@ -91,15 +92,15 @@ def test_runs_and_jog_mix_with_the_active_sets_calibrated_balls(console: Console
 def test_closed_loop_is_refused_without_a_pose_source(tmp_path: Path) -> None:
     for svc in _console(tmp_path, pose="none"):
         with pytest.raises(Rejected, match=r"closed_loop = true: needs a measured pose .*--pose none"):
-            svc.start_run(LINE, WaypointMode.STOP, "op", closed_loop=True)
+            svc.start_run(LINE, WaypointMode.STOP, operator(svc), closed_loop=True)
         assert svc.db.list_runs() == []  # nothing half-written
         with pytest.raises(ExecutorError, match="no measured pose"):
-            LiveExecutor(svc, "op")
+            LiveExecutor(svc, operator(svc))
 
 
 def test_live_experiment_returns_to_the_start_between_repeats(console: ConsoleService) -> None:
     svc = console
-    ex = LiveExecutor(svc, "op")
+    ex = LiveExecutor(svc, operator(svc))
     active = ensure_param_set(svc.db)
     model = model_from_json(active.params, svc.geometry())
     summary = run_experiment(
@@ -124,9 +125,11 @@ def test_live_experiment_returns_to_the_start_between_repeats(console: ConsoleSe
 
 def test_a_run_that_would_leave_the_arena_is_refused(tmp_path: Path) -> None:
     for svc in _console(tmp_path, arena_half_size_m=2.0):
-        ex = LiveExecutor(svc, "op")
+        ex = LiveExecutor(svc, operator(svc))
         model = model_from_json(ensure_param_set(svc.db).params, svc.geometry())
-        with pytest.raises(ExecutorError, match=r"line3m would leave the arena: \(2\.0\d, .* ±2 m"):
+        # Waypoint 1 at 3 m; the robot's 0.25 m radius counts too (the centre stops at 1.75 m).
+        msg = r"^line3m: waypoint 1 \(3\.0\d, -?0\.0\d\) m is outside the arena \(±2 m less the robot's 0\.25"
+        with pytest.raises(ExecutorError, match=msg):
             run_experiment(svc.db, "line3m", LINE, model, ex, repeat=1, closed_loop=False, seed=0,
                            param_set_id=None)  # fmt: skip
         assert svc.db.list_runs(kind=RunKind.EXPERIMENT) == []
@@ -150,7 +153,7 @@ def _in_thread(fn: Callable[[], None]) -> tuple[threading.Thread, list[BaseExcep
 def test_cancel_aborts_the_running_run(console: ConsoleService) -> None:
     svc = console
     stop = threading.Event()
-    ex = LiveExecutor(svc, "op", cancelled=stop.is_set)
+    ex = LiveExecutor(svc, operator(svc), cancelled=stop.is_set)
     model = model_from_json(ensure_param_set(svc.db).params, svc.geometry())
 
     def work() -> None:
@@ -173,7 +176,7 @@ def test_cancel_aborts_the_running_run(console: ConsoleService) -> None:
 
 def test_estop_during_an_experiment_ends_it_with_the_reason(console: ConsoleService) -> None:
     svc = console
-    ex = LiveExecutor(svc, "op")
+    ex = LiveExecutor(svc, operator(svc))
     model = model_from_json(ensure_param_set(svc.db).params, svc.geometry())
     def work() -> None:
         ctx = RunContext(RunKind.EXPERIMENT, None)
@@ -185,7 +188,7 @@ def test_estop_during_an_experiment_ends_it_with_the_reason(console: ConsoleServ
     t.join(timeout=10.0)
     assert len(errors) == 1 and isinstance(errors[0], ExecutorError)
     assert "estopped: e-stop pressed" in str(errors[0])
-    svc.clear_estop("op")
+    svc.clear_estop(operator(svc))
 
 
 def _omniball(tmp_path: Path, *argv: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:

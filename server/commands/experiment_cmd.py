@@ -17,7 +17,7 @@ from typing import Any
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from planner.geometry import PRESETS, preset
 from planner.waypoints import Waypoint, waypoints_from_json
-from server.commands.live import add_live_flags, check_live_flags, live_session
+from server.commands.live import add_live_flags, check_live_flags, live_session, settings_arena
 from server.commands.simulate_cmd import geometry_for, load_truth
 from server.errors import UsageError
 from server.executors import Cancelled, Executor, ExecutorError, LockstepExecutor
@@ -62,7 +62,7 @@ def executor_for(args: argparse.Namespace, db: Database) -> Iterator[tuple[Execu
         return
     truth = load_truth(args)
     geometry_for(args.geometry, truth)
-    yield LockstepExecutor(truth), f"truth {truth.name} (virtual clock)"
+    yield LockstepExecutor(truth, settings_arena()), f"truth {truth.name} (virtual clock)"
 
 
 def open_db(path: str) -> Database:

@@ -13,6 +13,7 @@ import contextlib
 from collections.abc import Iterator
 from typing import Any
 
+from planner.arena import Arena
 from server.errors import UsageError
 from server.executors import ExecutorError
 from server.live_executor import LiveExecutor
@@ -41,6 +42,15 @@ def add_live_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--camera-device", help="camera for --pose camera: an index or a device path")
     g.add_argument("--camera-replay", help="recorded session, video or image folder for --pose camera")
     g.add_argument("--layout", help="ground-marker layout JSON for --pose camera")
+
+
+def settings_arena() -> Arena:
+    """The arena of the console's settings (``OMNIBALL_ARENA_HALF_SIZE_M``, ``OMNIBALL_CONFIG``,
+    else ±10 m): virtual-clock commands check their runs against it as the robot would."""
+    try:
+        return Arena(load_settings({}).arena_half_size_m)
+    except SettingsError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def check_live_flags(args: argparse.Namespace) -> None:

@@ -10,9 +10,11 @@ from typing import Any
 
 from drivers.sim.lockstep import LockstepLink, execute_open_loop
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
+from planner.arena import robot_radius_m
 from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.plan import WaypointMode, plan_path
 from planner.waypoints import waypoints_from_json
+from server.commands.live import settings_arena
 from server.commands.plan_cmd import load_params
 from server.errors import UsageError
 from server.inputs import load_json_file
@@ -72,7 +74,10 @@ def run(args: argparse.Namespace) -> int:
     params = load_params(args.params)
     truth = load_truth(args)
     geometry = geometry_for(args.geometry, truth)
+    arena = settings_arena()
+    arena.check_waypoints(waypoints, robot_radius_m(geometry))  # before planning anything
     plan = plan_path(waypoints, params, geometry, args.dt_ms / 1000.0, WaypointMode(args.mode))
+    arena.check_plan(plan)
     result = execute_open_loop(plan, LockstepLink(truth))
     if args.json:
         json.dump(result.summary(), sys.stdout, indent=2)

@@ -67,7 +67,7 @@ def test_plan_matches_cli_table(server: ServerProc) -> None:
 
 
 def test_l_path_run_end_to_end(server: ServerProc, tmp_path: Path) -> None:
-    with server.client() as c:
+    with server.client(lease=True) as c:
         r = c.post("/api/runs", json={"waypoints": _example("l_path_3x3.json")})
         assert r.status_code == 201, r.text
         run_id = r.json()["id"]
@@ -119,10 +119,11 @@ def test_l_path_run_end_to_end(server: ServerProc, tmp_path: Path) -> None:
 
 
 def test_estop_mid_run_latches(server: ServerProc) -> None:
-    with server.client() as c:
+    with server.client(lease=True) as c, server.client() as someone_else:
         run_id = c.post("/api/runs", json={"waypoints": _example("line_3m.json")}).json()["id"]
         time.sleep(1.0)
-        assert c.post("/api/estop", headers={"X-Client-Id": "someone-else"}).status_code == 200
+        # E-stop needs no lease: a client that does not hold control stops the robot.
+        assert someone_else.post("/api/estop", json={}).status_code == 200
         st = c.get("/api/status").json()
         assert st["estopped"] is True
         assert all(d == 0.0 for d in st["duty"])
@@ -174,7 +175,7 @@ BAD_INPUTS = [
 
 @pytest.mark.parametrize(("url", "body", "field"), BAD_INPUTS)
 def test_bad_input_names_the_field(server: ServerProc, url: str, body: object, field: str) -> None:
-    with server.client() as c:
+    with server.client(lease=True) as c:
         before = (
             len(c.get("/api/runs").json()),
             len(c.get("/api/paths").json()),
@@ -192,7 +193,7 @@ def test_bad_input_names_the_field(server: ServerProc, url: str, body: object, f
 
 
 def test_nan_and_malformed_json_rejected(server: ServerProc) -> None:
-    with server.client() as c:
+    with server.client(lease=True) as c:
         nan = (
             '{"waypoints": [{"x_m": NaN, "y_m": 0, "heading_deg": 0},'
             ' {"x_m": 1, "y_m": 0, "heading_deg": 0}]}'
@@ -209,7 +210,7 @@ def test_nan_and_malformed_json_rejected(server: ServerProc) -> None:
 
 
 def test_paths_and_params_versioning(server: ServerProc) -> None:
-    with server.client() as c:
+    with server.client(lease=True) as c:
         p = c.post("/api/paths", json={"name": "line", "waypoints": _example("line_3m.json")}).json()
         assert p["version"] == 1
         q = c.put(
@@ -242,18 +243,13 @@ def test_paths_and_params_versioning(server: ServerProc) -> None:
 
 
 def test_ownership_lease(server: ServerProc) -> None:
-    with server.client() as c:
-        assert (
-            c.post("/api/control", json={"takeover": True}, headers={"X-Client-Id": "alice"}).json()["owner"]
-            == "alice"
-        )
-        r = c.post(
-            "/api/paths",
-            json={"name": "x", "waypoints": _example("line_3m.json")},
-            headers={"X-Client-Id": "bob"},
-        )
+    with server.client(lease=True, name="bob") as bob, server.client() as c:
+        r = c.post("/api/control", json={"takeover": True, "name": "alice"})
+        assert r.json()["owner"]["label"] == "API client alice (127.0.0.1)"
+        r = bob.post("/api/paths", json={"name": "x", "waypoints": _example("line_3m.json")})
         assert r.status_code == 409 and "alice" in r.text
         # E-stop is always allowed; take back control for the other tests.
-        assert c.post("/api/control", json={"takeover": True}).json()["owner"] == "api"
+        back = bob.post("/api/control", json={"takeover": True}).json()
+        assert back["owner"]["label"] == "API client bob (127.0.0.1)"
         kinds = [e for e in c.get("/api/events").json() if e["kind"] == "ownership"]
         assert any(e["detail"].get("why") == "takeover" for e in kinds)

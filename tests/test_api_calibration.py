@@ -10,7 +10,7 @@ from tests.serverproc import start_server, wait_for
 def test_calibration_job_progress_result_and_accept(tmp_path: Path) -> None:
     srv = start_server(tmp_path)
     try:
-        with srv.client(timeout=30.0) as c:
+        with srv.client(lease=True, timeout=30.0) as c:
             bad = c.post("/api/calibrations", json={"repeat": -3})
             assert bad.status_code == 422 and "repeat" in bad.text
             r = c.post("/api/calibrations", json={"repeat": 2, "max_iterations": 3})

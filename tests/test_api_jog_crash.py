@@ -14,7 +14,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.storage import open_database
-from tests.serverproc import start_server, wait_for
+from tests.serverproc import LEASE, start_server, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -37,7 +37,9 @@ def _mean_pose(c: httpx.Client, n: int = 10) -> tuple[float, float]:
 def test_jog_moves_and_deadman_stops(tmp_path: Path) -> None:
     srv = start_server(tmp_path)
     try:
-        with srv.client() as c, connect(f"ws://127.0.0.1:{srv.http_port}/api/jog") as ws:
+        with srv.client(lease=True) as c, connect(
+            f"ws://127.0.0.1:{srv.http_port}/api/jog?lease={c.headers[LEASE]}"
+        ) as ws:
             assert wait_for(lambda: _pose(c) is not None, 3.0)
             start = _pose(c)
             t_end = time.monotonic() + 1.5
@@ -80,7 +82,7 @@ def test_jog_moves_and_deadman_stops(tmp_path: Path) -> None:
 def test_sigkill_mid_run_then_restart_marks_interrupted(tmp_path: Path) -> None:
     srv = start_server(tmp_path)
     waypoints = json.loads((ROOT / "examples" / "line_3m.json").read_text())["waypoints"]
-    with srv.client() as c:
+    with srv.client(lease=True) as c:
         run_id = c.post("/api/runs", json={"waypoints": waypoints}).json()["id"]
     time.sleep(2.0)
     killed_at = 2.0

@@ -24,7 +24,7 @@ def _run_done(c: httpx.Client, run_id: int) -> dict[str, Any]:
 def test_closed_loop_run_and_live_calibration_cancel(tmp_path: Path) -> None:
     srv = start_server(tmp_path)
     try:
-        with srv.client(timeout=30.0) as c:
+        with srv.client(lease=True, timeout=30.0) as c:
             bad = c.post("/api/runs", json={**LINE, "closed_loop": "sometimes"})
             assert bad.status_code == 422 and "closed_loop" in bad.text
             assert c.get("/api/runs").json() == []  # a refused request writes nothing
@@ -61,7 +61,7 @@ def test_closed_loop_run_and_live_calibration_cancel(tmp_path: Path) -> None:
 def test_live_calibration_needs_a_pose(tmp_path: Path) -> None:
     srv = start_server(tmp_path, "--pose", "none")
     try:
-        with srv.client() as c:
+        with srv.client(lease=True) as c:
             r = c.post("/api/calibrations", json={"executor": "live"})
             assert r.status_code == 409 and "no measured pose" in r.text
             r = c.post("/api/runs", json={**LINE, "closed_loop": True})

@@ -156,9 +156,9 @@ class Browser:
         )
         deprioritise_browsers()
 
-    def open_console(self, srv: ServerProc) -> Any:
+    def open_console(self, srv: ServerProc, timeout_ms: float = 60_000) -> Any:
         page = self.context.new_page()
-        page.set_default_timeout(60_000)
+        page.set_default_timeout(timeout_ms)
         page.goto(f"http://127.0.0.1:{srv.viser_port}/")
         deprioritise_browsers()  # renderer processes started for this page
         page.wait_for_function("() => window.__viserPointer?.hasSceneClickFilter()")
@@ -206,7 +206,7 @@ def console(server: ServerProc, browser: Browser) -> Any:
     page.get_by_role("button", name="Take control").click()
     page.get_by_role("button", name="Release control").wait_for()
     owner = _wait(lambda: _status(server)["owner"], 10.0, "an owner")
-    assert owner.startswith("viser-")
+    assert re.fullmatch(r"browser \d+ \(127\.0\.0\.1\)", owner), owner  # a readable name
     return page
 
 
@@ -377,7 +377,9 @@ def test_second_client_is_read_only(server: ServerProc, pw: Any, console: Any) -
         run = page.get_by_role("button", name="Run", exact=True)
         _wait(run.is_disabled, 10.0, "Run to be disabled for the second client")
         owner = _status(server)["owner"]
-        page.get_by_text(f"{owner} (read-only here)").first.wait_for()  # the status names the owner
+        # The status names the owner and since when.
+        named = re.compile(rf"{re.escape(owner)} since \d\d:\d\d:\d\d \(read-only here\)")
+        page.get_by_text(named).first.wait_for()
         _shot(page, "6-second-client")
         _tab(page, "Jog")
         page.frame_locator("iframe[data-omniball-pad]").get_by_text("read-only").wait_for()

@@ -12,6 +12,7 @@ import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -61,7 +62,8 @@ def test_copied_owner_name_gives_nothing(server: ServerProc) -> None:
             r = mallory.post("/api/runs", json={"waypoints": LINE}, headers=headers)
             assert r.status_code == 403, (headers, r.status_code, r.text)
             assert "POST /api/control" in r.json()["detail"] and LEASE in r.json()["detail"]
-            assert mallory.post("/api/paths", json={"name": "m", "waypoints": LINE}, headers=headers).status_code == 403
+            path = mallory.post("/api/paths", json={"name": "m", "waypoints": LINE}, headers=headers)
+            assert path.status_code == 403
         assert _idle(mallory), mallory.get("/api/status").json()
         # The owner's own secret works.
         r = alice.post("/api/paths", json={"name": "alice's line", "waypoints": LINE})
@@ -125,7 +127,8 @@ def test_takeover_moves_control_and_the_old_lease_gets_409(server: ServerProc) -
         ):
             r = call()
             assert r.status_code == 409, r.text
-            assert re.fullmatch(rf"control was taken by API client bob \(127\.0\.0\.1\) at {HMS}", r.json()["detail"])
+            taken = rf"control was taken by API client bob \(127\.0\.0\.1\) at {HMS}"
+            assert re.fullmatch(taken, r.json()["detail"]), r.text
         assert _idle(alice)
         owner_events = [e for e in alice.get("/api/events").json() if e["kind"] == "ownership"]
         assert owner_events[-1]["detail"] == {
@@ -145,7 +148,7 @@ def test_delete_releases_and_the_secret_is_dead(server: ServerProc) -> None:
         assert bob.delete("/api/control").status_code == 204
         assert bob.get("/api/status").json()["owner"] is None
         events = [e for e in bob.get("/api/events").json() if e["kind"] == "ownership"]
-        assert events[-1]["detail"]["why"] == "released" and events[-1]["detail"]["from"] == "API client bob (127.0.0.1)"
+        assert events[-1]["detail"] == {"from": "API client bob (127.0.0.1)", "to": None, "why": "released"}
         assert bob.post("/api/runs", json={"waypoints": LINE}).status_code == 403
         assert bob.delete("/api/control").status_code == 403
         assert bob.post("/api/control", json={}).status_code == 403  # a dead secret is not revived
@@ -215,3 +218,68 @@ def test_ownership_keys_on_secrets_and_lapses_after_30_s() -> None:
         ("API client bob (10.0.0.2)", "browser 1 (127.0.0.1)", "takeover"),
         ("browser 1 (127.0.0.1)", None, "released"),
     ]
+
+
+# -- the page: takeover asks first, and the previous owner is told ------------------------------
+
+
+@pytest.mark.browser
+def test_page_takeover_asks_and_tells_the_previous_owner(tmp_path: Path) -> None:
+    from tests.test_browser import CHROMIUM, Browser, playwright_sync
+
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is not installed (run .ci/ensure-chromium)")
+    srv = start_server(tmp_path, "--robot", "sim", viser=True, timeout_s=60.0)
+    try:
+        with playwright_sync.sync_playwright() as pw:
+            # Two browsers, as two operators have (a background tab would not render).
+            a, b = Browser(pw), Browser(pw)
+            try:
+                # Generous waits: on a loaded 2-core machine software WebGL is slow to start.
+                first, second = a.open_console(srv, 180_000), b.open_console(srv, 180_000)
+                _takeover_between_two_pages(srv, first, second, tmp_path)
+            finally:
+                a.close()
+                b.close()
+    finally:
+        assert srv.stop() == 0, srv.output()
+
+
+def _owner(srv: ServerProc) -> str | None:
+    owner: str | None = httpx.get(srv.base + "/api/status", timeout=5.0).json()["owner"]
+    return owner
+
+
+def _takeover_between_two_pages(srv: ServerProc, first: Any, second: Any, shots: Path) -> None:
+    first.get_by_role("button", name="Take control").click()
+    first.get_by_role("button", name="Release control").wait_for()
+    assert wait_for(lambda: _owner(srv) is not None, 10.0)
+    holder = _owner(srv)
+    assert holder is not None and re.fullmatch(r"browser \d+ \(127\.0\.0\.1\)", holder), holder
+
+    take = second.get_by_role("button", name="Take control")
+    # Cancel leaves control where it is.
+    take.click()
+    dialog = second.get_by_role("dialog")
+    dialog.get_by_text(re.compile(rf"{re.escape(holder)} holds control since {HMS}\. Take over\?")).wait_for()
+    second.screenshot(path=str(shots / "takeover-modal.png"))
+    dialog.get_by_role("button", name="Cancel").click()
+    dialog.wait_for(state="hidden")
+    time.sleep(1.0)
+    assert _owner(srv) == holder
+    assert first.get_by_role("button", name="Release control").is_visible()
+    # Take over moves it, and the first page is told who took it and when.
+    take.click()
+    second.get_by_role("dialog").get_by_role("button", name="Take over").click()
+    second.get_by_role("button", name="Release control").wait_for()
+    assert wait_for(lambda: _owner(srv) not in (None, holder), 10.0)
+    taker = _owner(srv)
+    assert taker is not None and re.fullmatch(r"browser \d+ \(127\.0\.0\.1\)", taker) and taker != holder
+    notice = first.locator(".mantine-Notification-root").filter(has_text="Control taken")
+    notice.get_by_text(re.compile(rf"Control taken by {re.escape(taker)} at {HMS}")).wait_for()
+    first.get_by_text(re.compile(rf"Control taken by {re.escape(taker)} at {HMS}")).last.wait_for()
+    first.get_by_role("button", name="Take control").wait_for()
+    first.screenshot(path=str(shots / "takeover-notice.png"))
+    events = httpx.get(srv.base + "/api/events", timeout=5.0).json()
+    moves = [e["detail"] for e in events if e["kind"] == "ownership" and e["detail"]["why"] == "takeover"]
+    assert moves == [{"from": holder, "to": taker, "why": "takeover"}], moves

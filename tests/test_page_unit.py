@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import time
 
 import numpy as np
 import pytest
@@ -45,7 +46,7 @@ from web.formatting import (
 )
 from web.panels_params import params_from_inputs
 from web.replay import frame_at, measured_xy, trace_duration_s
-from web.service import ConsoleStatus, ParamSetInfo, RunSummary, RunTrace
+from web.service import ClientInfo, ClientKind, ConsoleStatus, ParamSetInfo, RunSummary, RunTrace, Takeover
 from web.shared_path import NO_PLAN, REPLAN_MIN_INTERVAL_S, SharedPath
 from web.teleop import pad_iframe_html, teleop_source
 
@@ -319,11 +320,20 @@ def _status(owner: str | None, **kw: object) -> ConsoleStatus:
 
 
 def test_status_text_names_link_health_and_owner() -> None:
-    me = status_md(_status("viser-1"), "viser-1")
+    me = status_md(_status("browser 1 (127.0.0.1)"), True)
     assert "RTT 3.2 ms" in me and "CRC errors 2" in me and "**you**" in me and "90.0°" in me
-    other = status_md(_status("viser-2", estopped=True, controller="ESTOP"), "viser-1")
-    assert "`viser-2` (read-only here)" in other and "E-STOPPED" in other
-    assert "nobody" in status_md(_status(None, rtt_ms=None), "viser-1")
+    other = status_md(_status("browser 2 (127.0.0.1)", estopped=True, controller="ESTOP"), False)
+    assert "`browser 2 (127.0.0.1)` (read-only here)" in other and "E-STOPPED" in other
+    assert "nobody" in status_md(_status(None, rtt_ms=None), False)
+    # Since when, and who took control from this page.
+    since = time.mktime((2026, 1, 2, 10, 31, 2, 0, 0, -1))
+    held = status_md(_status("API client `curl`/8.5 (10.0.0.2)", owner_since_s=since), False)
+    assert "`API client 'curl'/8.5 (10.0.0.2)` since 10:31:02 (read-only here)" in held
+    taken = Takeover(ClientInfo("curl/8.5", ClientKind.API, "10.0.0.2"), since + 1)
+    assert "**Control taken by `API client curl/8.5 (10.0.0.2)` at 10:31:03**" in status_md(
+        _status("API client curl/8.5 (10.0.0.2)"), False, taken
+    )
+    assert "taken" not in status_md(_status("browser 1 (127.0.0.1)"), True, None)
 
 
 def test_progress_text() -> None:
@@ -423,7 +433,7 @@ def test_replay_interpolates_clamps_and_unwraps_heading() -> None:
 
 # ----- teleop text
 def test_teleop_source_carries_the_socket_url_and_the_script() -> None:
-    url = 'ws://127.0.0.1:8000/api/jog?client=viser-3&key=ab"c'
+    url = 'ws://127.0.0.1:8000/api/jog?lease=ab"c'
     src = teleop_source(url, 0.4, enabled=False)
     first = src.splitlines()[0]
     cfg = json.loads(re.fullmatch(r"const __OMNIBALL_CFG = (.*);", first).group(1))  # type: ignore[union-attr]
@@ -433,8 +443,8 @@ def test_teleop_source_carries_the_socket_url_and_the_script() -> None:
 
 
 def test_pad_iframe_escapes_the_url() -> None:
-    html = pad_iframe_html('http://h/pad?client=a&key="x"')
-    assert 'src="http://h/pad?client=a&amp;key=&quot;x&quot;"' in html and "data-omniball-pad" in html
+    html = pad_iframe_html('http://h/pad?lease=a&token="x"')
+    assert 'src="http://h/pad?lease=a&amp;token=&quot;x&quot;"' in html and "data-omniball-pad" in html
 
 
 def test_lease_renewal_never_takes_control_back() -> None:
@@ -442,13 +452,21 @@ def test_lease_renewal_never_takes_control_back() -> None:
 
     now = [0.0]
     events: list[tuple[str | None, str | None, str]] = []
-    lease = Ownership(lambda a, b, why: events.append((a, b, why)), ttl_s=30.0, clock=lambda: now[0])
-    lease.take("page-a")
+    lease = Ownership(
+        lambda a, b, why: events.append((a.name if a else None, b.name if b else None, why)),
+        ttl_s=30.0,
+        clock=lambda: now[0],
+    )
+    page_a = lease.open(ClientInfo("page-a", ClientKind.PAGE))
+    page_b = lease.open(ClientInfo("page-b", ClientKind.PAGE))
+    lease.take(page_a)
     now[0] = 20.0
-    lease.renew("page-a")  # the page's periodic renewal keeps its lease alive past the TTL
+    lease.renew(page_a)  # the page's periodic renewal keeps its lease alive past the TTL
     now[0] = 45.0
-    assert lease.owner() == "page-a"
-    lease.take("page-b")  # a takeover lands between two renewals
-    lease.renew("page-a")
-    assert lease.owner() == "page-b"
-    assert events == [(None, "page-a", "takeover"), ("page-a", "page-b", "takeover")]
+    assert lease.is_owner(page_a)
+    owner = lease.owner()
+    assert owner is not None and owner.client.name == "page-a"
+    lease.take(page_b)  # a takeover lands between two renewals
+    lease.renew(page_a)
+    assert lease.is_owner(page_b) and not lease.is_owner(page_a)
+    assert events == [(None, "page-a", "acquired"), ("page-a", "page-b", "takeover")]

@@ -18,6 +18,7 @@ from server.hardware import Hardware
 from server.service import ConsoleService
 from server.settings import Settings
 from server.storage import open_database
+from tests.lease_util import operator
 from tests.serverproc import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,7 +44,7 @@ def test_estop_zeroes_duty_within_two_periods_and_latches(console: tuple[Console
     svc, hw = console
     assert hw.firmware is not None
     emu = hw.firmware.emulator
-    run_id = svc.start_run(LINE, WaypointMode.STOP, "op")
+    run_id = svc.start_run(LINE, WaypointMode.STOP, operator(svc))
     assert wait_for(lambda: any(abs(d) > 0.05 for d in emu.applied_duty), 3.0)
     t0 = time.monotonic()
     svc.estop("anyone")  # no lease needed
@@ -56,15 +57,15 @@ def test_estop_zeroes_duty_within_two_periods_and_latches(console: tuple[Console
     assert all(d == 0.0 for d in emu.applied_duty)
     assert wait_for(lambda: svc.db.get_run(run_id).status.value == "estopped", 3.0)
     with pytest.raises(Exception, match="e-stop"):
-        svc.start_run(LINE, WaypointMode.STOP, "op")
-    svc.clear_estop("op")
+        svc.start_run(LINE, WaypointMode.STOP, operator(svc))
+    svc.clear_estop(operator(svc))
     assert wait_for(lambda: emu.state is ControllerState.DISARMED, 1.0)
 
 
 def test_link_loss_mid_run_ends_faulted_and_keeps_samples(console: tuple[ConsoleService, Hardware]) -> None:
     svc, hw = console
     assert hw.firmware is not None
-    run_id = svc.start_run(LINE, WaypointMode.STOP, "op")
+    run_id = svc.start_run(LINE, WaypointMode.STOP, operator(svc))
     time.sleep(1.0)
     hw.firmware.unplug()
     assert wait_for(lambda: svc.db.get_run(run_id).status.value != "running", 3.0)

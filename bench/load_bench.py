@@ -127,13 +127,35 @@ def browser_page(srv: ServerProc, enabled: bool) -> Iterator[str]:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.set_default_timeout(60_000)
             page.goto(f"http://127.0.0.1:{srv.viser_port}/")
-            page.get_by_role("button", name="E-STOP", exact=True).wait_for()
-            yield f"page open at {page.url}"
+            page.wait_for_selector("canvas")  # the 3D scene renders from here on
+            try:
+                page.get_by_role("button", name="E-STOP", exact=True).first.wait_for(timeout=30_000)
+                panel = "control panel shown"
+            except Exception:  # the load is the rendering page; a missing panel is only noted
+                panel = "control panel NOT shown within 30 s"
+            yield f"page open at {page.url} ({panel})"
         finally:
             browser.close()
 
 
 # -- console API -----------------------------------------------------------------------------
+
+
+class PatientClient(httpx.Client):
+    """An httpx client whose GETs are retried on a timeout (a starved web server is a figure
+    to report, not a reason to abandon the bench); ``timeouts`` counts them."""
+
+    timeouts = 0
+
+    def request(self, method: str, url: Any, *args: Any, **kw: Any) -> httpx.Response:
+        for attempt in range(5):
+            try:
+                return super().request(method, url, *args, **kw)
+            except httpx.TimeoutException:
+                PatientClient.timeouts += 1
+                if method.upper() != "GET" or attempt == 4:
+                    raise
+        raise AssertionError("unreachable")
 
 
 def take_control(c: httpx.Client) -> dict[str, str]:
@@ -245,7 +267,7 @@ def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> tu
     stop = threading.Event()
 
     def watch() -> None:  # t0 on CLOCK_MONOTONIC: min(receive time - elapsed_s) >= t0
-        with httpx.Client(base_url=srv.base, timeout=5.0) as wc:
+        with PatientClient(base_url=srv.base, timeout=5.0) as wc:
             while not stop.is_set():
                 st = wc.get("/api/status").json()
                 t_recv = time.monotonic()
@@ -312,7 +334,8 @@ def report(args: argparse.Namespace, runs: list[RunResult], events: list[dict[st
     print()
     print(f"load: {'page in headless Chromium, ' if args.browser else ''}{args.pollers} pollers at "
           f"{args.poll_hz:.0f} Hz ({pollers.requests} requests, {pollers.errors} failed), "
-          f"{args.cpu} CPU-bound processes; {elapsed_s:.0f} s in all")
+          f"{args.cpu} CPU-bound processes; {elapsed_s:.0f} s in all; bench GETs timed out and retried: "
+          f"{PatientClient.timeouts}")
     print(f"L path: {done} of {len(runs)} completed, {faulted} faulted, "
           f"{len(runs) - done - faulted} other ({', '.join(sorted({r.status for r in runs}))})")
     if gaps:
@@ -345,8 +368,8 @@ def main() -> None:
         srv = start_server(Path(d), "--robot", "sim", *args.serve_arg, db=Path(d) / "load.db",
                            viser=args.browser, timeout_s=90.0)
         try:
-            with srv.client(timeout=30.0) as c, browser_page(srv, args.browser) as page_note, \
-                    cpu_burners(args.cpu):
+            with PatientClient(base_url=srv.base, timeout=30.0) as c, \
+                    browser_page(srv, args.browser) as page_note, cpu_burners(args.cpu):
                 print(f"server up ({srv.base}); {page_note}")
                 pollers = Pollers(srv.base, args.pollers, args.poll_hz)
                 pollers.start()

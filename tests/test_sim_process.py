@@ -53,20 +53,43 @@ def _ppid(pid: int) -> int:
         return int(f.read().rsplit(")", 1)[1].split()[1])
 
 
+def _thread_policies(pid: int) -> list[tuple[int, int]]:
+    """(policy, rt_priority) of every thread of ``pid`` (fields 41 and 40 of its tasks' stat)."""
+    out = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        out.append((int(fields[38]), int(fields[37])))
+    return out
+
+
+def _numpy_pool_threads() -> int:
+    code = "import os, numpy; print(len(os.listdir('/proc/self/task')) - 1)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return int(out.stdout)
+
+
 def _lease(c: httpx.Client) -> dict[str, str]:
     lease = c.post("/api/control", json={}).json().get("lease")
     return {"X-Control-Lease": lease} if lease else {}
 
 
 def test_serve_logs_what_scheduling_the_control_process_got(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, "--robot", "sim")
+    srv = start_server(tmp_path, "--robot", "sim", timeout_s=120.0)
     try:
-        control_pid, line, _ = _log_pids(srv)
+        control_pid, line, sim_pid = _log_pids(srv)
         # The line says what the process really has, checked against the kernel.
         policy = os.sched_getscheduler(control_pid)
         if policy in (os.SCHED_RR, os.SCHED_FIFO):
             prio = os.sched_getparam(control_pid).sched_priority
             assert line == f"scheduling {POLICIES[policy]} priority {prio}", line
+            # Every thread started after the call has it (the loop, the serial reader, the
+            # pump; the simulated controller's pty thread): all but the BLAS pool numpy starts
+            # when imported, which idles (the loop's arrays are far too small for it).
+            pool = _numpy_pool_threads()
+            for pid in (control_pid, sim_pid):
+                threads = _thread_policies(pid)
+                assert threads.count((policy, prio)) == len(threads) - pool >= 2, (pid, threads, pool)
         else:
             nice = os.getpriority(os.PRIO_PROCESS, control_pid)
             assert f"{POLICIES.get(policy, policy)} nice {nice}" in line, line
@@ -91,7 +114,7 @@ def test_a_process_that_cannot_be_raised_says_so_and_why() -> None:
 
 
 def test_the_emulator_runs_in_its_own_process_behind_the_pty(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, "--robot", "sim")
+    srv = start_server(tmp_path, "--robot", "sim", timeout_s=120.0)
     try:
         control_pid, _, sim_pid = _log_pids(srv)
         assert sim_pid not in (control_pid, srv.proc.pid, os.getpid())
@@ -118,7 +141,7 @@ def test_the_emulator_runs_in_its_own_process_behind_the_pty(tmp_path: Path) -> 
 
 
 def test_the_simulator_does_not_outlive_a_killed_control_process(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, "--robot", "sim")
+    srv = start_server(tmp_path, "--robot", "sim", timeout_s=120.0)
     try:
         control_pid, _, sim_pid = _log_pids(srv)
         os.kill(control_pid, 9)

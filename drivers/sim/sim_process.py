@@ -40,6 +40,15 @@ from planner.state import Pose2D
 
 _LAYOUT = struct.Struct("<Qdddd")  # sequence, t_s, x_m, y_m, heading_rad
 _READ_TRIES = 1000
+# The child inherits a real-time policy from the control process: drop it before the imports
+# (about a second of CPU), which would otherwise hold a CPU from every process at a lower
+# priority and from other consoles' loops at the same one; _serve raises it again.
+_BOOT = (
+    "import os, runpy\n"
+    "if hasattr(os, 'sched_setscheduler') and os.sched_getscheduler(0) != os.SCHED_OTHER:\n"
+    "    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
+    "runpy.run_module('drivers.sim.sim_process', run_name='__main__', alter_sys=True)\n"
+)
 
 
 class SimProcessError(RuntimeError):
@@ -134,9 +143,9 @@ class SimProcess:
     def __init__(self, config: SimConfig, *, start_timeout_s: float = 30.0) -> None:
         self.config = config
         self.pose = SharedPose(config.pose_path, create=True)
-        root = Path(__file__).resolve().parents[2]  # `-m` from here imports this tree's drivers
+        root = Path(__file__).resolve().parents[2]  # run from here it imports this tree's drivers
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "drivers.sim.sim_process"],
+            [sys.executable, "-c", _BOOT],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             cwd=root,
@@ -187,6 +196,7 @@ class SimProcess:
 
 def _serve(config: SimConfig) -> int:
     """Child side: run the emulator and plant on the pty until stdin closes."""
+    sched = raise_priority()  # before the pty thread starts, so that it inherits the policy
     try:
         robot = SimulatedRobot(config.truth, motor_count=config.motor_count)
         emulator = FirmwareEmulator(robot, seed=config.seed)
@@ -201,7 +211,6 @@ def _serve(config: SimConfig) -> int:
     except (OSError, ValueError) as exc:
         print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
         return 1
-    sched = raise_priority()  # inherited from the control process already when it has one
     print(json.dumps({"device": link.device_path, "pid": os.getpid()}), flush=True)
     print(
         f"omniball simulated controller (emulator + plant, pid {os.getpid()}, own process): {sched}",

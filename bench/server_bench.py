@@ -112,7 +112,9 @@ def main() -> None:
         # first non-zero setpoint to the serial port (both on CLOCK_MONOTONIC).
         host = app.state.service.host  # type: ignore[attr-defined]
         lat: list[float] = []
-        with connect(f"ws://127.0.0.1:{s.http_port}/api/jog") as ws:
+        with httpx.Client(base_url=f"http://127.0.0.1:{s.http_port}") as c:
+            lease = c.post("/api/control", json={"name": "server_bench"}).json()["lease"]
+        with connect(f"ws://127.0.0.1:{s.http_port}/api/jog?lease={lease}") as ws:
             for i in range(60):
                 ws.send(json.dumps({"vx": 0, "vy": 0, "wz": 0}))
                 ws.recv()

@@ -366,7 +366,7 @@ def main() -> None:
     print(f"[{ROOT}] {time.strftime('%Y-%m-%d %H:%M:%S')}; load average before {load}")
     with tempfile.TemporaryDirectory(prefix="omniball-load-") as d:
         srv = start_server(Path(d), "--robot", "sim", *args.serve_arg, db=Path(d) / "load.db",
-                           viser=args.browser, timeout_s=90.0)
+                           viser=args.browser, timeout_s=300.0)
         try:
             with PatientClient(base_url=srv.base, timeout=30.0) as c, \
                     browser_page(srv, args.browser) as page_note, cpu_burners(args.cpu):

@@ -5,6 +5,7 @@ e-stop never does."""
 from __future__ import annotations
 
 import math
+import time
 from typing import Annotated, Any
 
 import orjson
@@ -376,9 +377,12 @@ def export_run(
 @router.post("/estop")
 def estop(request: Request, lease: LeaseHeader = None) -> dict[str, Any]:
     """Zero duty and latched ESTOP to the controller; allowed for every client, with or
-    without a lease (header ``X-Control-Lease`` only names who pressed it in the log)."""
+    without a lease (header ``X-Control-Lease`` only names who pressed it in the log).
+    ``answered_ms``: the time this handler took, under the 100 ms the e-stop promises whatever
+    else has failed (``ConsoleService.estop``)."""
+    t0 = time.monotonic()
     _svc(request).estop(caller(request, lease))
-    return {"estopped": True}
+    return {"estopped": True, "answered_ms": (time.monotonic() - t0) * 1e3}
 
 
 @router.post("/estop/clear", responses=LEASE_RESPONSES)

@@ -6,26 +6,80 @@ close, stops the robot (zero duty, disarm) and exits.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import multiprocessing as mp
 import os
+import queue
 import signal
+import sys
 import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from drivers.motor_driver import DriverStatus
+from drivers.motor_driver import DriverStatus, LinkState
 from drivers.realtime import raise_priority
 from planner.geometry import DriveGeometry
 from planner.params import MotionParams
+from planner.state import Twist2D
 from server.control_host import ControlHostError, FinishCallback, LoopCore, RowsCallback, ThreadHost
-from server.control_loop import EndStatus, LoopBusy, LoopSnapshot
+from server.control_loop import EndStatus, LoopBusy, LoopMode, LoopSnapshot
 from server.settings import Settings
 
 _MUTATING = frozenset({"arm", "start_run", "start_jog", "abort", "estop", "clear_estop", "set_geometry"})
 _FRAME_EVERY = 25  # camera preview to the parent every 25 pumps = 2 Hz
 _ROW_FLUSH_S = 0.02  # rows and status to the parent at 50 Hz
+#: ProcessHost.estop returns within this (s); the child answers once the stop is latched.
+ESTOP_ANSWER_S = 0.08
+#: With no answer by then (s), the child is stopped: it cannot be trusted to hold zero.
+ESTOP_CONFIRM_S = 1.0
+_log = logging.getLogger("omniball.control")
+
+Command = tuple[int, str, tuple[Any, ...]]
+Send = Callable[[tuple[Any, ...]], None]
+
+
+def _reply(core: LoopCore, command: Command, send: Send) -> None:
+    call_id, name, args = command
+    try:
+        send(("ok", call_id, core.call(name, args)))
+    except LoopBusy as exc:
+        send(("err", call_id, "busy", str(exc)))
+    except Exception as exc:
+        send(("err", call_id, "error", f"{type(exc).__name__}: {exc}"))
+
+
+def _serve_commands(
+    core: LoopCore, commands: queue.SimpleQueue[Command | None], send: Send, order: threading.Lock
+) -> None:
+    """The child's command worker: one command at a time, in order, until None."""
+    while (command := commands.get()) is not None:
+        with order:
+            _reply(core, command, send)
+
+
+def _estop_now(core: LoopCore, call_id: int, send: Send, order: threading.Lock) -> None:
+    """E-stop ahead of any command in progress: latch it and zero the duty, answer, then have
+    the controller confirm its ESTOP (which may retry on a bad link) before the next command."""
+    try:
+        core.loop.latch_estop()
+    except Exception as exc:
+        send(("err", call_id, "error", f"{type(exc).__name__}: {exc}"))
+        return
+    send(("ok", call_id, None))
+
+    def confirm() -> None:
+        with order:
+            try:
+                core.loop.estop()
+            except Exception as exc:  # the loop holds zero duty regardless
+                print(f"e-stop: the controller did not confirm ESTOP: {exc}", file=sys.stderr, flush=True)
+
+    threading.Thread(target=confirm, name="omniball-estop", daemon=True).start()
 
 
 def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limits: MotionParams) -> None:
@@ -82,6 +136,14 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
 
     pumper = threading.Thread(target=pump, name="omniball-pump", daemon=True)
     pumper.start()
+    # Commands run on a worker in order; this thread only receives, so an e-stop is served at
+    # once even while a command (an ARM retrying on a bad link, say) is in progress.
+    commands: queue.SimpleQueue[Command | None] = queue.SimpleQueue()
+    order = threading.Lock()
+    worker = threading.Thread(
+        target=_serve_commands, args=(core, commands, send, order), name="omniball-commands", daemon=True
+    )
+    worker.start()
     try:
         while True:
             try:
@@ -91,13 +153,13 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
             call_id, name, args = msg
             if name == "stop":
                 break
-            try:
-                send(("ok", call_id, core.call(name, args)))
-            except LoopBusy as exc:
-                send(("err", call_id, "busy", str(exc)))
-            except Exception as exc:
-                send(("err", call_id, "error", f"{type(exc).__name__}: {exc}"))
+            if name == "estop":
+                _estop_now(core, call_id, send, order)
+            else:
+                commands.put((call_id, name, args))
     finally:
+        commands.put(None)
+        worker.join(timeout=2.0)
         done.set()
         core.close()
         try:
@@ -136,7 +198,9 @@ class ProcessHost(ThreadHost):
         self._snapshot: LoopSnapshot | None = None
         self._status: DriverStatus | None = None
         self._dead: str | None = None
+        self._halted = False  # stopped by an e-stop it could not confirm
         self._frame: npt.NDArray[np.uint8] | None = None
+        self._books = ThreadPoolExecutor(max_workers=1, thread_name_prefix="omniball-books")
         self._proc.start()
         child.close()
         if not self._conn.poll(start_timeout_s):
@@ -166,41 +230,66 @@ class ProcessHost(ThreadHost):
         if self._proc.is_alive():
             self._proc.kill()
         self._reader.join(timeout=5)
+        self._books.shutdown(wait=True)
 
     def _read(self) -> None:
-        while True:
-            try:
-                msg = self._conn.recv()
-            except (EOFError, OSError):
-                break
-            kind = msg[0]
-            if kind == "status":
-                with self._lock:
-                    self._snapshot, self._status = msg[1], msg[2]
-            elif kind == "frame":
-                with self._lock:
-                    self._frame = msg[1]
-            elif kind == "rows":
-                self._on_rows(msg[1], msg[2])
-            elif kind == "finished":
-                self._on_finish(msg[1], EndStatus(msg[2]), msg[3], msg[4])
-            elif kind in ("ok", "err"):
-                with self._lock:
-                    waiter = self._pending.pop(msg[1], None)
-                if waiter is not None:
-                    waiter[1].append(msg)
-                    waiter[0].set()
-            elif kind == "stopped":
-                break
-        with self._lock:
-            self._dead = self._dead or "the control process exited"
-            waiters = list(self._pending.values())
-            self._pending.clear()
-        for ev, box in waiters:
-            box.append(("err", 0, "error", "the control process exited"))
-            ev.set()
+        """The control-receive thread. Nothing a message leads to may stop it: it carries the
+        status and the answers to commands, the e-stop's included."""
+        try:
+            while True:
+                try:
+                    msg = self._conn.recv()
+                except (EOFError, OSError):
+                    break
+                except Exception as exc:  # one message that does not unpickle: skip it
+                    _log.error("control rx: unreadable message: %s", exc)
+                    continue
+                if msg[0] == "stopped":
+                    break
+                try:
+                    self._dispatch(msg)
+                except Exception:
+                    _log.exception("control rx: handling %r failed; going on", msg[0])
+        finally:
+            with self._lock:
+                self._dead = self._dead or "the control process exited"
+                waiters = list(self._pending.values())
+                self._pending.clear()
+            for ev, box in waiters:
+                box.append(("err", 0, "error", self._dead))
+                ev.set()
 
-    def _call(self, name: str, *args: Any) -> Any:
+    def _dispatch(self, msg: tuple[Any, ...]) -> None:
+        kind = msg[0]
+        if kind == "status":
+            with self._lock:
+                self._snapshot, self._status = msg[1], msg[2]
+        elif kind == "frame":
+            with self._lock:
+                self._frame = msg[1]
+        elif kind == "rows":
+            self._on_rows(msg[1], msg[2])  # queues for the sample writer; no I/O here
+        elif kind == "finished":
+            # Database work (it can wait seconds on a locked file) runs on the bookkeeping
+            # thread, so status and command answers keep flowing meanwhile.
+            self._books.submit(self._finish, msg[1], EndStatus(msg[2]), msg[3], msg[4])
+        elif kind in ("ok", "err"):
+            with self._lock:
+                waiter = self._pending.pop(msg[1], None)
+            if waiter is not None:
+                waiter[1].append(msg)
+                waiter[0].set()
+
+    def _finish(self, run_id: int, status: EndStatus, metrics: dict[str, float], reason: str | None) -> None:
+        try:
+            self._on_finish(run_id, status, metrics, reason)
+        except Exception:
+            _log.exception("bookkeeping of the end of run %d failed", run_id)
+
+    def _send(
+        self, name: str, args: tuple[Any, ...], lock_timeout_s: float = -1
+    ) -> tuple[threading.Event, list[Any]]:
+        """Send one command; returns the event set when its answer is in the box."""
         ev = threading.Event()
         box: list[Any] = []
         with self._lock:
@@ -209,33 +298,115 @@ class ProcessHost(ThreadHost):
             self._next_id += 1
             call_id = self._next_id
             self._pending[call_id] = (ev, box)
-        with self._send_lock:
-            self._conn.send((call_id, name, args))
+        try:
+            if not self._send_lock.acquire(timeout=lock_timeout_s):
+                raise OSError("the pipe to the control process is blocked")
+            try:
+                self._conn.send((call_id, name, args))
+            finally:
+                self._send_lock.release()
+        except (OSError, ValueError) as exc:
+            with self._lock:
+                self._pending.pop(call_id, None)
+            raise ControlHostError(f"cannot reach the control process: {exc}") from None
+        return ev, box
+
+    def _call(self, name: str, *args: Any) -> Any:
+        ev, box = self._send(name, args)
         if not ev.wait(10.0):
             raise ControlHostError(f"the control process did not answer {name!r}")
         reply = box[0]
         if reply[0] == "ok":
             if name in _MUTATING:
-                # Refresh the cached status now, so a reader right after a command sees it.
-                snap, st = self._call("snapshot"), self._call("driver_status")
-                with self._lock:
-                    self._snapshot, self._status = snap, st
+                self._refresh()
             return reply[2]
         if reply[2] == "busy":
             raise LoopBusy(reply[3])
         raise ControlHostError(reply[3])
 
+    def _refresh(self) -> None:
+        # Refresh the cached status now, so a reader right after a command sees it.
+        snap, st = self._call("snapshot"), self._call("driver_status")
+        with self._lock:
+            self._snapshot, self._status = snap, st
+
+    def estop(self) -> None:
+        """E-stop, answered within ESTOP_ANSWER_S whatever else has failed. The child latches it
+        and zeroes the duty before it answers, ahead of any command in progress, and has the
+        controller confirm the ESTOP after. If the child cannot confirm (this side's reader or
+        the child is dead, or no answer within ESTOP_CONFIRM_S) the child is stopped: a clean
+        exit zeroes and disarms, and if it is hung the firmware watchdog zeroes the motors."""
+        try:
+            ev, box = self._send("estop", (), lock_timeout_s=ESTOP_ANSWER_S / 2)
+        except ControlHostError as exc:
+            self._stop_child(f"e-stop: {exc}")
+            return
+        if not ev.wait(ESTOP_ANSWER_S):
+            threading.Thread(target=self._confirm_estop, args=(ev, box), daemon=True).start()
+            return
+        if box[0][0] != "ok":
+            self._stop_child(f"e-stop failed in the control process: {box[0][3]}")
+            return
+        with self._lock:  # seen by status at once, before the child's next status message
+            if self._snapshot is not None:
+                self._snapshot = dataclasses.replace(
+                    self._snapshot, estopped=True, duty=(0.0,) * len(self._snapshot.duty)
+                )
+
+    def _confirm_estop(self, ev: threading.Event, box: list[Any]) -> None:
+        if ev.wait(ESTOP_CONFIRM_S - ESTOP_ANSWER_S) and box[0][0] == "ok":
+            return
+        self._stop_child("the control process did not confirm the e-stop")
+
+    def _stop_child(self, reason: str) -> None:
+        """Stop the control process in the background; from now on status says it is stopped."""
+        _log.error("%s: stopping the control process", reason)
+        with self._lock:
+            self._dead = self._dead or reason
+            self._halted = True
+
+        def halt() -> None:
+            if self._send_lock.acquire(timeout=0.2):
+                try:
+                    self._conn.send((0, "stop", ()))  # a clean exit: zero duty, disarm
+                except (OSError, ValueError):
+                    pass
+                finally:
+                    self._send_lock.release()
+            self._proc.join(timeout=0.5)
+            if self._proc.is_alive():
+                self._proc.kill()
+
+        threading.Thread(target=halt, name="omniball-halt", daemon=True).start()
+
     def snapshot(self) -> LoopSnapshot:
         with self._lock:
-            snap = self._snapshot
+            snap, dead, halted = self._snapshot, self._dead, self._halted
         if snap is None:
             snap = self._call("snapshot")
+        if dead is not None:
+            # Nothing this console commands is moving: say so rather than repeat the last
+            # status of a process that is gone.
+            snap = dataclasses.replace(
+                snap,
+                mode=LoopMode.IDLE,
+                estopped=snap.estopped or halted,
+                run_id=None,
+                run_kind=None,
+                command=Twist2D(0.0, 0.0, 0.0),
+                duty=(0.0,) * len(snap.duty),
+                last_fault=dead,
+            )
         return snap
 
     def driver_status(self) -> DriverStatus:
         with self._lock:
-            st = self._status
-        return st if st is not None else self._call("driver_status")
+            st, dead = self._status, self._dead
+        if st is None:
+            st = self._call("driver_status")
+        if dead is not None:
+            st = dataclasses.replace(st, link=LinkState.DISCONNECTED, telemetry=None, last_error=dead)
+        return st
 
     def camera_frame(self) -> npt.NDArray[np.uint8] | None:
         with self._lock:

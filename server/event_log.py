@@ -60,7 +60,7 @@ class EventLog:
 class LinkWatch:
     """Calls ``on_change(up, link)`` once per debounced change of the link: down when the link
     has not been CONNECTED for ``debounce_s``, up when it has been CONNECTED for ``debounce_s``.
-    The first state seen is the baseline and is not reported."""
+    The first state that lasts ``debounce_s`` is the baseline and is not reported."""
 
     def __init__(
         self,
@@ -92,17 +92,15 @@ class LinkWatch:
     def observe(self, link: LinkState, now: float) -> None:
         """Feed one observation (the thread does this every ``period_s``)."""
         up = link is LinkState.CONNECTED
-        if self._up is None:
-            self._up = up
-            return
         if up == self._up:
             self._pending = None
             return
         if self._pending is None or self._pending[0] != up:
             self._pending = (up, now)
         if now - self._pending[1] >= self._debounce:
-            self._up, self._pending = up, None
-            self._on_change(up, link)
+            first, self._up, self._pending = self._up is None, up, None
+            if not first:  # the state that first lasts is the baseline (start-up), not a change
+                self._on_change(up, link)
 
     def _run(self) -> None:
         last_error = ""

@@ -18,6 +18,7 @@ from server.settings import Settings
 from server.storage import RunStatus, open_database
 from tests.lease_util import operator
 from tests.serverproc import wait_for
+from web.service import Rejected
 
 HALF = 1.25  # the robot (0.25 m radius) starts at the origin, its edge 1 m from each wall
 RADIUS = 0.25
@@ -125,3 +126,22 @@ def test_closed_loop_feedback_is_bounded_at_the_wall(tmp_path: Path) -> None:
         assert svc.db.get_run(run_id).status is RunStatus.COMPLETED
         assert max(xs) + RADIUS <= HALF + SLACK_M, max(xs)
         assert math.isclose(xs[-1], goal, abs_tol=0.03), xs[-1]
+
+
+def test_a_robot_put_down_outside_is_refused_a_lead_in_and_can_only_jog_back(tmp_path: Path) -> None:
+    """The lead-in from the measured pose is part of the plan: from outside it is refused.
+    Jogging further out does nothing; jogging back in moves."""
+    for svc in _console(tmp_path):
+        robot = svc.host.hardware.robot  # type: ignore[attr-defined]
+        robot.reset(Pose2D(1.5, 0.0, 0.0))  # carried by hand, its edge 0.5 m past the wall
+        assert wait_for(lambda s=svc: (s.host.snapshot().measured_pose or Pose2D(0, 0, 0)).x_m > 1.4, 3.0)
+        op = operator(svc)
+        with pytest.raises(
+            Rejected, match=r"^the robot's measured pose \(1\.5\d, -?0\.0\d\) m is outside the arena"
+        ):
+            svc.start_run([Waypoint(0.0, 0.0, 0.0), Waypoint(0.5, 0.0, 0.0)], WaypointMode.STOP, op)
+        assert svc.db.list_runs() == []
+        out = _jog_for(svc, 1.0, 0.0, 1.0)
+        assert max(p.x_m for p in out) <= 1.5 + SLACK_M + 0.01  # no further out (camera noise)
+        back = _jog_for(svc, -1.0, 0.0, 1.5)
+        assert back[-1].x_m <= 1.2, back[-1]

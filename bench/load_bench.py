@@ -127,7 +127,10 @@ def browser_page(srv: ServerProc, enabled: bool) -> Iterator[str]:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.set_default_timeout(60_000)
             page.goto(f"http://127.0.0.1:{srv.viser_port}/")
-            page.wait_for_selector("canvas")  # the 3D scene renders from here on
+            # The 3D scene renders from here on (viser also keeps a 0 x 0 canvas).
+            page.wait_for_function(
+                "() => [...document.querySelectorAll('canvas')].some(c => c.width > 0)", timeout=180_000
+            )
             try:
                 page.get_by_role("button", name="E-STOP", exact=True).first.wait_for(timeout=30_000)
                 panel = "control panel shown"
@@ -368,7 +371,7 @@ def main() -> None:
         srv = start_server(Path(d), "--robot", "sim", *args.serve_arg, db=Path(d) / "load.db",
                            viser=args.browser, timeout_s=300.0)
         try:
-            with PatientClient(base_url=srv.base, timeout=30.0) as c, \
+            with PatientClient(base_url=srv.base, timeout=120.0) as c, \
                     browser_page(srv, args.browser) as page_note, cpu_burners(args.cpu):
                 print(f"server up ({srv.base}); {page_note}")
                 pollers = Pollers(srv.base, args.pollers, args.poll_hz)
@@ -383,6 +386,7 @@ def main() -> None:
                 finally:
                     pollers.close()
                 report(args, runs, events, jog, pollers, time.monotonic() - t_start)
+                print(f"load average after {Path('/proc/loadavg').read_text().split()[:3]}")
         finally:
             srv.stop()
             log = srv.output().splitlines()

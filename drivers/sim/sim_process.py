@@ -40,13 +40,15 @@ from planner.state import Pose2D
 
 _LAYOUT = struct.Struct("<Qdddd")  # sequence, t_s, x_m, y_m, heading_rad
 _READ_TRIES = 1000
-# The child inherits a real-time policy from the control process: drop it before the imports
-# (about a second of CPU), which would otherwise hold a CPU from every process at a lower
-# priority and from other consoles' loops at the same one; _serve raises it again.
+# The child inherits the control process's real-time policy. Its imports are about a second of
+# CPU: at that priority they would hold a CPU from other consoles' loops at the same one, and
+# at normal priority a loaded machine stretches them past the control process's start
+# timeout. So they run at the lowest real-time priority (above every normal process, below
+# every loop) and _serve raises it again before the pty thread starts.
 _BOOT = (
     "import os, runpy\n"
-    "if hasattr(os, 'sched_setscheduler') and os.sched_getscheduler(0) != os.SCHED_OTHER:\n"
-    "    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
+    "if hasattr(os, 'sched_setscheduler') and os.sched_getscheduler(0) in (os.SCHED_RR, os.SCHED_FIFO):\n"
+    "    os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(1))\n"
     "runpy.run_module('drivers.sim.sim_process', run_name='__main__', alter_sys=True)\n"
 )
 

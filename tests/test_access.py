@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import socket
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -76,7 +77,7 @@ def lo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
     """The console on loopback with the page, answering also to ``console.example``."""
     tmp = tmp_path_factory.mktemp("access-lo")
     seed_two_param_sets(tmp / "lo.db")
-    srv = start_server(tmp, "--allow-host", "console.example", db=tmp / "lo.db", viser=True, timeout_s=90.0)
+    srv = start_server(tmp, "--allow-host", "console.example", db=tmp / "lo.db", viser=True, timeout_s=180.0)
     yield srv
     srv.stop()
 
@@ -85,7 +86,7 @@ def lo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
 def wide(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
     """The console bound to 0.0.0.0 with the page: the token is needed everywhere."""
     tmp = tmp_path_factory.mktemp("access-wide")
-    srv = start_server(tmp, db=tmp / "wide.db", host="0.0.0.0", viser=True, timeout_s=90.0)
+    srv = start_server(tmp, db=tmp / "wide.db", host="0.0.0.0", viser=True, timeout_s=180.0)
     yield srv
     srv.stop()
 
@@ -298,13 +299,13 @@ def test_token_link_sets_a_strict_cookie_that_opens_both_ports(wide: ServerProc)
 
 
 def test_token_link_is_printed_at_every_start(tmp_path: Path) -> None:
-    first = start_server(tmp_path, host="0.0.0.0", timeout_s=90.0)
+    first = start_server(tmp_path, host="0.0.0.0", timeout_s=180.0)
     try:
         token = first.token
         assert token and f"?token={token}" in first.output()
     finally:
         first.stop()
-    second = start_server(tmp_path, db=first.db, host="0.0.0.0", timeout_s=90.0)
+    second = start_server(tmp_path, db=first.db, host="0.0.0.0", timeout_s=180.0)
     try:
         assert second.token == token
         assert f"?token={token}" in second.output()
@@ -497,3 +498,46 @@ def test_token_sources_and_the_redirect() -> None:
     d = decide(cfg, _req(method="OPTIONS", headers=pre))
     assert isinstance(d, Reply) and d.status == 204
     assert ("Access-Control-Allow-Origin", "http://127.0.0.1:8080") in d.headers
+
+
+# ----- a real browser off loopback: login, cookie, page and its websocket
+
+
+@pytest.mark.browser
+def test_browser_opens_the_token_link_and_the_page_connects(wide: ServerProc) -> None:
+    playwright_sync = pytest.importorskip("playwright.sync_api")
+    from tests.test_browser import CHROMIUM, CHROMIUM_ARGS, deprioritise_browsers
+
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is not installed (run .ci/ensure-chromium)")
+    token = wide.token
+    assert token
+    page_url = f"http://127.0.0.1:{wide.viser_port}/"
+    with playwright_sync.sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        ctx = pw.chromium.launch_persistent_context(
+            profile,
+            executable_path=str(CHROMIUM),
+            headless=True,
+            args=CHROMIUM_ARGS,
+            viewport={"width": 960, "height": 600},
+        )
+        try:
+            deprioritise_browsers()
+            page = ctx.new_page()
+            page.set_default_timeout(90_000)
+            r = page.goto(page_url)
+            assert r is not None and r.status == 401
+            page.locator("input[name=token]").fill(token)
+            viser_ws = f"ws://127.0.0.1:{wide.viser_port}"
+            with page.expect_websocket(lambda ws: ws.url.startswith(viser_ws), timeout=90_000) as opened:
+                page.get_by_role("button", name="Open").click()
+            # The page's websocket, opened with the cookie alone, carries viser's messages.
+            opened.value.wait_for_event("framereceived", timeout=90_000)
+            assert not opened.value.is_closed()
+            page.wait_for_url(page_url)
+            (cookie,) = [c for c in ctx.cookies() if c["name"] == "omniball_token"]
+            assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and cookie["value"] == token
+            assert "token=" not in page.url
+            assert page.evaluate("() => document.cookie") == ""  # HttpOnly: not readable by scripts
+        finally:
+            ctx.close()

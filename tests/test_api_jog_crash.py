@@ -123,7 +123,8 @@ def test_token_required_off_loopback(tmp_path: Path) -> None:
         token = token_file.read_text().strip()
         assert token in srv.output()  # printed once at first start
         with srv.client() as c:
-            assert c.get("/api/status").status_code == 200  # reads are open
+            assert c.get("/api/status").status_code == 401  # reads need the token too (issue 11)
+            assert c.get("/api/status", headers={"Authorization": f"Bearer {token}"}).status_code == 200
             assert c.post("/api/estop/clear").status_code == 401
             assert c.post("/api/plan", json={}).status_code == 401
             ok = c.post("/api/control", json={}, headers={"Authorization": f"Bearer {token}"})

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 from drivers.motor_driver import DriverStatus, LinkState
 from drivers.protocol import ControllerState, Fault
@@ -60,7 +61,7 @@ def event_text(event: Event) -> str:
     elif kind is EventKind.ESTOP_CLEAR:
         text = f"e-stop cleared by {_who(d.get('client'))}"
     elif kind is EventKind.OWNERSHIP:
-        text = f"control {d.get('why', 'changed')}: {_who(d.get('from'))} → {_who(d.get('to'))}"
+        text = _ownership_text(d)
     elif kind is EventKind.FAULT and "cleared" in d:
         flags = ", ".join(str(f) for f in d.get("cleared") or ()) or "none"
         text = f"fault cleared by {_who(d.get('client'))} (flags {flags})"
@@ -70,6 +71,17 @@ def event_text(event: Event) -> str:
     else:
         text = f"{kind.value} {d}"
     return text if len(text) <= MAX_TEXT else text[: MAX_TEXT - 1] + "…"
+
+
+def _ownership_text(d: Mapping[str, Any]) -> str:
+    old, new, why = _who(d.get("from")), _who(d.get("to")), d.get("why")
+    if why == "acquired":
+        return f"control taken by {new}"
+    if why == "takeover":
+        return f"control taken over by {new} from {old}"
+    if why == "released":
+        return f"control released by {old}"
+    return f"control {why or 'changed'}: {old} → {new}"
 
 
 class FaultEvents:

@@ -20,7 +20,16 @@ import httpx
 import pytest
 
 from tests.serverproc import ServerProc, free_port, start_server
-from tests.test_browser import CHROMIUM, FIVE_FRAMES_JS, Browser, _shot, _status, _tab, _wait
+from tests.test_browser import (
+    CHROMIUM,
+    FIVE_FRAMES_JS,
+    Browser,
+    _shot,
+    _status,
+    _tab,
+    _wait,
+    deprioritise_browsers,
+)
 
 pytestmark = pytest.mark.browser
 
@@ -103,15 +112,32 @@ def browser(pw: Any) -> Iterator[Browser]:
     b.close()
 
 
+def _open(browser: Browser, srv: Any) -> Any:
+    """The readiness recipe of tests/test_browser.py with deadlines for a loaded 2-core box
+    (the panel has taken 70 s to appear while other test suites ran)."""
+    page = browser.context.new_page()
+    page.set_default_timeout(180_000)
+    page.goto(f"http://127.0.0.1:{srv.viser_port}/")
+    deprioritise_browsers()
+    page.wait_for_function("() => window.__viserPointer?.hasSceneClickFilter()")
+    page.get_by_role("button", name="E-STOP", exact=True).wait_for()
+    page.wait_for_function("() => !!window.__omniballEstop")
+    page.evaluate(FIVE_FRAMES_JS)
+    toast = page.locator(".mantine-Notification-root").filter(has_text="Software WebGL")
+    if toast.count():
+        toast.first.locator("button").first.click()
+    return page
+
+
 def _take_control(page: Any) -> None:
     page.get_by_role("button", name="Take control").click()
     page.get_by_role("button", name="Release control").wait_for()
 
 
 def test_pinned_estop_stays_visible_on_top_and_stops_a_jog(tmp_path: Path, browser: Browser) -> None:
-    srv = start_server(tmp_path, "--robot", "sim", db=tmp_path / "estop.db", viser=True, timeout_s=60.0)
+    srv = start_server(tmp_path, "--robot", "sim", db=tmp_path / "estop.db", viser=True, timeout_s=180.0)
     try:
-        page = browser.open_console(srv)
+        page = _open(browser, srv)
         page.set_viewport_size({"width": 1280, "height": 640})
         _take_control(page)
         _overlay_ok(page, "page loaded")
@@ -204,7 +230,7 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
     con = InProcessConsole(tmp_path)
     srv: Any = con  # _status() and open_console() read .base / .viser_port
     try:
-        page = browser.open_console(srv)
+        page = _open(browser, srv)
         _take_control(page)
         # The boundary is drawn: the wall at ±arena_half_size_m and the wall less the radius.
         tree = "(n) => !!window.__viserSceneTree.getState()[n]"
@@ -213,15 +239,18 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
         emu = con.service.host.hardware.firmware.emulator
         page.keyboard.down("i")
         try:
-            _wait(lambda: _status(srv)["mode"] == "jog", 10.0, "jog mode")
-            t0 = time.time()
-            emu.inject_rx_garble(1.0)  # the controller stops hearing setpoints: watchdog trips
-            try:
-                _wait(lambda: emu.state.name == "FAULT", 5.0, "the watchdog fault")
-            finally:
-                emu.inject_rx_garble(0.0)
+            _wait(lambda: _status(srv)["mode"] == "jog", 30.0, "jog mode")
         finally:
+            # Released first: a held key would start a new jog, and arming clears the fault.
             page.keyboard.up("i")
+        t0 = time.time()
+        # The jog session is still open (it ends 2 s after the last input) when the controller
+        # stops hearing the setpoints: its watchdog trips and latches LINK; the jog ends faulted.
+        emu.inject_rx_garble(1.0)
+        try:
+            _wait(lambda: emu.state.name == "FAULT", 5.0, "the watchdog fault")
+        finally:
+            emu.inject_rx_garble(0.0)
         block = page.get_by_text("CONTROLLER FAULT")
         block.wait_for()
         text = page.locator("p").filter(has_text="CONTROLLER FAULT").first.inner_text()
@@ -232,10 +261,10 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
         assert clear.is_enabled()
         _tab(page, "Events")
         page.get_by_text("faulted: ").first.wait_for()  # the jog that the fault ended
-        page.get_by_text("control take").first.wait_for()
+        page.get_by_text("control taken by browser").first.wait_for()
         _shot(page, "safety-3-fault")
 
-        other = browser.open_console(srv)  # another browser tab: not the owner
+        other = _open(browser, srv)  # another browser tab: not the owner
         try:
             other.get_by_text("CONTROLLER FAULT").wait_for()
             assert other.get_by_role("button", name="Clear fault").is_disabled()

@@ -168,6 +168,13 @@ def test_event_text_and_fault_flags() -> None:
     assert event_text(_event(EventKind.LINK_UP, {"link": "connected"})) == "link connected"
     assert event_text(_event(EventKind.ESTOP_CLEAR, {})) == "e-stop cleared by nobody"
     assert len(event_text(_event(EventKind.FAULT, {"detail": "x" * 500}))) == 160
+    took = {"from": "browser 1 (127.0.0.1)", "to": "API client curl/8 (127.0.0.1)", "why": "takeover"}
+    assert event_text(_event(EventKind.OWNERSHIP, took)) == (
+        "control taken over by API client curl/8 (127.0.0.1) from browser 1 (127.0.0.1)"
+    )
+    assert event_text(_event(EventKind.OWNERSHIP, {"to": "browser 2", "why": "acquired"})) == (
+        "control taken by browser 2"
+    )
 
 
 def test_page_fault_and_events_text() -> None:

@@ -164,3 +164,32 @@ def test_straight_at_a_wall_the_bound_decelerates_at_most_at_decel(room: float, 
         assert pose.x_m <= LIM + 1e-12
     if v0 >= 0.5:
         assert pose.x_m >= LIM - 1e-3  # it got there, and stopped on the boundary
+
+
+# -- the plan caps ---------------------------------------------------------------------------------
+
+
+def test_plan_caps_refuse_from_the_closed_form_duration_before_sampling() -> None:
+    import dataclasses
+    import tracemalloc
+
+    from planner.errors import InvalidParameter
+
+    tiny = dataclasses.replace(ATOM_GEN2, linear=dataclasses.replace(ATOM_GEN2.linear, accel=1e-9))
+    line = [Waypoint(0, 0, 0), Waypoint(3, 0, 0)]
+    g = preset("diamond-4")
+    tracemalloc.start()
+    try:
+        with pytest.raises(InvalidParameter) as info:
+            plan_path(line, tiny, g, DT, max_duration_s=300.0)
+        assert info.value.field == "duration_s"
+        assert "the plan lasts 77459.7 s, longer than 300 s" in str(info.value)
+        with pytest.raises(InvalidParameter) as info:
+            plan_path(line, ATOM_GEN2, g, 0.001, max_samples=1000)  # 4.1 s at 1 ms: 4107 samples
+        assert info.value.field == "dt_s" and "more than 1000 samples" in str(info.value)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 1_000_000  # bytes: no sample array was allocated (7.7 M samples would be GBs)
+    ok = plan_path(line, ATOM_GEN2, g, 0.001, max_samples=5000, max_duration_s=4.2)
+    assert ok.sample_count <= 5000

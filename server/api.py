@@ -375,11 +375,12 @@ def export_run(
 
 
 @router.post("/estop")
-def estop(request: Request, lease: LeaseHeader = None) -> dict[str, Any]:
+async def estop(request: Request, lease: LeaseHeader = None) -> dict[str, Any]:
     """Zero duty and latched ESTOP to the controller; allowed for every client, with or
     without a lease (header ``X-Control-Lease`` only names who pressed it in the log).
     ``answered_ms``: the time this handler took, under the 100 ms the e-stop promises whatever
-    else has failed (``ConsoleService.estop``)."""
+    else has failed (``ConsoleService.estop``). Async on purpose: served on the event loop, never
+    queued behind the thread pool's other requests; it blocks the loop 50 ms at most."""
     t0 = time.monotonic()
     _svc(request).estop(caller(request, lease))
     return {"estopped": True, "answered_ms": (time.monotonic() - t0) * 1e3}

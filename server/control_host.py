@@ -12,6 +12,8 @@ status, metrics, reason)`` when a run ends, on a thread of their own.
 
 from __future__ import annotations
 
+import logging
+import threading
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -27,6 +29,8 @@ from server.hardware import Hardware, build_hardware, camera_layout
 from server.metrics import RunRecorder
 from server.run_sources import PlanRun, RunSpec
 from server.settings import Settings
+
+_log = logging.getLogger("omniball.control")
 
 RowsCallback = Callable[[int, npt.NDArray[np.float64]], None]
 FinishCallback = Callable[[int, EndStatus, dict[str, float], str | None], None]
@@ -170,6 +174,7 @@ class ThreadHost:
         on_finish: FinishCallback,
     ) -> None:
         self._core = LoopCore(settings, geometry, jog_limits, on_rows, on_finish)
+        self._estop_order = threading.Lock()
         self.hardware = self._core.hardware
         self.device = self.hardware.device
 
@@ -210,10 +215,23 @@ class ThreadHost:
         return bool(self._call("abort"))
 
     def estop(self) -> None:
-        self._call("estop")
+        """Latch the e-stop and zero the duty now; the controller's ESTOP command (which waits
+        for its ACK and retries on a bad link) is confirmed on a thread of its own, as in the
+        control process, so this never waits on the link."""
+        self._core.loop.latch_estop()
+
+        def confirm() -> None:
+            with self._estop_order:
+                try:
+                    self._call("estop")
+                except Exception as exc:  # the loop holds zero duty regardless
+                    _log.error("e-stop: the controller did not confirm ESTOP: %s", exc)
+
+        threading.Thread(target=confirm, name="omniball-estop", daemon=True).start()
 
     def clear_estop(self) -> None:
-        self._call("clear_estop")
+        with self._estop_order:  # never before the ESTOP it clears
+            self._call("clear_estop")
 
     def set_geometry(self, geometry: DriveGeometry) -> None:
         self._call("set_geometry", geometry)

@@ -10,11 +10,9 @@ import dataclasses
 import logging
 import multiprocessing as mp
 import os
-import queue
 import signal
-import sys
 import threading
-from collections.abc import Callable
+import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -26,6 +24,7 @@ from drivers.realtime import raise_priority
 from planner.geometry import DriveGeometry
 from planner.params import MotionParams
 from planner.state import Twist2D
+from server.control_commands import Commands
 from server.control_host import ControlHostError, FinishCallback, LoopCore, RowsCallback, ThreadHost
 from server.control_loop import EndStatus, LoopBusy, LoopMode, LoopSnapshot
 from server.settings import Settings
@@ -34,53 +33,10 @@ _MUTATING = frozenset({"arm", "start_run", "start_jog", "abort", "estop", "clear
 _FRAME_EVERY = 25  # camera preview to the parent every 25 pumps = 2 Hz
 _ROW_FLUSH_S = 0.02  # rows and status to the parent at 50 Hz
 #: ProcessHost.estop returns within this (s); the child answers once the stop is latched.
-ESTOP_ANSWER_S = 0.08
+ESTOP_ANSWER_S = 0.05
 #: With no answer by then (s), the child is stopped: it cannot be trusted to hold zero.
 ESTOP_CONFIRM_S = 1.0
 _log = logging.getLogger("omniball.control")
-
-Command = tuple[int, str, tuple[Any, ...]]
-Send = Callable[[tuple[Any, ...]], None]
-
-
-def _reply(core: LoopCore, command: Command, send: Send) -> None:
-    call_id, name, args = command
-    try:
-        send(("ok", call_id, core.call(name, args)))
-    except LoopBusy as exc:
-        send(("err", call_id, "busy", str(exc)))
-    except Exception as exc:
-        send(("err", call_id, "error", f"{type(exc).__name__}: {exc}"))
-
-
-def _serve_commands(
-    core: LoopCore, commands: queue.SimpleQueue[Command | None], send: Send, order: threading.Lock
-) -> None:
-    """The child's command worker: one command at a time, in order, until None."""
-    while (command := commands.get()) is not None:
-        with order:
-            _reply(core, command, send)
-
-
-def _estop_now(core: LoopCore, call_id: int, send: Send, order: threading.Lock) -> None:
-    """E-stop ahead of any command in progress: latch it and zero the duty, answer, then have
-    the controller confirm its ESTOP (which may retry on a bad link) before the next command."""
-    try:
-        core.loop.latch_estop()
-    except Exception as exc:
-        send(("err", call_id, "error", f"{type(exc).__name__}: {exc}"))
-        return
-    send(("ok", call_id, None))
-
-    def confirm() -> None:
-        with order:
-            try:
-                core.loop.estop()
-            except Exception as exc:  # the loop holds zero duty regardless
-                print(f"e-stop: the controller did not confirm ESTOP: {exc}", file=sys.stderr, flush=True)
-
-    threading.Thread(target=confirm, name="omniball-estop", daemon=True).start()
-
 
 def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limits: MotionParams) -> None:
     """Entry point of the control process: serve commands until told to stop or the pipe closes."""
@@ -136,14 +92,8 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
 
     pumper = threading.Thread(target=pump, name="omniball-pump", daemon=True)
     pumper.start()
-    # Commands run on a worker in order; this thread only receives, so an e-stop is served at
-    # once even while a command (an ARM retrying on a bad link, say) is in progress.
-    commands: queue.SimpleQueue[Command | None] = queue.SimpleQueue()
-    order = threading.Lock()
-    worker = threading.Thread(
-        target=_serve_commands, args=(core, commands, send, order), name="omniball-commands", daemon=True
-    )
-    worker.start()
+    # This thread only receives; commands run on a worker, the e-stop at once (control_commands).
+    commands = Commands(core, send)
     try:
         while True:
             try:
@@ -153,13 +103,9 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
             call_id, name, args = msg
             if name == "stop":
                 break
-            if name == "estop":
-                _estop_now(core, call_id, send, order)
-            else:
-                commands.put((call_id, name, args))
+            commands.handle(call_id, name, args)
     finally:
-        commands.put(None)
-        worker.join(timeout=2.0)
+        commands.close()
         done.set()
         core.close()
         try:
@@ -199,6 +145,8 @@ class ProcessHost(ThreadHost):
         self._status: DriverStatus | None = None
         self._dead: str | None = None
         self._halted = False  # stopped by an e-stop it could not confirm
+        self._status_n = 0  # status messages received
+        self._estop_order = threading.Lock()  # ThreadHost.clear_estop's; the child orders its own
         self._frame: npt.NDArray[np.uint8] | None = None
         self._books = ThreadPoolExecutor(max_workers=1, thread_name_prefix="omniball-books")
         self._proc.start()
@@ -264,6 +212,7 @@ class ProcessHost(ThreadHost):
         if kind == "status":
             with self._lock:
                 self._snapshot, self._status = msg[1], msg[2]
+                self._status_n += 1
         elif kind == "frame":
             with self._lock:
                 self._frame = msg[1]
@@ -336,13 +285,16 @@ class ProcessHost(ThreadHost):
         controller confirm the ESTOP after. If the child cannot confirm (this side's reader or
         the child is dead, or no answer within ESTOP_CONFIRM_S) the child is stopped: a clean
         exit zeroes and disarms, and if it is hung the firmware watchdog zeroes the motors."""
+        with self._lock:
+            status_n = self._status_n
         try:
             ev, box = self._send("estop", (), lock_timeout_s=ESTOP_ANSWER_S / 2)
         except ControlHostError as exc:
             self._stop_child(f"e-stop: {exc}")
             return
         if not ev.wait(ESTOP_ANSWER_S):
-            threading.Thread(target=self._confirm_estop, args=(ev, box), daemon=True).start()
+            confirm = threading.Thread(target=self._confirm_estop, args=(ev, box, status_n), daemon=True)
+            confirm.start()
             return
         if box[0][0] != "ok":
             self._stop_child(f"e-stop failed in the control process: {box[0][3]}")
@@ -353,9 +305,19 @@ class ProcessHost(ThreadHost):
                     self._snapshot, estopped=True, duty=(0.0,) * len(self._snapshot.duty)
                 )
 
-    def _confirm_estop(self, ev: threading.Event, box: list[Any]) -> None:
-        if ev.wait(ESTOP_CONFIRM_S - ESTOP_ANSWER_S) and box[0][0] == "ok":
-            return
+    def _confirm_estop(self, ev: threading.Event, box: list[Any], status_n: int) -> None:
+        # Confirmed by the answer, or by a status from the child that shows the latch (on a
+        # loaded host this side's reader may be slow, not the child).
+        deadline = time.monotonic() + ESTOP_CONFIRM_S - ESTOP_ANSWER_S
+        while time.monotonic() < deadline:
+            if ev.wait(0.02):
+                if box[0][0] == "ok":
+                    return
+                break
+            with self._lock:
+                snap, fresh = self._snapshot, self._status_n > status_n
+                if fresh and snap is not None and snap.estopped and self._dead is None:
+                    return
         self._stop_child("the control process did not confirm the e-stop")
 
     def _stop_child(self, reason: str) -> None:
@@ -376,6 +338,7 @@ class ProcessHost(ThreadHost):
             self._proc.join(timeout=0.5)
             if self._proc.is_alive():
                 self._proc.kill()
+                self._proc.join(timeout=2.0)  # reap it
 
         threading.Thread(target=halt, name="omniball-halt", daemon=True).start()
 

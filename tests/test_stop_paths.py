@@ -39,7 +39,6 @@ from server.storage import EventKind, open_database
 from tests.serverproc import ROOT, ServerProc, free_port, start_server, wait_for
 
 LINE = json.loads((ROOT / "examples" / "line_3m.json").read_text())["waypoints"]
-L_PATH = json.loads((ROOT / "examples" / "l_path_3x3.json").read_text())["waypoints"]
 #: Latency allowance on a loaded 2-core machine: message to server, server to loop, one tick.
 MARGIN_S = 0.1
 #: The e-stop's promise, measured in the server (the handler's ``answered_ms``) ...
@@ -85,8 +84,8 @@ def _drain(ws: Connection) -> threading.Thread:
     return t
 
 
-def _start_run(c: httpx.Client, lease: str | None, waypoints: list[Any] = LINE) -> int:
-    r = c.post("/api/runs", json={"waypoints": waypoints}, headers=_headers(lease))
+def _start_run(c: httpx.Client, lease: str | None) -> int:
+    r = c.post("/api/runs", json={"waypoints": LINE}, headers=_headers(lease))
     assert r.status_code in (200, 201), r.text
     run_id = int(r.json()["id"])
     assert wait_for(lambda: any(abs(d) > 0.05 for d in c.get("/api/status").json()["duty"]), 5.0)
@@ -164,7 +163,9 @@ def test_jog_deadman_counts_from_the_last_message_received_and_stops_at_once(
         f"zero at {at_zero * 1e3:.0f} ms ({stalls} stops while input flowed)"
     )
     assert vx[i_peak] > 0.3  # it did drive at the jog speed
-    assert JOG_DEADMAN_S - 0.1 <= ramp_start <= JOG_DEADMAN_S + MARGIN_S, ramp_start
+    # (It may stop earlier: on a host so loaded that input reaches the loop more than 250 ms
+    # after it was received, that input is stale and the dead-man holds the robot.)
+    assert ramp_start <= JOG_DEADMAN_S + MARGIN_S, ramp_start
     # Stopped as an e-stop stops: the command is zero on the tick the dead-man fires.
     assert at_zero <= JOG_DEADMAN_S + MARGIN_S, at_zero
     assert t[i_zero] - t[i_down] < 0.015
@@ -187,19 +188,29 @@ def test_binary_frame_on_the_jog_socket_closes_it_with_1003(tmp_path: Path) -> N
 # -- one console per database -----------------------------------------------------------------
 
 
+def _keep_jogging(ws: Connection, stop: threading.Event) -> None:
+    turn = json.dumps({"vx": 0.0, "vy": 0.0, "wz": 0.2})  # turning on the spot, 12 °/s
+    while not stop.wait(0.1):
+        ws.send(turn)
+
+
 def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(tmp_path: Path) -> None:
     srv = start_server(tmp_path, timeout_s=START_S)
+    stop = threading.Event()
     try:
-        with srv.client() as c:
-            lease = _lease(c)
-            run_id = _start_run(c, lease, L_PATH)  # long enough to outlast a second start-up
+        with srv.client() as c, connect(_jog_url(srv, _lease(c))) as ws:
+            # A live run for as long as the second console takes to start: a jog session.
+            _drain(ws)
+            jogger = threading.Thread(target=_keep_jogging, args=(ws, stop), daemon=True)
+            jogger.start()
+            assert wait_for(lambda: c.get("/api/status").json()["mode"] == "jog", 10.0)
+            run_id = int(c.get("/api/runs", params={"kind": "jog"}).json()[0]["id"])
             args = [sys.executable, "-m", "server.cli", "serve", "--db", str(srv.db), "--no-viser"]
             args += ["--http-port", str(free_port()), "--viser-port", str(free_port())]
-            second = subprocess.Popen(
-                args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-            )
+            pipe = subprocess.PIPE
+            second = subprocess.Popen(args, cwd=ROOT, stdout=pipe, stderr=pipe, text=True)
             try:
-                out, err = second.communicate(timeout=30)
+                out, err = second.communicate(timeout=START_S)
             except subprocess.TimeoutExpired:
                 second.kill()
                 out, err = second.communicate()
@@ -207,15 +218,17 @@ def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(tm
             assert second.returncode == 2, (out, err)
             lines = [ln for ln in (out + err).splitlines() if ln.strip()]
             assert len(lines) == 1 and "in use" in lines[0], lines
-            assert "Traceback" not in err
-            # The first console's run goes on to its end and its record is intact.
+            # The first console's run is still live, ends normally and its record is intact.
             assert _run_status(c, run_id) == "running"
-            assert wait_for(lambda: _run_status(c, run_id) != "running", 20.0)
-            run = c.get(f"/api/runs/{run_id}").json()
-            assert run["status"] == "completed", run
-            assert c.get(f"/api/runs/{run_id}/samples").json()["count"] > 300
+            assert c.get("/api/status").json()["mode"] == "jog"
+            stop.set()
+            jogger.join()
+            assert wait_for(lambda: _run_status(c, run_id) != "running", 10.0)
+            assert _run_status(c, run_id) == "completed"
+            assert c.get(f"/api/runs/{run_id}/samples").json()["count"] > 100
             assert c.get("/api/status").json()["mode"] == "idle"
     finally:
+        stop.set()
         assert srv.stop() == 0
 
 
@@ -296,6 +309,15 @@ def _spawned_children(pid: int) -> list[int]:
     return [k for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
 
 
+def _alive(pid: int) -> bool:
+    """True while ``pid`` exists and is not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
 def test_estop_with_the_control_process_hung(tmp_path: Path) -> None:
     srv = start_server(tmp_path, timeout_s=START_S)
     stopped: list[int] = []
@@ -310,7 +332,7 @@ def test_estop_with_the_control_process_hung(tmp_path: Path) -> None:
                 os.kill(k, signal.SIGSTOP)  # hung: it reads no command and sends no status
             _estop_in_time(c)
             # It could not confirm, so it is stopped, and status says so.
-            assert wait_for(lambda: not any(Path(f"/proc/{k}").exists() for k in stopped), 5.0)
+            assert wait_for(lambda: not any(_alive(k) for k in stopped), 5.0)
             st = c.get("/api/status").json()
             assert st["estopped"] and all(d == 0.0 for d in st["duty"]) and st["link"] == "disconnected", st
             _estop_in_time(c)

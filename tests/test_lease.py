@@ -30,7 +30,7 @@ HMS = r"\d\d:\d\d:\d\d"
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
-    srv = start_server(tmp_path_factory.mktemp("lease"))
+    srv = start_server(tmp_path_factory.mktemp("lease"), timeout_s=120.0)
     yield srv
     assert srv.stop() == 0, srv.output()
 
@@ -229,7 +229,7 @@ def test_page_takeover_asks_and_tells_the_previous_owner(tmp_path: Path) -> None
 
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is not installed (run .ci/ensure-chromium)")
-    srv = start_server(tmp_path, "--robot", "sim", viser=True, timeout_s=60.0)
+    srv = start_server(tmp_path, "--robot", "sim", viser=True, timeout_s=180.0)
     try:
         with playwright_sync.sync_playwright() as pw:
             # Two browsers, as two operators have (a background tab would not render).

@@ -541,3 +541,17 @@ def test_browser_opens_the_token_link_and_the_page_connects(wide: ServerProc) ->
             assert page.evaluate("() => document.cookie") == ""  # HttpOnly: not readable by scripts
         finally:
             ctx.close()
+
+
+def test_allowed_hosts_setting_from_toml_env_and_flags(tmp_path: Path) -> None:
+    from server.settings import SettingsError, load_settings
+
+    toml = tmp_path / "c.toml"
+    toml.write_text('allowed_hosts = ["Console.Example.", "[fe80::1]"]\n')
+    assert load_settings({}, env={}, config=str(toml)).allowed_hosts == ("console.example", "fe80::1")
+    env = {"OMNIBALL_ALLOWED_HOSTS": "a.example, 10.0.0.5"}
+    assert load_settings({}, env=env).allowed_hosts == ("a.example", "10.0.0.5")
+    assert load_settings({"allowed_hosts": ["b.example"]}, env=env).allowed_hosts == ("b.example",)
+    for bad in ("http://x.example", "x.example:8000", "a/b", "bad host"):
+        with pytest.raises(SettingsError, match="allowed_hosts"):
+            load_settings({"allowed_hosts": [bad]}, env={})

@@ -190,7 +190,8 @@ def _token_decision(token: str, req: Incoming) -> Reply | None:
     bearer, cookie, query = presented_tokens(req)
     if token_ok(token, query) and req.method == "GET" and not req.websocket:
         rest = "&".join(s for s in req.query.split("&") if s and unquote_plus(s.split("=", 1)[0]) != "token")
-        location = (req.path or "/") + (f"?{rest}" if rest else "")
+        # "/" + the path without leading slashes: "//host/..." would redirect to another site.
+        location = "/" + req.path.lstrip("/") + (f"?{rest}" if rest else "")
         return Reply(
             303,
             "token accepted; it is kept in a cookie",

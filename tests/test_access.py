@@ -483,6 +483,8 @@ def test_token_sources_and_the_redirect() -> None:
     red = decide(cfg, _req(path="/a%20b", headers=h, query="x=1&token=s3cret&y=%26"))
     assert isinstance(red, Reply) and red.status == 303
     assert dict(red.headers)["Location"] == "/a%20b?x=1&y=%26"
+    red2 = decide(cfg, _req(path="//evil.example/x", headers=h, query="token=s3cret"))
+    assert isinstance(red2, Reply) and dict(red2.headers)["Location"] == "/evil.example/x"
     assert dict(red.headers)["Set-Cookie"] == "omniball_token=s3cret; HttpOnly; SameSite=Strict; Path=/"
     for bad in ({"authorization": "Bearer nope"}, {"cookie": "omniball_token=s3cre"}, {}):
         d = decide(cfg, _req(headers={**h, **bad}))

@@ -9,7 +9,8 @@ must stay within ±(half_size_m − radius) on both axes. Two rules use that:
 * **While moving** (:func:`bound_twist`): the commanded world-frame velocity toward each wall
   is at most what the deceleration limit can stop in the room left, so the command goes to
   zero at the boundary; motion away from or along a wall is untouched. The control loop
-  passes the decel limit times :data:`DECEL_HEADROOM` and the radius plus :data:`POSE_MARGIN_M`.
+  passes the decel limit times :data:`DECEL_HEADROOM`, the radius plus :data:`POSE_MARGIN_M`
+  and a reaction time of :data:`REACTION_S`.
 
 Pure: no clock, no I/O.
 """
@@ -46,6 +47,12 @@ POSE_MARGIN_M = 0.015
 """The control loop keeps this far (m) off the boundary: the measured pose it bounds on is
 noisy (the camera's σ is 5 mm; this is 3σ), and a reading short of the wall lets the robot
 creep on. Without it the simulated robot settled 5 mm past the boundary."""
+REACTION_S = 0.2
+"""The control loop bounds as if each command stayed in force this long (s) before a slower
+one acts: the controller's setpoint watchdog (200 ms; a longer silence zeroes the motors), so
+a stalled loop on a loaded host cannot carry the robot past the wall. At a load average of 39
+on 2 cores (in-process loop) the simulated robot passed the wall by 5 cm without it, and
+3 cm with 0.1 s."""
 
 
 class OutsideArena(InvalidParameter):
@@ -153,23 +160,24 @@ class Arena:
         self.check_samples(plan.t, plan.x, plan.y, r, what)
 
 
-def _room_speed(room_m: float, decel_m_s2: float, dt_s: float) -> float:
-    """The fastest speed (m/s) toward a wall ``room_m`` away that decelerating at
-    ``decel_m_s2`` stops in time: √(2·a·d) in continuous time (``dt_s`` = 0); for a loop of
-    period ``dt_s`` the discrete form v² + a·dt·v = 2·a·d (along the stopping path it drops by
-    exactly a·dt per period), and never more than d/dt, so one period cannot cross the wall."""
+def _room_speed(room_m: float, decel_m_s2: float, dt_s: float, reaction_s: float) -> float:
+    """The fastest speed (m/s) toward a wall ``room_m`` away that still stops in time when it
+    is held for a reaction time T and then decelerates at ``decel_m_s2``: v·T + v²/(2·a) = d
+    (√(2·a·d) when T = 0). For a loop of period ``dt_s`` T is at least dt/2, the exact
+    discrete form (v² + a·dt·v = 2·a·d: along the stopping path the bound drops by exactly
+    a·dt per period, and by at most that for a longer T), and v never exceeds d/dt, so one
+    period cannot cross the wall."""
     if room_m <= 0.0:
         return 0.0
     a = decel_m_s2
-    if dt_s <= 0.0:
-        return math.sqrt(2.0 * a * room_m)
-    v = 0.5 * (math.sqrt(a * a * dt_s * dt_s + 8.0 * a * room_m) - a * dt_s)
-    return min(v, room_m / dt_s)
+    t = max(0.5 * dt_s, reaction_s, 0.0)
+    v = a * (math.sqrt(t * t + 2.0 * room_m / a) - t) if t > 0.0 else math.sqrt(2.0 * a * room_m)
+    return min(v, room_m / dt_s) if dt_s > 0.0 else v
 
 
-def _bound_axis(v: float, pos: float, lim: float, decel: float, dt: float) -> float:
-    hi = _room_speed(lim - pos, decel, dt)
-    lo = -_room_speed(lim + pos, decel, dt)
+def _bound_axis(v: float, pos: float, lim: float, decel: float, dt: float, reaction: float) -> float:
+    hi = _room_speed(lim - pos, decel, dt, reaction)
+    lo = -_room_speed(lim + pos, decel, dt, reaction)
     return hi if v > hi else (lo if v < lo else v)
 
 
@@ -180,20 +188,22 @@ def bound_twist(
     radius_m: float,
     decel_m_s2: float,
     dt_s: float = 0.0,
+    reaction_s: float = 0.0,
 ) -> Twist2D:
     """``twist`` (body frame) with its world-frame velocity toward each wall limited so the
     robot at ``pose`` can stop at ``decel_m_s2`` before its footprint reaches the wall (zero
     at the boundary, see :func:`_room_speed`); then back to the body frame. Motion away from
     or along a wall, and the yaw rate, are untouched; the speed never grows. With ``dt_s`` > 0
     the world frame is taken at the heading of mid-period (the twist is held for ``dt_s``, as
-    :func:`planner.state.propagate` integrates it), which makes the bound exact per period."""
+    :func:`planner.state.propagate` integrates it), which makes the bound exact per period.
+    ``reaction_s``: how long a command may stay in force before a slower one takes effect."""
     th = pose.heading_rad + 0.5 * twist.wz_rad_s * max(dt_s, 0.0)
     c, s = math.cos(th), math.sin(th)
     vx, vy = twist.vx_m_s, twist.vy_m_s
     wx, wy = c * vx - s * vy, s * vx + c * vy
     lim = arena.centre_limit_m(radius_m)
-    bx = _bound_axis(wx, pose.x_m, lim, decel_m_s2, dt_s)
-    by = _bound_axis(wy, pose.y_m, lim, decel_m_s2, dt_s)
+    bx = _bound_axis(wx, pose.x_m, lim, decel_m_s2, dt_s, reaction_s)
+    by = _bound_axis(wy, pose.y_m, lim, decel_m_s2, dt_s, reaction_s)
     if bx == wx and by == wy:
         return twist
     return Twist2D(c * bx + s * by, -s * bx + c * by, twist.wz_rad_s)

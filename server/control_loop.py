@@ -21,7 +21,7 @@ import numpy as np
 from drivers.motor_driver import LinkState, MotorDriver
 from drivers.pose_source import PoseSample, PoseSource
 from drivers.protocol import ControllerState, Fault
-from planner.arena import DECEL_HEADROOM, POSE_MARGIN_M, Arena, bound_twist, robot_radius_m
+from planner.arena import DECEL_HEADROOM, POSE_MARGIN_M, REACTION_S, Arena, bound_twist, robot_radius_m
 from planner.geometry import DriveGeometry, mix
 from planner.limiter import limit_twist
 from planner.params import DofLimits, MotionParams
@@ -431,7 +431,7 @@ class ControlLoop:
 
     def _arena_bound(self, cmd: Twist2D, sample: PoseSample | None, now: float) -> Twist2D:
         """``cmd`` bounded at the arena's walls (``planner.arena.bound_twist``: decel limit
-        times DECEL_HEADROOM, POSE_MARGIN_M off the boundary) on the measured pose carried
+        times DECEL_HEADROOM, POSE_MARGIN_M off the boundary, REACTION_S) on the measured pose carried
         forward over its age with ``cmd``; without one, on the loop's estimate."""
         if self._arena is None:
             return cmd
@@ -441,7 +441,7 @@ class ControlLoop:
             pose = self._planned_pose or Pose2D(0.0, 0.0, 0.0)
         r = robot_radius_m(self._geometry) + POSE_MARGIN_M
         decel = DECEL_HEADROOM * self._params.linear.decel
-        return bound_twist(pose, cmd, self._arena, r, decel, self._period)
+        return bound_twist(pose, cmd, self._arena, r, decel, self._period, REACTION_S)
 
     def _integrate_planned(self, dt: float) -> None:
         # A jog has no plan; its "planned" pose is the commanded twist integrated from the

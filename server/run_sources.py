@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.pose_source import PoseSample
-from planner.arena import DECEL_HEADROOM, POSE_MARGIN_M, Arena, bound_twist, robot_radius_m
+from planner.arena import DECEL_HEADROOM, POSE_MARGIN_M, REACTION_S, Arena, bound_twist, robot_radius_m
 from planner.calibrate_update import CommandSchedule
 from planner.geometry import DriveGeometry, mix
 from planner.params import MotionParams
@@ -192,7 +192,7 @@ class _TrackedPlan:
         pose = out.predicted or planned
         r = robot_radius_m(self._geometry) + POSE_MARGIN_M
         decel = DECEL_HEADROOM * self._t.limits.linear.decel
-        cmd = bound_twist(pose, out.twist, self._arena, r, decel, dt_s)
+        cmd = bound_twist(pose, out.twist, self._arena, r, decel, dt_s, REACTION_S)
         if cmd is out.twist:
             return SourceStep(out.twist, out.duty, planned)
         # The tracker's next step (its limiter, its latency compensation) starts from what was sent.

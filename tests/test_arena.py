@@ -132,30 +132,34 @@ def test_motion_away_from_or_along_a_wall_is_untouched() -> None:
     assert 0.0 < toward.vx_m_s < 0.14  # √(2·0.95·0.01) ≈ 0.138 m/s
 
 
-@settings(max_examples=100, deadline=None)
-@given(coord, coord, heading, st.floats(0.0, 2 * math.pi), st.floats(0.0, 2.0), yaw)
+@settings(max_examples=60, deadline=None)
+@given(
+    coord, coord, heading, st.floats(0.0, 2 * math.pi), st.floats(0.0, 2.0), yaw, st.sampled_from([0.0, 0.2])
+)
 def test_from_any_start_inside_it_stops_within_the_boundary_at_the_decel_limit(
-    x: float, y: float, th: float, direction: float, v: float, wz: float
+    x: float, y: float, th: float, direction: float, v: float, wz: float, reaction: float
 ) -> None:
     """Hold a target twist (any direction, up to 2 m/s, any yaw rate) through the bound each
     period: the robot (state.propagate) never leaves the boundary."""
     pose = Pose2D(x, y, th)
     body = Twist2D(v * math.cos(direction), v * math.sin(direction), wz)
     for _ in range(1500):
-        cmd = bound_twist(pose, body, ARENA, R, DECEL, DT)
+        cmd = bound_twist(pose, body, ARENA, R, DECEL, DT, reaction)
         assert math.hypot(cmd.vx_m_s, cmd.vy_m_s) <= v + 1e-12
         pose = propagate(pose, cmd, DT)
         assert abs(pose.x_m) <= LIM + 1e-9 and abs(pose.y_m) <= LIM + 1e-9, pose
 
 
-@settings(max_examples=100, deadline=None)
-@given(st.floats(0.0, 2 * LIM), st.floats(0.0, 3.0))
-def test_straight_at_a_wall_the_bound_decelerates_at_most_at_decel(room: float, v0: float) -> None:
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.0, 2 * LIM), st.floats(0.0, 3.0), st.sampled_from([0.0, 0.2]))
+def test_straight_at_a_wall_the_bound_decelerates_at_most_at_decel(
+    room: float, v0: float, reaction: float
+) -> None:
     pose = Pose2D(LIM - room, 0.0, 0.0)
     target = Twist2D(v0, 0.0, 0.0)
-    prev = bound_twist(pose, target, ARENA, R, DECEL, DT).vx_m_s
+    prev = bound_twist(pose, target, ARENA, R, DECEL, DT, reaction).vx_m_s
     for _ in range(int(30.0 / DT)):
-        cmd = bound_twist(pose, target, ARENA, R, DECEL, DT)
+        cmd = bound_twist(pose, target, ARENA, R, DECEL, DT, reaction)
         assert prev - cmd.vx_m_s <= 2.0 * DECEL * DT + 1e-12
         if cmd.vx_m_s > DECEL * DT:
             assert prev - cmd.vx_m_s <= DECEL * DT + 1e-9

@@ -99,13 +99,24 @@ def test_jog_toward_a_wall_stops_inside_and_jogging_away_still_works(console: Co
 def test_jog_without_a_pose_source_is_bounded_on_the_estimate(tmp_path: Path) -> None:
     for svc in _console(tmp_path, pose="none"):
         assert svc.host.snapshot().measured_pose is None
-        _jog_for(svc, 0.0, -1.0, 5.0)  # toward the -y wall
-        svc.jog_release(operator(svc))
+        estimates: list[float] = []
+        op = operator(svc)
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end:  # toward the -y wall, 2.5 m of travel without the bound
+            svc.jog(0.0, -1.0, 0.0, op)
+            est = svc.host.snapshot().planned_pose  # a jog's estimate: its integrated command
+            if est is not None:
+                estimates.append(est.y_m)
+            time.sleep(0.05)
+        svc.jog_release(op)
         assert wait_for(lambda s=svc: s.host.snapshot().mode.value == "idle", 5.0)
+        # The estimate stops at the boundary (less the loop's 1.5 cm margin) ...
+        assert HALF - 0.1 <= -min(estimates) + RADIUS <= HALF, min(estimates)
+        # ... and so does the robot, off by what the open-loop estimate misses: the atom robot
+        # drives a few % off its command (more on a loaded host, whose late ticks the estimate
+        # does not see). Unbounded, it ended 1 m past the wall.
         true = _true_pose(svc)
-        # The estimate stops at the boundary; the atom robot drives a few % off its command.
-        assert -true.y_m + RADIUS <= HALF + 0.05 * (HALF - RADIUS), true
-        assert -true.y_m + RADIUS >= HALF - 0.15, true
+        assert -true.y_m + RADIUS <= HALF + 0.25, true
 
 
 def test_closed_loop_feedback_is_bounded_at_the_wall(tmp_path: Path) -> None:

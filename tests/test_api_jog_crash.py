@@ -142,7 +142,8 @@ def test_token_required_off_loopback(tmp_path: Path) -> None:
 
 
 def test_websocket_origin_checked(tmp_path: Path) -> None:
-    srv = start_server(tmp_path)
+    # With the page: its origin is the one foreign origin allowed (none with --no-viser).
+    srv = start_server(tmp_path, viser=True, timeout_s=90.0)
     try:
         with pytest.raises(InvalidStatus):
             with connect(f"ws://127.0.0.1:{srv.http_port}/api/telemetry", origin="http://evil.example"):  # type: ignore[arg-type]

@@ -263,14 +263,42 @@ def l_path_runs(c: httpx.Client, headers: dict[str, str], n: int) -> list[RunRes
     return out
 
 
-def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> tuple[float, float, int]:
-    """(ramp start, reaches zero) after the last jog message was sent (s; upper bounds), run id."""
+@dataclass
+class JogResult:
+    """When the commanded speed starts to fall and reaches zero after the last message (s).
+
+    The jog run's start ``t0`` is not sent out, so it is bracketed on ``CLOCK_MONOTONIC``:
+    no earlier than the first message was sent, no later than the reply to it came back (the
+    server answers after the loop has begun the run) nor than any status poll's receive time
+    less its ``elapsed_s``. ``*_hi`` take the latest t0 and are upper bounds, ``*_lo`` the
+    earliest and are lower bounds."""
+
+    run_id: int
+    start_lo: float
+    start_hi: float
+    zero_lo: float
+    zero_hi: float
+
+
+def _ramp_times(s: dict[str, np.ndarray[Any, np.dtype[np.float64]]], t_last: float) -> tuple[float, float]:
+    t, vx = s["t_s"], s["cmd_vx_m_s"]
+    after = t > t_last
+    peak = float(np.nanmax(vx[~after])) if (~after).any() else float(np.nanmax(vx))
+    falling = np.nonzero(after & (vx < peak - 1e-9))[0]
+    zero = np.nonzero(after & (np.abs(vx) < 1e-9))[0]
+    start = float(t[falling[0]] - t_last) if len(falling) else math.nan
+    stopped = float(t[zero[0]] - t_last) if len(zero) else math.nan
+    return start, stopped
+
+
+def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> JogResult:
+    """20 Hz full-speed jog input for 2 s, then silence with the socket open."""
     wait_idle(c)
     offsets: list[float] = []
     stop = threading.Event()
 
-    def watch() -> None:  # t0 on CLOCK_MONOTONIC: min(receive time - elapsed_s) >= t0
-        with PatientClient(base_url=srv.base, timeout=5.0) as wc:
+    def watch() -> None:  # receive time - elapsed_s >= t0
+        with PatientClient(base_url=srv.base, timeout=30.0) as wc:
             while not stop.is_set():
                 st = wc.get("/api/status").json()
                 t_recv = time.monotonic()
@@ -285,35 +313,29 @@ def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> tu
     lease = headers.get("X-Control-Lease")
     if lease:
         url += f"?lease={lease}"
-    last_sent = math.nan
+    first_sent = first_reply = last_sent = math.nan
     with connect(url, additional_headers=headers or None) as ws:
         due = time.monotonic()
         end = due + 2.0
         while time.monotonic() < end:
             ws.send(json.dumps({"vx": 1.0, "vy": 0.0, "wz": 0.0}))
             last_sent = time.monotonic()
-            ws.recv(timeout=5.0)
+            ws.recv(timeout=60.0)
+            if math.isnan(first_sent):
+                first_sent, first_reply = last_sent, time.monotonic()
             due += 1.0 / JOG_HZ
             time.sleep(max(0.0, due - time.monotonic()))
         time.sleep(2.0)  # silence: the dead-man must stop the robot; the socket stays open
-    wait_idle(c, timeout_s=15.0)
+    wait_idle(c, timeout_s=60.0)
     stop.set()
-    watcher.join(timeout=10)
+    watcher.join(timeout=60)
     runs = c.get("/api/runs", params={"kind": "jog", "limit": 1}).json()
     run_id = int(runs[0]["id"])
     s = samples(c, run_id)
-    if not offsets:
-        return math.nan, math.nan, run_id
-    t0 = min(offsets)
-    t_last = last_sent - t0  # the last message on the run's time base (never later than true)
-    t, vx = s["t_s"], s["cmd_vx_m_s"]
-    after = t > t_last
-    peak = float(np.nanmax(vx[~after])) if (~after).any() else float(np.nanmax(vx))
-    falling = np.nonzero(after & (vx < peak - 1e-9))[0]
-    zero = np.nonzero(after & (np.abs(vx) < 1e-9))[0]
-    start = float(t[falling[0]] - t_last) if len(falling) else math.nan
-    stopped = float(t[zero[0]] - t_last) if len(zero) else math.nan
-    return start, stopped, run_id
+    t0_hi = min([first_reply, *offsets])
+    start_hi, zero_hi = _ramp_times(s, last_sent - t0_hi)
+    start_lo, zero_lo = _ramp_times(s, last_sent - first_sent)
+    return JogResult(run_id, start_lo, start_hi, zero_lo, zero_hi)
 
 
 # -- report ----------------------------------------------------------------------------------
@@ -324,7 +346,7 @@ def verdict(ok: bool) -> str:
 
 
 def report(args: argparse.Namespace, runs: list[RunResult], events: list[dict[str, Any]],
-           jog: tuple[float, float, int], pollers: Pollers, elapsed_s: float) -> None:
+           jog: JogResult, pollers: Pollers, elapsed_s: float) -> None:
     done = sum(r.status == "completed" for r in runs)
     faulted = sum(r.status == "faulted" for r in runs)
     kinds: dict[str, int] = {}
@@ -347,13 +369,15 @@ def report(args: argparse.Namespace, runs: list[RunResult], events: list[dict[st
     if ages:
         print(f"telemetry age: worst {max(ages):.0f} ms (watchdog 200 ms)")
     print(f"events during the runs: {kinds or 'none'}")
-    start, stopped, jog_id = jog
-    print(f"jog dead-man (run {jog_id}): ramp starts {start * 1e3:.0f} ms and reaches zero "
-          f"{stopped * 1e3:.0f} ms after the last message (upper bounds)")
+    start = jog.start_hi
+    print(f"jog dead-man (run {jog.run_id}): ramp starts "
+          f"{jog.start_lo * 1e3:.0f}..{jog.start_hi * 1e3:.0f} ms "
+          f"and reaches zero {jog.zero_lo * 1e3:.0f}..{jog.zero_hi * 1e3:.0f} ms after the last message "
+          "(lower..upper bound)")
     print(f"{verdict(done == len(runs) == args.runs)}: {args.runs} of {args.runs} L-path runs complete "
           f"with no fault ({done} of {len(runs)})")
     print(f"{verdict(math.isfinite(start) and start <= DEADMAN_TARGET_S)}: dead-man ramp starts "
-          f"<= 250 ms after the last message ({start * 1e3:.0f} ms)")
+          f"<= 250 ms after the last message (upper bound {start * 1e3:.0f} ms)")
 
 
 def main() -> None:

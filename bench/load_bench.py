@@ -235,10 +235,15 @@ def l_path_runs(c: httpx.Client, headers: dict[str, str], n: int) -> list[RunRes
     out: list[RunResult] = []
     for i in range(n):
         wait_idle(c)
-        r = c.post("/api/runs", json=body, headers=headers)
-        if r.status_code == 403 or (r.status_code == 409 and "control" in r.text):
-            headers.update(take_control(c))
+        try:
             r = c.post("/api/runs", json=body, headers=headers)
+            if r.status_code == 403 or (r.status_code == 409 and "control" in r.text):
+                headers.update(take_control(c))  # the lease lapsed or the page took it
+                r = c.post("/api/runs", json=body, headers=headers)
+        except httpx.TimeoutException as exc:  # a starved web server: counted, not fatal
+            print(f"  run {i + 1}: no answer ({type(exc).__name__})")
+            out.append(RunResult(0, "no answer", 0.0, math.nan, 0, math.nan, type(exc).__name__))
+            continue
         if r.status_code != 201:
             print(f"  run {i + 1}: refused {r.status_code} {r.text[:200]}")
             out.append(RunResult(0, f"refused {r.status_code}", 0.0, math.nan, 0, math.nan, r.text[:120]))

@@ -127,6 +127,8 @@ class ControlLoop:
         self._jog_zero_since: float | None = None
         self._duty: tuple[float, ...] = (0.0,) * geometry.motor_count
         self._planned_pose: Pose2D | None = None
+        self._integrated_at: float | None = None
+        self._last_estimate: Pose2D | None = None
         self._measured: Pose2D | None = None
         self._recorder: RunRecorder | None = None
         self._tick = 0
@@ -438,7 +440,7 @@ class ControlLoop:
         if sample is not None:
             pose = propagate(sample.pose, cmd, min(max(now - sample.t_s, 0.0), MAX_POSE_AGE_S))
         else:
-            pose = self._planned_pose or Pose2D(0.0, 0.0, 0.0)
+            pose = self._planned_pose or self._last_estimate or Pose2D(0.0, 0.0, 0.0)
         r = robot_radius_m(self._geometry) + POSE_MARGIN_M
         decel = DECEL_HEADROOM * self._params.linear.decel
         return bound_twist(pose, cmd, self._arena, r, decel, self._period, REACTION_S)
@@ -446,7 +448,14 @@ class ControlLoop:
     def _integrate_planned(self, dt: float) -> None:
         # A jog has no plan; its "planned" pose is the commanded twist integrated from the
         # pose where the jog began, so operator runs compare like planned ones.
-        base = self._planned_pose or self._measured or Pose2D(0.0, 0.0, 0.0)
+        # Without a pose a new jog goes on from where the last run or jog left the estimate.
+        base = self._planned_pose or self._measured or self._last_estimate or Pose2D(0.0, 0.0, 0.0)
+        # Over the time since the last tick, not the nominal period: late ticks on a loaded
+        # host still move the robot, and without a pose the arena bound uses this estimate.
+        now = self._clock()
+        last, self._integrated_at = self._integrated_at, now
+        if last is not None and last >= self._t0:  # not the first tick of this jog
+            dt = min(max(now - last, 0.0), JOG_DEADMAN_S)
         self._planned_pose = propagate(base, self._cmd, dt)
 
     def _finish(self, status: EndStatus) -> None:
@@ -458,6 +467,8 @@ class ControlLoop:
         self._end_at = None
         self._source = None
         self._cmd = Twist2D(0.0, 0.0, 0.0)
+        # Where the robot is believed to be when there is no measured pose (the arena bound).
+        self._last_estimate = self._planned_pose or self._last_estimate
         self._planned_pose = None
         if run_id is None or recorder is None:
             return

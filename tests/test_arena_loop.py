@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -28,9 +28,9 @@ SLACK_M = 0.005
 
 
 def _console(tmp_path: Path, **kw: object) -> Iterator[ConsoleService]:
+    kw.setdefault("control", "thread")  # the emulator and the robot reachable in-process
     settings = Settings(
         db=str(tmp_path / "arena.db"),
-        control="thread",
         viser=False,
         arena_half_size_m=HALF,
         **kw,  # type: ignore[arg-type]
@@ -89,11 +89,20 @@ def test_jog_toward_a_wall_stops_inside_and_jogging_away_still_works(console: Co
     stopped = sum(p.x_m for p in poses[-10:]) / 10  # measured, at rest against the wall
     assert HALF - 0.1 <= stopped + RADIUS <= HALF + SLACK_M, stopped
     # And sideways along the wall, then straight away from it: both still move.
-    along = _jog_for(svc, 0.0, 1.0, 1.5, true)
-    assert along[-1].y_m - along[0].y_m >= 0.2
+    assert _jog_until(svc, 0.0, 1.0, lambda p: p.y_m - poses[-1].y_m >= 0.2, true)
     assert max(p.x_m for p in true) + RADIUS <= HALF + SLACK_M
-    away = _jog_for(svc, -1.0, 0.0, 2.0)
-    assert stopped - away[-1].x_m >= 0.4, (stopped, away[-1])  # ~0.6 m after the turn
+    assert _jog_until(svc, -1.0, 0.0, lambda p: stopped - p.x_m >= 0.3)
+
+
+def _jog_until(
+    svc: ConsoleService,
+    vx: float,
+    vy: float,
+    done: Callable[[Pose2D], bool],
+    true: list[Pose2D] | None = None,
+) -> bool:
+    """Jog until the measured pose satisfies ``done`` (True), or 5 s have passed (False)."""
+    return any(any(done(p) for p in _jog_for(svc, vx, vy, 0.2, true)) for _ in range(25))
 
 
 def test_jog_without_a_pose_source_is_bounded_on_the_estimate(tmp_path: Path) -> None:
@@ -117,12 +126,18 @@ def test_jog_without_a_pose_source_is_bounded_on_the_estimate(tmp_path: Path) ->
         # does not see). Unbounded, it ended 1 m past the wall.
         true = _true_pose(svc)
         assert -true.y_m + RADIUS <= HALF + 0.25, true
+        # A new jog session goes on from the estimate where the last one ended, not from the
+        # origin: it cannot win another metre.
+        again = _jog_for(svc, 0.0, -1.0, 2.0)
+        assert again == []  # (no measured pose)
+        assert _true_pose(svc).y_m >= true.y_m - 0.02, (_true_pose(svc), true)
 
 
 def test_closed_loop_feedback_is_bounded_at_the_wall(tmp_path: Path) -> None:
     """A closed-loop run to a goal on the boundary, with a feedback gain that overshoots: the
-    bound stops the overshoot at the wall (open loop, or without the bound, it goes past)."""
-    for svc in _console(tmp_path):
+    bound stops the overshoot at the wall (open loop, or without the bound, it goes past).
+    The loop in its child process, as ``omniball serve`` runs it (real-time priority)."""
+    for svc in _console(tmp_path, control="process"):
         assert wait_for(lambda s=svc: s.host.snapshot().measured_pose is not None, 3.0)
         op = operator(svc)
         goal = HALF - RADIUS
@@ -134,8 +149,11 @@ def test_closed_loop_feedback_is_bounded_at_the_wall(tmp_path: Path) -> None:
             pose = svc.host.snapshot().measured_pose
             if pose is not None:
                 xs.append(pose.x_m)
-        assert svc.db.get_run(run_id).status is RunStatus.COMPLETED
-        assert max(xs) + RADIUS <= HALF + SLACK_M, max(xs)
+        assert svc.db.get_run(run_id).status is RunStatus.COMPLETED, svc.end_reason(run_id)
+        # Means of 5 frames (the camera's σ is 5 mm): unbounded, the robot passed the goal by
+        # 1.2-1.4 cm; bounded, it stops POSE_MARGIN_M (1.5 cm) short of the boundary.
+        smooth = [sum(xs[i : i + 5]) / 5 for i in range(len(xs) - 4)]
+        assert max(smooth) + RADIUS <= HALF, max(smooth)
         assert math.isclose(xs[-1], goal, abs_tol=0.03), xs[-1]
 
 

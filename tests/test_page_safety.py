@@ -116,7 +116,8 @@ def _open(browser: Browser, srv: Any) -> Any:
     """The readiness recipe of tests/test_browser.py with deadlines for a loaded 2-core box
     (the panel has taken 70 s to appear while other test suites ran)."""
     page = browser.context.new_page()
-    page.set_default_timeout(180_000)
+    page.set_default_timeout(300_000)
+    page.set_viewport_size({"width": 1200, "height": 640})  # less software WebGL to render
     page.goto(f"http://127.0.0.1:{srv.viser_port}/")
     deprioritise_browsers()
     page.wait_for_function("() => window.__viserPointer?.hasSceneClickFilter()")
@@ -138,7 +139,6 @@ def test_pinned_estop_stays_visible_on_top_and_stops_a_jog(tmp_path: Path, brows
     srv = start_server(tmp_path, "--robot", "sim", db=tmp_path / "estop.db", viser=True, timeout_s=180.0)
     try:
         page = _open(browser, srv)
-        page.set_viewport_size({"width": 1280, "height": 640})
         _take_control(page)
         _overlay_ok(page, "page loaded")
         for name in ("Path", "Run", "Jog", "Runs", "Params", "Events", "Calibrate"):
@@ -251,7 +251,7 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
             _wait(lambda: emu.state.name == "FAULT", 5.0, "the watchdog fault")
         finally:
             emu.inject_rx_garble(0.0)
-        block = page.get_by_text("CONTROLLER FAULT")
+        block = page.locator("strong").filter(has_text="CONTROLLER FAULT")
         block.wait_for()
         text = page.locator("p").filter(has_text="CONTROLLER FAULT").first.inner_text()
         assert "LINK" in text and "watchdog" in text and " ago)" in text, text
@@ -266,7 +266,7 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
 
         other = _open(browser, srv)  # another browser tab: not the owner
         try:
-            other.get_by_text("CONTROLLER FAULT").wait_for()
+            other.locator("strong").filter(has_text="CONTROLLER FAULT").wait_for()
             assert other.get_by_role("button", name="Clear fault").is_disabled()
             other.get_by_text("Only the client holding control can clear it").wait_for()
         finally:

@@ -12,13 +12,11 @@ The real ``omniball serve --robot sim`` runs in a subprocess on free loopback po
   samples (one row per control tick, so a gap above the period is a late tick) and the
   telemetry age, and the ``link_down``/``fault`` events logged meanwhile;
 - the jog dead-man: ``/api/jog`` at 20 Hz with full ``vx`` for 2 s, then silence; from the
-  stored jog run's samples, when the commanded speed starts to fall and when it reaches zero,
-  after the last message was sent. The run's start on ``CLOCK_MONOTONIC`` is taken as the
-  smallest ``receive time - active_run.elapsed_s`` over status polls during the jog, which is
-  never earlier than the true start, so the delays printed are upper bounds.
+  stored jog run's samples, when the commanded speed starts to fall and when it reaches zero
+  after the last message was sent (bracketed: see :class:`JogResult`).
 
-Figures are printed with MET / NOT MET; nothing is asserted. The machine may be shared:
-say so with the figures.
+Figures are printed with MET / NOT MET; nothing is asserted. Say with them whether the
+machine was shared (the load average is printed before and after).
 
     .venv/bin/python bench/load_bench.py [--runs 20] [--pollers 20] [--cpu 2] [--no-browser]
 """

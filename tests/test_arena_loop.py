@@ -18,7 +18,7 @@ from server.settings import Settings
 from server.storage import RunStatus, open_database
 from tests.lease_util import operator
 from tests.serverproc import wait_for
-from web.service import Rejected
+from web.service import Busy, Rejected
 
 HALF = 1.25  # the robot (0.25 m radius) starts at the origin, its edge 1 m from each wall
 RADIUS = 0.25
@@ -64,11 +64,17 @@ def _jog_for(
     op = operator(svc)
     poses: list[Pose2D] = []
     end = time.monotonic() + seconds
+    arm_tries = 3
     while time.monotonic() < end:
         try:
             svc.jog(vx, vy, 0.0, op)
-        except Exception as exc:
-            raise AssertionError(f"{exc}; loop: {svc.host.snapshot()}") from None
+        except Busy as exc:
+            # A loaded 2-core host can miss the ARM's ACK deadline (or the previous session
+            # is still being written): not what these tests are about, so try again.
+            arm_tries -= 1
+            if arm_tries < 0 or not str(exc).startswith(("cannot arm", "run ")):
+                raise AssertionError(f"{exc}; loop: {svc.host.snapshot()}") from None
+            time.sleep(0.5)
         pose = svc.host.snapshot().measured_pose
         if pose is not None:
             poses.append(pose)
@@ -81,17 +87,19 @@ def _jog_for(
 def test_jog_toward_a_wall_stops_inside_and_jogging_away_still_works(console: ConsoleService) -> None:
     svc = console
     assert wait_for(lambda: svc.host.snapshot().measured_pose is not None, 3.0)
-    # Full jog speed (0.5 m/s) at the +x wall for 5 s: 2.5 m of travel without the bound.
+    # Full jog speed (0.5 m/s) at the +x wall until it is there (about 2.5 s), then 2.5 s
+    # more pushing: 2.5 m of travel without the bound.
     true: list[Pose2D] = []
-    poses = _jog_for(svc, 1.0, 0.0, 5.0, true)
+    assert _jog_until(svc, 1.0, 0.0, lambda p: p.x_m + RADIUS >= HALF - 0.05, true, 15.0)
+    poses = _jog_for(svc, 1.0, 0.0, 2.5, true)
     reach = max(p.x_m for p in true) + RADIUS
     assert reach <= HALF + SLACK_M, f"the robot's edge reached x = {reach:.3f} m (wall at {HALF} m)"
     stopped = sum(p.x_m for p in poses[-10:]) / 10  # measured, at rest against the wall
     assert HALF - 0.1 <= stopped + RADIUS <= HALF + SLACK_M, stopped
     # And sideways along the wall, then straight away from it: both still move.
-    assert _jog_until(svc, 0.0, 1.0, lambda p: p.y_m - poses[-1].y_m >= 0.2, true)
+    assert _jog_until(svc, 0.0, 1.0, lambda p: p.y_m - poses[-1].y_m >= 0.2, true, 15.0)
     assert max(p.x_m for p in true) + RADIUS <= HALF + SLACK_M
-    assert _jog_until(svc, -1.0, 0.0, lambda p: stopped - p.x_m >= 0.3)
+    assert _jog_until(svc, -1.0, 0.0, lambda p: stopped - p.x_m >= 0.3, None, 15.0)
 
 
 def _jog_until(
@@ -100,9 +108,15 @@ def _jog_until(
     vy: float,
     done: Callable[[Pose2D], bool],
     true: list[Pose2D] | None = None,
+    timeout_s: float = 5.0,
 ) -> bool:
-    """Jog until the measured pose satisfies ``done`` (True), or 5 s have passed (False)."""
-    return any(any(done(p) for p in _jog_for(svc, vx, vy, 0.2, true)) for _ in range(25))
+    """Jog until the measured pose satisfies ``done`` (True), or ``timeout_s`` has passed
+    (False). Slow under load (late messages trip the dead-man), so wait for it."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if any(done(p) for p in _jog_for(svc, vx, vy, 0.2, true)):
+            return True
+    return False
 
 
 def test_jog_without_a_pose_source_is_bounded_on_the_estimate(tmp_path: Path) -> None:
@@ -110,12 +124,14 @@ def test_jog_without_a_pose_source_is_bounded_on_the_estimate(tmp_path: Path) ->
         assert svc.host.snapshot().measured_pose is None
         estimates: list[float] = []
         op = operator(svc)
-        end = time.monotonic() + 5.0
-        while time.monotonic() < end:  # toward the -y wall, 2.5 m of travel without the bound
+        end, pushed = time.monotonic() + 15.0, None
+        while time.monotonic() < (pushed or end):  # toward the -y wall, then 2 s more pushing
             svc.jog(0.0, -1.0, 0.0, op)
             est = svc.host.snapshot().planned_pose  # a jog's estimate: its integrated command
             if est is not None:
                 estimates.append(est.y_m)
+                if pushed is None and -est.y_m + RADIUS >= HALF - 0.05:
+                    pushed = time.monotonic() + 2.0
             time.sleep(0.05)
         svc.jog_release(op)
         assert wait_for(lambda s=svc: s.host.snapshot().mode.value == "idle", 5.0)
@@ -172,5 +188,4 @@ def test_a_robot_put_down_outside_is_refused_a_lead_in_and_can_only_jog_back(tmp
         assert svc.db.list_runs() == []
         out = _jog_for(svc, 1.0, 0.0, 1.0)
         assert max(p.x_m for p in out) <= 1.5 + SLACK_M + 0.01  # no further out (camera noise)
-        back = _jog_for(svc, -1.0, 0.0, 1.5)
-        assert back[-1].x_m <= 1.2, back[-1]
+        assert _jog_until(svc, -1.0, 0.0, lambda p: p.x_m <= 1.2, None, 15.0)

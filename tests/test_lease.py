@@ -236,7 +236,7 @@ def test_page_takeover_asks_and_tells_the_previous_owner(tmp_path: Path) -> None
             a, b = Browser(pw), Browser(pw)
             try:
                 # Generous waits: on a loaded 2-core machine software WebGL is slow to start.
-                first, second = a.open_console(srv, 180_000), b.open_console(srv, 180_000)
+                first, second = a.open_console(srv, 300_000), b.open_console(srv, 300_000)
                 _takeover_between_two_pages(srv, first, second, tmp_path)
             finally:
                 a.close()

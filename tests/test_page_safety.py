@@ -10,6 +10,7 @@ its watchdog trips and latches a real LINK fault. Screenshots go to ``test-artif
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 from collections.abc import Iterator
@@ -88,6 +89,10 @@ COVER_JS = """() => {
   d.style.cssText = "position:fixed;inset:0;z-index:99999;background:rgba(0,0,0,.1)";
   document.body.appendChild(d);
 }"""
+
+
+#: The fault block's title (case-sensitive: the status line says "controller FAULT" too).
+FAULT_TITLE = re.compile("⚠ CONTROLLER FAULT")
 
 
 def _overlay_ok(page: Any, where: str) -> dict[str, Any]:
@@ -251,9 +256,9 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
             _wait(lambda: emu.state.name == "FAULT", 5.0, "the watchdog fault")
         finally:
             emu.inject_rx_garble(0.0)
-        block = page.locator("strong").filter(has_text="CONTROLLER FAULT")
+        block = page.locator("strong").filter(has_text=FAULT_TITLE)
         block.wait_for()
-        text = page.locator("p").filter(has_text="CONTROLLER FAULT").first.inner_text()
+        text = page.locator("p").filter(has_text=FAULT_TITLE).first.inner_text()
         assert "LINK" in text and "watchdog" in text and " ago)" in text, text
         since = time.strftime("%H:%M:%S", time.localtime(con.service.fault().since_s))
         assert f"since {since}" in text and con.service.fault().since_s >= t0 - 1.0, text
@@ -266,7 +271,7 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
 
         other = _open(browser, srv)  # another browser tab: not the owner
         try:
-            other.locator("strong").filter(has_text="CONTROLLER FAULT").wait_for()
+            other.locator("strong").filter(has_text=FAULT_TITLE).wait_for()
             assert other.get_by_role("button", name="Clear fault").is_disabled()
             other.get_by_text("Only the client holding control can clear it").wait_for()
         finally:

@@ -41,6 +41,9 @@ from tests.serverproc import ROOT, ServerProc, free_port, start_server, wait_for
 LINE = json.loads((ROOT / "examples" / "line_3m.json").read_text())["waypoints"]
 #: Latency allowance on a loaded 2-core machine: message to server, server to loop, one tick.
 MARGIN_S = 0.1
+#: After a flood, also the backlog the server has not yet read from its socket when the client
+#: goes quiet (the stamp is taken when a message is read): 130 ms measured at load average 40.
+FLOOD_MARGIN_S = 0.25
 #: The e-stop's promise, measured in the server (the handler's ``answered_ms``) ...
 ESTOP_DEADLINE_S = 0.1
 #: ... and the round trip seen by the test's client, with margin for scheduling on a 2-core
@@ -165,9 +168,10 @@ def test_jog_deadman_counts_from_the_last_message_received_and_stops_at_once(
     assert vx[i_peak] > 0.3  # it did drive at the jog speed
     # (It may stop earlier: on a host so loaded that input reaches the loop more than 250 ms
     # after it was received, that input is stale and the dead-man holds the robot.)
-    assert ramp_start <= JOG_DEADMAN_S + MARGIN_S, ramp_start
+    margin = FLOOD_MARGIN_S if flood else MARGIN_S
+    assert ramp_start <= JOG_DEADMAN_S + margin, ramp_start
     # Stopped as an e-stop stops: the command is zero on the tick the dead-man fires.
-    assert at_zero <= JOG_DEADMAN_S + MARGIN_S, at_zero
+    assert at_zero <= JOG_DEADMAN_S + margin, at_zero
     assert t[i_zero] - t[i_down] < 0.015
 
 
@@ -218,13 +222,18 @@ def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(tm
             assert second.returncode == 2, (out, err)
             lines = [ln for ln in (out + err).splitlines() if ln.strip()]
             assert len(lines) == 1 and "in use" in lines[0], lines
-            # The first console's run is still live, ends normally and its record is intact.
-            assert _run_status(c, run_id) == "running"
-            assert c.get("/api/status").json()["mode"] == "jog"
+
+            # The first console's jog goes on (a session that idles 2 s, when input reaches the
+            # loop stale on a loaded host, ends and the next input opens another), ends
+            # normally, and no record was touched: none is `interrupted`.
+            def statuses() -> list[str]:
+                return [r["status"] for r in c.get("/api/runs", params={"kind": "jog"}).json()]
+
+            assert wait_for(lambda: "running" in statuses(), 3.0), statuses()
             stop.set()
             jogger.join()
-            assert wait_for(lambda: _run_status(c, run_id) != "running", 10.0)
-            assert _run_status(c, run_id) == "completed"
+            assert wait_for(lambda: "running" not in statuses(), 10.0), statuses()
+            assert set(statuses()) == {"completed"}, statuses()
             assert c.get(f"/api/runs/{run_id}/samples").json()["count"] > 100
             assert c.get("/api/status").json()["mode"] == "idle"
     finally:

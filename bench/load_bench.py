@@ -317,18 +317,21 @@ def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> Jo
     if lease:
         url += f"?lease={lease}"
     first_sent = first_reply = last_sent = math.nan
+    refused = 0
     with connect(url, additional_headers=headers or None) as ws:
         due = time.monotonic()
         end = due + 2.0
         while time.monotonic() < end:
             ws.send(json.dumps({"vx": 1.0, "vy": 0.0, "wz": 0.0}))
             last_sent = time.monotonic()
-            ws.recv(timeout=60.0)
+            refused += '"ok":true' not in str(ws.recv(timeout=60.0))
             if math.isnan(first_sent):
                 first_sent, first_reply = last_sent, time.monotonic()
             due += 1.0 / JOG_HZ
             time.sleep(max(0.0, due - time.monotonic()))
         time.sleep(2.0)  # silence: the dead-man must stop the robot; the socket stays open
+    if refused:
+        print(f"  jog: {refused} input messages refused (lease lost?)")
     wait_idle(c, timeout_s=60.0)
     stop.set()
     watcher.join(timeout=60)
@@ -409,6 +412,7 @@ def main() -> None:
                     first_event = last_event_id(c)
                     runs = l_path_runs(c, headers, args.runs)
                     events = events_since(c, first_event)
+                    headers = take_control(c)  # the lease may have lapsed during the runs
                     jog = jog_deadman(srv, c, headers)
                 finally:
                     pollers.close()

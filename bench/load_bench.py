@@ -324,8 +324,9 @@ def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> Jo
         while time.monotonic() < end:
             ws.send(json.dumps({"vx": 1.0, "vy": 0.0, "wz": 0.0}))
             last_sent = time.monotonic()
-            refused += '"ok":true' not in str(ws.recv(timeout=60.0))
-            if math.isnan(first_sent):
+            ok = '"ok":true' in str(ws.recv(timeout=60.0))
+            refused += not ok
+            if ok and math.isnan(first_sent):  # the run starts with the first accepted input
                 first_sent, first_reply = last_sent, time.monotonic()
             due += 1.0 / JOG_HZ
             time.sleep(max(0.0, due - time.monotonic()))

@@ -73,4 +73,6 @@ class TakeControl(_Strict):
     status and the event log show this client (default: its User-Agent)."""
 
     takeover: bool = False
-    name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9 ._/()+:,@-]+$")] | None = None
+    name: (
+        Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9 ._/()+:,@-]+$")] | None
+    ) = None

@@ -46,7 +46,6 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 check_pinned_viser()  # before anything starts: the page must be guardable
             host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
             service = ConsoleService(settings, db, api_base=f"http://{host}:{settings.http_port}")
-            service.access_token = token
             service.start()
             app.state.service = service
             if settings.viser:

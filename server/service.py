@@ -70,8 +70,6 @@ class ConsoleService(RunsMixin, RecordsMixin):
         self._events = EventLog(db)
         self._api_base = api_base.rstrip("/")
         self._lock = threading.RLock()
-        #: The access token off loopback (None on loopback); added to page URLs.
-        self.access_token: str | None = None
         self._geometry = preset(settings.geometry)
         self._loop_geometry = self._geometry
         self._geometry_id = self._ensure_geometry(self._geometry)
@@ -359,22 +357,21 @@ class ConsoleService(RunsMixin, RecordsMixin):
         return self.host.camera_frame()
 
     # -- URLs --------------------------------------------------------------------------------
+    # No access token in these: off loopback the browser carries it in its HttpOnly cookie,
+    # which is sent to the API's port too (cookies are per host, not per port).
 
     def api_base_url(self) -> str:
         return self._api_base
 
     def jog_socket_url(self, client: str) -> str:
         ws = self._api_base.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
-        return f"{ws}/api/jog?lease={client}{self._token_q()}"
+        return f"{ws}/api/jog?lease={client}"
 
     def pad_url(self, client: str) -> str:
-        return f"{self._api_base}/pad?lease={client}{self._token_q()}"
-
-    def _token_q(self) -> str:
-        return f"&token={self.access_token}" if self.access_token else ""
+        return f"{self._api_base}/pad?lease={client}"
 
     def export_url(self, run_id: int, fmt: str) -> str:
-        return f"{self._api_base}/api/runs/{run_id}/export?format={fmt}{self._token_q()}"
+        return f"{self._api_base}/api/runs/{run_id}/export?format={fmt}"
 
     # -- faults and the safety event log (server/service_events.py) ---------------------------
 

@@ -557,3 +557,44 @@ def test_allowed_hosts_setting_from_toml_env_and_flags(tmp_path: Path) -> None:
     for bad in ("http://x.example", "x.example:8000", "a/b", "bad host"):
         with pytest.raises(SettingsError, match="allowed_hosts"):
             load_settings({"allowed_hosts": [bad]}, env={})
+
+
+@pytest.mark.browser
+def test_a_browser_on_another_address_reaches_the_api_where_it_found_the_page(wide: ServerProc) -> None:
+    """Bound to 0.0.0.0 the service knows the API as 127.0.0.1; a browser that reached the page
+    by the machine's LAN address must get its jog socket and E-STOP on that address (the
+    cookie carries the token there; no token in any URL), and the pinned E-STOP must work."""
+    playwright_sync = pytest.importorskip("playwright.sync_api")
+    from tests.test_browser import CHROMIUM, CHROMIUM_ARGS, deprioritise_browsers
+
+    ip = lan_ip()
+    if ip is None:
+        pytest.skip("this machine has no non-loopback address")
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is not installed (run .ci/ensure-chromium)")
+    token = wide.token
+    assert token
+    with playwright_sync.sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        ctx = pw.chromium.launch_persistent_context(
+            profile, executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+            viewport={"width": 960, "height": 600},
+        )
+        try:
+            deprioritise_browsers()
+            page = ctx.new_page()
+            page.set_default_timeout(90_000)
+            jog_prefix = f"ws://{ip}:{wide.http_port}/api/jog?lease="
+            with page.expect_websocket(lambda ws: ws.url.startswith(jog_prefix), timeout=90_000) as jog:
+                page.goto(f"http://{ip}:{wide.viser_port}/?token={token}")
+            assert "token=" not in jog.value.url
+            page.wait_for_function("() => !!window.__omniballEstop", timeout=90_000)
+            page.wait_for_timeout(1000)
+            assert not jog.value.is_closed()  # the API accepted it: right host, cookie token
+            with page.expect_response(lambda r: r.url == f"http://{ip}:{wide.http_port}/api/estop") as resp:
+                page.get_by_role("button", name="Emergency stop (pinned)").click()
+            assert resp.value.status == 200
+            auth = {"Authorization": f"Bearer {token}"}
+            with wide.client(headers=auth) as c:
+                assert c.get("/api/status").json()["estopped"] is True
+        finally:
+            ctx.close()

@@ -35,6 +35,7 @@ from web.service import (
 )
 from web.session import ClientSession
 from web.shared_path import KEEP, Keep, PathSnapshot, PlanResult, SharedPath
+from web.urls import host_from_header
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,18 @@ def remote_address(client: viser.ClientHandle) -> str | None:
     except (AttributeError, KeyError, TypeError):
         return None
     return str(addr[0]) if isinstance(addr, tuple) and addr else None
+
+
+def browser_host(client: viser.ClientHandle) -> str | None:
+    """The host name the browser reached the page by (its ``Host`` header; private in viser
+    1.1.1; None if not exposed), so API URLs given to it point at the same machine."""
+    try:
+        conns = client._viser_server._websock_server._live_connections
+        request = conns[client.client_id].request
+        header = request.headers.get("Host") if request is not None else None
+    except (AttributeError, KeyError, TypeError):
+        return None
+    return host_from_header(header if isinstance(header, str) else None)
 
 
 class ConsolePage:
@@ -133,7 +146,7 @@ class ConsolePage:
         # Each tab gets its own server-issued lease secret; it is never shown, only sent to
         # this browser inside its jog socket and pad URLs.
         info = ClientInfo(f"browser {next(self._browsers)}", ClientKind.PAGE, remote_address(client))
-        session = ClientSession(self, client, self.service.open_session(info))
+        session = ClientSession(self, client, self.service.open_session(info), browser_host(client))
         session.build(self.path.snapshot(), self.path.plan_result())
         with self._lock:
             self._sessions[client.client_id] = session

@@ -20,16 +20,14 @@ class JogPanel:
         self.s = session
         gui = session.gui
         self._enabled: bool | None = None
-        self.pad = gui.add_html(pad_iframe_html(session.service.pad_url(session.key)))
+        self.pad = gui.add_html(pad_iframe_html(session.url(session.service.pad_url(session.key))))
         self.scale = gui.add_slider("Speed scale", min=0.05, max=1.0, step=0.05, initial_value=DEFAULT_SCALE)
         self.scale.on_update(lambda _ev: self._send_scale())
         self.limits = gui.add_markdown("")
         self.note = gui.add_markdown("")
         self.refresh_limits()
-        run_js(
-            session.client,
-            teleop_source(session.service.jog_socket_url(session.key), DEFAULT_SCALE, session.is_owner),
-        )
+        socket_url = session.url(session.service.jog_socket_url(session.key))
+        run_js(session.client, teleop_source(socket_url, DEFAULT_SCALE, session.is_owner))
 
     def _send_scale(self) -> None:
         run_js(self.s.client, set_scale_source(float(self.scale.value)))

@@ -103,9 +103,8 @@ class RunsPanel:
         set_value(self.compare, NONE)
         self.compare.disabled = not same
         self.metrics.content = metrics_md(run)
-        self.exports.content = export_links_md(
-            run.run_id, {fmt: self.s.service.export_url(run.run_id, fmt) for fmt in EXPORT_FORMATS}
-        )
+        urls = {fmt: self.s.url(self.s.service.export_url(run.run_id, fmt)) for fmt in EXPORT_FORMATS}
+        self.exports.content = export_links_md(run.run_id, urls)
         self._playing = True
         self._place()
 

@@ -21,6 +21,7 @@ from web.formatting import holder_text, progress_text, status_md, taken_text
 from web.gui_util import set_value
 from web.service import ConsoleStatus, OwnerInfo, RunSummary, ServiceError, Takeover
 from web.teleop import estop_source, run_js
+from web.urls import as_seen_by
 
 if TYPE_CHECKING:
     from web.page import ConsolePage
@@ -49,8 +50,12 @@ OPERATOR_ERRORS = (ServiceError, EditRefused, PlannerError)
 class ClientSession:
     """The GUI handles and per-client state of one connected browser."""
 
-    def __init__(self, page: ConsolePage, client: viser.ClientHandle, key: str) -> None:
+    def __init__(
+        self, page: ConsolePage, client: viser.ClientHandle, key: str, browser_host: str | None = None
+    ) -> None:
         self.page = page
+        #: The host name this browser reached the page by: API URLs sent to it use it.
+        self.browser_host = browser_host
         self.service = page.service
         self.client = client
         self.gui = client.gui
@@ -64,6 +69,10 @@ class ClientSession:
         self._status_sent = -float("inf")
 
     # ----- helpers for panels
+    def url(self, service_url: str) -> str:
+        """``service_url`` (an API URL) as this browser can reach it: on the host it used."""
+        return as_seen_by(service_url, self.browser_host)
+
     def notify(self, title: str, body: str, *, error: bool = True) -> None:
         self.client.add_notification(
             title, body, auto_close_seconds=6.0 if error else 3.0, color="red" if error else "green"
@@ -151,7 +160,7 @@ class ClientSession:
                 self.calibrate: CalibratePanel = CalibratePanel(self)
             with tabs.add_tab("Events", viser.Icon.LIST_DETAILS):
                 self.events: EventsPanel = EventsPanel(self)
-        run_js(self.client, estop_source(self.service.api_base_url()))
+        run_js(self.client, estop_source(self.url(self.service.api_base_url())))
         self.apply_ownership()
         self.show_path(snap)
         self.show_plan(plan)

@@ -485,7 +485,7 @@ def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc,
     size = page.viewport_size
     page.set_viewport_size({"width": 1280, "height": 1800})
     page.evaluate(FIVE_FRAMES_JS)
-    shutil.copy(_shot(page, "7-calibrate"), ROOT / "docs" / "screenshots" / "calibrate.png")
+    _shot(page, "7-calibrate")  # test-artifacts/, never over the tracked docs/screenshots
     page.set_viewport_size(size)
     page.get_by_role("button", name="Accept (activate)").click()
     new_id = result["new_param_set_id"]

@@ -64,6 +64,8 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                     link = viser_url if page else f"http://{host}:{settings.http_port}/docs"
                     print(f"open with token:  {link}?token={token}", flush=True)
                 print(f"robot:            {settings.robot.value} on {service.host.device}", flush=True)
+                for line in service.host.scheduling:
+                    print(line, flush=True)
         except Exception as exc:
             eprint(f"error: cannot start the console: {exc}")
             _shutdown(page, service, db)

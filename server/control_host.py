@@ -42,6 +42,8 @@ class ControlHostError(Exception):
 
 class ControlHost(Protocol):
     device: str
+    #: One line per process on the scheduling priority it got (empty in thread mode).
+    scheduling: tuple[str, ...]
 
     def start(self) -> None: ...
     def stop(self) -> None: ...
@@ -177,6 +179,7 @@ class ThreadHost:
         self._estop_order = threading.Lock()
         self.hardware = self._core.hardware
         self.device = self.hardware.device
+        self.scheduling: tuple[str, ...] = ()
 
     def start(self) -> None:
         self._core.loop.start()

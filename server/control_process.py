@@ -69,14 +69,16 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
 
     # Run ahead of the web server, the page and other work when the CPU is contended, before
     # any thread starts (the loop, the serial reader and the pump inherit the policy).
-    print(f"omniball control process (pid {os.getpid()}): {raise_priority()}", flush=True)
+    scheduling = [f"omniball control process (pid {os.getpid()}): {raise_priority()}"]
     try:
         core = LoopCore(settings, geometry, jog_limits, on_rows, on_finish)
     except Exception as exc:
         send(("failed", f"{type(exc).__name__}: {exc}"))
         return
     core.loop.start()
-    send(("ready", core.hardware.device))
+    if core.hardware.sim is not None:
+        scheduling.append(core.hardware.sim.scheduling)
+    send(("ready", core.hardware.device, tuple(scheduling)))
 
     def pump() -> None:
         ticks = 0
@@ -159,6 +161,8 @@ class ProcessHost(ThreadHost):
             self._proc.join(timeout=5)
             raise ControlHostError(first[1])
         self.device = str(first[1])
+        #: One line per process on the scheduling it got (the console prints them at start).
+        self.scheduling: tuple[str, ...] = tuple(first[2]) if len(first) > 2 else ()
         self._reader = threading.Thread(target=self._read, name="omniball-control-rx", daemon=True)
         self._reader.start()
         # Block until the first status arrives so status() always has data.

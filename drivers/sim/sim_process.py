@@ -159,6 +159,8 @@ class SimProcess:
             raise
         self.device_path = str(ready["device"])
         self.pid = int(str(ready["pid"]))
+        #: What scheduling the simulator got (one line, for the console's start-up log).
+        self.scheduling = str(ready.get("scheduling", ""))
 
     def _ready_line(self, timeout_s: float, config: SimConfig) -> dict[str, object]:
         stdin, stdout = self._proc.stdin, self._proc.stdout
@@ -213,12 +215,10 @@ def _serve(config: SimConfig) -> int:
     except (OSError, ValueError) as exc:
         print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
         return 1
-    print(json.dumps({"device": link.device_path, "pid": os.getpid()}), flush=True)
-    print(
-        f"omniball simulated controller (emulator + plant, pid {os.getpid()}, own process): {sched}",
-        file=sys.stderr,
-        flush=True,
-    )
+    # The scheduling line goes up with the ready line: only `serve` prints it (a CLI command's
+    # stdout is its result and its stderr one line on error).
+    scheduling = f"omniball simulated controller (emulator + plant, pid {os.getpid()}, own process): {sched}"
+    print(json.dumps({"device": link.device_path, "pid": os.getpid(), "scheduling": scheduling}), flush=True)
     try:
         while link.running:
             ready, _, _ = select.select([sys.stdin], [], [], 0.5)

@@ -105,6 +105,8 @@ class ControlLoop:
         self._arena = arena
         self._pose = pose_source
         self._geometry = geometry
+        #: The robot's radius plus the pose margin (m): kept with the geometry, not per tick.
+        self._arena_radius_m = robot_radius_m(geometry) + POSE_MARGIN_M
         self._jog_limits = jog_limits
         self._on_finish = on_finish
         self._period = 1.0 / rate_hz
@@ -161,6 +163,7 @@ class ControlLoop:
             if self._mode is not LoopMode.IDLE:
                 raise LoopBusy("cannot change the geometry while the robot is moving")
             self._geometry = geometry
+            self._arena_radius_m = robot_radius_m(geometry) + POSE_MARGIN_M
             self._duty = (0.0,) * geometry.motor_count
 
     def jog_write_times_s(self) -> list[float]:
@@ -441,9 +444,8 @@ class ControlLoop:
             pose = propagate(sample.pose, cmd, min(max(now - sample.t_s, 0.0), MAX_POSE_AGE_S))
         else:
             pose = self._planned_pose or self._last_estimate or Pose2D(0.0, 0.0, 0.0)
-        r = robot_radius_m(self._geometry) + POSE_MARGIN_M
         decel = DECEL_HEADROOM * self._params.linear.decel
-        return bound_twist(pose, cmd, self._arena, r, decel, self._period, REACTION_S)
+        return bound_twist(pose, cmd, self._arena, self._arena_radius_m, decel, self._period, REACTION_S)
 
     def _integrate_planned(self, dt: float) -> None:
         # A jog has no plan; its "planned" pose is the commanded twist integrated from the

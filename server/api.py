@@ -245,9 +245,10 @@ def create_params(body: ParamSetIn, request: Request, client: Lease) -> dict[str
     svc = _svc(request)
     params = _params(body.params)
     try:
-        info = svc.save_params(params, body.name, client)
-        if body.activate:
-            svc.activate_params(info.param_set_id, client)
+        with svc.db.transaction():  # stored and activated, or neither
+            info = svc.save_params(params, body.name, client)
+            if body.activate:
+                svc.activate_params(info.param_set_id, client)
         return _ps_out(svc.db.get_param_set(info.param_set_id))
     except ServiceError as exc:
         raise service_errors(exc) from None

@@ -289,22 +289,26 @@ class ConsoleService(RunsMixin, RecordsMixin):
             raise Busy(f"run {snap.run_id} is in progress")
         self._arm()
         active = self.db.active_param_set()
+        started = False
         with self._lock:
             try:
-                run = self.db.start_run(
-                    RunKind.JOG,
-                    sample_columns=sample_columns(self._geometry.motor_count),
-                    param_set_id=active.id if active else None,
-                    geometry_id=self._geometry_id,
-                    meta={"client": self.client_label(client)},
-                )
-            except StorageError as exc:
-                raise Busy(str(exc)) from None
-            try:
-                self._sync_loop_geometry(self.drive_model().geometry)
-                self.host.start_jog(run.id, self.active_params().params)
+                # One transaction with starting the loop: a refused jog stores no run.
+                with self.db.transaction():
+                    run = self.db.start_run(
+                        RunKind.JOG,
+                        sample_columns=sample_columns(self._geometry.motor_count),
+                        param_set_id=active.id if active else None,
+                        geometry_id=self._geometry_id,
+                        meta={"client": self.client_label(client)},
+                    )
+                    self._sync_loop_geometry(self.drive_model().geometry)
+                    self.host.start_jog(run.id, self.active_params().params)
+                    started = True
             except LoopBusy as exc:
-                self.db.finish_run(run.id, RunStatus.ABORTED, {})
+                raise Busy(str(exc)) from None
+            except StorageError as exc:
+                if started:  # the robot may move but its record did not commit: stop it
+                    self.host.abort()
                 raise Busy(str(exc)) from None
         self.host.jog(vx, vy, wz, received_s)
 

@@ -183,8 +183,9 @@ class RecordsMixin:
             raise Rejected(f"calibration {job_id} has no result to decide on")
         if job.decision is not None:
             raise Rejected(f"calibration {job_id} was already {job.decision}")
-        if accept:
-            accept_calibration(self.db, job.result)
-        else:
-            reject_calibration(self.db, job.result)
+        with self.db.transaction():  # the activation and the session's record, or neither
+            if accept:
+                accept_calibration(self.db, job.result)
+            else:
+                reject_calibration(self.db, job.result)
         job.decision = "accepted" if accept else "rejected"

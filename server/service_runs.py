@@ -148,6 +148,8 @@ class RunsMixin:
             raise _rejected(exc) from None
 
     def _adhoc_path(self, waypoints: Sequence[Waypoint]) -> tuple[int, int]:
+        """The stored path of ad-hoc waypoints (created on first use); call it inside the
+        run's transaction, so a refused run adds no path."""
         data = waypoints_json(waypoints)
         digest = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
         name = f"unsaved {digest}"
@@ -168,10 +170,13 @@ class RunsMixin:
     ) -> int:
         """Plan and start a run from the measured pose (a lead-in if the robot is away from
         the first waypoint); open loop as in the paper, or ``closed_loop`` on the measured
-        pose at 85 % of the limits (the feedback gets the rest)."""
+        pose at 85 % of the limits (the feedback gets the rest). Every check comes before
+        the first write: a refusal leaves the database as it was."""
         self._require_owner(client)
         if self.host.snapshot().estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
+        adhoc: list[Waypoint] | None = None
+        path_version: int | None = None
         if path_id is not None:
             try:
                 pv = self.db.get_path(path_id)
@@ -180,7 +185,7 @@ class RunsMixin:
             waypoints = waypoints_from_json({"waypoints": pv.waypoints})
             path_version = pv.version
         else:
-            path_id, path_version = self._adhoc_path(waypoints)
+            adhoc = list(waypoints)
         try:
             # The caller's waypoints first, named by their own index (the lead-in shifts them).
             self.arena().check_waypoints(waypoints, robot_radius_m(self.geometry()))
@@ -201,8 +206,9 @@ class RunsMixin:
             "params": plan.params.to_json(),
         }
         return self.start_spec(
-            PlanRun(plan, tracking), kind, client, meta=meta, path_id=path_id, path_version=path_version
-        )
+            PlanRun(plan, tracking), kind, client, meta=meta, path_id=path_id,
+            path_version=path_version, adhoc_waypoints=adhoc,
+        )  # fmt: skip
 
     def start_spec(
         self,
@@ -215,39 +221,51 @@ class RunsMixin:
         path_version: int | None = None,
         session_id: int | None = None,
         param_set_id: int | None = None,
+        adhoc_waypoints: Sequence[Waypoint] | None = None,
     ) -> int:
         """Arm and start streaming ``spec`` as a new stored run; its id. ``param_set_id``
-        defaults to the active set. Refused (:meth:`check_spec`) before anything moves."""
+        defaults to the active set; ``adhoc_waypoints`` (instead of ``path_id``) are stored as
+        an unsaved path. Refused (:meth:`check_spec`) before anything moves. The run's records
+        (its ad-hoc path, geometry, run row and start event) are one transaction with starting
+        the loop: when the loop refuses, none of them is stored."""
         self._require_owner(client)
         if self.host.snapshot().estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
         self.check_spec(spec)
+        running = self.db.running_run()
+        if running is not None:
+            raise Busy(f"run {running.id} is still running; finish it first")
         self._arm()
         if param_set_id is None:
             active = self.db.active_param_set()
             param_set_id = active.id if active else None
         geometry = self.drive_model().geometry
+        started = False
         with self._lock:
             try:
-                run = self.db.start_run(
-                    kind,
-                    sample_columns=sample_columns(self._geometry.motor_count),
-                    path_id=path_id,
-                    path_version=path_version,
-                    param_set_id=param_set_id,
-                    geometry_id=self._ensure_geometry(geometry),
-                    calibration_session_id=session_id,
-                    meta=dict(meta),
-                )
-            except StorageError as exc:
-                raise Busy(str(exc)) from None
-            try:
-                self._sync_loop_geometry(geometry)
-                self.host.start_run(spec, run.id, kind.value)
+                with self.db.transaction():
+                    if adhoc_waypoints is not None:
+                        path_id, path_version = self._adhoc_path(adhoc_waypoints)
+                    run = self.db.start_run(
+                        kind,
+                        sample_columns=sample_columns(self._geometry.motor_count),
+                        path_id=path_id,
+                        path_version=path_version,
+                        param_set_id=param_set_id,
+                        geometry_id=self._ensure_geometry(geometry),
+                        calibration_session_id=session_id,
+                        meta=dict(meta),
+                    )
+                    self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
+                    self._sync_loop_geometry(geometry)
+                    self.host.start_run(spec, run.id, kind.value)
+                    started = True
             except LoopBusy as exc:
-                self.db.finish_run(run.id, RunStatus.ABORTED, {"error": 1.0})
                 raise Busy(str(exc)) from None
-        self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
+            except StorageError as exc:
+                if started:  # the robot moves but its records did not commit: stop it
+                    self.host.abort()
+                raise Busy(str(exc)) from None
         return run.id
 
     def _sync_loop_geometry(self, g: DriveGeometry) -> None:

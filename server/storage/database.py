@@ -30,6 +30,7 @@ class Database(ParamSetRepo, PathRepo, RunRepo, MiscRepo):
     def __init__(self, path: str | Path, *, clock: Callable[[], float] = time.time) -> None:
         self._writer: SampleWriter | None = None
         self._writer_lock = threading.RLock()  # re-entered by SampleWriter.__init__
+        self._ncols_hint: dict[int, int] = {}
         super().__init__(path, clock=clock)
 
     def __enter__(self) -> Database:
@@ -50,6 +51,19 @@ class Database(ParamSetRepo, PathRepo, RunRepo, MiscRepo):
             if self._writer is not None and not self._writer.closed:
                 raise Conflict("this database already has an open SampleWriter")
             self._writer = writer
+
+    def _run_started(self, run_id: int, ncols: int) -> None:
+        # The run's row width is known now: its first rows may come before the run's row is
+        # committed (a caller's transaction() around starting the robot), when a read on
+        # another connection would not find it yet.
+        with self._writer_lock:
+            self._ncols_hint[run_id] = ncols
+
+    def _row_width(self, run_id: int) -> int:
+        """Columns of a run's sample rows (0 if it was started without sample columns)."""
+        with self._writer_lock:
+            hint = self._ncols_hint.get(run_id)
+        return hint if hint is not None else len(self._sample_columns(run_id))
 
     def sample_writer(self) -> SampleWriter:
         """The attached writer, started with default settings on first use."""

@@ -6,6 +6,9 @@ write lock. Reads borrow a connection from a pool (one per concurrent reader, cr
 demand), so FastAPI handlers and viser callbacks read concurrently with the writer under WAL
 snapshot isolation. All connections use ``check_same_thread=False``; the lock/pool make that safe.
 Transactions are explicit (``isolation_level=None`` plus ``BEGIN IMMEDIATE``/``COMMIT``).
+``transaction()`` joins several repository calls of one thread into one transaction (a request
+that writes in several steps is all or nothing); inside it each call is a SAVEPOINT, and reads
+on that thread use the write connection, so they see the transaction's own writes.
 """
 
 from __future__ import annotations
@@ -62,6 +65,8 @@ class DatabaseCore:
         self.path = Path(path)
         self._clock = clock
         self._write_lock = threading.RLock()
+        self._tx_depth = 0  # nesting of _write() on the thread that holds _write_lock
+        self._tx_thread: int | None = None
         self._pool: queue.SimpleQueue[sqlite3.Connection] = queue.SimpleQueue()
         self._all_lock = threading.Lock()
         self._all: list[sqlite3.Connection] = []
@@ -110,8 +115,17 @@ class DatabaseCore:
     # -- connections ---------------------------------------------------------------------------
 
     @contextmanager
+    def transaction(self) -> Iterator[None]:
+        """One write transaction around every repository call made in it on this thread:
+        committed when the block ends, rolled back whole when it raises. Other threads' writes
+        wait for it (keep it short: no waiting on the robot or the network inside)."""
+        with self._write():
+            yield
+
+    @contextmanager
     def _write(self) -> Iterator[sqlite3.Connection]:
-        """One write transaction: commits on success, rolls back on any exception.
+        """One write transaction: commits on success, rolls back on any exception. Nested in
+        another (``transaction()``) it is a SAVEPOINT, rolled back alone when it raises.
 
         ``sqlite3.IntegrityError`` becomes Conflict and other ``sqlite3.Error`` StorageError, so
         callers only ever see the storage hierarchy.
@@ -119,26 +133,42 @@ class DatabaseCore:
         with self._write_lock:
             self._check_open()
             conn = self._wconn
+            nested = self._tx_depth > 0
             try:
-                conn.execute("BEGIN IMMEDIATE")
+                conn.execute("SAVEPOINT nested" if nested else "BEGIN IMMEDIATE")
             except sqlite3.Error as exc:
                 raise StorageError(f"cannot begin write transaction: {exc}") from exc
+            self._tx_depth += 1
+            self._tx_thread = threading.get_ident()
             try:
                 yield conn
-                conn.execute("COMMIT")
+                conn.execute("RELEASE nested" if nested else "COMMIT")
             except BaseException as exc:
                 if conn.in_transaction:
-                    conn.execute("ROLLBACK")
+                    conn.execute("ROLLBACK TO nested" if nested else "ROLLBACK")
+                    if nested:
+                        conn.execute("RELEASE nested")
                 if isinstance(exc, sqlite3.IntegrityError):
                     raise Conflict(f"constraint violated: {exc}") from exc
                 if isinstance(exc, sqlite3.Error):
                     raise StorageError(f"write failed: {exc}") from exc
                 raise
+            finally:
+                self._tx_depth -= 1
+                if self._tx_depth == 0:
+                    self._tx_thread = None
 
     @contextmanager
     def _read(self) -> Iterator[sqlite3.Connection]:
-        """A pooled read connection in autocommit mode (each statement sees the latest commit)."""
+        """A pooled read connection in autocommit mode (each statement sees the latest commit);
+        inside this thread's ``transaction()``, the write connection (it sees its own writes)."""
         self._check_open()
+        if self._tx_thread == threading.get_ident():
+            try:
+                yield self._wconn
+            except sqlite3.Error as exc:
+                raise StorageError(f"read failed: {exc}") from exc
+            return
         try:
             conn = self._pool.get_nowait()
         except queue.Empty:

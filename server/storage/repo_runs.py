@@ -106,7 +106,12 @@ class RunRepo(DatabaseCore):
                 (run_kind.value, self.now(), pid, pver, psid, gid, csid, columns_text, meta_text),
             )
             row = conn.execute(f"SELECT {_COLS} FROM runs WHERE id = ?", (cur.lastrowid,)).fetchone()
-        return _run(row)
+        run = _run(row)
+        self._run_started(run.id, len(columns))
+        return run
+
+    def _run_started(self, run_id: int, ncols: int) -> None:
+        """Hook: a run was inserted (not yet committed inside a caller's ``transaction()``)."""
 
     @staticmethod
     def _resolve_path_version(conn: sqlite3.Connection, path_id: int, version: int | None) -> int:
@@ -242,8 +247,11 @@ class RunRepo(DatabaseCore):
         """
         run_id = require_id("run_id", run_id)
         with self._read() as conn:
-            # One read transaction: columns, totals and chunks come from the same snapshot.
-            conn.execute("BEGIN")
+            # One read transaction: columns, totals and chunks come from the same snapshot
+            # (inside a caller's write transaction that is already the case).
+            snapshot = not conn.in_transaction
+            if snapshot:
+                conn.execute("BEGIN")
             row = conn.execute(
                 "SELECT sample_columns_json, (SELECT COALESCE(SUM(n), 0) FROM samples"
                 " WHERE run_id = ?) FROM runs WHERE id = ?",
@@ -256,7 +264,8 @@ class RunRepo(DatabaseCore):
                 "SELECT n, data FROM samples WHERE run_id = ? ORDER BY chunk_index", (run_id,)
             )
             data = assemble_chunks(chunks, int(row[1]), len(columns))
-            conn.execute("COMMIT")
+            if snapshot:
+                conn.execute("COMMIT")
         return SampleTable(columns=columns, data=data)
 
     def _sample_columns(self, run_id: int) -> tuple[str, ...]:

@@ -134,7 +134,7 @@ class SampleWriter:
         run_id = require_id("run_id", run_id)
         ncols = self._ncols.get(run_id)
         if ncols is None:
-            ncols = len(self._db._sample_columns(run_id))
+            ncols = self._db._row_width(run_id)
             if ncols == 0:
                 raise InvalidRecord("run_id", run_id, "run was started without sample_columns")
             self._ncols[run_id] = ncols

@@ -8,25 +8,28 @@
 BUILD ?= build
 MCU := atmega2560
 F_CPU := 16000000UL
-BAUD ?= 1000000
+BAUD ?= 115200
+BAUDS := 115200 1000000
 PORT ?= /dev/ttyACM0
 CORE := core/omni_proto.c core/omni_ctrl.c
 AVR_SRC := $(CORE) avr/hal_avr.c avr/main.c
 WARN := -std=c99 -Wall -Wextra -Werror -Wshadow -Wconversion -Wstrict-prototypes
-AVR_CFLAGS := $(WARN) -Os -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DOMNI_BAUD=$(BAUD)UL -ffunction-sections -fdata-sections
+AVR_CFLAGS := -std=c99 -Wall -Wextra -Werror -Wshadow -Os -mmcu=$(MCU) -DF_CPU=$(F_CPU) -ffunction-sections -fdata-sections
 HOST_CFLAGS := $(WARN) -O2 -g
 SIM_CFLAGS := -std=gnu99 -Wall -Wextra -Werror -O2 $(shell pkg-config --cflags simavr simavrparts 2>/dev/null)
 SIM_LIBS := $(shell pkg-config --libs simavr simavrparts 2>/dev/null || echo -lsimavr) -lelf -lutil -lm
 
+.PRECIOUS: $(BUILD)/omniball_fw_%.elf
 .PHONY: all avr host sim flash clean
 all: avr
-avr: $(BUILD)/omniball_fw.hex
-	avr-size -C --mcu=$(MCU) $(BUILD)/omniball_fw.elf
+# One image per baud rate (UART0 rate is fixed at build time): omniball_fw_<baud>.{elf,hex}.
+avr: $(foreach b,$(BAUDS),$(BUILD)/omniball_fw_$(b).hex)
+	avr-size -C --mcu=$(MCU) $(BUILD)/omniball_fw_$(BAUD).elf
 
-$(BUILD)/omniball_fw.elf: $(AVR_SRC) core/*.h avr/*.h | $(BUILD)
-	avr-gcc $(AVR_CFLAGS) -Wl,--gc-sections -o $@ $(AVR_SRC)
+$(BUILD)/omniball_fw_%.elf: $(AVR_SRC) core/*.h avr/*.h | $(BUILD)
+	avr-gcc $(AVR_CFLAGS) -DOMNI_BAUD=$*UL -Wl,--gc-sections -o $@ $(AVR_SRC)
 
-$(BUILD)/omniball_fw.hex: $(BUILD)/omniball_fw.elf
+$(BUILD)/omniball_fw_%.hex: $(BUILD)/omniball_fw_%.elf
 	avr-objcopy -O ihex -R .eeprom $< $@
 
 host: $(BUILD)/test_core
@@ -37,7 +40,7 @@ sim: $(BUILD)/omniball_sim
 $(BUILD)/omniball_sim: sim/harness.c | $(BUILD)
 	gcc $(SIM_CFLAGS) -o $@ sim/harness.c $(SIM_LIBS)
 
-flash: $(BUILD)/omniball_fw.hex
+flash: $(BUILD)/omniball_fw_$(BAUD).hex
 	avrdude -p m2560 -c wiring -P $(PORT) -b 115200 -D -U flash:w:$<:i
 
 $(BUILD):

@@ -27,6 +27,9 @@ import serial
 from drivers.errors import DriverError, LinkError
 from drivers.motor_driver import LinkState
 from drivers.protocol import FrameReader, Message
+from drivers.urlhandler import register as register_url_handlers
+
+register_url_handlers()  # unix:// (the simulated controller's socket) beside pyserial's own URLs
 
 BACKOFF_MIN_S = 0.05
 BACKOFF_MAX_S = 1.0

@@ -1,9 +1,10 @@
 """Builds the robot side for a setting: the real serial driver either to hardware or to the
-firmware emulator with the simulated robot on a pty. Both use the same ``SerialMotorDriver``.
+firmware emulator with the simulated robot. Both use the same ``SerialMotorDriver``.
 
 In simulation the emulator and the plant run in a process of their own
-(:class:`drivers.sim.sim_process.SimProcess`) when the control loop does (``control =
-"process"``, what ``omniball serve`` uses), as a real controller runs on its own chip; with
+(:class:`drivers.sim.sim_process.SimProcess`, reached as the pyserial URL ``unix://<socket>``)
+when the control loop does (``control = "process"``, what ``omniball serve`` uses), as a real
+controller runs on its own chip; with
 ``control = "thread"`` (tests that reach the emulator to unplug it or inject faults) they run
 in a thread of this process, where ``Hardware.firmware`` and ``Hardware.robot`` are reachable."""
 
@@ -24,7 +25,7 @@ from drivers.sim.camera import SimulatedCamera, TruePoseSource
 from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
 from drivers.sim.pty_link import PtyFirmware
-from drivers.sim.sim_process import SimConfig, SimProcess
+from drivers.sim.sim_process import SimProcess
 from drivers.sim.truth import TruthParams, truth_preset
 from planner.geometry import DriveGeometry
 from server.inputs import load_json_file
@@ -119,21 +120,23 @@ def _sim_pose_source(settings: Settings, truth: TruePoseSource) -> PoseSource:
 
 
 def _build_sim(settings: Settings, geometry: DriveGeometry) -> Hardware:
-    """The emulator and the plant on a fresh pty, in their own process or in a thread."""
+    """The emulator and the plant in their own process (on a Unix socket) or in a thread (on a
+    fresh pty, which tests unplug and replug)."""
     truth = load_truth(settings)
-    # A stable name for this process's emulator, so a replug re-points it (tests use that).
-    link = str(Path(tempfile.gettempdir()) / f"omniball-sim-{os.getpid()}-{next(_SIM_IDS)}.pty")
     sim: SimProcess | None = None
     firmware: PtyFirmware | None = None
     robot: SimulatedRobot | None = None
     true_pose: TruePoseSource
     if settings.control == "process":
-        config = SimConfig(truth, geometry.motor_count, settings.baud, link, f"{link}.pose", settings.seed)
-        sim = SimProcess(config)
+        sim = SimProcess.start_in_private_dir(
+            truth, motor_count=geometry.motor_count, baudrate=settings.baud, seed=settings.seed
+        )
         device, true_pose = sim.device_path, sim.pose
     else:
         robot = SimulatedRobot(truth, motor_count=geometry.motor_count)
         emulator = FirmwareEmulator(robot, seed=settings.seed)
+        # A stable name for this process's emulator, so a replug re-points it (tests use that).
+        link = str(Path(tempfile.gettempdir()) / f"omniball-sim-{os.getpid()}-{next(_SIM_IDS)}.pty")
         firmware = PtyFirmware(emulator, baudrate=settings.baud, link_path=link)
         firmware.start()
         device, true_pose = firmware.device_path, robot

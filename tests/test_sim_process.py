@@ -1,11 +1,12 @@
 """The control process's scheduling priority, and the simulated controller (firmware
-emulator + plant) in a process of its own behind the pty, through the real ``omniball serve``.
+emulator + plant) in a process of its own behind a Unix socket, through the real ``omniball serve``.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import stat
 import struct
 import subprocess
 import sys
@@ -113,18 +114,41 @@ def test_a_process_that_cannot_be_raised_says_so_and_why() -> None:
     assert "nice -10 not permitted" in out and re.search(r"running at SCHED_OTHER nice \d+$", out), out
 
 
-def test_the_emulator_runs_in_its_own_process_behind_the_pty(tmp_path: Path) -> None:
+def _unix_sockets() -> dict[int, tuple[str, str]]:
+    """inode -> (state, bound path) of every Unix socket (/proc/net/unix; 01 listen, 03 connected)."""
+    out = {}
+    with open("/proc/net/unix") as f:
+        next(f)
+        for line in f:
+            cols = line.split()
+            out[int(cols[6])] = (cols[5], cols[7] if len(cols) > 7 else "")
+    return out
+
+
+def _socket_inodes(pid: int) -> set[int]:
+    return {int(t[8:-1]) for t in _fd_targets(pid) if t.startswith("socket:[")}
+
+
+def test_the_emulator_runs_in_its_own_process_behind_a_private_socket(tmp_path: Path) -> None:
     srv = start_server(tmp_path, "--robot", "sim", timeout_s=120.0)
     try:
         control_pid, _, sim_pid = _log_pids(srv)
         assert sim_pid not in (control_pid, srv.proc.pid, os.getpid())
         assert _ppid(control_pid) == srv.proc.pid and _ppid(sim_pid) == control_pid
-        # The pty is the only byte path: the simulator holds the master, the control process
-        # (the serial driver) has the slave open, and neither holds the other end.
+        # The byte path is a Unix socket (no pty: its bytes wait for a normal-priority kernel
+        # worker on a loaded host), in a directory only this user can enter: the simulator
+        # listens on it and holds the accepted end; the control process holds the other end.
         sim_fds, control_fds = _fd_targets(sim_pid), _fd_targets(control_pid)
-        assert "/dev/ptmx" in sim_fds and "/dev/ptmx" not in control_fds
-        slaves = {p for p in control_fds if p.startswith("/dev/pts/")}
-        assert slaves and slaves <= sim_fds, (slaves, sim_fds)
+        assert not any(t == "/dev/ptmx" or t.startswith("/dev/pts/") for t in sim_fds | control_fds)
+        unix = _unix_sockets()
+        sim_socks = [unix[i] for i in _socket_inodes(sim_pid) if i in unix]
+        listening = [path for state, path in sim_socks if state == "01" and path]
+        assert len(listening) == 1 and listening[0].endswith("/controller.sock"), sim_socks
+        sock_path = Path(listening[0])
+        assert (sim_socks.count(("03", str(sock_path))) == 1), sim_socks  # the accepted host
+        assert stat.S_IMODE(sock_path.parent.stat().st_mode) == 0o700
+        control_socks = [unix[i] for i in _socket_inodes(control_pid) if i in unix]
+        assert ("03", "") in control_socks, control_socks  # the connected (unbound) host end
         with srv.client(timeout=30.0) as c:
             headers = _lease(c)
             r = c.post("/api/runs", json=LINE, headers=headers)
@@ -138,6 +162,7 @@ def test_the_emulator_runs_in_its_own_process_behind_the_pty(tmp_path: Path) -> 
     finally:
         srv.stop()
     assert wait_for(lambda: not Path(f"/proc/{sim_pid}").exists(), 10.0), "the simulator outlived the console"
+    assert not sock_path.parent.exists(), "the simulator's private directory was left behind"
 
 
 def test_the_simulator_does_not_outlive_a_killed_control_process(tmp_path: Path) -> None:

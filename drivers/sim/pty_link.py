@@ -1,11 +1,13 @@
 """Runs a `FirmwareEmulator` in real time behind a real pseudo-terminal.
 
-The host opens `device_path` with pyserial like a USB-serial adapter. One thread owns the
-pty master: it reads host bytes, feeds them to the emulator with `time.monotonic()`, and
-writes the emulator's output paced at the configured baud rate (8N1, 10 bits per byte),
-because a pty itself moves bytes about 1000x faster than a real 115200 link. Host bytes are
-paced the same way before the emulator sees them. A byte is released when its last bit
-would have arrived.
+The host opens `device_path` with pyserial like a USB-serial adapter. The paced I/O thread
+is :class:`drivers.sim.wire_link.WireFirmware`; this module supplies the pty as its host end.
+
+Linux moves pty bytes (as it moves a USB-serial adapter's) through a kernel worker at normal
+priority, so on a CPU-saturated host a pty read can wait 100 ms or more whatever the
+reader's own priority. The console's simulated robot therefore talks to its emulator over a
+Unix socket (:mod:`drivers.sim.socket_link`); the pty serves `omniball sim-firmware` and the
+tests that exercise the tty path.
 
 `unplug()` closes the master (the host's fd then fails with EIO, like a USB unplug) and
 removes the symlink; `replug()` opens a fresh pty, re-points the symlink and power-cycles
@@ -17,80 +19,24 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import os
-import select
 import sys
-import threading
 import time
 import tty
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from types import TracebackType
 
 from drivers.sim.faults import FaultConfig, InvalidFaultConfig
 from drivers.sim.firmware import FirmwareEmulator, NullPlant, Plant
+from drivers.sim.wire_link import BITS_PER_BYTE, LinkCounters, WireFirmware
 
-BITS_PER_BYTE = 10
-"""8N1: start bit, 8 data bits, stop bit."""
-_PACING_GRANULE_S = 0.0005  # bytes due within this are written together (fewer wake-ups)
-
-
-class _WirePacer:
-    """A FIFO that releases each byte only once its wire time has elapsed."""
-
-    def __init__(self, byte_s: float) -> None:
-        self.byte_s = byte_s
-        self.buf = bytearray()
-        self._start_s = -math.inf  # wire time at which buf[0] starts being sent
-
-    def push(self, data: bytes, now_s: float) -> None:
-        if not self.buf:
-            self._start_s = max(self._start_s, now_s)  # an idle wire starts now, no credit
-        self.buf += data
-
-    def pop_due(self, now_s: float) -> bytes:
-        if not self.buf:
-            return b""
-        n = min(len(self.buf), int((now_s - self._start_s) / self.byte_s + 1e-9))
-        if n <= 0:
-            return b""
-        out = bytes(self.buf[:n])
-        del self.buf[:n]
-        self._start_s += n * self.byte_s
-        return out
-
-    def next_due_s(self) -> float:
-        return self._start_s + self.byte_s if self.buf else math.inf
-
-    def clear(self) -> None:
-        self.buf.clear()
-        self._start_s = -math.inf
+__all__ = ["BITS_PER_BYTE", "LinkCounters", "PtyFirmware", "main"]
 
 
-@dataclass(frozen=True, slots=True)
-class LinkCounters:
-    """Byte counts on the pty since construction."""
-
-    rx_bytes: int
-    tx_bytes: int
-    tx_bytes_unread: int
-    """Dropped because the kernel pty buffer was full (the host is not reading)."""
-    tx_bytes_unplugged: int
-    replugs: int
-
-
-class PtyFirmware:
+class PtyFirmware(WireFirmware):
     """A firmware emulator served on a pty; use as a context manager or start()/stop().
 
-    tx_fifo_bytes models the controller's UART TX FIFO: whole frames are pulled from the
-    emulator only while it has room (at least one frame at a time), so at a low baud rate
-    the emulator drops stale telemetry rather than delaying ACKs behind it.
-    The thread sleeps until the emulator's next event (telemetry, watchdog deadline, delayed
-    reply), the next byte's wire time or host input; poll_interval_s bounds the sleep, and
-    so how long unplug()/replug()/stop() wait for the thread. on_step(now_s), if given, runs on
-    the I/O thread after each emulator step (the simulator process publishes the plant's
-    pose there, where nothing else moves the plant).
+    The host opens `device_path` (the symlink ``link_path`` if one was asked for, else the
+    slave device). See :class:`WireFirmware` for the pacing, the TX FIFO and ``on_step``.
     """
 
     def __init__(
@@ -103,85 +49,18 @@ class PtyFirmware:
         poll_interval_s: float = 0.01,
         on_step: Callable[[float], None] | None = None,
     ) -> None:
-        if not (isinstance(baudrate, int) and 300 <= baudrate <= 20_000_000):
-            raise ValueError(f"baudrate={baudrate!r}: must be an int in 300..20000000")
-        if not (isinstance(tx_fifo_bytes, int) and 1 <= tx_fifo_bytes <= 1 << 20):
-            raise ValueError(f"tx_fifo_bytes={tx_fifo_bytes!r}: must be an int in 1..1048576")
-        if not (math.isfinite(poll_interval_s) and 0.0001 <= poll_interval_s <= 0.1):
-            raise ValueError(f"poll_interval_s={poll_interval_s!r}: must be in [0.0001, 0.1]")
-        self.emulator = emulator
-        self.baudrate = baudrate
+        super().__init__(
+            emulator,
+            baudrate=baudrate,
+            tx_fifo_bytes=tx_fifo_bytes,
+            poll_interval_s=poll_interval_s,
+            on_step=on_step,
+        )
         self.link_path = link_path
-        self._tx_cap = tx_fifo_bytes
-        self._poll_s = poll_interval_s
-        self._on_step = on_step
-        byte_s = BITS_PER_BYTE / baudrate
-        self._tx = _WirePacer(byte_s)
-        self._rx = _WirePacer(byte_s)
         self._master: int | None = None
         self._slave: int | None = None
         self._slave_name: str | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._ops: list[tuple[Callable[[], None], threading.Event]] = []
-        self._ops_lock = threading.Lock()
-        self._error: BaseException | None = None
-        self._n = dict.fromkeys(
-            ("rx_bytes", "tx_bytes", "tx_bytes_unread",
-             "tx_bytes_unplugged", "replugs"),
-            0,
-        )
 
-    # --- lifecycle -----------------------------------------------------------------------
-    def start(self) -> None:
-        """Create the pty (and symlink) and start the I/O thread."""
-        if self._thread is not None:
-            raise RuntimeError("PtyFirmware.start: already started")
-        if self._master is None:  # replug() before start() already made one
-            self._plug()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="pty-firmware", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the thread, close the pty and remove the symlink; idempotent."""
-        thread, self._thread = self._thread, None
-        if thread is not None:
-            self._stop.set()
-            thread.join(timeout=5.0)
-        self._unplug()
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise RuntimeError("PtyFirmware I/O thread failed") from err
-
-    def __enter__(self) -> PtyFirmware:
-        self.start()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
-
-    def unplug(self) -> None:
-        """Close the master as a USB unplug would; the host's next read/write fails."""
-        self._call(self._unplug)
-
-    def replug(self) -> None:
-        """Open a new pty, re-point the symlink and reboot the emulator to power-on state."""
-
-        def op() -> None:
-            self._unplug()
-            self.emulator.power_on()
-            self._plug()
-            self._n["replugs"] += 1
-
-        self._call(op)
-
-    # --- observable state ----------------------------------------------------------------
     @property
     def device_path(self) -> str:
         """The symlink if one was requested, else the current slave device name."""
@@ -197,40 +76,10 @@ class PtyFirmware:
         return self._slave_name
 
     @property
-    def running(self) -> bool:
-        """The I/O thread is alive (False before start(), after stop() or if it failed)."""
-        return self._thread is not None and self._thread.is_alive()
-
-    @property
     def plugged(self) -> bool:
         return self._master is not None
 
-    @property
-    def counters(self) -> LinkCounters:
-        return LinkCounters(**self._n)
-
-    # --- internals -----------------------------------------------------------------------
-    def _call(self, op: Callable[[], None]) -> None:
-        """Run op on the I/O thread (so it never closes an fd under a select), or inline."""
-        thread = self._thread
-        if thread is None or not thread.is_alive():
-            op()
-            return
-        done = threading.Event()
-        with self._ops_lock:
-            self._ops.append((op, done))
-        if not done.wait(timeout=5.0):
-            raise RuntimeError("PtyFirmware: I/O thread did not run the request within 5 s")
-
-    def _run_ops(self) -> None:
-        with self._ops_lock:
-            ops, self._ops = self._ops, []
-        for op, done in ops:
-            try:
-                op()
-            finally:
-                done.set()
-
+    # --- the host end --------------------------------------------------------------------
     def _plug(self) -> None:
         master, slave = os.openpty()
         # Raw at once: cooked termios would translate CR/LF, echo, and act on 0x03 (ISIG)
@@ -242,8 +91,7 @@ class PtyFirmware:
         # has the port closed, so the host can close and reopen freely.
         self._master, self._slave = master, slave
         self._slave_name = os.ttyname(slave)
-        self._tx.clear()
-        self._rx.clear()
+        self._clear_wire()
         if self.link_path is not None:
             tmp = f"{self.link_path}.tmp{os.getpid()}"
             with contextlib.suppress(FileNotFoundError):
@@ -263,67 +111,28 @@ class PtyFirmware:
             if fd is not None:
                 with contextlib.suppress(OSError):
                     os.close(fd)
-        self._tx.clear()
-        self._rx.clear()
+        self._clear_wire()
 
-    def _run(self) -> None:
+    def _host_fd(self) -> int | None:
+        return self._master
+
+    def _host_read(self) -> bytes:
+        if self._master is None:
+            return b""
         try:
-            while not self._stop.is_set():
-                self._run_ops()
-                self._iterate()
-        except BaseException as e:  # surfaced by stop(); the thread must not die silently
-            self._error = e
+            return os.read(self._master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:
+            return b""  # EIO: no slave open; keep serving
 
-    def _iterate(self) -> None:
-        now = time.monotonic()
-        # Sleep until the next thing to do: an emulator event, a byte's wire time (in
-        # granules, not per byte), or the poll bound for ops and stop().
-        t_next = min(
-            now + self._poll_s,
-            self.emulator.next_event_s(),
-            max(self._tx.next_due_s(), now + _PACING_GRANULE_S),
-            max(self._rx.next_due_s(), now + _PACING_GRANULE_S),
-        )
-        wait = max(0.0, t_next - now)
-        master = self._master
-        if master is None:
-            time.sleep(wait)
-        else:
-            ready, _, _ = select.select([master], [], [], wait)
-            if ready:
-                try:
-                    data = os.read(master, 4096)
-                except (BlockingIOError, InterruptedError):
-                    data = b""
-                except OSError:
-                    data = b""  # EIO: no slave open; keep serving
-                if data:
-                    self._n["rx_bytes"] += len(data)
-                    self._rx.push(data, time.monotonic())
-        now = time.monotonic()
-        incoming = self._rx.pop_due(now)
-        if incoming:
-            self.emulator.receive(incoming, now)
-        else:
-            self.emulator.advance(now)
-        if self._on_step is not None:
-            self._on_step(now)
-        if master is None:
-            self._n["tx_bytes_unplugged"] += len(self.emulator.take_output())
-        elif len(self._tx.buf) < self._tx_cap:
-            # Pull whole frames only while the FIFO has room: backpressure lets the emulator
-            # skip stale telemetry instead of queueing seconds of it ahead of an ACK.
-            self._tx.push(self.emulator.take_output(self._tx_cap - len(self._tx.buf)), now)
-        due = self._tx.pop_due(now)
-        if due and master is not None:
-            try:
-                written = os.write(master, due)
-            except (BlockingIOError, InterruptedError):
-                written = 0
-            except OSError:
-                written = 0
-            self._n["tx_bytes"] += written
-            self._n["tx_bytes_unread"] += len(due) - written
+    def _host_write(self, data: bytes) -> int:
+        if self._master is None:
+            return 0
+        try:
+            return os.write(self._master, data)
+        except OSError:  # full buffer (EAGAIN) or gone: dropped, as a UART would drop them
+            return 0
 
 
 def main(

@@ -1,14 +1,18 @@
 """The simulated controller in a process of its own: the firmware emulator and the plant
-behind a pty, as a real controller runs on its own chip, not under the control loop's GIL.
+behind a byte stream, as a real controller runs on its own chip, not under the control
+loop's GIL.
 
 :class:`SimProcess` (in the host, e.g. the control process) starts ``python -m
 drivers.sim.sim_process`` with the truth parameters on stdin, waits for the one ready line
-on its stdout (the pty device and the child's pid), and then talks to it only through the
-pty, like a host with a USB-serial adapter. The child serves :class:`PtyFirmware` until its
-stdin closes, which also happens when the host dies, so it never outlives the host.
+on its stdout (the port's URL and the child's pid), and then talks to it only through that
+port, like a host with a USB-serial adapter. The port is a Unix socket in a directory only
+this user can enter, opened as the pyserial URL ``unix://<path>``
+(:class:`drivers.sim.socket_link.SocketFirmware`): not a pty, whose bytes wait for a
+normal-priority kernel worker on a loaded host (see that module). The child serves it until
+its stdin closes, which also happens when the host dies, so it never outlives the host.
 
 The plant's true pose crosses the process boundary in :class:`SharedPose`: a small
-memory-mapped file the child writes after every emulator step (on the pty thread, where the
+memory-mapped file the child writes after every emulator step (on the I/O thread, where the
 plant moves) under a sequence counter, and which the simulated camera reads in the host,
 so the camera's capture schedule, latency and noise model are unchanged.
 
@@ -23,10 +27,12 @@ import json
 import mmap
 import os
 import select
+import shutil
 import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +40,7 @@ from pathlib import Path
 from drivers.realtime import raise_priority
 from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
-from drivers.sim.pty_link import PtyFirmware
+from drivers.sim.socket_link import SocketFirmware
 from drivers.sim.truth import TruthParams
 from planner.state import Pose2D
 
@@ -44,7 +50,7 @@ _READ_TRIES = 1000
 # CPU: at that priority they would hold a CPU from other consoles' loops at the same one, and
 # at normal priority a loaded machine stretches them past the control process's start
 # timeout. So they run at the lowest real-time priority (above every normal process, below
-# every loop) and _serve raises it again before the pty thread starts.
+# every loop) and _serve raises it again before the I/O thread starts.
 _BOOT = (
     "import os, runpy\n"
     "if hasattr(os, 'sched_setscheduler') and os.sched_getscheduler(0) in (os.SCHED_RR, os.SCHED_FIFO):\n"
@@ -105,12 +111,16 @@ class SharedPose:
 
 @dataclass(frozen=True, slots=True)
 class SimConfig:
-    """What the child needs: the true robot, its motor count, the link and the seeds."""
+    """What the child needs: the true robot, its motor count, the port and the seeds.
+
+    socket_path: where the child listens (the host opens ``unix://<socket_path>``);
+    pose_path: the :class:`SharedPose` file.
+    """
 
     truth: TruthParams
     motor_count: int
     baudrate: int
-    link_path: str
+    socket_path: str
     pose_path: str
     seed: int = 0
 
@@ -120,7 +130,7 @@ class SimConfig:
                 "truth": self.truth.to_json(),
                 "motor_count": self.motor_count,
                 "baudrate": self.baudrate,
-                "link_path": self.link_path,
+                "socket_path": self.socket_path,
                 "pose_path": self.pose_path,
                 "seed": self.seed,
             }
@@ -133,17 +143,20 @@ class SimConfig:
             TruthParams.from_json(d["truth"]),
             int(d["motor_count"]),
             int(d["baudrate"]),
-            str(d["link_path"]),
+            str(d["socket_path"]),
             str(d["pose_path"]),
             int(d["seed"]),
         )
 
 
 class SimProcess:
-    """Host side: start the simulator child, expose its pty and its shared true pose."""
+    """Host side: start the simulator child, expose its port and its shared true pose."""
 
-    def __init__(self, config: SimConfig, *, start_timeout_s: float = 30.0) -> None:
+    def __init__(
+        self, config: SimConfig, *, start_timeout_s: float = 30.0, own_dir: Path | None = None
+    ) -> None:
         self.config = config
+        self._own_dir = own_dir  # removed by stop() (see start_in_private_dir)
         self.pose = SharedPose(config.pose_path, create=True)
         root = Path(__file__).resolve().parents[2]  # run from here it imports this tree's drivers
         self._proc = subprocess.Popen(
@@ -182,7 +195,7 @@ class SimProcess:
         return self._proc.poll() is None
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        """Close the child's stdin (it stops the pty and exits); kill it if it does not. Idempotent."""
+        """Close the child's stdin (it stops the port and exits); kill it if it does not. Idempotent."""
         if self._proc.stdin is not None:
             with contextlib.suppress(OSError):
                 self._proc.stdin.close()
@@ -196,11 +209,29 @@ class SimProcess:
         self.pose.close()
         with contextlib.suppress(FileNotFoundError):
             self.pose.path.unlink()
+        if self._own_dir is not None:
+            shutil.rmtree(self._own_dir, ignore_errors=True)
+
+    @classmethod
+    def start_in_private_dir(
+        cls, truth: TruthParams, *, motor_count: int, baudrate: int, seed: int = 0
+    ) -> SimProcess:
+        """Start a simulator whose socket and pose file are in a new 0700 temporary directory
+        (removed again by :meth:`stop`), so no other user can open the controller's port."""
+        own_dir = Path(tempfile.mkdtemp(prefix="omniball-sim-"))
+        config = SimConfig(
+            truth, motor_count, baudrate, str(own_dir / "controller.sock"), str(own_dir / "pose"), seed
+        )
+        try:
+            return cls(config, own_dir=own_dir)
+        except BaseException:
+            shutil.rmtree(own_dir, ignore_errors=True)
+            raise
 
 
 def _serve(config: SimConfig) -> int:
-    """Child side: run the emulator and plant on the pty until stdin closes."""
-    sched = raise_priority()  # before the pty thread starts, so that it inherits the policy
+    """Child side: run the emulator and plant on the socket until stdin closes."""
+    sched = raise_priority()  # before the I/O thread starts, so that it inherits the policy
     try:
         robot = SimulatedRobot(config.truth, motor_count=config.motor_count)
         emulator = FirmwareEmulator(robot, seed=config.seed)
@@ -210,7 +241,9 @@ def _serve(config: SimConfig) -> int:
         def publish(now_s: float) -> None:
             pose.write(now_s, robot.true_pose())
 
-        link = PtyFirmware(emulator, baudrate=config.baudrate, link_path=config.link_path, on_step=publish)
+        link = SocketFirmware(
+            emulator, socket_path=config.socket_path, baudrate=config.baudrate, on_step=publish
+        )
         link.start()
     except (OSError, ValueError) as exc:
         print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
@@ -225,7 +258,7 @@ def _serve(config: SimConfig) -> int:
             if ready and not sys.stdin.buffer.readline():
                 break  # stdin closed: the host stopped us or died
     finally:
-        link.stop()  # raises if the pty thread failed, so the exit code says so
+        link.stop()  # raises if the I/O thread failed, so the exit code says so
         pose.close()
     return 0
 

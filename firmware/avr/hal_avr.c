@@ -139,26 +139,32 @@ uint32_t hal_micros(void) {
     return base + (uint32_t)(t >> 1);
 }
 
-void hal_set_duty(uint8_t motor, int16_t duty) {
+void hal_apply_duty(const int16_t *duty, uint8_t n) {
     static volatile uint16_t *const ocr[OMNI_MOTORS] = {&OCR1A, &OCR1B, &OCR4A, &OCR4B};
-    static volatile uint8_t *const tccr[OMNI_MOTORS] = {&TCCR1A, &TCCR1A, &TCCR4A, &TCCR4A};
     static const uint8_t com[OMNI_MOTORS] = {1u << COM1A1, 1u << COM1B1, 1u << COM4A1, 1u << COM4B1};
-    if (motor >= OMNI_MOTORS)
-        return;
-    uint16_t mag = (uint16_t)(duty < 0 ? -duty : duty);
-    /* Nearest of the 800 steps: counts * 800 / 32767, rounded; integers only. */
-    uint16_t steps = (uint16_t)(((uint32_t)mag * (PWM_TOP + 1u) + 16383UL) / 32767UL);
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
-        if (steps == 0) {
-            *tccr[motor] &= (uint8_t)~com[motor]; /* pin back to PORT = 0: off */
-        } else {
-            *ocr[motor] = (uint16_t)(steps - 1u);
-            *tccr[motor] |= com[motor];
+    uint16_t val[OMNI_MOTORS];
+    uint8_t on1 = 0, on4 = 0, dir = 0;
+    for (uint8_t i = 0; i < OMNI_MOTORS && i < n; i++) {
+        uint16_t mag = (uint16_t)(duty[i] < 0 ? -duty[i] : duty[i]);
+        /* Nearest of the 800 steps: counts * 800 / 32767, rounded; integers only. */
+        uint16_t steps = (uint16_t)(((uint32_t)mag * (PWM_TOP + 1u) + 16383UL) / 32767UL);
+        val[i] = steps ? (uint16_t)(steps - 1u) : 0u;
+        if (steps) { /* duty 0 leaves the pin disconnected from the timer, PORT = 0: off */
+            if (i < 2)
+                on1 |= com[i];
+            else
+                on4 |= com[i];
         }
-        if (duty < 0)
-            DIR_PORT |= (uint8_t)(1u << motor);
-        else
-            DIR_PORT &= (uint8_t)~(1u << motor);
+        if (duty[i] < 0)
+            dir |= (uint8_t)(1u << i);
+    }
+    const uint8_t com1 = (uint8_t)(com[0] | com[1]), com4 = (uint8_t)(com[2] | com[3]);
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+        for (uint8_t i = 0; i < OMNI_MOTORS && i < n; i++)
+            *ocr[i] = val[i];
+        TCCR1A = (uint8_t)((TCCR1A & (uint8_t)~com1) | on1);
+        TCCR4A = (uint8_t)((TCCR4A & (uint8_t)~com4) | on4);
+        DIR_PORT = (uint8_t)((DIR_PORT & (uint8_t)~DIR_MASK) | dir);
     }
 }
 

@@ -4,10 +4,9 @@
 #include "omni_hal.h"
 
 static void zero_duty(omni_ctrl_t *c) {
-    for (uint8_t i = 0; i < c->n; i++) {
+    for (uint8_t i = 0; i < c->n; i++)
         c->duty[i] = 0;
-        hal_set_duty(i, 0);
-    }
+    hal_apply_duty(c->duty, c->n);
 }
 
 static void enter(omni_ctrl_t *c, uint8_t state) {
@@ -86,10 +85,9 @@ static void handle_setpoint(omni_ctrl_t *c, const omni_msg_t *m, uint32_t now_us
     c->last_seq = m->seq;
     c->wd_ref_us = now_us;
     uint8_t drive = c->state == OMNI_ARMED && m->enable;
-    for (uint8_t i = 0; i < c->n; i++) {
+    for (uint8_t i = 0; i < c->n; i++)
         c->duty[i] = drive ? m->duty[i] : 0;
-        hal_set_duty(i, c->duty[i]);
-    }
+    hal_apply_duty(c->duty, c->n);
 }
 
 /* Execute a (new) command; fills the reply payload p and returns its length. */

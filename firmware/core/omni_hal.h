@@ -20,9 +20,10 @@ uint16_t hal_uart_tx_room(void);
 /* Microseconds since boot, wrapping at 2^32. */
 uint32_t hal_micros(void);
 
-/* Drive motor i (0-based) with duty in -32767..32767: PWM magnitude + direction pin.
- * 0 must stop the output (brake or coast, as the driver board does). */
-void hal_set_duty(uint8_t motor, int16_t duty);
+/* Drive motors 0..n-1 with duty[i] in -32767..32767: PWM magnitude + direction pin, all
+ * motors in one critical section (no mix of old and new duties between motors). 0 must stop
+ * the output (brake or coast, as the driver board does). */
+void hal_apply_duty(const int16_t *duty, uint8_t n);
 
 /* Encoder counts of motor i since boot (wrapping int32). */
 int32_t hal_encoder(uint8_t motor);

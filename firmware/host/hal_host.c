@@ -19,6 +19,9 @@ uint8_t hal_uart_write(const uint8_t *data, uint8_t n) {
 
 uint16_t hal_uart_tx_room(void) { return (uint16_t)(host_tx_cap - host_tx_len); }
 uint32_t hal_micros(void) { return host_now_us; }
-void hal_set_duty(uint8_t motor, int16_t duty) { host_duty[motor] = duty; }
+void hal_apply_duty(const int16_t *duty, uint8_t n) {
+    for (uint8_t i = 0; i < n; i++)
+        host_duty[i] = duty[i];
+}
 int32_t hal_encoder(uint8_t motor) { return host_enc[motor]; }
 uint16_t hal_fault_inputs(void) { return host_fault_bits; }

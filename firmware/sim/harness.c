@@ -62,6 +62,7 @@ static const char ENC_A_PORT[MOTORS] = {'E', 'E', 'D', 'D'};
 static const uint8_t ENC_A_BIT[MOTORS] = {4, 5, 3, 2};
 static const uint8_t ENC_B_BIT[MOTORS] = {4, 5, 6, 7};
 
+static const uint8_t GRAY_A[4] = {0, 1, 1, 0}, GRAY_B[4] = {0, 0, 1, 1}; /* quadrature phases */
 static avr_t *avr;
 static int pty_master = -1, pty_slave = -1;
 static volatile sig_atomic_t stop_flag;
@@ -166,6 +167,11 @@ static int duty_counts(int i) {
 static avr_cycle_count_t report(avr_t *a, avr_cycle_count_t when, void *param) {
     (void)a;
     (void)param;
+    /* The firmware writes all compare/DIR registers with interrupts off; the hardware's
+     * double-buffered OCRs switch together at TOP. Sample outside such a block, as the pins
+     * would show it, not half-way through the writes. */
+    if (!avr->sreg[S_I] && avr->state == cpu_Running)
+        return when + 8;
     printf("D %llu %d %d %d %d\n", (unsigned long long)(mcu_cycles() / (F_CPU / 1000000UL)),
            duty_counts(0), duty_counts(1), duty_counts(2), duty_counts(3));
     fflush(stdout);
@@ -173,8 +179,6 @@ static avr_cycle_count_t report(avr_t *a, avr_cycle_count_t when, void *param) {
 }
 
 /* --- quadrature encoders ---------------------------------------------------------------- */
-static const uint8_t GRAY_A[4] = {0, 1, 1, 0}, GRAY_B[4] = {0, 0, 1, 1};
-
 static avr_cycle_count_t enc_step(avr_t *a, avr_cycle_count_t when, void *param) {
     (void)a;
     (void)param;
@@ -210,6 +214,23 @@ static void drive_faults(void) {
     avr_raise_irq(fault_uv, (fault_bits & 0x08u) ? 0 : 1);
 }
 
+/* avr_reset() clears the PIN registers but an IRQ only propagates a change: toggle every
+ * input we drive back to its level (the firmware has not enabled its interrupts yet). */
+static void redrive_inputs(void) {
+    for (uint8_t n = 0; n < 8; n++) /* avr_reset() restored simavr's level re-firing */
+        avr_extint_set_strict_lvl_trig(avr, n, 0);
+    avr_raise_irq(fault_oc, (fault_bits & 0x04u) ? 1 : 0);
+    avr_raise_irq(fault_uv, (fault_bits & 0x08u) ? 1 : 0);
+    drive_faults();
+    for (int i = 0; i < MOTORS; i++) {
+        uint8_t p = enc_phase[i];
+        avr_raise_irq(enc_a[i], !GRAY_A[p]);
+        avr_raise_irq(enc_a[i], GRAY_A[p]);
+        avr_raise_irq(enc_b[i], !GRAY_B[p]);
+        avr_raise_irq(enc_b[i], GRAY_B[p]);
+    }
+}
+
 static void print_stats(void) {
     printf("S pc=0x%x state=%d cycles=%llu lat_max_cycles=%llu lat_mean_cycles=%llu frames_probed=%llu rx_bytes=%llu "
            "tx_bytes=%llu tx_dropped=%llu pace_late_us_max=%llu resets=%llu\n",
@@ -238,7 +259,7 @@ static void run_command(char *line) {
         mcu_cycles();
         avr_reset(avr);
         resets++;
-        drive_faults();
+        redrive_inputs();
         enc_running = 0; /* avr_reset() cleared the cycle timers: re-arm ours */
         avr_cycle_timer_register(avr, REPORT_CYCLES, report, NULL);
         enc_kick();

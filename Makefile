@@ -18,6 +18,8 @@ run: $(STAMP)
 
 test: $(STAMP)
 	bash .ci/ensure-chromium
+	bash .ci/ensure-avr
+	$(MAKE) -C firmware avr host sim
 	$(BIN)/ruff check planner drivers server web tests bench
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q

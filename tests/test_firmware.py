@@ -1,4 +1,9 @@
-"""Firmware emulator: pure state machine on a virtual clock, then over a real pty."""
+"""Firmware emulator: pure state machine on a virtual clock, then over a real pty.
+
+The wire behaviour every controller shares (handshake, commands, watchdog, telemetry, the
+driver end to end) is in tests/test_conformance.py, run against this emulator and the AVR
+firmware; this module keeps what is particular to the emulator (virtual clock, fault
+injection, pacing, unplug/replug)."""
 
 from __future__ import annotations
 
@@ -593,75 +598,6 @@ def host(link: PtyFirmware) -> Iterator[SerialHost]:
     h.close()
 
 
-def test_pty_handshake_arm_setpoints_telemetry(link: PtyFirmware, host: SerialHost) -> None:
-    assert os.path.realpath(link.device_path) == link.slave_path
-    hello = host.command(C.HELLO)
-    assert isinstance(hello, Ack) and hello.schema_hash == SCHEMA_HASH and hello.motor_count == 4
-    assert host.command(C.ARM).state is S.ARMED  # type: ignore[union-attr]
-    host.telemetry.clear()
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 0.3:
-        host.setpoint(DUTY_A)
-        host.pump_for(0.01)
-    armed = [m for _, m in host.telemetry if m.state is S.ARMED and m.duty == DUTY_A]
-    assert 20 <= len(host.telemetry) <= 40  # 100 Hz for 0.3 s, give or take scheduling
-    assert armed and armed[-1].last_seq in range(host.sp_seq - 3, host.sp_seq + 1)
-    enc0, enc1 = armed[0].encoders, armed[-1].encoders
-    assert all((b - a) * d > 0 for a, b, d in zip(enc0, enc1, DUTY_A, strict=True))
-    assert link.emulator.applied_duty_counts == DUTY_A
-    assert host.reader.frames_bad == 0
-
-
-def _watchdog_latency_s(host: SerialHost, emu: FirmwareEmulator) -> tuple[float, float]:
-    """Stream setpoints, stop; return seconds until the emulator trips and until the host
-    sees the first FAULT telemetry."""
-    for _ in range(20):
-        host.setpoint(DUTY_A)
-        host.pump_for(0.01)
-    host.setpoint(DUTY_A)
-    t_last = time.monotonic()
-    host.telemetry.clear()
-    t_trip: float | None = None
-    while not any(m.state is S.FAULT for _, m in host.telemetry):
-        host.pump()
-        if t_trip is None and emu.state is S.FAULT:
-            t_trip = time.monotonic()
-        assert time.monotonic() - t_last < 1.0, "watchdog never tripped"
-        time.sleep(0.0002)
-    t_tel = next(t for t, m in host.telemetry if m.state is S.FAULT)
-    return (t_trip if t_trip is not None else t_tel) - t_last, t_tel - t_last
-
-
-def test_pty_watchdog_trips_in_wall_time_and_latches(link: PtyFirmware, host: SerialHost) -> None:
-    # CPU starvation (a loaded CI box) can only make the trip late, never early, so a late
-    # attempt is retried (at most 3); an early trip fails at once.
-    runs: list[tuple[float, float]] = []
-    while len(runs) < 3:
-        if runs:
-            host.command(C.CLEAR_FAULT)
-        armed = host.command(C.ARM)
-        assert isinstance(armed, Ack) and armed.state is S.ARMED
-        runs.append(_watchdog_latency_s(host, link.emulator))
-        assert runs[-1][0] >= 0.180, runs
-        if runs[-1][0] <= 0.220 and runs[-1][1] <= 0.240:
-            break
-    print("watchdog (200 ms): trip / FAULT telemetry at "
-          + ", ".join(f"{a * 1e3:.1f}/{b * 1e3:.1f}" for a, b in runs) + " ms")
-    trip_s, telemetry_s = runs[-1]
-    assert trip_s <= 0.220, runs
-    assert telemetry_s <= 0.240, runs  # + one 10 ms telemetry period and its wire time
-    for _ in range(10):  # setpoints after the trip move nothing
-        host.setpoint(DUTY_A)
-        host.pump_for(0.01)
-    last = host.telemetry[-1][1]
-    assert last.state is S.FAULT and Fault.LINK in last.faults and last.duty == (0,) * 4
-    nak = host.command(C.ARM)
-    assert isinstance(nak, Nak) and nak.reason is NakReason.LATCHED
-    cleared = host.command(C.CLEAR_FAULT)
-    assert isinstance(cleared, Ack) and cleared.state is S.DISARMED
-    assert host.command(C.ARM).state is S.ARMED  # type: ignore[union-attr]
-
-
 def test_pty_baud_pacing_9600() -> None:
     baud, n_frames = 9600, 30
     emu = FirmwareEmulator(NullPlant(4), telemetry_period_s=0.005)  # more than the wire holds
@@ -809,40 +745,6 @@ def run_bounded(body: Callable[[], None], timeout_s: float) -> None:
         pytest.fail(f"driver calls did not finish within {timeout_s} s (deadlock?)")
     if errors:
         raise errors[0]
-
-
-def test_serial_driver_end_to_end(link: PtyFirmware) -> None:
-    from drivers.motor_driver import LinkState
-    from drivers.serial_driver import SerialMotorDriver
-
-    duty = (0.25, -0.5, 0.75, -1.0)
-    counts = tuple(round(d * 32767) for d in duty)
-    drv = SerialMotorDriver(link.device_path, motor_count=4)
-
-    def body() -> None:
-        try:
-            drv.connect()
-            drv.arm()
-            assert link.emulator.state is S.ARMED
-            deadline = time.monotonic() + 3.0
-            while True:  # stream at 100 Hz until a fresh telemetry frame echoes the duty
-                drv.send_duty(duty)
-                time.sleep(0.01)
-                st_ = drv.status()
-                tel = st_.telemetry
-                if st_.link is LinkState.CONNECTED and tel is not None and tel.duty == counts:
-                    break
-                assert time.monotonic() < deadline, st_
-            assert st_.state is S.ARMED and link.emulator.applied_duty_counts == counts
-            # At most the one partial frame the port was opened in the middle of.
-            assert st_.stats.crc_errors <= 1 and st_.stats.rtt_ms_p50 is not None
-            print(f"driver e2e: RTT p50 {st_.stats.rtt_ms_p50:.2f} ms")
-        finally:
-            drv.close()
-        assert state_of(link.emulator) is S.DISARMED
-        assert link.emulator.applied_duty_counts == (0,) * 4
-
-    run_bounded(body, 10.0)
 
 
 def test_serial_driver_reconnects_after_replug(link: PtyFirmware) -> None:

@@ -17,13 +17,33 @@ from planner.params import MotionParams
 from planner.plan import WaypointMode
 from planner.waypoints import Waypoint
 from server.api_control import LEASE_RESPONSES, Lease, LeaseHeader, caller, control_router
-from server.api_models import ParamSetIn, ParamsIn, PathIn, PlanRequest, RunRequest, WaypointIn
+from server.api_errors import BODY_RESPONSES, NOT_FOUND, ErrorOut
+from server.api_models import (
+    ParamSetIn,
+    ParamsIn,
+    PathIn,
+    PlanRequest,
+    RecordId,
+    RunRequest,
+    WaypointIn,
+)
+from server.api_schemas import (
+    EXPORT_CONTENT,
+    ClearedOut,
+    EstopOut,
+    EventOut,
+    ParamSetOut,
+    PathOut,
+    PlanOut,
+    RunOut,
+    RunStarted,
+    SamplesOut,
+    StatusOut,
+)
 from server.export import columns_dict, run_csv, run_mcap
 from server.plan_json import plan_summary
 from server.service import ConsoleService
-from server.service_runs import FieldRejected
-from server.storage import NotFound, StorageError
-from web.service import Busy, NotOwner, Rejected, ServiceError, UnknownLease
+from server.storage import NotFound
 
 router = APIRouter(prefix="/api")
 
@@ -31,35 +51,6 @@ router = APIRouter(prefix="/api")
 def _svc(request: Request) -> ConsoleService:
     svc: ConsoleService = request.app.state.service
     return svc
-
-
-def _field_error(field: str, msg: str, status: int = 422) -> HTTPException:
-    return HTTPException(
-        status,
-        detail=[
-            {
-                "loc": ["body", *field.replace("]", "").replace("[", ".").split(".")],
-                "msg": msg,
-                "type": "value_error",
-            }
-        ],
-    )
-
-
-def service_errors(exc: Exception) -> HTTPException:
-    if isinstance(exc, UnknownLease):
-        return HTTPException(403, detail=str(exc))
-    if isinstance(exc, NotOwner):
-        return HTTPException(409, detail=str(exc))
-    if isinstance(exc, Busy):
-        return HTTPException(409, detail=str(exc))
-    if isinstance(exc, Rejected | InvalidParameter):
-        if isinstance(exc, InvalidParameter | FieldRejected):
-            return _field_error(exc.field, str(exc))
-        return HTTPException(422, detail=str(exc))
-    if isinstance(exc, NotFound):
-        return HTTPException(404, detail=str(exc))
-    return HTTPException(400, detail=str(exc))
 
 
 def _waypoints(items: list[WaypointIn]) -> list[Waypoint]:
@@ -70,7 +61,7 @@ def _params(p: ParamsIn) -> MotionParams:
     try:
         return MotionParams.from_json(p.model_dump())
     except InvalidParameter as exc:
-        raise _field_error(f"params.{exc.field}", str(exc)) from None
+        raise InvalidParameter(f"params.{exc.field}", exc.value, exc.rule) from None
 
 
 def _pose(p: Any) -> dict[str, float] | None:
@@ -112,7 +103,7 @@ def status_dict(svc: ConsoleService) -> dict[str, Any]:
     }
 
 
-@router.get("/status")
+@router.get("/status", response_model=StatusOut)
 def get_status(request: Request) -> dict[str, Any]:
     """Link, controller state, mode, pose, active run and owner."""
     return status_dict(_svc(request))
@@ -127,17 +118,14 @@ PLAN_REFUSALS: dict[int | str, dict[str, Any]] = {
 }  # fmt: skip
 
 
-@router.post("/plan", responses=PLAN_REFUSALS)
+@router.post("/plan", responses={200: {"model": PlanOut}, **BODY_RESPONSES, **PLAN_REFUSALS})
 def post_plan(body: PlanRequest, request: Request) -> Response:
     """Plan waypoints; returns the segment table of ``omniball plan --json`` plus sampled arrays."""
     svc = _svc(request)
     params = _params(body.params) if body.params else None
-    try:
-        plan = svc.plan(
-            _waypoints(body.waypoints), WaypointMode(body.mode), params=params, dt_s=body.dt_ms / 1000.0
-        )
-    except ServiceError as exc:
-        raise service_errors(exc) from None
+    plan = svc.plan(
+        _waypoints(body.waypoints), WaypointMode(body.mode), params=params, dt_s=body.dt_ms / 1000.0
+    )
     out: dict[str, Any] = plan_summary(plan)
     if body.samples:
         out["arrays"] = {
@@ -167,54 +155,66 @@ def _path_out(p: Any) -> dict[str, Any]:
     }
 
 
-@router.get("/paths")
+#: 409 of a stored path that runs still refer to, or of another client holding control.
+PATH_IN_USE: dict[int | str, dict[str, Any]] = {
+    409: {"description": "another client holds control, or the path cannot be deleted", "model": ErrorOut},
+}
+
+
+def _live_path(svc: ConsoleService, path_id: int) -> Any:
+    """The latest version of a path that is not deleted; NotFound (404) otherwise."""
+    path = svc.db.get_path(path_id)
+    if path.deleted:
+        raise NotFound("path", path_id)
+    return path
+
+
+#: The header of a 201: where the new record is.
+CREATED = {"Location": {"description": "the new record's URL", "schema": {"type": "string"}}}
+
+
+@router.get("/paths", response_model=list[PathOut])
 def list_paths(request: Request) -> list[dict[str, Any]]:
     return [_path_out(p) for p in _svc(request).db.list_paths()]
 
 
-@router.post("/paths", status_code=201, responses=LEASE_RESPONSES)
-def create_path(body: PathIn, request: Request, client: Lease) -> dict[str, Any]:
+@router.post(
+    "/paths",
+    status_code=201,
+    response_model=PathOut,
+    responses={201: {"headers": CREATED}, **LEASE_RESPONSES, **BODY_RESPONSES},
+)
+def create_path(body: PathIn, request: Request, response: Response, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
-    try:
-        info = svc.save_path(body.name, _waypoints(body.waypoints), client)
-        return _path_out(svc.db.get_path(info.path_id))
-    except ServiceError as exc:
-        raise service_errors(exc) from None
+    info = svc.save_path(body.name, _waypoints(body.waypoints), client)
+    response.headers["Location"] = f"/api/paths/{info.path_id}"
+    return _path_out(svc.db.get_path(info.path_id))
 
 
-@router.get("/paths/{path_id}")
-def get_path(path_id: int, request: Request) -> dict[str, Any]:
-    try:
-        return _path_out(_svc(request).db.get_path(path_id))
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
+@router.get("/paths/{path_id}", response_model=PathOut, responses=NOT_FOUND)
+def get_path(path_id: RecordId, request: Request) -> dict[str, Any]:
+    """The latest version; 404 once the path is deleted (its runs keep their copy)."""
+    return _path_out(_live_path(_svc(request), path_id))
 
 
-@router.put("/paths/{path_id}", responses=LEASE_RESPONSES)
-def put_path(path_id: int, body: PathIn, request: Request, client: Lease) -> dict[str, Any]:
+@router.put(
+    "/paths/{path_id}", response_model=PathOut, responses={**LEASE_RESPONSES, **NOT_FOUND, **BODY_RESPONSES}
+)
+def put_path(path_id: RecordId, body: PathIn, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
-    try:
-        svc.db.get_path(path_id)
-        info = svc.save_path(body.name, _waypoints(body.waypoints), client, path_id=path_id)
-        return _path_out(svc.db.get_path(info.path_id))
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
-    except ServiceError as exc:
-        raise service_errors(exc) from None
+    _live_path(svc, path_id)
+    info = svc.save_path(body.name, _waypoints(body.waypoints), client, path_id=path_id)
+    return _path_out(svc.db.get_path(info.path_id))
 
 
-@router.delete("/paths/{path_id}", status_code=204, responses=LEASE_RESPONSES)
-def delete_path(path_id: int, request: Request, client: Lease) -> Response:
+@router.delete(
+    "/paths/{path_id}", status_code=204, responses={**LEASE_RESPONSES, **NOT_FOUND, **PATH_IN_USE}
+)
+def delete_path(path_id: RecordId, request: Request, client: Lease) -> Response:
     svc = _svc(request)
-    try:
-        svc._require_owner(client)
-        svc.db.delete_path(path_id)
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
-    except ServiceError as exc:
-        raise service_errors(exc) from None
-    except StorageError as exc:
-        raise HTTPException(409, detail=str(exc)) from None
+    svc._require_owner(client)
+    _live_path(svc, path_id)
+    svc.db.delete_path(path_id)
     return Response(status_code=204)
 
 
@@ -234,37 +234,34 @@ def _ps_out(p: Any) -> dict[str, Any]:
     }
 
 
-@router.get("/params")
+@router.get("/params", response_model=list[ParamSetOut])
 def list_params(request: Request) -> list[dict[str, Any]]:
     return [_ps_out(p) for p in _svc(request).db.list_param_sets()]
 
 
-@router.post("/params", status_code=201, responses=LEASE_RESPONSES)
+@router.post(
+    "/params", status_code=201, response_model=ParamSetOut, responses={**LEASE_RESPONSES, **BODY_RESPONSES}
+)
 def create_params(body: ParamSetIn, request: Request, client: Lease) -> dict[str, Any]:
     """Store a new immutable version (never an overwrite); optionally activate it."""
     svc = _svc(request)
     params = _params(body.params)
-    try:
-        with svc.db.transaction():  # stored and activated, or neither
-            info = svc.save_params(params, body.name, client)
-            if body.activate:
-                svc.activate_params(info.param_set_id, client)
-        return _ps_out(svc.db.get_param_set(info.param_set_id))
-    except ServiceError as exc:
-        raise service_errors(exc) from None
+    info = svc.save_params(params, body.name, client)
+    if body.activate:
+        svc.activate_params(info.param_set_id, client)
+    return _ps_out(svc.db.get_param_set(info.param_set_id))
 
 
-@router.post("/params/{param_set_id}/activate", responses=LEASE_RESPONSES)
-def activate_params(param_set_id: int, request: Request, client: Lease) -> dict[str, Any]:
+@router.post(
+    "/params/{param_set_id}/activate",
+    response_model=ParamSetOut,
+    responses={**LEASE_RESPONSES, **NOT_FOUND},
+)
+def activate_params(param_set_id: RecordId, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
-    try:
-        svc.db.get_param_set(param_set_id)
-        svc.activate_params(param_set_id, client)
-        return _ps_out(svc.db.get_param_set(param_set_id))
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
-    except ServiceError as exc:
-        raise service_errors(exc) from None
+    svc.db.get_param_set(param_set_id)
+    svc.activate_params(param_set_id, client)
+    return _ps_out(svc.db.get_param_set(param_set_id))
 
 
 # -- runs ---------------------------------------------------------------------------------------
@@ -286,31 +283,31 @@ def _run_out(r: Any) -> dict[str, Any]:
     }
 
 
-@router.post("/runs", status_code=201, responses={**LEASE_RESPONSES, **PLAN_REFUSALS})
-def create_run(body: RunRequest, request: Request, client: Lease) -> dict[str, Any]:
+@router.post(
+    "/runs",
+    status_code=201,
+    response_model=RunStarted,
+    responses={201: {"headers": CREATED}, **LEASE_RESPONSES, **NOT_FOUND, **BODY_RESPONSES, **PLAN_REFUSALS},
+)
+def create_run(body: RunRequest, request: Request, response: Response, client: Lease) -> dict[str, Any]:
     """Start a run from ``waypoints`` or a stored ``path_id``, open loop (the paper's way) or
-    ``closed_loop`` on the measured pose; 409 while another is running."""
-    if (body.waypoints is None) == (body.path_id is None):
-        raise _field_error("waypoints", "give exactly one of waypoints or path_id")
+    ``closed_loop`` on the measured pose; 409 while another is running, 404 for an unknown
+    or deleted ``path_id``."""
     svc = _svc(request)
-    try:
-        rid = svc.start_run(
-            _waypoints(body.waypoints) if body.waypoints else [],
-            WaypointMode(body.mode),
-            client,
-            path_id=body.path_id,
-            closed_loop=body.closed_loop,
-        )
-    except Rejected as exc:
-        if body.path_id is not None and "no such path" in str(exc):
-            raise HTTPException(404, detail=str(exc)) from None
-        raise service_errors(exc) from None
-    except ServiceError as exc:
-        raise service_errors(exc) from None
+    if body.path_id is not None:
+        _live_path(svc, body.path_id)
+    rid = svc.start_run(
+        _waypoints(body.waypoints) if body.waypoints else [],
+        WaypointMode(body.mode),
+        client,
+        path_id=body.path_id,
+        closed_loop=body.closed_loop,
+    )
+    response.headers["Location"] = f"/api/runs/{rid}"
     return {"id": rid, "status": "running"}
 
 
-@router.get("/runs")
+@router.get("/runs", response_model=list[RunOut])
 def list_runs(
     request: Request,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
@@ -319,52 +316,47 @@ def list_runs(
     return [_run_out(r) for r in _svc(request).db.list_runs(limit=limit, kind=kind)]
 
 
-@router.get("/runs/{run_id}")
-def get_run(run_id: int, request: Request) -> dict[str, Any]:
-    try:
-        return _run_out(_svc(request).db.get_run(run_id))
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
+@router.get("/runs/{run_id}", response_model=RunOut, responses=NOT_FOUND)
+def get_run(run_id: RecordId, request: Request) -> dict[str, Any]:
+    return _run_out(_svc(request).db.get_run(run_id))
 
 
-@router.get("/runs/{run_id}/samples")
-def get_samples(run_id: int, request: Request) -> Response:
+@router.get("/runs/{run_id}/samples", responses={200: {"model": SamplesOut}, **NOT_FOUND})
+def get_samples(run_id: RecordId, request: Request) -> Response:
     """Stored samples, column-major; NaN (no measurement) is null."""
-    try:
-        table = _svc(request).db.load_samples(run_id)
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
+    table = _svc(request).db.load_samples(run_id)
     return Response(orjson.dumps(columns_dict(table)), media_type="application/json")
 
 
-@router.post("/runs/{run_id}/abort", responses=LEASE_RESPONSES)
-def abort_run(run_id: int, request: Request, client: Lease) -> dict[str, Any]:
+#: 409 of an abort: the run has ended, or another client holds control.
+NOT_IN_PROGRESS: dict[int | str, dict[str, Any]] = {
+    409: {"description": "the run is not in progress, or another client holds control", "model": ErrorOut},
+}
+
+
+@router.post("/runs/{run_id}/abort", responses={**NOT_FOUND, **LEASE_RESPONSES, **NOT_IN_PROGRESS})
+def abort_run(run_id: RecordId, request: Request, client: Lease) -> RunStarted:
     svc = _svc(request)
-    try:
-        svc.db.get_run(run_id)
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
+    svc.db.get_run(run_id)
     active = svc.host.snapshot().run_id
     if active != run_id:
         raise HTTPException(409, detail=f"run {run_id} is not in progress")
-    try:
-        svc.abort_run(client)
-    except ServiceError as exc:
-        raise service_errors(exc) from None
-    return {"id": run_id, "status": "aborting"}
+    svc.abort_run(client)
+    return RunStarted(id=run_id, status="aborting")
 
 
-@router.get("/runs/{run_id}/export", response_model=None)
+@router.get(
+    "/runs/{run_id}/export",
+    response_class=Response,
+    responses={**EXPORT_CONTENT, **NOT_FOUND},
+)
 def export_run(
-    run_id: int, request: Request, format: Annotated[str, Query(pattern="^(csv|mcap)$")] = "csv"
+    run_id: RecordId, request: Request, format: Annotated[str, Query(pattern="^(csv|mcap)$")] = "csv"
 ) -> Response:
     """CSV, or MCAP with JSON-schema channels and run metadata (opens in Foxglove)."""
     db = _svc(request).db
-    try:
-        run = db.get_run(run_id)
-        table = db.load_samples(run_id)
-    except NotFound as exc:
-        raise HTTPException(404, detail=str(exc)) from None
+    run = db.get_run(run_id)
+    table = db.load_samples(run_id)
     name = f"omniball-run-{run_id}.{format}"
     headers = {"Content-Disposition": f'attachment; filename="{name}"'}
     if format == "csv":
@@ -376,7 +368,7 @@ def export_run(
 
 
 @router.post("/estop")
-async def estop(request: Request, lease: LeaseHeader = None) -> dict[str, Any]:
+async def estop(request: Request, lease: LeaseHeader = None) -> EstopOut:
     """Zero duty and latched ESTOP to the controller; allowed for every client, with or
     without a lease (header ``X-Control-Lease`` only names who pressed it in the log).
     ``answered_ms``: the time this handler took, under the 100 ms the e-stop promises whatever
@@ -384,19 +376,16 @@ async def estop(request: Request, lease: LeaseHeader = None) -> dict[str, Any]:
     queued behind the thread pool's other requests; it blocks the loop 50 ms at most."""
     t0 = time.monotonic()
     _svc(request).estop(caller(request, lease))
-    return {"estopped": True, "answered_ms": (time.monotonic() - t0) * 1e3}
+    return EstopOut(estopped=True, answered_ms=(time.monotonic() - t0) * 1e3)
 
 
 @router.post("/estop/clear", responses=LEASE_RESPONSES)
-def estop_clear(request: Request, client: Lease) -> dict[str, Any]:
-    try:
-        _svc(request).clear_estop(client)
-    except ServiceError as exc:
-        raise service_errors(exc) from None
-    return {"estopped": False}
+def estop_clear(request: Request, client: Lease) -> ClearedOut:
+    _svc(request).clear_estop(client)
+    return ClearedOut(estopped=False)
 
 
-@router.get("/events")
+@router.get("/events", response_model=list[EventOut])
 def list_events(request: Request, limit: Annotated[int, Query(ge=1, le=10000)] = 200) -> list[dict[str, Any]]:
     return [
         {"id": e.id, "t": e.t, "kind": e.kind.value, "run_id": e.run_id, "detail": e.detail}

@@ -12,9 +12,12 @@ from __future__ import annotations
 import re
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Header, HTTPException, Request, Response
+from fastapi import APIRouter, Depends, Header, HTTPException, Request, Response, Security
+from fastapi.security import APIKeyHeader
 
+from server.api_errors import BODY_RESPONSES, ErrorOut
 from server.api_models import TakeControl
+from server.api_schemas import LeaseOut
 from server.service import ConsoleService
 from web.service import ClientInfo, ClientKind, NotOwner, OwnerInfo
 
@@ -25,13 +28,23 @@ NO_LEASE = (
 )
 #: OpenAPI documentation of the lease refusals, for ``responses=`` on each route.
 LEASE_RESPONSES: dict[int | str, dict[str, Any]] = {
-    403: {"description": f"missing or unknown {LEASE_HEADER} (the detail says how to get one)"},
+    403: {"description": f"missing or unknown {LEASE_HEADER} (the detail says how to get one)",
+          "model": ErrorOut},
     409: {"description": "another client holds control: 'control is held by X since T' or "
-          "'control was taken by X at T' (or the robot is busy)"},
+          "'control was taken by X at T' (or the robot is busy)", "model": ErrorOut},
 }
 _UNSAFE = re.compile(r"[^A-Za-z0-9 ._/()+;:,@-]")
 
-LeaseHeader = Annotated[str | None, Header(alias=LEASE_HEADER, max_length=128)]
+#: The lease of a route open to everyone (e-stop, taking control): optional, any text (an
+#: unknown one names no session).
+LeaseHeader = Annotated[str | None, Header(alias=LEASE_HEADER)]
+#: The lease of a state-changing route, as an OpenAPI security scheme (Authorize in /docs).
+_LEASE_SCHEME = APIKeyHeader(
+    name=LEASE_HEADER,
+    scheme_name="ControlLease",
+    description="the session secret from POST /api/control",
+    auto_error=False,
+)
 #: Included by ``server.api.router`` (prefix ``/api``).
 control_router = APIRouter()
 
@@ -48,7 +61,7 @@ def api_client_info(request: Request, name: str | None = None) -> ClientInfo:
     return ClientInfo(name or agent or "without a name", ClientKind.API, address)
 
 
-def require_lease(request: Request, lease: LeaseHeader = None) -> str:
+def require_lease(request: Request, lease: Annotated[str | None, Security(_LEASE_SCHEME)] = None) -> str:
     """The caller's session secret; 403 when the header is missing or names no session."""
     if not lease or not _svc(request).has_session(lease):
         raise HTTPException(403, detail=NO_LEASE)
@@ -82,10 +95,12 @@ def owner_json(owner: OwnerInfo | None) -> dict[str, Any] | None:
 
 @control_router.post(
     "/control",
+    response_model=LeaseOut,
     responses={
-        403: {"description": f"{LEASE_HEADER} names no open session"},
+        **BODY_RESPONSES,
+        403: {"description": f"{LEASE_HEADER} names no open session", "model": ErrorOut},
         409: {"description": "another client holds control and takeover is not true "
-              "('control is held by X since T')"},
+              "('control is held by X since T')", "model": ErrorOut},
     },
 )
 def take_control(body: TakeControl, request: Request, lease: LeaseHeader = None) -> dict[str, Any]:

@@ -1,19 +1,61 @@
-"""Request bodies of the HTTP API. Every float is finite and bounded; errors are 422 with
-the field's location, FastAPI's standard shape."""
+"""Request bodies and path ids of the HTTP API. Strict at the edge: a number is a JSON number
+(``"1"`` and ``true`` are refused), a boolean a JSON boolean, every float finite and bounded,
+every id in [1, 2^63), a name valid Unicode (no lone surrogate), a heading stored in
+(-180°, 180°]. Errors are 422 with the field's location, FastAPI's standard shape."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi import Path
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+
+from web.editing import normalize_heading_deg
+
+#: Largest id + 1: SQLite's INTEGER is a signed 64-bit number.
+ID_LIMIT = 2**63
+
+
+def _valid_unicode(text: str) -> str:
+    # A lone surrogate ("\ud800" in JSON) is no character: it cannot be stored or printed.
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise ValueError(f"character {exc.start} is a lone surrogate, not a character") from None
+    return text
+
+
+def _json_integer(value: object) -> object:
+    # A JSON integer may be written 32.0 (JSON Schema counts it an integer); "32" and true are not.
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+#: Makes an ``int`` field take an integer as JSON Schema has it: 3 or 3.0, never "3", true or
+#: 3.5. It goes after the Field of the bounds, so they stay in the OpenAPI document.
+JSON_INT = BeforeValidator(_json_integer)
 
 Coord = Annotated[float, Field(allow_inf_nan=False, ge=-1.0e4, le=1.0e4)]
-Heading = Annotated[float, Field(allow_inf_nan=False, ge=-1.0e6, le=1.0e6)]
-Positive = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=1.0e4)]
+#: Any finite heading within ±10^6 degrees, kept as the same direction in (-180°, 180°].
+Heading = Annotated[
+    float, Field(allow_inf_nan=False, ge=-1.0e6, le=1.0e6), AfterValidator(normalize_heading_deg)
+]
+#: A limit: at least 1e-6 (in degrees, a smaller one would underflow to 0 in radians).
+Positive = Annotated[float, Field(allow_inf_nan=False, ge=1.0e-6, le=1.0e4)]
+#: A record's name: at least one character that is not white space in Python's or the regex
+#: engine's sense (the service refuses a blank name).
+Name = Annotated[
+    str, Field(min_length=1, max_length=200, pattern=r"[^\s\x1c-\x1f\x85]"), AfterValidator(_valid_unicode)
+]
+#: A stored record's id in a body.
+IdField = Annotated[int, Field(ge=1, lt=ID_LIMIT), JSON_INT]
+#: A stored record's id in the path: 422 naming it when not in [1, 2^63).
+RecordId = Annotated[int, Path(ge=1, lt=ID_LIMIT, description="a stored record's id, in [1, 2^63)")]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class WaypointIn(_Strict):
@@ -50,20 +92,47 @@ class PlanRequest(_Strict):
     samples: bool = True
 
 
+_SOURCES = ("waypoints", "path_id")
+
+
+def _one_source(schema: dict[str, Any]) -> None:
+    # The document says what the validator does: exactly one of the two, and not null.
+    props = schema["properties"]
+    for key in _SOURCES:
+        title = props[key].get("title")
+        props[key] = next(s for s in props[key]["anyOf"] if s.get("type") != "null") | {"title": title}
+    schema["oneOf"] = [{"required": [key]} for key in _SOURCES]
+
+
 class RunRequest(_Strict):
+    """Exactly one of ``waypoints`` (the path itself) or ``path_id`` (a stored path)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=_one_source)
+
     waypoints: Waypoints | None = None
-    path_id: Annotated[int, Field(ge=1)] | None = None
+    path_id: IdField | None = None
     mode: Literal["stop", "blend"] = "stop"
     closed_loop: bool = False
 
+    @model_validator(mode="before")
+    @classmethod
+    def _exactly_one_source(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            given = [key for key in _SOURCES if key in data]
+            if len(given) != 1:
+                raise ValueError("give exactly one of waypoints or path_id")
+            if data[given[0]] is None:
+                raise ValueError(f"{given[0]} must not be null")
+        return data
+
 
 class PathIn(_Strict):
-    name: Annotated[str, Field(min_length=1, max_length=200)]
+    name: Name
     waypoints: Waypoints
 
 
 class ParamSetIn(_Strict):
-    name: Annotated[str, Field(min_length=1, max_length=200)]
+    name: Name
     params: ParamsIn
     activate: bool = False
 
@@ -76,3 +145,29 @@ class TakeControl(_Strict):
     name: (
         Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9 ._/()+:,@-]+$")] | None
     ) = None
+
+
+Count = Annotated[int, Field(ge=1, le=100), JSON_INT]
+#: ``server.experiments.EXPERIMENTS`` and ``planner.geometry.PRESETS`` (tests/test_api_strict.py
+#: checks they agree).
+Experiment = Literal["rotate90", "line3m", "lpath"]
+GeometryPreset = Literal["diamond-4", "triangle-3", "x-4"]
+
+
+class CalibrationIn(_Strict):
+    """Every key optional (the defaults of ``omniball calibrate``): ``executor`` (``virtual``:
+    the simulator's clock, the default with ``--robot sim``; ``live``: the console's robot),
+    the experiments to validate with, repeats per experiment and per probe, the iteration
+    limit, the residual thresholds (cm, degrees), the seed, the drive geometry preset and a
+    name for the new parameter set."""
+
+    executor: Literal["virtual", "live"] | None = None
+    experiments: Annotated[list[Experiment], Field(min_length=1, max_length=10)] | None = None
+    repeat: Count | None = None
+    probe_repeat: Count | None = None
+    max_iterations: Annotated[int, Field(ge=1, le=50), JSON_INT] | None = None
+    threshold_cm: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=1000.0)] | None = None
+    threshold_deg: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=180.0)] | None = None
+    seed: Annotated[int, Field(ge=0, lt=2**31), JSON_INT] | None = None
+    geometry: GeometryPreset | None = None
+    name: Name | None = None

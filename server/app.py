@@ -7,21 +7,22 @@ stops it in reverse; viser runs its own server thread beside uvicorn.
 from __future__ import annotations
 
 import contextlib
-import math
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 from fastapi import FastAPI, Query, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse
 
 from server.api import router
+from server.api_docs import install_docs
+from server.api_errors import install_error_handlers
 from server.calibration_api import calibration_router
 from server.security import ACCESS_RESPONSES, AccessPolicy, install, load_or_create_token
 from server.service import ConsoleService
 from server.settings import Settings
-from server.storage import open_database
+from server.startup_errors import port_in_use, startup_error
+from server.storage import Database, open_database
 from server.viser_guard import check_pinned_viser, guarded_start
 from server.ws import ws_router
 
@@ -38,10 +39,11 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        db = open_database(settings.db)
+        db: Database | None = None
         page = None
         service = None
         try:
+            db = open_database(settings.db)
             if settings.viser:
                 check_pinned_viser()  # before anything starts: the page must be guardable
             host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
@@ -55,6 +57,8 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 # The page's port answers only through the access policy (server/viser_guard.py).
                 guarded_start(page.start, policy.decide)
                 app.state.page = page
+                if settings.viser_port and page.port != settings.viser_port:  # viser moved up
+                    raise port_in_use("viser_port", settings.host, settings.viser_port)
                 policy.set_page_port(page.port)
             if announce:
                 viser_url = f"http://{host}:{page.port}/" if page else "(viser disabled)"
@@ -67,31 +71,24 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 for line in service.host.scheduling:
                     print(line, flush=True)
         except Exception as exc:
-            eprint(f"error: cannot start the console: {exc}")
             _shutdown(page, service, db)
-            raise
+            # `omniball serve` prints it (one line, exit 2) once uvicorn has returned.
+            app.state.startup_error = error = startup_error(exc, settings)
+            if error is exc:
+                raise
+            raise error from exc
         try:
             yield
         finally:
             _shutdown(page, service, db)
 
-    app = FastAPI(title="omniball console API", version="0.1.0", lifespan=lifespan)
+    # docs_url/redoc_url None: server.api_docs serves both pages from local assets.
+    app = FastAPI(
+        title="omniball console API", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None
+    )
     install(app, policy)
-
-    @app.exception_handler(RequestValidationError)
-    async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        # The default handler echoes the input, which may hold NaN (not JSON): name the field,
-        # the rule and a printable value instead.
-        detail = [
-            {
-                "loc": list(e.get("loc", ())),
-                "msg": e.get("msg", ""),
-                "type": e.get("type", ""),
-                "input": _printable(e.get("input")),
-            }
-            for e in exc.errors()
-        ]
-        return JSONResponse({"detail": detail}, status_code=422)
+    install_error_handlers(app)
+    install_docs(app)
 
     app.include_router(router, responses=ACCESS_RESPONSES)
     app.include_router(ws_router)
@@ -125,17 +122,6 @@ def _shutdown(page: object, service: ConsoleService | None, db: object) -> None:
             step()
         except Exception as exc:
             eprint(f"warning: during shutdown: {exc}")
-
-
-def _printable(value: object) -> object:
-    if isinstance(value, float) and not math.isfinite(value):
-        return repr(value)
-    if isinstance(value, str | int | bool) or value is None:
-        return value if not isinstance(value, str) else value[:200]
-    if isinstance(value, float):
-        return value
-    text = repr(value)
-    return text if len(text) <= 200 else text[:200] + "…"
 
 
 def eprint(msg: str) -> None:

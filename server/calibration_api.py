@@ -8,13 +8,14 @@ time (``server.calibration_jobs``); sessions and runs are stored in the console'
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Body, HTTPException, Request
+from fastapi import APIRouter, Body, HTTPException, Path, Request
 
 from planner.errors import InvalidParameter
-from server.api import service_errors
 from server.api_control import LEASE_RESPONSES, Lease
+from server.api_errors import BODY_RESPONSES, ErrorOut
+from server.api_models import CalibrationIn, RecordId
 from server.calibration_jobs import CalibrationJob, CalibrationJobs, CalibrationRefused
 from server.service import ConsoleService
 from web.service import ServiceError
@@ -27,12 +28,19 @@ def _jobs(request: Request) -> CalibrationJobs:
     return svc.calibrations
 
 
+#: A calibration job's id (jobs are numbered from 1 in each server process).
+JobId = RecordId
+NO_JOB: dict[int | str, dict[str, Any]] = {404: {"description": "no such calibration job", "model": ErrorOut}}
+#: 409: a job cannot start or be decided now (the detail says why), or another client holds control.
+REFUSED: dict[int | str, dict[str, Any]] = {
+    409: {"description": "another client holds control; a calibration or a run is in progress; "
+          "live without a measured pose; or the job cannot be decided", "model": ErrorOut},
+}  # fmt: skip
+
+
 def _owner(request: Request, client: str) -> ConsoleService:
     svc: ConsoleService = request.app.state.service
-    try:
-        svc._require_owner(client)
-    except ServiceError as exc:
-        raise service_errors(exc) from None
+    svc._require_owner(client)  # NotOwner: 409 (server.api_errors)
     return svc
 
 
@@ -43,42 +51,43 @@ def _get(request: Request, job_id: int) -> CalibrationJob:
     return job
 
 
-@calibration_router.post("", status_code=202, responses=LEASE_RESPONSES)
+@calibration_router.post("", status_code=202, responses={**LEASE_RESPONSES, **BODY_RESPONSES, **REFUSED})
 def start_calibration(
-    request: Request,
-    client: Lease,
-    body: Annotated[dict[str, Any], Body()] = {},  # noqa: B006 - FastAPI copies it
+    request: Request, client: Lease, body: Annotated[CalibrationIn | None, Body()] = None
 ) -> dict[str, Any]:
-    """Start the loop. Body keys (all optional): ``executor`` (``virtual`` | ``live``),
-    ``experiments``, ``repeat``, ``probe_repeat``, ``max_iterations``, ``threshold_cm``,
-    ``threshold_deg``, ``seed``, ``geometry``, ``name``."""
+    """Start the loop (202: it runs on; poll ``GET /api/calibrations/{id}``). Every key of the
+    body is optional; no body: the defaults."""
     svc = _owner(request, client)
+    given = body.model_dump(exclude_none=True) if body is not None else {}
     try:
-        job = svc.calibrations.start(svc.settings, svc.db, svc.host, body, svc.live_executor_factory(client))
+        job = svc.calibrations.start(svc.settings, svc.db, svc.host, given, svc.live_executor_factory(client))
         return job.to_json()
     except CalibrationRefused as exc:
         raise HTTPException(exc.status, detail=exc.detail) from None
 
 
-@calibration_router.get("/{job_id}")
-def get_calibration(job_id: int, request: Request) -> dict[str, Any]:
+@calibration_router.get("/{job_id}", responses=NO_JOB)
+def get_calibration(job_id: JobId, request: Request) -> dict[str, Any]:
     """Progress (iteration, stage, runs done, residual, limits) and, when done, the diff."""
     return _get(request, job_id).to_json()
 
 
-@calibration_router.post("/{job_id}/cancel", responses=LEASE_RESPONSES)
-def cancel_calibration(job_id: int, request: Request, client: Lease) -> dict[str, Any]:
+@calibration_router.post("/{job_id}/cancel", responses={**LEASE_RESPONSES, **NO_JOB})
+def cancel_calibration(job_id: JobId, request: Request, client: Lease) -> dict[str, Any]:
     _owner(request, client)
     job = _get(request, job_id)
     job.cancel.set()
     return job.to_json()
 
 
-@calibration_router.post("/{job_id}/{decision}", responses=LEASE_RESPONSES)
-def decide_calibration(job_id: int, decision: str, request: Request, client: Lease) -> dict[str, Any]:
+@calibration_router.post("/{job_id}/{decision}", responses={**LEASE_RESPONSES, **NO_JOB, **REFUSED})
+def decide_calibration(
+    job_id: JobId,
+    decision: Annotated[Literal["accept", "reject"], Path(description="accept or reject")],
+    request: Request,
+    client: Lease,
+) -> dict[str, Any]:
     """``accept`` activates the new parameter set; ``reject`` leaves it inactive."""
-    if decision not in ("accept", "reject"):
-        raise HTTPException(404, detail=f"unknown action {decision!r}: accept or reject")
     svc = _owner(request, client)
     job = _get(request, job_id)
     try:

@@ -21,6 +21,18 @@ MAX_UNDO = 200
 MAX_EDIT_WAYPOINTS = 200
 
 
+def normalize_heading_deg(heading_deg: float) -> float:
+    """``heading_deg`` (finite) as the same direction in (-180°, 180°]; exact (``math.fmod``).
+    Every heading an operator or an API client enters is stored and shown this way; the plan
+    is the same, as the planner takes the shorter turn between waypoints."""
+    h = math.fmod(heading_deg, 360.0)
+    if h > 180.0:
+        h -= 360.0
+    elif h <= -180.0:
+        h += 360.0
+    return h + 0.0  # -0.0 → 0.0
+
+
 class EditRefused(Exception):
     """An edit was refused; ``str(exc)`` names the field, the value and the rule."""
 
@@ -79,7 +91,7 @@ def validate_waypoint(
             )
     if abs(heading_deg) > 36_000.0:
         raise EditRefused(f"{where}.heading_deg = {heading_deg:g}: must be within ±36000°")
-    return Waypoint(float(x_m), float(y_m), math.radians(float(heading_deg)))
+    return Waypoint(float(x_m), float(y_m), math.radians(normalize_heading_deg(float(heading_deg))))
 
 
 def nearest_waypoint(

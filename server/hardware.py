@@ -21,6 +21,7 @@ from pathlib import Path
 from drivers.motor_driver import MotorDriver
 from drivers.pose_source import PoseSample, PoseSource
 from drivers.serial_driver import SerialMotorDriver
+from drivers.sim.avr_link import AvrFirmware
 from drivers.sim.camera import SimulatedCamera, TruePoseSource
 from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
@@ -72,6 +73,7 @@ class Hardware:
     firmware: PtyFirmware | None = None
     robot: SimulatedRobot | None = None
     sim: SimProcess | None = None
+    avr: AvrFirmware | None = None
     extras: list[object] = field(default_factory=list)
 
     def close(self) -> None:
@@ -83,6 +85,8 @@ class Hardware:
                 self.firmware.stop()
             if self.sim is not None:
                 self.sim.stop()
+            if self.avr is not None:
+                self.avr.stop()
 
 
 def load_truth(settings: Settings) -> TruthParams:
@@ -124,14 +128,21 @@ def _build_sim(settings: Settings, geometry: DriveGeometry) -> Hardware:
     fresh pty, which tests unplug and replug)."""
     truth = load_truth(settings)
     sim: SimProcess | None = None
+    avr: AvrFirmware | None = None
     firmware: PtyFirmware | None = None
     robot: SimulatedRobot | None = None
     true_pose: TruePoseSource
     if settings.control == "process":
         sim = SimProcess.start_in_private_dir(
-            truth, motor_count=geometry.motor_count, baudrate=settings.baud, seed=settings.seed
+            truth, motor_count=geometry.motor_count, baudrate=settings.baud, seed=settings.seed,
+            mcu=settings.mcu,
         )
         device, true_pose = sim.device_path, sim.pose
+    elif settings.mcu == "avr":
+        robot = SimulatedRobot(truth, motor_count=geometry.motor_count)
+        avr = AvrFirmware(robot, baudrate=settings.baud)
+        avr.start()
+        device, true_pose = avr.device_path, robot
     else:
         robot = SimulatedRobot(truth, motor_count=geometry.motor_count)
         emulator = FirmwareEmulator(robot, seed=settings.seed)
@@ -149,8 +160,10 @@ def _build_sim(settings: Settings, geometry: DriveGeometry) -> Hardware:
             sim.stop()
         if firmware is not None:
             firmware.stop()
+        if avr is not None:
+            avr.stop()
         raise
-    return Hardware(driver, pose, device, firmware=firmware, robot=robot, sim=sim)
+    return Hardware(driver, pose, device, firmware=firmware, robot=robot, sim=sim, avr=avr)
 
 
 def build_hardware(settings: Settings, geometry: DriveGeometry) -> Hardware:

@@ -27,6 +27,9 @@ class Settings:
     """All console settings. Ports are TCP ports; ``loop_hz`` is the control-loop rate."""
 
     robot: RobotKind = RobotKind.SIM
+    #: The controller behind the simulated robot's pty: "python" (the emulator) or "avr" (the
+    #: reference C firmware on a simulated ATmega2560, firmware/; baud 115200 or 1000000).
+    mcu: str = "python"
     device: str = "/dev/ttyUSB0"
     baud: int = 115200
     preset: str = "atom"
@@ -95,6 +98,12 @@ class Settings:
         mps = s.max_plan_samples
         if isinstance(mps, bool) or not isinstance(mps, int) or not 1000 <= mps <= 20_000_000:
             raise SettingsError(f"max_plan_samples = {mps!r}: must be an integer within [1000, 20000000]")
+        if s.mcu not in ("python", "avr"):
+            raise SettingsError(f"mcu = {s.mcu!r}: must be 'python' or 'avr'")
+        if s.mcu == "avr" and s.robot is not RobotKind.SIM:
+            raise SettingsError(f"mcu = 'avr': the simulated MCU needs robot = 'sim', not {s.robot.value!r}")
+        if s.mcu == "avr" and s.baud not in (115200, 1000000):
+            raise SettingsError(f"baud = {s.baud}: the AVR firmware is built for 115200 or 1000000")
         if s.control not in ("process", "thread"):
             raise SettingsError(f"control = {s.control!r}: must be 'process' or 'thread'")
         if s.pose not in ("auto", "camera", "none"):

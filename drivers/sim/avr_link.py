@@ -290,3 +290,34 @@ def duty_on_pins(counts: Sequence[int]) -> tuple[int, ...]:
         v = (steps * DUTY_FULL_SCALE + PWM_STEPS // 2) // PWM_STEPS
         out.append(-v if c < 0 else v)
     return tuple(out)
+
+
+def serve(plant: Plant, *, baudrate: int = 115200, link_path: str | None = None) -> int:
+    """`omniball sim-firmware --mcu avr`: print the pty (or the ``link_path`` symlink to it)
+    and serve the firmware with ``plant`` until Ctrl-C or SIGTERM; returns 0."""
+    avr = AvrFirmware(plant, baudrate=baudrate)
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        avr.start()
+        path = avr.device_path
+        if link_path is not None:
+            tmp = f"{link_path}.tmp{os.getpid()}"
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            os.symlink(avr.device_path, tmp)
+            os.replace(tmp, link_path)
+            path = link_path
+        print(path, flush=True)
+        while not stop.is_set() and avr.running:
+            stop.wait(0.25)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if link_path is not None:
+            with contextlib.suppress(OSError):
+                if os.readlink(link_path) == avr.device_path:
+                    os.unlink(link_path)
+        avr.stop()
+    return 0

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.realtime import raise_priority
+from drivers.sim.avr_link import AvrFirmware, AvrFirmwareError
 from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
 from drivers.sim.socket_link import SocketFirmware
@@ -123,6 +124,9 @@ class SimConfig:
     socket_path: str
     pose_path: str
     seed: int = 0
+    #: "python": the firmware emulator on the socket; "avr": the C firmware on simavr behind
+    #: its own pty (drivers.sim.avr_link), whose path the ready line carries.
+    mcu: str = "python"
 
     def to_json(self) -> str:
         return json.dumps(
@@ -133,6 +137,7 @@ class SimConfig:
                 "socket_path": self.socket_path,
                 "pose_path": self.pose_path,
                 "seed": self.seed,
+                "mcu": self.mcu,
             }
         )
 
@@ -146,6 +151,7 @@ class SimConfig:
             str(d["socket_path"]),
             str(d["pose_path"]),
             int(d["seed"]),
+            str(d.get("mcu", "python")),
         )
 
 
@@ -214,13 +220,13 @@ class SimProcess:
 
     @classmethod
     def start_in_private_dir(
-        cls, truth: TruthParams, *, motor_count: int, baudrate: int, seed: int = 0
+        cls, truth: TruthParams, *, motor_count: int, baudrate: int, seed: int = 0, mcu: str = "python"
     ) -> SimProcess:
         """Start a simulator whose socket and pose file are in a new 0700 temporary directory
         (removed again by :meth:`stop`), so no other user can open the controller's port."""
         own_dir = Path(tempfile.mkdtemp(prefix="omniball-sim-"))
         config = SimConfig(
-            truth, motor_count, baudrate, str(own_dir / "controller.sock"), str(own_dir / "pose"), seed
+            truth, motor_count, baudrate, str(own_dir / "controller.sock"), str(own_dir / "pose"), seed, mcu
         )
         try:
             return cls(config, own_dir=own_dir)
@@ -232,25 +238,30 @@ class SimProcess:
 def _serve(config: SimConfig) -> int:
     """Child side: run the emulator and plant on the socket until stdin closes."""
     sched = raise_priority()  # before the I/O thread starts, so that it inherits the policy
+    link: SocketFirmware | AvrFirmware
     try:
         robot = SimulatedRobot(config.truth, motor_count=config.motor_count)
-        emulator = FirmwareEmulator(robot, seed=config.seed)
         pose = SharedPose(config.pose_path)
         pose.write(time.monotonic(), robot.true_pose())
 
         def publish(now_s: float) -> None:
             pose.write(now_s, robot.true_pose())
 
-        link = SocketFirmware(
-            emulator, socket_path=config.socket_path, baudrate=config.baudrate, on_step=publish
-        )
+        if config.mcu == "avr":  # the C firmware on simavr: the plant follows its pins
+            link = AvrFirmware(robot, baudrate=config.baudrate, on_step=publish)
+        else:
+            emulator = FirmwareEmulator(robot, seed=config.seed)
+            link = SocketFirmware(
+                emulator, socket_path=config.socket_path, baudrate=config.baudrate, on_step=publish
+            )
         link.start()
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, AvrFirmwareError) as exc:
         print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
         return 1
     # The scheduling line goes up with the ready line: only `serve` prints it (a CLI command's
     # stdout is its result and its stderr one line on error).
-    scheduling = f"omniball simulated controller (emulator + plant, pid {os.getpid()}, own process): {sched}"
+    what = "AVR firmware on simavr + plant" if config.mcu == "avr" else "emulator + plant"
+    scheduling = f"omniball simulated controller ({what}, pid {os.getpid()}, own process): {sched}"
     print(json.dumps({"device": link.device_path, "pid": os.getpid(), "scheduling": scheduling}), flush=True)
     try:
         while link.running:

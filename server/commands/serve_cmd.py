@@ -16,6 +16,9 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument(
         "--robot", choices=["sim", "serial"], help="sim (default): simulated robot on a pty; serial: hardware"
     )
+    p.add_argument(
+        "--mcu", choices=["python", "avr"], help="with --robot sim: python emulator (default) or AVR firmware"
+    )
     p.add_argument("--device", help="serial device or pyserial URL for --robot serial (e.g. /dev/ttyUSB0)")
     p.add_argument("--baud", type=int, help="serial baud rate (default 115200)")
     p.add_argument("--preset", help="simulated robot truth preset: atom (default) or ideal")
@@ -71,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         k: getattr(args, k)
         for k in (
             "robot",
+            "mcu",
             "device",
             "baud",
             "preset",

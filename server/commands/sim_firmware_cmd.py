@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from drivers.sim import pty_link
+from drivers.sim import avr_link, pty_link
+from drivers.sim.avr_link import AVR_BAUDS, AVR_MOTORS
 from drivers.sim.plant import SimulatedRobot
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
 from server.errors import UsageError
@@ -27,6 +28,12 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     )
     p.add_argument("--baud", type=int, default=115200, help="paced baud rate, 8N1 (300..20000000)")
     p.add_argument("--link", default=None, metavar="PATH", help="stable symlink to the pty")
+    p.add_argument(
+        "--mcu",
+        choices=["python", "avr"],
+        default="python",
+        help="python: the emulator (default); avr: the C firmware (firmware/) on a simulated ATmega2560",
+    )
     p.set_defaults(handler=run)
 
 
@@ -40,5 +47,14 @@ def run(args: argparse.Namespace) -> int:
     argv = ["--motors", str(truth.motor_count), "--baud", str(args.baud), "--seed", str(truth.seed)]
     if args.link is not None:
         argv += ["--link", args.link]
+    if args.mcu == "avr":
+        if args.baud not in AVR_BAUDS:
+            raise UsageError(f"--baud = {args.baud!r}: the AVR firmware is built for {AVR_BAUDS}")
+        if truth.motor_count != AVR_MOTORS:
+            raise UsageError(f"--mcu avr drives {AVR_MOTORS} motors; the true robot has {truth.motor_count}")
+        try:
+            return avr_link.serve(SimulatedRobot(truth, AVR_MOTORS), baudrate=args.baud, link_path=args.link)
+        except avr_link.AvrFirmwareError as e:
+            raise UsageError(f"--mcu avr: {e}") from None
     # pty_link.main prints the device path, serves until Ctrl-C and returns 0.
     return pty_link.main(argv, plant_factory=lambda n: SimulatedRobot(truth, n))

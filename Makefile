@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint typecheck pytest bench clean
+.PHONY: run test lint typecheck pytest bench fuzz clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (Python 3.11+ is required; set PYTHON=...)" >&2; exit 2; }
@@ -27,6 +27,10 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
 	$(BIN)/python bench/plan_bench.py
+
+# The API against its OpenAPI document, longer than the suite's run (tests/test_contract.py).
+fuzz: $(STAMP)
+	$(BIN)/python bench/fuzz_api.py --examples 200
 
 clean:
 	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache

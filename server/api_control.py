@@ -28,7 +28,8 @@ NO_LEASE = (
 )
 #: OpenAPI documentation of the lease refusals, for ``responses=`` on each route.
 LEASE_RESPONSES: dict[int | str, dict[str, Any]] = {
-    403: {"description": f"missing or unknown {LEASE_HEADER} (the detail says how to get one)",
+    403: {"description": f"missing or unknown {LEASE_HEADER} (the detail says how to get one), "
+          "or a cross-site Origin",
           "model": ErrorOut},
     409: {"description": "another client holds control: 'control is held by X since T' or "
           "'control was taken by X at T' (or the robot is busy)", "model": ErrorOut},

@@ -18,6 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from planner.errors import InvalidParameter
+from server.security import ACCESS_RESPONSES
 from server.service_runs import FieldRejected
 from server.storage import Conflict, NotFound, StorageError
 from web.service import Busy, NotOwner, Rejected, ServiceError, UnknownLease
@@ -33,6 +34,10 @@ def _doc(description: str) -> dict[str, Any]:
     return {"description": description, "model": ErrorOut}
 
 
+#: ``responses=`` of every route: the access policy's refusals (``server.security``), JSON.
+ACCESS_ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {**doc, "model": ErrorOut} for code, doc in ACCESS_RESPONSES.items()
+}
 #: ``responses=`` of a route with a JSON body.
 BODY_RESPONSES: dict[int | str, dict[str, Any]] = {
     400: _doc("the body is not valid JSON text (e.g. not UTF-8)"),

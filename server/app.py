@@ -16,9 +16,9 @@ from fastapi.responses import HTMLResponse
 
 from server.api import router
 from server.api_docs import install_docs
-from server.api_errors import install_error_handlers
+from server.api_errors import ACCESS_ERRORS, install_error_handlers
 from server.calibration_api import calibration_router
-from server.security import ACCESS_RESPONSES, AccessPolicy, install, load_or_create_token
+from server.security import AccessPolicy, install, load_or_create_token
 from server.service import ConsoleService
 from server.settings import Settings
 from server.startup_errors import port_in_use, startup_error
@@ -90,9 +90,9 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
     install_error_handlers(app)
     install_docs(app)
 
-    app.include_router(router, responses=ACCESS_RESPONSES)
+    app.include_router(router, responses=ACCESS_ERRORS)
     app.include_router(ws_router)
-    app.include_router(calibration_router, responses=ACCESS_RESPONSES)
+    app.include_router(calibration_router, responses=ACCESS_ERRORS)
 
     @app.get("/pad", response_class=HTMLResponse, include_in_schema=False)
     def pad(request: Request, lease: str = Query("", max_length=128)) -> HTMLResponse:

@@ -2,6 +2,7 @@
 #   make -C firmware          ELF + HEX for the AVR, prints flash/RAM (avr-size)
 #   make -C firmware host     the core's host unit tests (gcc -Wall -Wextra -Werror)
 #   make -C firmware sim      the simavr harness (firmware/sim)
+#   make -C firmware arduino  an Arduino-IDE sketch folder in build/arduino/omniball_fw
 #   make -C firmware flash PORT=/dev/ttyACM0   avrdude over the Mega's bootloader
 # Toolchain: Debian gcc-avr avr-libc simavr libsimavr-dev libelf-dev pkg-config
 # (../.ci/ensure-avr installs them when missing and root).
@@ -20,7 +21,7 @@ SIM_CFLAGS := -std=gnu99 -Wall -Wextra -Werror -O2 $(shell pkg-config --cflags s
 SIM_LIBS := $(shell pkg-config --libs simavr simavrparts 2>/dev/null || echo -lsimavr) -lelf -lutil -lm
 
 .PRECIOUS: $(BUILD)/omniball_fw_%.elf
-.PHONY: all avr host sim flash clean
+.PHONY: all avr host sim arduino flash clean
 all: avr
 # One image per baud rate (UART0 rate is fixed at build time): omniball_fw_<baud>.{elf,hex}.
 avr: $(foreach b,$(BAUDS),$(BUILD)/omniball_fw_$(b).hex)
@@ -39,6 +40,16 @@ $(BUILD)/test_core: $(CORE) host/*.c host/*.h core/*.h | $(BUILD)
 sim: $(BUILD)/omniball_sim
 $(BUILD)/omniball_sim: sim/harness.c | $(BUILD)
 	gcc $(SIM_CFLAGS) -o $@ sim/harness.c $(SIM_LIBS)
+
+# An Arduino-IDE sketch folder with the same sources (copied, so the tree has one copy).
+arduino: | $(BUILD)
+	rm -rf $(BUILD)/arduino && mkdir -p $(BUILD)/arduino/omniball_fw/src/core $(BUILD)/arduino/omniball_fw/src/avr
+	cp core/*.c core/*.h $(BUILD)/arduino/omniball_fw/src/core/
+	cp avr/*.c avr/*.h $(BUILD)/arduino/omniball_fw/src/avr/
+	printf '%s\n' '// omniball reference firmware: the sources are in src/ (firmware/ in the omniball tree).' \
+	  '// Their main() and interrupt handlers replace the Arduino core (no Serial, no millis()).' \
+	  > $(BUILD)/arduino/omniball_fw/omniball_fw.ino
+	@echo "sketch folder: $(BUILD)/arduino/omniball_fw"
 
 flash: $(BUILD)/omniball_fw_$(BAUD).hex
 	avrdude -p m2560 -c wiring -P $(PORT) -b 115200 -D -U flash:w:$<:i

@@ -1,6 +1,8 @@
 """The ``omniball`` command line: one subcommand per module in ``server/commands``.
 
-Every user error prints one line on stderr and exits with code 2; nothing prints a traceback.
+Every user error prints one line on stderr and exits with code 2; an internal error (a bug)
+prints one line too and exits 1 (``OMNIBALL_DEBUG=1`` shows its traceback). Nothing else prints
+a traceback: :func:`main` is the one place exceptions become that line.
 """
 
 from __future__ import annotations
@@ -10,8 +12,14 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import NoReturn
 
-from planner.errors import PlannerError
-from server.errors import UsageError
+from server.errors import (
+    EXIT_INTERNAL_ERROR,
+    EXIT_USER_ERROR,
+    UsageError,
+    debug_tracebacks,
+    internal_error_line,
+    user_error_line,
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -39,16 +47,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
         handler: Handler = args.handler
         return handler(args)
-    except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except PlannerError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
         return 0
+    except Exception as exc:
+        line = user_error_line(exc)
+        if line is not None:
+            print(f"error: {line}", file=sys.stderr)
+            return EXIT_USER_ERROR
+        if debug_tracebacks():
+            raise
+        print(f"error: {internal_error_line(exc)}", file=sys.stderr)
+        return EXIT_INTERNAL_ERROR
 
 
 __all__ = ["UsageError", "build_parser", "main"]

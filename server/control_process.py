@@ -27,7 +27,9 @@ from planner.state import Twist2D
 from server.control_commands import Commands
 from server.control_host import ControlHostError, FinishCallback, LoopCore, RowsCallback, ThreadHost
 from server.control_loop import EndStatus, LoopBusy, LoopMode, LoopSnapshot
+from server.errors import StartupError
 from server.settings import Settings
+from server.startup_errors import startup_error
 
 _MUTATING = frozenset({"arm", "start_run", "start_jog", "abort", "estop", "clear_estop", "set_geometry"})
 _FRAME_EVERY = 25  # camera preview to the parent every 25 pumps = 2 Hz
@@ -73,7 +75,9 @@ def _child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limi
     try:
         core = LoopCore(settings, geometry, jog_limits, on_rows, on_finish)
     except Exception as exc:
-        send(("failed", f"{type(exc).__name__}: {exc}"))
+        # A bad --truth, --device or camera is the user's: its one line crosses as text.
+        user = startup_error(exc, settings)
+        send(("failed", f"{type(exc).__name__}: {exc}" if user is exc else str(user), user is not exc))
         return
     core.loop.start()
     if core.hardware.sim is not None:
@@ -159,7 +163,7 @@ class ProcessHost(ThreadHost):
         first = self._conn.recv()
         if first[0] == "failed":
             self._proc.join(timeout=5)
-            raise ControlHostError(first[1])
+            raise StartupError(first[1]) if len(first) > 2 and first[2] else ControlHostError(first[1])
         self.device = str(first[1])
         #: One line per process on the scheduling it got (the console prints them at start).
         self.scheduling: tuple[str, ...] = tuple(first[2]) if len(first) > 2 else ()

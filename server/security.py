@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from server.access_policy import AccessConfig, Allow, Decision, Incoming, Reply, decide
+from server.errors import StartupError
 from server.settings import Settings
 
 Scope = MutableMapping[str, Any]
@@ -20,6 +21,9 @@ Message = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+#: The shortest access token accepted from a token file (a created one has 43).
+_MIN_TOKEN_CHARS = 16
 
 #: OpenAPI ``responses`` every route may give because of the access policy.
 ACCESS_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -31,14 +35,34 @@ ACCESS_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 
 def load_or_create_token(path: Path) -> tuple[str, bool]:
-    """The access token stored at ``path`` (0600), created on first start. Returns (token, created)."""
-    if path.exists():
-        return path.read_text(encoding="utf-8").strip(), False
-    token = secrets.token_urlsafe(32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(token + "\n")
+    """The access token stored at ``path`` (0600), created on first start. Returns (token, created).
+
+    Raises StartupError naming ``token_file`` when the file cannot be read or created, or holds
+    no usable token (fewer than 16 characters)."""
+    try:
+        if path.exists():
+            token = path.read_text(encoding="utf-8").strip()
+            if len(token) < _MIN_TOKEN_CHARS or not token.isprintable() or " " in token:
+                raise StartupError(
+                    f"token_file = {str(path)!r}: holds no usable token (at least {_MIN_TOKEN_CHARS} "
+                    "printable characters, no spaces); delete it to have a new one created"
+                )
+            return token, False
+        token = secrets.token_urlsafe(32)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(token + "\n")
+    except FileExistsError:
+        raise StartupError(
+            f"token_file = {str(path)!r}: cannot create the access token: "
+            f"{str(path.parent)!r} is not a folder"
+        ) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise StartupError(
+            f"token_file = {str(path)!r}: cannot read or create the access token: {why}"
+        ) from None
     return token, True
 
 

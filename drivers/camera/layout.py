@@ -29,7 +29,6 @@ errors (a typo such as ``size`` for ``size_m`` would otherwise pass silently).
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -39,6 +38,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from drivers.json_file import load_json_file
 from planner.errors import InvalidParameter
 from planner.params import require_finite, require_positive_finite
 
@@ -322,21 +322,5 @@ def load_layout(path: str | Path, what: str = "--layout") -> MarkerLayout:
 
 
 def _read_json(path: Path, what: str) -> Any:
-    # The same strict reading as server.inputs.load_json_file (drivers/ must not import server/).
-    def reject(name: str) -> float:
-        raise ValueError(f"{name} is not allowed (numbers must be finite)")
-
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InvalidParameter(what, str(path), "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidParameter(what, str(path), f"cannot read: {exc}") from None
-    try:
-        return json.loads(text, parse_constant=reject)
-    except json.JSONDecodeError as exc:
-        raise InvalidParameter(
-            what, str(path), f"invalid JSON at line {exc.lineno} col {exc.colno}: {exc.msg}"
-        ) from None
-    except ValueError as exc:
-        raise InvalidParameter(what, str(path), str(exc)) from None
+    # The same strict, size- and depth-capped reading as every other JSON input file.
+    return load_json_file(path, what)

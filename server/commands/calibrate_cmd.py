@@ -15,7 +15,8 @@ from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from planner.geometry import PRESETS
 from server.calibration import accept_calibration, reject_calibration, run_calibration
 from server.calibration_config import CalibrationConfig, CalibrationProgress, CalibrationResult
-from server.commands.experiment_cmd import executor_for, open_db
+from server.commands.args import open_db
+from server.commands.experiment_cmd import executor_for
 from server.commands.live import add_live_flags, check_live_flags
 from server.commands.simulate_cmd import load_truth
 from server.errors import UsageError

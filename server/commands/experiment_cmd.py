@@ -17,6 +17,7 @@ from typing import Any
 from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from planner.geometry import PRESETS, preset
 from planner.waypoints import Waypoint, waypoints_from_json
+from server.commands.args import open_db, record_id
 from server.commands.live import add_live_flags, check_live_flags, live_session, settings_arena
 from server.commands.simulate_cmd import geometry_for, load_truth
 from server.errors import UsageError
@@ -24,7 +25,7 @@ from server.executors import Cancelled, Executor, ExecutorError, LockstepExecuto
 from server.experiments import EXPERIMENTS, ExperimentRun, ensure_param_set, format_table, run_experiment
 from server.inputs import load_json_file
 from server.robot_model import model_from_json
-from server.storage import Database, NotFound, StorageError, open_database
+from server.storage import Database, NotFound, StorageError
 
 MAX_REPEAT = 1000
 
@@ -65,13 +66,6 @@ def executor_for(args: argparse.Namespace, db: Database) -> Iterator[tuple[Execu
     yield LockstepExecutor(truth, settings_arena()), f"truth {truth.name} (virtual clock)"
 
 
-def open_db(path: str) -> Database:
-    try:
-        return open_database(path)
-    except StorageError as exc:
-        raise UsageError(f"--db = {path!r}: {exc}") from None
-
-
 def resolve_waypoints(db: Database, spec: str) -> tuple[str, tuple[Waypoint, ...], bool]:
     """An experiment name, ``path:ID`` of a stored path, or a waypoints JSON file; and whether
     its waypoints are relative (the paper's experiments: from where the robot stands) rather
@@ -81,7 +75,9 @@ def resolve_waypoints(db: Database, spec: str) -> tuple[str, tuple[Waypoint, ...
     m = re.fullmatch(r"path:(\d+)", spec)
     if m:
         try:
-            stored = db.get_path(int(m.group(1)))
+            stored = db.get_path(record_id(m.group(1)))
+        except argparse.ArgumentTypeError as exc:
+            raise UsageError(f"experiment = {spec!r}: path id {exc}") from None
         except (NotFound, StorageError) as exc:
             raise UsageError(f"experiment = {spec!r}: {exc}") from None
         name = f"path {stored.path_id} v{stored.version} ({stored.name})"

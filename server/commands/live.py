@@ -18,7 +18,8 @@ from server.errors import UsageError
 from server.executors import ExecutorError
 from server.live_executor import LiveExecutor
 from server.service import ConsoleService
-from server.settings import SettingsError, load_settings
+from server.settings import load_settings
+from server.startup_errors import startup_error
 from server.storage import Database
 from web.service import ClientInfo, ClientKind
 
@@ -47,10 +48,7 @@ def add_live_flags(p: argparse.ArgumentParser) -> None:
 def settings_arena() -> Arena:
     """The arena of the console's settings (``OMNIBALL_ARENA_HALF_SIZE_M``, ``OMNIBALL_CONFIG``,
     else ±10 m): virtual-clock commands check their runs against it as the robot would."""
-    try:
-        return Arena(load_settings({}).arena_half_size_m)
-    except SettingsError as exc:
-        raise UsageError(str(exc)) from None
+    return Arena(load_settings({}).arena_half_size_m)  # a SettingsError is one line, exit 2
 
 
 def check_live_flags(args: argparse.Namespace) -> None:
@@ -71,14 +69,14 @@ def live_session(args: argparse.Namespace, db: Database) -> Iterator[tuple[Conso
     and an executor on it; stopped (zero duty, disarmed) on exit, Ctrl-C included."""
     flags: dict[str, Any] = {k: getattr(args, k) for k in _ROBOT_FLAGS if k != "config"}
     flags.update(db=args.db, preset=args.preset, truth=args.truth, geometry=args.geometry, viser=False)
-    try:
-        settings = load_settings(flags, config=args.config)
-    except SettingsError as exc:
-        raise UsageError(str(exc)) from None
+    settings = load_settings(flags, config=args.config)
     try:
         service = ConsoleService(settings, db, api_base="http://127.0.0.1")
     except Exception as exc:
-        raise UsageError(f"robot {settings.robot.value} ({settings.device}): {exc}") from None
+        error = startup_error(exc, settings)  # a bad device, truth or camera: one line
+        if error is exc:
+            raise
+        raise error from None
     try:
         service.start()
         client = service.open_session(CLI_CLIENT)

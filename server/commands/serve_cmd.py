@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
+import socket
+from dataclasses import replace
 from typing import Any
 
-from server.errors import UsageError
-from server.settings import SettingsError, load_settings
+from server.errors import StartupError, setting_error
+from server.settings import Settings, load_settings
+from server.startup_errors import port_in_use
+from server.storage import StorageError
+from server.storage.lock import acquire
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:
@@ -46,21 +52,25 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.set_defaults(handler=run)
 
 
-def _port_free(host: str, port: int) -> bool:
-    import socket
-
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
-        try:
-            sock.bind((host, port))
-        except OSError:
-            return False
-    return True
+def _bind(field: str, host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``(host, port)`` (port 0: any free one), as uvicorn binds it;
+    a port another program holds is a StartupError naming ``field``."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise port_in_use(field, host, port) from None
+        raise StartupError(f"{field} = {port}: cannot bind {host}:{port}: {exc.strerror or exc}") from None
+    return sock
 
 
 class _NoTraceback(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
-        # Startup failures are printed as one line by the lifespan; keep tracebacks out.
-        # "Application startup failed" repeats that one line.
+        # A start-up failure is raised again after uvicorn returns and printed as one line by
+        # the CLI; uvicorn's traceback and "Application startup failed" would repeat it.
         text = str(record.getMessage())
         return not (text.startswith("Traceback") or text.startswith("Application startup failed"))
 
@@ -94,35 +104,43 @@ def run(args: argparse.Namespace) -> int:
         flags["viser"] = False
     if args.allow_host:
         flags["allowed_hosts"] = list(args.allow_host)
-    try:
-        settings = load_settings(flags, config=args.config)
-    except SettingsError as exc:
-        raise UsageError(str(exc)) from None
-    from server.storage import StorageError
-    from server.storage.lock import acquire
-
+    settings = load_settings(flags, config=args.config)  # a SettingsError is one line, exit 2
     try:
         # One console per database, decided before anything touches the db, a file or a port;
         # held until this process exits (the kernel drops it then, even on SIGKILL).
         db_lock = acquire(settings.db)
     except StorageError as exc:
-        raise UsageError(str(exc)) from None
+        raise StartupError(setting_error("db", settings.db, exc)) from None
+    try:
+        return _serve(settings)
+    finally:
+        db_lock.release()
+
+
+def _serve(settings: Settings) -> int:
+    # The API port is bound here, before anything starts, so a busy port is one line and port
+    # 0 becomes the port the console announces; the page's port is checked now and again
+    # once viser has bound it (viser would move up to the next free port).
+    http = _bind("http_port", settings.host, settings.http_port)
+    settings = replace(settings, http_port=int(http.getsockname()[1]))
+    if settings.viser and settings.viser_port:
+        _bind("viser_port", settings.host, settings.viser_port).close()
     import uvicorn
 
     from server.app import create_app
 
-    app = create_app(settings)
-    config = uvicorn.Config(
-        app, host=settings.host, port=settings.http_port, log_level="warning", ws="websockets-sansio"
-    )
-    server = uvicorn.Server(config)
-    _quiet_tracebacks()
-    try:
-        server.run()
-    except KeyboardInterrupt:
-        pass  # Ctrl-C is the normal way to stop the console
-    except SystemExit:
-        pass  # uvicorn exits with 3 when the lifespan fails; that line is printed already: exit 2
-    finally:
-        db_lock.release()
+    with http:
+        app = create_app(settings)
+        config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio")
+        server = uvicorn.Server(config)
+        _quiet_tracebacks()
+        try:
+            server.run(sockets=[http])
+        except KeyboardInterrupt:
+            pass  # Ctrl-C is the normal way to stop the console
+        except SystemExit:
+            pass  # uvicorn exits when the lifespan fails: its error is raised below
+    error = getattr(app.state, "startup_error", None)
+    if error is not None:
+        raise error
     return 0 if server.started else 2

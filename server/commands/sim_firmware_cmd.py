@@ -6,6 +6,7 @@ Prints the device path (or ``--link``) and serves until Ctrl-C (exit 0, no trace
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from drivers.sim import avr_link, pty_link
@@ -44,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
         truth: TruthParams = TruthParams.from_json(load_json_file(args.truth, "--truth"))
     else:
         truth = truth_preset(args.preset or DEFAULT_TRUTH_PRESET)
+    if args.link is not None and not Path(args.link).parent.is_dir():
+        folder = str(Path(args.link).parent)
+        raise UsageError(f"--link = {args.link!r}: its folder {folder!r} is not an existing folder")
     argv = ["--motors", str(truth.motor_count), "--baud", str(args.baud), "--seed", str(truth.seed)]
     if args.link is not None:
         argv += ["--link", args.link]

@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from server.storage import fileformat
 from server.storage.errors import Conflict, InvalidRecord, NotFound, StorageError
 from server.storage.schema import migrate
 
@@ -71,13 +72,16 @@ class DatabaseCore:
         self._all_lock = threading.Lock()
         self._all: list[sqlite3.Connection] = []
         self._closed = False
+        fileformat.check_file(self.path)  # before SQLite writes to a wrong --db
         self._wconn = _connect(self.path)
         self._all.append(self._wconn)
         try:
+            fileformat.check_not_foreign(self._wconn, self.path)
             mode = self._wconn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
             if str(mode).lower() != "wal":
                 raise StorageError(f"{text!r}: journal_mode is {mode!r}, WAL is required")
             migrate(self._wconn)
+            fileformat.check_schema(self._wconn, self.path)
         except sqlite3.Error as exc:
             self._close_all()
             raise StorageError(f"cannot open database {text!r}: {exc}") from exc

@@ -53,9 +53,20 @@ ESTOP_CLIENT_DEADLINE_S = 0.5
 START_S = 120.0
 
 
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
+    """One console for the tests that need no fresh one (a server start costs seconds of CPU on
+    a 2-core machine): each leaves it idle and not e-stopped. The tests that break its
+    bookkeeping or its control process start their own."""
+    srv = start_server(tmp_path_factory.mktemp("stop-paths"), timeout_s=START_S)
+    yield srv
+    assert srv.stop() == 0, srv.output()
+
+
 def _lease(c: httpx.Client) -> str | None:
-    """Take control; the server-issued lease secret where the console issues one."""
-    r = c.post("/api/control", json={})
+    """Take control (over from an earlier test's client on a shared console); the
+    server-issued lease secret where the console issues one."""
+    r = c.post("/api/control", json={"takeover": True})
     assert r.status_code == 200, r.text
     lease = r.json().get("lease")
     return str(lease) if lease else None
@@ -136,15 +147,12 @@ def _jog_and_go_quiet(srv: ServerProc, flood: bool) -> tuple[float, float, int]:
 
 @pytest.mark.parametrize("flood", [False, True], ids=["20Hz", "flood-5000-in-2s"])
 def test_jog_deadman_counts_from_the_last_message_received_and_stops_at_once(
-    tmp_path: Path, flood: bool
+    shared: ServerProc, flood: bool
 ) -> None:
-    srv = start_server(tmp_path, timeout_s=START_S)
-    try:
-        t_a, t_last, run_id = _jog_and_go_quiet(srv, flood)
-        with srv.client() as c:
-            s = _samples(c, run_id)
-    finally:
-        srv.stop()
+    srv = shared
+    t_a, t_last, run_id = _jog_and_go_quiet(srv, flood)
+    with srv.client() as c:
+        s = _samples(c, run_id)
     t = [float(v or 0.0) for v in s["t_s"]]
     vx = [float(v or 0.0) for v in s["cmd_vx_m_s"]]
     # The switch to full speed: the first tick whose command exceeds the 2 % prime (0.01 m/s).
@@ -175,18 +183,15 @@ def test_jog_deadman_counts_from_the_last_message_received_and_stops_at_once(
     assert t[i_zero] - t[i_down] < 0.015
 
 
-def test_binary_frame_on_the_jog_socket_closes_it_with_1003(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, timeout_s=START_S)
-    try:
-        with srv.client() as c:
-            lease = _lease(c)
-        with connect(_jog_url(srv, lease)) as ws:
-            ws.send(b"\x00\x01binary")
-            with pytest.raises(ConnectionClosed) as info:
-                ws.recv(timeout=5)
-            assert info.value.rcvd is not None and info.value.rcvd.code == 1003, info.value
-    finally:
-        srv.stop()
+def test_binary_frame_on_the_jog_socket_closes_it_with_1003(shared: ServerProc) -> None:
+    srv = shared
+    with srv.client() as c:
+        lease = _lease(c)
+    with connect(_jog_url(srv, lease)) as ws:
+        ws.send(b"\x00\x01binary")
+        with pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=5)
+        assert info.value.rcvd is not None and info.value.rcvd.code == 1003, info.value
 
 
 # -- one console per database -----------------------------------------------------------------
@@ -198,9 +203,13 @@ def _keep_jogging(ws: Connection, stop: threading.Event) -> None:
         ws.send(turn)
 
 
-def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, timeout_s=START_S)
+def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(shared: ServerProc) -> None:
+    srv = shared
     stop = threading.Event()
+    # The earlier tests' records on this console: the refused one must not touch them either.
+    with srv.client() as c:
+        earlier = {int(r["id"]): r["status"] for r in c.get("/api/runs", params={"limit": 1000}).json()}
+    assert "running" not in earlier.values(), earlier
     try:
         with srv.client() as c, connect(_jog_url(srv, _lease(c))) as ws:
             # A live run for as long as the second console takes to start: a jog session.
@@ -227,7 +236,8 @@ def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(tm
             # loop stale on a loaded host, ends and the next input opens another), ends
             # normally, and no record was touched: none is `interrupted`.
             def statuses() -> list[str]:
-                return [r["status"] for r in c.get("/api/runs", params={"kind": "jog"}).json()]
+                runs = c.get("/api/runs", params={"kind": "jog"}).json()
+                return [r["status"] for r in runs if int(r["id"]) not in earlier]
 
             assert wait_for(lambda: "running" in statuses(), 3.0), statuses()
             stop.set()
@@ -236,9 +246,10 @@ def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(tm
             assert set(statuses()) == {"completed"}, statuses()
             assert c.get(f"/api/runs/{run_id}/samples").json()["count"] > 100
             assert c.get("/api/status").json()["mode"] == "idle"
+            now = {int(r["id"]): r["status"] for r in c.get("/api/runs", params={"limit": 1000}).json()}
+            assert {k: now.get(k) for k in earlier} == earlier, now
     finally:
         stop.set()
-        assert srv.stop() == 0
 
 
 # -- e-stop whatever else has failed -----------------------------------------------------------
@@ -355,20 +366,20 @@ def test_estop_with_the_control_process_hung(tmp_path: Path) -> None:
 # -- e-stop settle recorded ------------------------------------------------------------------
 
 
-def test_an_estopped_run_records_the_settle_period_with_zero_duty(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, timeout_s=START_S)
-    try:
-        with srv.client() as c:
-            lease = _lease(c)
-            run_id = _start_run(c, lease)
-            time.sleep(1.0)  # moving at speed
-            assert c.post("/api/estop", json={}).status_code == 200
+def test_an_estopped_run_records_the_settle_period_with_zero_duty(shared: ServerProc) -> None:
+    srv = shared
+    with srv.client() as c:
+        lease = _lease(c)
+        run_id = _start_run(c, lease)
+        time.sleep(1.0)  # moving at speed
+        assert c.post("/api/estop", json={}).status_code == 200
+        try:
             assert wait_for(lambda: _run_status(c, run_id) == "estopped", 10.0)
             time.sleep(1.0)  # the sample writer commits at least every 0.5 s
             s = _samples(c, run_id)
             run = c.get(f"/api/runs/{run_id}").json()
-    finally:
-        srv.stop()
+        finally:  # the shared console is left as found: not e-stopped
+            assert c.post("/api/estop/clear", json={}, headers=_headers(lease)).status_code == 200
     t = [float(v or 0.0) for v in s["t_s"]]
     duty_cols = [k for k in s if k.startswith("duty_")]
     zero = [all(s[k][i] == 0.0 for k in duty_cols) for i in range(len(t))]

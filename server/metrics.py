@@ -92,53 +92,66 @@ class RunRecorder:
         planned duration (s)."""
         if not self._rows:
             return {"samples": 0.0}
-        data = np.vstack(self._rows)
-        n = self._n
-        mx, my, mth, mt = (data[:, 7 + n + i] for i in range(4))
-        ok = np.isfinite(mx) & np.isfinite(mt)
-        # The run lasted until the controller last applied a non-zero duty (from telemetry;
-        # the commanded duty where no telemetry came back); the settling tail is not motion.
-        applied = data[:, 11 + n : 11 + 2 * n]
-        cmd = data[:, 7 : 7 + n]
-        moving = np.where(
-            np.isfinite(applied).all(axis=1), np.abs(applied).max(axis=1) > 0, np.abs(cmd).max(axis=1) > 0
-        )
-        last = np.nonzero(moving)[0]
-        duration = float(data[last[-1], 0]) if len(last) else 0.0
-        out: dict[str, float] = {
-            "samples": float(len(data)),
-            "duration_s": duration,
-            "recorded_s": float(data[-1, 0]),
-        }
-        if planned_s is not None:
-            out["planned_duration_s"] = float(planned_s)
-        if not ok.any():
-            return out
-        if self._plan is not None:
-            plan = self._plan
-            px = np.interp(mt[ok], plan.t, plan.x)
-            py = np.interp(mt[ok], plan.t, plan.y)
-            target = Pose2D(float(plan.x[-1]), float(plan.y[-1]), float(plan.theta[-1]))
-        else:
-            px, py = data[ok, 1], data[ok, 2]
-            last = np.nonzero(np.isfinite(data[:, 1]))[0]
-            k = int(last[-1]) if len(last) else 0
-            target = Pose2D(float(data[k, 1]), float(data[k, 2]), float(data[k, 3]))
-        err = np.hypot(mx[ok] - px, my[ok] - py)
-        err = err[np.isfinite(err)]
-        # The final pose is the mean of the frames of the last FINAL_WINDOW_S (the robot is at
-        # rest by then): one frame carries the camera's whole noise.
-        idx = np.nonzero(ok)[0]
-        t_last = float(mt[idx[-1]])
-        _, first = np.unique(mt[idx], return_index=True)
-        frames = idx[first]
-        frames = frames[mt[frames] >= t_last - FINAL_WINDOW_S]
-        fx, fy = float(mx[frames].mean()), float(my[frames].mean())
-        fth = math.atan2(float(np.sin(mth[frames]).mean()), float(np.cos(mth[frames]).mean()))
-        out["final_position_error_m"] = math.hypot(fx - target.x_m, fy - target.y_m)
-        out["final_heading_error_deg"] = math.degrees(wrap_angle(fth - target.heading_rad))
-        out["final_frames"] = float(frames.shape[0])
-        if err.size:
-            out["rms_position_error_m"] = float(np.sqrt(np.mean(err * err)))
-            out["max_position_error_m"] = float(err.max())
+        return metrics_from_rows(np.vstack(self._rows), self._n, self._plan, planned_s)
+
+
+def motor_count_of(columns: tuple[str, ...]) -> int:
+    """The motor count of a sample table with :func:`sample_columns`' layout."""
+    return sum(1 for c in columns if c.startswith("duty_"))
+
+
+def metrics_from_rows(
+    data: npt.NDArray[np.float64], n: int, plan: Plan | None, planned_s: float | None
+) -> dict[str, float]:
+    """The metrics of :meth:`RunRecorder.metrics` from a run's rows (N, len(sample_columns(n))):
+    at the end of a run, or at start-up from the stored samples of an interrupted run (then
+    without ``plan``: the planned pose is the one recorded in each row)."""
+    if len(data) == 0:
+        return {"samples": 0.0}
+    mx, my, mth, mt = (data[:, 7 + n + i] for i in range(4))
+    ok = np.isfinite(mx) & np.isfinite(mt)
+    # The run lasted until the controller last applied a non-zero duty (from telemetry;
+    # the commanded duty where no telemetry came back); the settling tail is not motion.
+    applied = data[:, 11 + n : 11 + 2 * n]
+    cmd = data[:, 7 : 7 + n]
+    moving = np.where(
+        np.isfinite(applied).all(axis=1), np.abs(applied).max(axis=1) > 0, np.abs(cmd).max(axis=1) > 0
+    )
+    last = np.nonzero(moving)[0]
+    duration = float(data[last[-1], 0]) if len(last) else 0.0
+    out: dict[str, float] = {
+        "samples": float(len(data)),
+        "duration_s": duration,
+        "recorded_s": float(data[-1, 0]),
+    }
+    if planned_s is not None:
+        out["planned_duration_s"] = float(planned_s)
+    if not ok.any():
         return out
+    if plan is not None:
+        px = np.interp(mt[ok], plan.t, plan.x)
+        py = np.interp(mt[ok], plan.t, plan.y)
+        target = Pose2D(float(plan.x[-1]), float(plan.y[-1]), float(plan.theta[-1]))
+    else:
+        px, py = data[ok, 1], data[ok, 2]
+        last = np.nonzero(np.isfinite(data[:, 1]))[0]
+        k = int(last[-1]) if len(last) else 0
+        target = Pose2D(float(data[k, 1]), float(data[k, 2]), float(data[k, 3]))
+    err = np.hypot(mx[ok] - px, my[ok] - py)
+    err = err[np.isfinite(err)]
+    # The final pose is the mean of the frames of the last FINAL_WINDOW_S (the robot is at
+    # rest by then): one frame carries the camera's whole noise.
+    idx = np.nonzero(ok)[0]
+    t_last = float(mt[idx[-1]])
+    _, first = np.unique(mt[idx], return_index=True)
+    frames = idx[first]
+    frames = frames[mt[frames] >= t_last - FINAL_WINDOW_S]
+    fx, fy = float(mx[frames].mean()), float(my[frames].mean())
+    fth = math.atan2(float(np.sin(mth[frames]).mean()), float(np.cos(mth[frames]).mean()))
+    out["final_position_error_m"] = math.hypot(fx - target.x_m, fy - target.y_m)
+    out["final_heading_error_deg"] = math.degrees(wrap_angle(fth - target.heading_rad))
+    out["final_frames"] = float(frames.shape[0])
+    if err.size:
+        out["rms_position_error_m"] = float(np.sqrt(np.mean(err * err)))
+        out["max_position_error_m"] = float(err.max())
+    return out

@@ -30,7 +30,7 @@ from server.metrics import sample_columns
 from server.ownership import NotOwnerError, Ownership, UnknownLeaseError
 from server.service_events import FaultEvents
 from server.service_records import RecordsMixin
-from server.service_runs import RunsMixin
+from server.service_runs import END_TO_STATUS, RunsMixin
 from server.settings import Settings
 from server.storage import Database, EventKind, Provenance, RunKind, RunStatus, StorageError
 from server.storage.lock import acquire as acquire_db_lock
@@ -50,13 +50,6 @@ from web.service import (
 
 _log = logging.getLogger("omniball.service")
 
-_END_TO_STATUS = {
-    EndStatus.COMPLETED: RunStatus.COMPLETED,
-    EndStatus.ABORTED: RunStatus.ABORTED,
-    EndStatus.ESTOPPED: RunStatus.ESTOPPED,
-    EndStatus.FAULTED: RunStatus.FAULTED,
-}
-
 
 class ConsoleService(RunsMixin, RecordsMixin):
     """See module docstring. ``api_base`` is the HTTP base URL the browser can reach."""
@@ -67,6 +60,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
         self._db_lock = acquire_db_lock(db.path)
         self.settings = settings
         self.db = db
+        db.sample_writer().max_buffer_bytes = settings.sample_buffer_bytes
         self._events = EventLog(db)
         self._api_base = api_base.rstrip("/")
         self._lock = threading.RLock()
@@ -95,10 +89,14 @@ class ConsoleService(RunsMixin, RecordsMixin):
 
     def start(self) -> None:
         # Only under the database lock (taken in __init__): a run still `running` then belongs
-        # to a console that is gone, never to one that is live.
+        # to a console that is gone, never to one that is live. Its end is its last stored
+        # sample and its metrics come from the stored samples.
         interrupted = self.db.mark_interrupted_runs()
         for rid in interrupted:
-            self.db.add_event(EventKind.RUN, {"status": "interrupted"}, run_id=rid)
+            metrics = self._stored_metrics(rid)
+            with self.db.transaction():
+                self.db.add_run_metrics(rid, metrics)
+                self.db.add_event(EventKind.RUN, {"status": "interrupted"}, run_id=rid)
         self.host.start()
         self._link_watch.start()
 
@@ -229,17 +227,14 @@ class ConsoleService(RunsMixin, RecordsMixin):
     ) -> None:
         clean = {k: v for k, v in metrics.items() if math.isfinite(v)}
         try:
-            self.db.finish_run(run_id, _END_TO_STATUS[status], clean)
-            self.db.add_event(EventKind.RUN, {"status": status.value, "reason": reason}, run_id=run_id)
-            if status is EndStatus.FAULTED:
-                self.db.add_event(EventKind.FAULT, {"detail": reason}, run_id=run_id)
+            self._store_end(run_id, status, clean, reason)
         except Exception as exc:
             # Bookkeeping only: the robot has stopped either way. Waiters are still told below.
             _log.error("run %d ended %s but its record was not updated: %s", run_id, status.value, exc)
         finally:
             with self._ended:
                 self._last_run_id = run_id
-                self._end_status[run_id] = _END_TO_STATUS[status]
+                self._end_status[run_id] = END_TO_STATUS[status]
                 self._end_reason[run_id] = reason
                 if len(self._end_status) > 1000:
                     oldest = min(self._end_status)

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
@@ -18,14 +20,26 @@ from planner.plan import Plan, WaypointMode, plan_path
 from planner.state import wrap_angle
 from planner.waypoints import Waypoint, waypoints_from_json
 from server.control_host import ControlHost
-from server.control_loop import LoopBusy
-from server.metrics import sample_columns
+from server.control_loop import EndStatus, LoopBusy
+from server.metrics import metrics_from_rows, motor_count_of, sample_columns
 from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated, model_from_json
 from server.run_sources import PlanRun, RunSpec, Tracking
 from server.service_records import waypoints_json
 from server.settings import Settings
-from server.storage import Database, EventKind, NotFound, RunKind, RunStatus, StorageError
+from server.storage import Database, EventKind, NotFound, RunKind, RunStatus, StorageError, is_busy
 from web.service import Busy, ParamSetInfo, Rejected
+
+_log = logging.getLogger("omniball.service")
+
+#: How long (s) the end of a run is retried while another connection holds the database.
+END_RETRY_S = 60.0
+
+END_TO_STATUS = {
+    EndStatus.COMPLETED: RunStatus.COMPLETED,
+    EndStatus.ABORTED: RunStatus.ABORTED,
+    EndStatus.ESTOPPED: RunStatus.ESTOPPED,
+    EndStatus.FAULTED: RunStatus.FAULTED,
+}
 
 #: A run starts with a lead-in from the measured pose when it is farther than this from the
 #: first waypoint (3 cm, 3°: well above the camera's 5 mm / 0.5° noise).
@@ -277,6 +291,37 @@ class RunsMixin:
         self.host.set_geometry(g)
         with self._lock:
             self._loop_geometry = g
+
+    def _store_end(
+        self, run_id: int, status: EndStatus, metrics: dict[str, float], reason: str | None
+    ) -> None:
+        """The run's end and its events, one transaction, retried with back-off while another
+        connection holds the file (up to END_RETRY_S), so a lock does not leave it running."""
+        give_up, delay = time.monotonic() + END_RETRY_S, 0.05
+        while True:
+            try:
+                with self.db.transaction():
+                    self.db.finish_run(run_id, END_TO_STATUS[status], metrics)
+                    self.db.add_event(
+                        EventKind.RUN, {"status": status.value, "reason": reason}, run_id=run_id
+                    )
+                    if status is EndStatus.FAULTED:
+                        self.db.add_event(EventKind.FAULT, {"detail": reason}, run_id=run_id)
+                return
+            except StorageError as exc:
+                if not is_busy(exc) or time.monotonic() + delay > give_up:
+                    raise
+                _log.warning("run %d ended %s; storing it: %s; retrying", run_id, status.value, exc)
+                time.sleep(delay)
+                delay = min(2 * delay, 1.0)
+
+    def _stored_metrics(self, run_id: int) -> dict[str, float]:
+        """The end-of-run metrics of a run from its stored samples (an interrupted run)."""
+        run, table = self.db.get_run(run_id), self.db.load_samples(run_id)
+        planned = run.meta.get("planned_duration_s")
+        planned_s = float(planned) if isinstance(planned, int | float) else None
+        metrics = metrics_from_rows(table.data, motor_count_of(table.columns), None, planned_s)
+        return {k: v for k, v in metrics.items() if math.isfinite(v)}
 
     def end_reason(self, run_id: int) -> str | None:
         """Why run ``run_id`` ended faulted or e-stopped (None otherwise, or not ended here)."""

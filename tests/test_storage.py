@@ -72,6 +72,8 @@ def _seed(conn: sqlite3.Connection, version: int, chunk: np.ndarray) -> None:
     """Raw inserts matching the schema at ``version`` (as older code would have written)."""
     if version < 1:
         return
+    # From v3 the database allows one running run; older code let two through.
+    second = "interrupted" if version >= 3 else "running"
     x = conn.execute
     x("INSERT INTO calibration_sessions VALUES (1, 10.0, 'completed', '{\"n\":3}', NULL, '{}')")
     x("INSERT INTO param_sets VALUES (1, 'factory', '{\"k\":1.5}', 'factory', NULL, NULL, 11.0, 1)")
@@ -81,7 +83,7 @@ def _seed(conn: sqlite3.Connection, version: int, chunk: np.ndarray) -> None:
     x("INSERT INTO runs (id, kind, path_id, path_version, param_set_id, geometry_id, started_at,"
       " ended_at, status, sample_columns_json) VALUES"
       " (1, 'plan', 1, 1, 1, 1, 14.0, 15.0, 'completed', '[\"t_s\",\"x_m\"]'),"
-      " (2, 'jog', NULL, NULL, 1, NULL, 16.0, NULL, 'running', '[]'),"
+      f" (2, 'jog', NULL, NULL, 1, NULL, 16.0, NULL, '{second}', '[]'),"
       " (3, 'jog', NULL, NULL, 1, NULL, 17.0, NULL, 'running', '[]')")
     x("INSERT INTO samples VALUES (1, 0, ?, ?, ?)", (chunk[0, 0], len(chunk), chunk.tobytes()))
     if version >= 2:
@@ -284,7 +286,8 @@ def test_mark_interrupted_runs_keeps_samples(tmp_path: Path) -> None:
         assert db.mark_interrupted_runs() == [run.id]
         assert db.mark_interrupted_runs() == []
         got = db.get_run(run.id)
-        assert (got.status, got.ended_at) == (RunStatus.INTERRUPTED, None)
+        # Its end is its last stored sample (t = 1 s after the start).
+        assert (got.status, got.ended_at) == (RunStatus.INTERRUPTED, got.started_at + 1.0)
         assert db.sample_count(run.id) == 30
         db.start_run("jog")  # no longer blocked
 

@@ -21,10 +21,11 @@ from server.storage.records import (
     RunKind,
     RunStatus,
     SampleChunkInfo,
+    SampleGap,
     SampleTable,
 )
 from server.storage.schema import LATEST_VERSION, MIGRATIONS, Migration, migrate
-from server.storage.writer import SampleWriter
+from server.storage.writer import SampleWriter, is_busy
 
 __all__ = [
     "LATEST_VERSION",
@@ -46,9 +47,11 @@ __all__ = [
     "RunKind",
     "RunStatus",
     "SampleChunkInfo",
+    "SampleGap",
     "SampleTable",
     "SampleWriter",
     "StorageError",
+    "is_busy",
     "migrate",
     "open_database",
 ]

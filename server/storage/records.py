@@ -37,6 +37,8 @@ class RunStatus(StrEnum):
 
     RUNNING = "running"
     COMPLETED = "completed"
+    #: Completed, but the sample writer could not store some rows (see ``sample_gaps``).
+    COMPLETED_WITH_GAPS = "completed_with_gaps"
     ABORTED = "aborted"
     ESTOPPED = "estopped"
     FAULTED = "faulted"
@@ -102,7 +104,8 @@ class PathVersion:
 
 @dataclass(frozen=True, slots=True)
 class Run:
-    """One run. ``ended_at`` is None while running and for interrupted runs (end time unknown).
+    """One run. ``ended_at`` is None while running; for an interrupted run it is the time of
+    its last stored sample.
 
     ``sample_columns`` are fixed at start; the first column is the sample time axis (finite);
     the others may hold NaN for a missing value.
@@ -144,6 +147,18 @@ class Event:
     kind: EventKind
     run_id: int | None
     detail: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class SampleGap:
+    """Sample rows of a run that were never stored: ``rows`` rows with times ``from_t_s`` to
+    ``to_t_s`` (the run's time axis, s), dropped when the database stayed unwritable longer
+    than the writer's memory budget lasted."""
+
+    run_id: int
+    from_t_s: float
+    to_t_s: float
+    rows: int
 
 
 @dataclass(frozen=True, slots=True)

@@ -7,10 +7,12 @@ import sqlite3
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from server.storage.db import DatabaseCore
 from server.storage.errors import Conflict, InvalidRecord, NotFound
-from server.storage.records import Run, RunKind, RunStatus, SampleChunkInfo, SampleTable
-from server.storage.samples import assemble_chunks
+from server.storage.records import EventKind, Run, RunKind, RunStatus, SampleChunkInfo, SampleGap, SampleTable
+from server.storage.samples import SAMPLE_DTYPE, assemble_chunks
 from server.storage.validate import (
     column_names,
     json_dict_text,
@@ -25,7 +27,12 @@ _COLS = (
     "id, kind, status, started_at, ended_at, path_id, path_version, param_set_id, geometry_id,"
     " calibration_session_id, sample_columns_json, metrics_json, meta_json"
 )
-_FINISH_STATUSES = frozenset(RunStatus) - {RunStatus.RUNNING, RunStatus.INTERRUPTED}
+# completed_with_gaps is never asked for: a completed run with stored gaps becomes it.
+_FINISH_STATUSES = frozenset(RunStatus) - {
+    RunStatus.RUNNING,
+    RunStatus.INTERRUPTED,
+    RunStatus.COMPLETED_WITH_GAPS,
+}
 
 # One chunk row as the writer inserts it: (run_id, chunk_index, t0, n, data).
 ChunkRow = tuple[int, int, float, int, bytes]
@@ -154,8 +161,26 @@ class RunRepo(DatabaseCore):
                 "UPDATE runs SET status = ?, ended_at = ?, metrics_json = ? WHERE id = ?",
                 (end.value, self.now(), metrics_text, run_id),
             )
+            self._apply_gaps(conn, run_id)
             row = conn.execute(f"SELECT {_COLS} FROM runs WHERE id = ?", (run_id,)).fetchone()
         return _run(row)
+
+    @staticmethod
+    def _apply_gaps(conn: sqlite3.Connection, run_id: int) -> None:
+        """An ended run with stored gaps: its metrics count them (``sample_gaps``,
+        ``lost_samples``) and ``completed`` becomes ``completed_with_gaps``."""
+        n, lost = conn.execute(
+            "SELECT COUNT(*), COALESCE(SUM(rows), 0) FROM sample_gaps WHERE run_id = ?", (run_id,)
+        ).fetchone()
+        row = conn.execute("SELECT status, metrics_json FROM runs WHERE id = ?", (run_id,)).fetchone()
+        if not n or row is None or row[0] == RunStatus.RUNNING.value:
+            return
+        metrics = {**load_json(str(row[1])), "sample_gaps": float(n), "lost_samples": float(lost)}
+        conn.execute(
+            "UPDATE runs SET metrics_json = ?, status = CASE status WHEN 'completed'"
+            " THEN 'completed_with_gaps' ELSE status END WHERE id = ?",
+            (json_dict_text("metrics", metrics), run_id),
+        )
 
     def add_run_metrics(self, run_id: int, metrics: Mapping[str, object]) -> Run:
         """Merge ``metrics`` into an ended run's metrics (analysis after the run, e.g. the
@@ -208,13 +233,43 @@ class RunRepo(DatabaseCore):
 
     def mark_interrupted_runs(self) -> list[int]:
         """Call at startup: every run still ``running`` (its process died) becomes
-        ``interrupted`` with ``ended_at`` left None; its samples are kept. Returns the run ids."""
+        ``interrupted``; its samples are kept and its ``ended_at`` is the time of its last
+        stored sample (its start without any). Returns the run ids."""
         with self._write() as conn:
             ids = [
                 int(r[0]) for r in conn.execute("SELECT id FROM runs WHERE status = 'running' ORDER BY id")
             ]
-            conn.execute("UPDATE runs SET status = 'interrupted' WHERE status = 'running'")
+            for rid in ids:
+                last = self._last_sample_t(conn, rid)
+                conn.execute(
+                    "UPDATE runs SET status = 'interrupted', ended_at = started_at + ? WHERE id = ?",
+                    (0.0 if last is None else max(0.0, last), rid),
+                )
+                self._apply_gaps(conn, rid)
         return ids
+
+    @staticmethod
+    def _last_sample_t(conn: sqlite3.Connection, run_id: int) -> float | None:
+        """The time column (s) of the run's last stored sample row, None without samples."""
+        row = conn.execute(
+            "SELECT n, data FROM samples WHERE run_id = ? ORDER BY chunk_index DESC LIMIT 1", (run_id,)
+        ).fetchone()
+        if row is None:
+            return None
+        ncols = len(bytes(row[1])) // (int(row[0]) * SAMPLE_DTYPE.itemsize)
+        last = np.frombuffer(bytes(row[1]), dtype=SAMPLE_DTYPE)[-ncols:]
+        return float(last[0])
+
+    def sample_gaps(self, run_id: int) -> list[SampleGap]:
+        """The spans of the run's samples that were never stored, in time order."""
+        run_id = require_id("run_id", run_id)
+        with self._read() as conn:
+            self._require_row(conn, "run", run_id)
+            rows = conn.execute(
+                "SELECT from_t_s, to_t_s, rows FROM sample_gaps WHERE run_id = ? ORDER BY from_t_s",
+                (run_id,),
+            ).fetchall()
+        return [SampleGap(run_id, float(r[0]), float(r[1]), int(r[2])) for r in rows]
 
     # -- samples (reads; writes go through SampleWriter) ---------------------------------------
 
@@ -276,13 +331,33 @@ class RunRepo(DatabaseCore):
             raise NotFound("run", run_id)
         return tuple(str(c) for c in load_json(str(row[0])))
 
-    def _insert_sample_chunks(self, rows: Sequence[ChunkRow]) -> None:
-        """Writer thread only: insert chunk rows in one transaction."""
+    def _insert_sample_chunks(self, rows: Sequence[ChunkRow], gaps: Sequence[SampleGap] = ()) -> None:
+        """Writer thread only: insert chunk rows and the gaps of dropped rows (each with a
+        ``run`` event) in one transaction. A gap of a run that no longer exists is skipped."""
         with self._write() as conn:
             conn.executemany(
                 "INSERT INTO samples (run_id, chunk_index, t0, n, data) VALUES (?, ?, ?, ?, ?)",
                 rows,
             )
+            for gap in gaps:
+                if conn.execute("SELECT 1 FROM runs WHERE id = ?", (gap.run_id,)).fetchone() is None:
+                    continue
+                conn.execute(
+                    "INSERT INTO sample_gaps (run_id, from_t_s, to_t_s, rows, recorded_at)"
+                    " VALUES (?, ?, ?, ?, ?)",
+                    (gap.run_id, gap.from_t_s, gap.to_t_s, gap.rows, self.now()),
+                )
+                detail = {
+                    "status": "sample_gap",
+                    "from_t_s": gap.from_t_s,
+                    "to_t_s": gap.to_t_s,
+                    "rows": gap.rows,
+                }
+                conn.execute(
+                    "INSERT INTO events (t, kind, run_id, detail_json) VALUES (?, ?, ?, ?)",
+                    (self.now(), EventKind.RUN.value, gap.run_id, json_dict_text("detail", detail)),
+                )
+                self._apply_gaps(conn, gap.run_id)
 
     def _next_chunk_index(self, run_id: int) -> int:
         """The chunk index after the last stored one (0 for a run without samples)."""

@@ -20,6 +20,9 @@ class Migration:
     version: int
     description: str
     statements: tuple[str, ...]
+    #: A table rebuild (SQLite cannot alter a CHECK): runs with foreign keys off, so dropping
+    #: the old table cascades nothing; ``foreign_key_check`` still runs before the commit.
+    rebuild: bool = False
 
 
 _V1_CORE = Migration(
@@ -131,7 +134,54 @@ _V3_EVENTS_INVARIANTS = Migration(
     ),
 )
 
-MIGRATIONS: tuple[Migration, ...] = (_V1_CORE, _V2_RUN_CALIBRATION, _V3_EVENTS_INVARIANTS)
+_V4_SAMPLE_GAPS = Migration(
+    4,
+    "sample gaps (rows the writer could not store) and run status completed_with_gaps",
+    (
+        """CREATE TABLE runs_v4 (
+            id INTEGER PRIMARY KEY,
+            kind TEXT NOT NULL CHECK (kind IN ('plan', 'jog', 'calibration', 'experiment')),
+            path_id INTEGER REFERENCES paths (id),
+            path_version INTEGER,
+            param_set_id INTEGER REFERENCES param_sets (id),
+            geometry_id INTEGER REFERENCES geometries (id),
+            started_at REAL NOT NULL,
+            ended_at REAL,
+            status TEXT NOT NULL CHECK (status IN ('running', 'completed', 'completed_with_gaps',
+                'aborted', 'estopped', 'faulted', 'interrupted')),
+            metrics_json TEXT NOT NULL DEFAULT '{}',
+            meta_json TEXT NOT NULL DEFAULT '{}',
+            sample_columns_json TEXT NOT NULL DEFAULT '[]',
+            calibration_session_id INTEGER REFERENCES calibration_sessions (id),
+            FOREIGN KEY (path_id, path_version) REFERENCES path_versions (path_id, version)
+        )""",
+        """INSERT INTO runs_v4 SELECT id, kind, path_id, path_version, param_set_id, geometry_id,
+            started_at, ended_at, status, metrics_json, meta_json, sample_columns_json,
+            calibration_session_id FROM runs""",
+        "DROP TABLE runs",
+        "ALTER TABLE runs_v4 RENAME TO runs",
+        "CREATE INDEX runs_started ON runs (started_at)",
+        "CREATE INDEX runs_calibration ON runs (calibration_session_id)",
+        "CREATE UNIQUE INDEX runs_one_running ON runs (status) WHERE status = 'running'",
+        # One row per span of sample rows the writer dropped (t in the run's time axis, s).
+        """CREATE TABLE sample_gaps (
+            run_id INTEGER NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+            from_t_s REAL NOT NULL,
+            to_t_s REAL NOT NULL CHECK (to_t_s >= from_t_s),
+            rows INTEGER NOT NULL CHECK (rows > 0),
+            recorded_at REAL NOT NULL
+        )""",
+        "CREATE INDEX sample_gaps_run ON sample_gaps (run_id)",
+    ),
+    rebuild=True,
+)
+
+MIGRATIONS: tuple[Migration, ...] = (
+    _V1_CORE,
+    _V2_RUN_CALIBRATION,
+    _V3_EVENTS_INVARIANTS,
+    _V4_SAMPLE_GAPS,
+)
 LATEST_VERSION = len(MIGRATIONS)
 
 
@@ -157,24 +207,37 @@ def migrate(conn: sqlite3.Connection, target: int = LATEST_VERSION) -> list[int]
             f"({LATEST_VERSION}); upgrade omniball or open another file"
         )
     applied: list[int] = []
+    fk = int(conn.execute("PRAGMA foreign_keys").fetchone()[0])
     for step in MIGRATIONS[:target]:
-        conn.execute("BEGIN IMMEDIATE")
+        if step.rebuild:
+            conn.execute("PRAGMA foreign_keys = OFF")  # a no-op inside a transaction: before BEGIN
         try:
-            # Re-read inside the write lock: another process may have migrated meanwhile.
-            if user_version(conn) >= step.version:
-                conn.execute("COMMIT")
-                continue
-            for sql in step.statements:
-                conn.execute(sql)
-            broken = conn.execute("PRAGMA foreign_key_check").fetchall()
-            if broken:
-                raise StorageError(f"migration {step.version} leaves dangling references {broken}")
-            conn.execute(f"PRAGMA user_version = {step.version:d}")
-            conn.execute("COMMIT")
-        except BaseException as exc:
-            conn.execute("ROLLBACK")
-            if isinstance(exc, sqlite3.Error):
-                raise StorageError(f"migration {step.version} failed: {exc}") from exc
-            raise
-        applied.append(step.version)
+            if _apply(conn, step):
+                applied.append(step.version)
+        finally:
+            if step.rebuild:
+                conn.execute(f"PRAGMA foreign_keys = {fk:d}")
     return applied
+
+
+def _apply(conn: sqlite3.Connection, step: Migration) -> bool:
+    """Apply one step in its own transaction; False if the file already had it."""
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        # Re-read inside the write lock: another process may have migrated meanwhile.
+        if user_version(conn) >= step.version:
+            conn.execute("COMMIT")
+            return False
+        for sql in step.statements:
+            conn.execute(sql)
+        broken = conn.execute("PRAGMA foreign_key_check").fetchall()
+        if broken:
+            raise StorageError(f"migration {step.version} leaves dangling references {broken}")
+        conn.execute(f"PRAGMA user_version = {step.version:d}")
+        conn.execute("COMMIT")
+    except BaseException as exc:
+        conn.execute("ROLLBACK")
+        if isinstance(exc, sqlite3.Error):
+            raise StorageError(f"migration {step.version} failed: {exc}") from exc
+        raise
+    return True

@@ -12,9 +12,16 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from drivers.sim.truth import TRUTH_PRESETS
+from planner.geometry import PRESETS
+from server.errors import UserError
 
-class SettingsError(ValueError):
-    """A setting is invalid; the message is one line."""
+#: The largest TOML settings file read (bytes); settings files are a few hundred bytes.
+MAX_CONFIG_BYTES = 1024 * 1024
+
+
+class SettingsError(UserError, ValueError):
+    """A setting is invalid; the message is one line naming the setting, its value and the rule."""
 
 
 class RobotKind(StrEnum):
@@ -27,6 +34,9 @@ class Settings:
     """All console settings. Ports are TCP ports; ``loop_hz`` is the control-loop rate."""
 
     robot: RobotKind = RobotKind.SIM
+    #: The controller behind the simulated robot's pty: "python" (the emulator) or "avr" (the
+    #: reference C firmware on a simulated ATmega2560, firmware/; baud 115200 or 1000000).
+    mcu: str = "python"
     device: str = "/dev/ttyUSB0"
     baud: int = 115200
     preset: str = "atom"
@@ -43,6 +53,9 @@ class Settings:
     max_run_duration_s: float = 300.0
     #: The most samples one plan may have (``/api/plan`` and every run); refused before sampling.
     max_plan_samples: int = 200_000
+    #: Sample rows the writer may hold while the database is locked (bytes); beyond it the
+    #: oldest are dropped and recorded as a gap of their run.
+    sample_buffer_bytes: int = 64 * 1024 * 1024
     #: Sample rows the writer may hold while the database is locked (bytes); beyond it the
     #: oldest are dropped and recorded as a gap of their run.
     sample_buffer_bytes: int = 64 * 1024 * 1024
@@ -101,6 +114,15 @@ class Settings:
         sbb = s.sample_buffer_bytes
         if isinstance(sbb, bool) or not isinstance(sbb, int) or not 4096 <= sbb <= 1 << 34:
             raise SettingsError(f"sample_buffer_bytes = {sbb!r}: must be an integer within [4096, 2^34]")
+        sbb = s.sample_buffer_bytes
+        if isinstance(sbb, bool) or not isinstance(sbb, int) or not 4096 <= sbb <= 1 << 34:
+            raise SettingsError(f"sample_buffer_bytes = {sbb!r}: must be an integer within [4096, 2^34]")
+        if s.mcu not in ("python", "avr"):
+            raise SettingsError(f"mcu = {s.mcu!r}: must be 'python' or 'avr'")
+        if s.mcu == "avr" and s.robot is not RobotKind.SIM:
+            raise SettingsError(f"mcu = 'avr': the simulated MCU needs robot = 'sim', not {s.robot.value!r}")
+        if s.mcu == "avr" and s.baud not in (115200, 1000000):
+            raise SettingsError(f"baud = {s.baud}: the AVR firmware is built for 115200 or 1000000")
         if s.control not in ("process", "thread"):
             raise SettingsError(f"control = {s.control!r}: must be 'process' or 'thread'")
         if s.pose not in ("auto", "camera", "none"):
@@ -114,6 +136,10 @@ class Settings:
                 )
         if not s.db:
             raise SettingsError("db = '': must be a file path")
+        if s.geometry not in PRESETS:
+            raise SettingsError(f"geometry = {s.geometry!r}: must be one of {sorted(PRESETS)}")
+        if s.preset not in TRUTH_PRESETS:
+            raise SettingsError(f"preset = {s.preset!r}: must be one of {list(TRUTH_PRESETS)}")
         s = replace(s, allowed_hosts=tuple(_host_name(h) for h in s.allowed_hosts))
         return s
 
@@ -197,6 +223,33 @@ def _coerce(name: str, raw: object) -> object:
     return str(raw)
 
 
+def _read_config(config: str) -> dict[str, Any]:
+    """The settings table of TOML file ``config`` (its ``[omniball]`` table, else the top level)."""
+    try:
+        with Path(config).open("rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except FileNotFoundError:
+        raise SettingsError(f"config = {config!r}: file not found") from None
+    except OSError as exc:
+        raise SettingsError(f"config = {config!r}: cannot read: {exc.strerror or exc}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise SettingsError(f"config = {config!r}: larger than 1 MiB, the cap of a settings file")
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise SettingsError(
+            f"config = {config!r}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})"
+        ) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SettingsError(f"config = {config!r}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise SettingsError(f"config = {config!r}: invalid TOML: nested too deeply") from None
+    table = data.get("omniball", data)
+    if not isinstance(table, dict):
+        raise SettingsError(f"config = {config!r}: [omniball] must be a table of settings")
+    return table
+
+
 def load_settings(
     flags: Mapping[str, object], *, env: Mapping[str, str] | None = None, config: str | None = None
 ) -> Settings:
@@ -205,13 +258,7 @@ def load_settings(
     merged: dict[str, Any] = {}
     config = config or env.get("OMNIBALL_CONFIG")
     if config:
-        try:
-            data = tomllib.loads(Path(config).read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise SettingsError(f"config = {config!r}: file not found") from None
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise SettingsError(f"config = {config!r}: {exc}") from None
-        table = data.get("omniball", data)
+        table = _read_config(config)
         for k, v in table.items():
             key = str(k).replace("-", "_")
             if key not in _FIELDS:

@@ -56,9 +56,6 @@ class Settings:
     #: Sample rows the writer may hold while the database is locked (bytes); beyond it the
     #: oldest are dropped and recorded as a gap of their run.
     sample_buffer_bytes: int = 64 * 1024 * 1024
-    #: Sample rows the writer may hold while the database is locked (bytes); beyond it the
-    #: oldest are dropped and recorded as a gap of their run.
-    sample_buffer_bytes: int = 64 * 1024 * 1024
     jog_max_speed_m_s: float = 0.5
     jog_max_speed_deg_s: float = 60.0
     seed: int = 0
@@ -111,9 +108,6 @@ class Settings:
         mps = s.max_plan_samples
         if isinstance(mps, bool) or not isinstance(mps, int) or not 1000 <= mps <= 20_000_000:
             raise SettingsError(f"max_plan_samples = {mps!r}: must be an integer within [1000, 20000000]")
-        sbb = s.sample_buffer_bytes
-        if isinstance(sbb, bool) or not isinstance(sbb, int) or not 4096 <= sbb <= 1 << 34:
-            raise SettingsError(f"sample_buffer_bytes = {sbb!r}: must be an integer within [4096, 2^34]")
         sbb = s.sample_buffer_bytes
         if isinstance(sbb, bool) or not isinstance(sbb, int) or not 4096 <= sbb <= 1 << 34:
             raise SettingsError(f"sample_buffer_bytes = {sbb!r}: must be an integer within [4096, 2^34]")

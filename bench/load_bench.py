@@ -13,7 +13,10 @@ The real ``omniball serve --robot sim`` runs in a subprocess on free loopback po
   telemetry age, and the ``link_down``/``fault`` events logged meanwhile;
 - the jog dead-man: ``/api/jog`` at 20 Hz with full ``vx`` for 2 s, then silence; from the
   stored jog run's samples, when the commanded speed starts to fall and when it reaches zero
-  after the last message was sent (bracketed: see :class:`JogResult`).
+  after the last message was sent (bracketed: see :class:`JogResult`), and each message's
+  send-to-reply time;
+- the e-stop: ``POST /api/estop`` ten times, each round trip against the promised 100 ms, and
+  whether the applied duty was zero after it (``bench/load_stops.py``).
 
 Figures are printed with MET / NOT MET; nothing is asserted. Say with them whether the
 machine was shared (the load average is printed before and after).
@@ -39,11 +42,21 @@ from typing import Any
 
 import httpx
 import numpy as np
-from websockets.sync.client import connect
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.load_client import (  # noqa: E402
+    PatientClient,
+    events_since,
+    last_event_id,
+    run_reason,
+    samples,
+    take_control,
+    wait_idle,
+    wait_run,
+)
+from bench.load_stops import EstopResult, JogResult, estop_latency, jog_deadman  # noqa: E402
 from tests.serverproc import ServerProc, start_server  # noqa: E402
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -53,7 +66,8 @@ CHROMIUM_ARGS = [
 L_PATH = ROOT / "examples" / "l_path_3x3.json"
 LOOP_PERIOD_S = 0.01  # the default loop_hz = 100
 DEADMAN_TARGET_S = 0.25
-JOG_HZ = 20.0
+ESTOP_TARGET_MS = 100.0
+ESTOP_PRESSES = 10
 
 
 # -- load ------------------------------------------------------------------------------------
@@ -139,81 +153,6 @@ def browser_page(srv: ServerProc, enabled: bool) -> Iterator[str]:
             browser.close()
 
 
-# -- console API -----------------------------------------------------------------------------
-
-
-class PatientClient(httpx.Client):
-    """An httpx client whose GETs are retried on a timeout (a starved web server is a figure
-    to report, not a reason to abandon the bench); ``timeouts`` counts them."""
-
-    timeouts = 0
-
-    def request(self, method: str, url: Any, *args: Any, **kw: Any) -> httpx.Response:
-        for attempt in range(5):
-            try:
-                return super().request(method, url, *args, **kw)
-            except httpx.TimeoutException:
-                PatientClient.timeouts += 1
-                if method.upper() != "GET" or attempt == 4:
-                    raise
-        raise AssertionError("unreachable")
-
-
-def take_control(c: httpx.Client) -> dict[str, str]:
-    """Acquire the lease; the server-issued one as the X-Control-Lease header if the route
-    returns ``lease``, else no header (the client is then the default ``api``)."""
-    r = c.post("/api/control", json={})
-    if r.status_code >= 400:
-        r = c.post("/api/control", json={"takeover": True})
-    r.raise_for_status()
-    lease = r.json().get("lease")
-    return {"X-Control-Lease": str(lease)} if lease else {}
-
-
-def last_event_id(c: httpx.Client) -> int:
-    events = c.get("/api/events", params={"limit": 1}).json()
-    return int(events[0]["id"]) if events else 0
-
-
-def events_since(c: httpx.Client, first_id: int) -> list[dict[str, Any]]:
-    events: list[dict[str, Any]] = c.get("/api/events", params={"limit": 10000}).json()
-    return [e for e in events if int(e["id"]) > first_id]
-
-
-def samples(c: httpx.Client, run_id: int) -> dict[str, np.ndarray[Any, np.dtype[np.float64]]]:
-    data = c.get(f"/api/runs/{run_id}/samples", timeout=60.0).json()["data"]
-    return {k: np.array([math.nan if v is None else v for v in vals], dtype=np.float64)
-            for k, vals in data.items()}
-
-
-def run_reason(c: httpx.Client, run_id: int) -> str:
-    """The reason logged with the run's end event ('' if none)."""
-    for e in c.get("/api/events", params={"limit": 200}).json():
-        if e.get("run_id") == run_id and e["kind"] in ("run", "fault") and isinstance(e.get("detail"), dict):
-            reason = e["detail"].get("reason") or e["detail"].get("detail")
-            if reason:
-                return f"({reason})"
-    return ""
-
-
-def wait_run(c: httpx.Client, run_id: int, timeout_s: float) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        run: dict[str, Any] = c.get(f"/api/runs/{run_id}").json()
-        if run["status"] != "running" or time.monotonic() > deadline:
-            return run
-        time.sleep(0.2)
-
-
-def wait_idle(c: httpx.Client, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        st = c.get("/api/status").json()
-        if st["active_run"] is None and st["mode"] == "idle":
-            return
-        time.sleep(0.1)
-
-
 # -- measurements ----------------------------------------------------------------------------
 
 
@@ -266,85 +205,6 @@ def l_path_runs(c: httpx.Client, headers: dict[str, str], n: int) -> list[RunRes
     return out
 
 
-@dataclass
-class JogResult:
-    """When the commanded speed starts to fall and reaches zero after the last message (s).
-
-    The jog run's start ``t0`` is not sent out, so it is bracketed on ``CLOCK_MONOTONIC``:
-    no earlier than the first message was sent, no later than the reply to it came back (the
-    server answers after the loop has begun the run) nor than any status poll's receive time
-    less its ``elapsed_s``. ``*_hi`` take the latest t0 and are upper bounds, ``*_lo`` the
-    earliest and are lower bounds."""
-
-    run_id: int
-    start_lo: float
-    start_hi: float
-    zero_lo: float
-    zero_hi: float
-
-
-def _ramp_times(s: dict[str, np.ndarray[Any, np.dtype[np.float64]]], t_last: float) -> tuple[float, float]:
-    t, vx = s["t_s"], s["cmd_vx_m_s"]
-    after = t > t_last
-    peak = float(np.nanmax(vx[~after])) if (~after).any() else float(np.nanmax(vx))
-    falling = np.nonzero(after & (vx < peak - 1e-9))[0]
-    zero = np.nonzero(after & (np.abs(vx) < 1e-9))[0]
-    start = float(t[falling[0]] - t_last) if len(falling) else math.nan
-    stopped = float(t[zero[0]] - t_last) if len(zero) else math.nan
-    return start, stopped
-
-
-def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> JogResult:
-    """20 Hz full-speed jog input for 2 s, then silence with the socket open."""
-    wait_idle(c)
-    offsets: list[float] = []
-    stop = threading.Event()
-
-    def watch() -> None:  # receive time - elapsed_s >= t0
-        with PatientClient(base_url=srv.base, timeout=30.0) as wc:
-            while not stop.is_set():
-                st = wc.get("/api/status").json()
-                t_recv = time.monotonic()
-                run = st.get("active_run")
-                if run and run["kind"] == "jog":
-                    offsets.append(t_recv - float(run["elapsed_s"]))
-                stop.wait(0.01)
-
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
-    url = f"ws://127.0.0.1:{srv.http_port}/api/jog"
-    lease = headers.get("X-Control-Lease")
-    if lease:
-        url += f"?lease={lease}"
-    first_sent = first_reply = last_sent = math.nan
-    refused = 0
-    with connect(url, additional_headers=headers or None) as ws:
-        due = time.monotonic()
-        end = due + 2.0
-        while time.monotonic() < end:
-            ws.send(json.dumps({"vx": 1.0, "vy": 0.0, "wz": 0.0}))
-            last_sent = time.monotonic()
-            ok = '"ok":true' in str(ws.recv(timeout=60.0))
-            refused += not ok
-            if ok and math.isnan(first_sent):  # the run starts with the first accepted input
-                first_sent, first_reply = last_sent, time.monotonic()
-            due += 1.0 / JOG_HZ
-            time.sleep(max(0.0, due - time.monotonic()))
-        time.sleep(2.0)  # silence: the dead-man must stop the robot; the socket stays open
-    if refused:
-        print(f"  jog: {refused} input messages refused (lease lost?)")
-    wait_idle(c, timeout_s=60.0)
-    stop.set()
-    watcher.join(timeout=60)
-    runs = c.get("/api/runs", params={"kind": "jog", "limit": 1}).json()
-    run_id = int(runs[0]["id"])
-    s = samples(c, run_id)
-    t0_hi = min([first_reply, *offsets])
-    start_hi, zero_hi = _ramp_times(s, last_sent - t0_hi)
-    start_lo, zero_lo = _ramp_times(s, last_sent - first_sent)
-    return JogResult(run_id, start_lo, start_hi, zero_lo, zero_hi)
-
-
 # -- report ----------------------------------------------------------------------------------
 
 
@@ -353,7 +213,7 @@ def verdict(ok: bool) -> str:
 
 
 def report(args: argparse.Namespace, runs: list[RunResult], events: list[dict[str, Any]],
-           jog: JogResult, pollers: Pollers, elapsed_s: float) -> None:
+           jog: JogResult, estop: EstopResult, pollers: Pollers, elapsed_s: float) -> None:
     done = sum(r.status == "completed" for r in runs)
     faulted = sum(r.status == "faulted" for r in runs)
     kinds: dict[str, int] = {}
@@ -381,10 +241,20 @@ def report(args: argparse.Namespace, runs: list[RunResult], events: list[dict[st
           f"{jog.start_lo * 1e3:.0f}..{jog.start_hi * 1e3:.0f} ms "
           f"and reaches zero {jog.zero_lo * 1e3:.0f}..{jog.zero_hi * 1e3:.0f} ms after the last message "
           "(lower..upper bound)")
+    if jog.reply_ms:
+        print(f"jog message send-to-reply: median {float(np.median(jog.reply_ms)):.0f} ms, "
+              f"max {max(jog.reply_ms):.0f} ms ({len(jog.reply_ms)} messages)")
+    worst_trip = max(estop.round_trip_ms, default=math.nan)
+    print(f"e-stop ({len(estop.round_trip_ms)} presses): round trip median "
+          f"{float(np.median(estop.round_trip_ms)):.0f} ms, max {worst_trip:.0f} ms; handler answered "
+          f"in max {max(estop.answered_ms, default=math.nan):.1f} ms; zero duty after "
+          f"{estop.zero_duty} of {len(estop.round_trip_ms)}")
     print(f"{verdict(done == len(runs) == args.runs)}: {args.runs} of {args.runs} L-path runs complete "
           f"with no fault ({done} of {len(runs)})")
     print(f"{verdict(math.isfinite(start) and start <= DEADMAN_TARGET_S)}: dead-man ramp starts "
           f"<= 250 ms after the last message (upper bound {start * 1e3:.0f} ms)")
+    print(f"{verdict(worst_trip <= ESTOP_TARGET_MS and estop.zero_duty == len(estop.round_trip_ms))}: "
+          f"every e-stop answered within 100 ms with the duty zeroed (worst round trip {worst_trip:.0f} ms)")
 
 
 def main() -> None:
@@ -415,9 +285,10 @@ def main() -> None:
                     events = events_since(c, first_event)
                     headers = take_control(c)  # the lease may have lapsed during the runs
                     jog = jog_deadman(srv, c, headers)
+                    estop = estop_latency(c, take_control(c), ESTOP_PRESSES)
                 finally:
                     pollers.close()
-                report(args, runs, events, jog, pollers, time.monotonic() - t_start)
+                report(args, runs, events, jog, estop, pollers, time.monotonic() - t_start)
                 print(f"load average after {Path('/proc/loadavg').read_text().split()[:3]}")
         finally:
             srv.stop()

@@ -70,10 +70,13 @@ FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder, str | 
 """``(run_id, status, metrics, recorder, reason)``; ``reason`` says why a run ended faulted or
 e-stopped (None otherwise)."""
 
-JOG_DEADMAN_S = 0.25
+JOG_DEADMAN_S = 0.2
 """Jog input older than this (from its receive stamp) stops the robot: the command steps to zero,
-as an e-stop's zero duty does but without latching, so the robot stops at the deceleration its
-drive gives with zero duty (the hardest stop there is), not at the ordinary decel ramp."""
+on the first tick after, so at most 0.21 s after the last message was received at 100 Hz: inside
+the 0.25 s promised from the last message sent, leaving 40 ms for delivery (the page sends at
+20 Hz, so four lost messages in a row stop it). It steps to zero as an e-stop's zero duty does
+but without latching, so the robot stops at the deceleration its drive gives with zero duty (the
+hardest stop there is), not at the ordinary decel ramp."""
 #: Telemetry stale for longer than this (the firmware watchdog) counts as link loss mid-run;
 #: a shorter gap (3 missed periods is "stale") is tolerated on a loaded host.
 LINK_LOSS_S = 0.2

@@ -52,7 +52,7 @@ def _client_for(ws: WebSocket, svc: ConsoleService) -> str | None:
 
 @ws_router.websocket("/api/jog")
 async def jog(ws: WebSocket) -> None:
-    """Text messages ``{"vx","vy","wz"}`` each in [-1, 1] (scaled by the jog limits). 250 ms
+    """Text messages ``{"vx","vy","wz"}`` each in [-1, 1] (scaled by the jog limits). 200 ms
     after the last message was received (or when the socket closes) the control loop stops the
     robot as hard as an e-stop does, whatever the message rate; see ``_jog_messages``."""
     svc = _svc(ws)

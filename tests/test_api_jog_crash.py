@@ -51,7 +51,7 @@ def test_jog_moves_and_deadman_stops(tmp_path: Path) -> None:
             assert moved["x_m"] - start["x_m"] > 0.2  # forward at up to 0.5 m/s with 0.65 m/s² ramp
             st = c.get("/api/status").json()
             assert st["mode"] == "jog" and st["active_run"]["kind"] == "jog"
-            # Silence: the deadman (250 ms) zeroes the command at once, as an e-stop does; the
+            # Silence: the deadman (200 ms) zeroes the command at once, as an e-stop does; the
             # robot then stops at its own deceleration (0.5 m/s / 0.95 m/s² ≈ 0.53 s).
             silent_at = time.monotonic()
             assert wait_for(lambda: all(d == 0.0 for d in c.get("/api/status").json()["duty"]), 2.0)

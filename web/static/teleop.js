@@ -3,7 +3,7 @@
 // The page prepends `const __OMNIBALL_CFG = {url, scale, enabled};`. While a control is held
 // this streams {"vx","vy","wz"} in [-1, 1] (body frame, REP-103: +vx forward, +vy left,
 // +wz counter-clockwise) as JSON text at 20 Hz to the jog websocket and sends zeros on
-// release; the server ramps to zero on its own if nothing arrives for 250 ms.
+// release; the server stops the robot on its own if nothing arrives for 200 ms.
 //
 // Keys (hold): I/K forward/back, J/L left/right, U/O rotate left/right. WASD/QE/arrows are
 // left to viser's camera. Gamepad (standard mapping): hold LB or RB as dead-man, left stick

@@ -10,6 +10,7 @@ import stat
 import struct
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -70,33 +71,40 @@ def _numpy_pool_threads() -> int:
     return int(out.stdout)
 
 
+@pytest.fixture(scope="module")
+def sim_console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
+    """One ``serve --robot sim`` for the scheduling test and then the process test, in file
+    order (a start costs three interpreters' imports); the process test stops it, to check
+    that the simulator goes with it."""
+    srv = start_server(tmp_path_factory.mktemp("sim"), "--robot", "sim", timeout_s=120.0)
+    yield srv
+    srv.stop()
+
+
 def _lease(c: httpx.Client) -> dict[str, str]:
     lease = c.post("/api/control", json={}).json().get("lease")
     return {"X-Control-Lease": lease} if lease else {}
 
 
-def test_serve_logs_what_scheduling_the_control_process_got(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, "--robot", "sim", timeout_s=120.0)
-    try:
-        control_pid, line, sim_pid = _log_pids(srv)
-        # The line says what the process really has, checked against the kernel.
-        policy = os.sched_getscheduler(control_pid)
-        if policy in (os.SCHED_RR, os.SCHED_FIFO):
-            prio = os.sched_getparam(control_pid).sched_priority
-            assert line == f"scheduling {POLICIES[policy]} priority {prio}", line
-            # Every thread started after the call has it (the loop, the serial reader, the
-            # pump; the simulated controller's pty thread): all but the BLAS pool numpy starts
-            # when imported, which idles (the loop's arrays are far too small for it).
-            pool = _numpy_pool_threads()
-            for pid in (control_pid, sim_pid):
-                threads = _thread_policies(pid)
-                assert threads.count((policy, prio)) == len(threads) - pool >= 2, (pid, threads, pool)
-        else:
-            nice = os.getpriority(os.PRIO_PROCESS, control_pid)
-            assert f"{POLICIES.get(policy, policy)} nice {nice}" in line, line
-            assert nice < 0 or line.startswith("cannot raise scheduling priority: "), line
-    finally:
-        srv.stop()
+def test_serve_logs_what_scheduling_the_control_process_got(sim_console: ServerProc) -> None:
+    srv = sim_console
+    control_pid, line, sim_pid = _log_pids(srv)
+    # The line says what the process really has, checked against the kernel.
+    policy = os.sched_getscheduler(control_pid)
+    if policy in (os.SCHED_RR, os.SCHED_FIFO):
+        prio = os.sched_getparam(control_pid).sched_priority
+        assert line == f"scheduling {POLICIES[policy]} priority {prio}", line
+        # Every thread started after the call has it (the loop, the serial reader, the
+        # pump; the simulated controller's pty thread): all but the BLAS pool numpy starts
+        # when imported, which idles (the loop's arrays are far too small for it).
+        pool = _numpy_pool_threads()
+        for pid in (control_pid, sim_pid):
+            threads = _thread_policies(pid)
+            assert threads.count((policy, prio)) == len(threads) - pool >= 2, (pid, threads, pool)
+    else:
+        nice = os.getpriority(os.PRIO_PROCESS, control_pid)
+        assert f"{POLICIES.get(policy, policy)} nice {nice}" in line, line
+        assert nice < 0 or line.startswith("cannot raise scheduling priority: "), line
 
 
 @pytest.mark.skipif(not Path(SETPRIV).exists(), reason=f"{SETPRIV} (util-linux) is not installed")
@@ -129,8 +137,8 @@ def _socket_inodes(pid: int) -> set[int]:
     return {int(t[8:-1]) for t in _fd_targets(pid) if t.startswith("socket:[")}
 
 
-def test_the_emulator_runs_in_its_own_process_behind_a_private_socket(tmp_path: Path) -> None:
-    srv = start_server(tmp_path, "--robot", "sim", timeout_s=120.0)
+def test_the_emulator_runs_in_its_own_process_behind_a_private_socket(sim_console: ServerProc) -> None:
+    srv = sim_console
     try:
         control_pid, _, sim_pid = _log_pids(srv)
         assert sim_pid not in (control_pid, srv.proc.pid, os.getpid())

@@ -35,6 +35,7 @@ from server.storage import (
     open_database,
 )
 from server.storage import schema as schema_module
+from server.storage.writer import FLUSH_INTERVAL_S
 
 TABLES = ("param_sets", "geometries", "paths", "path_versions", "runs", "samples",
           "calibration_sessions", "events")
@@ -347,9 +348,9 @@ def test_writer_commits_within_interval_without_flush(db: Database) -> None:
     appended_at = time.monotonic()
     db.append_samples(run.id, np.column_stack([np.arange(250.0), np.full(250, np.nan)]))
     with open_database(db.path) as other:
-        if time.monotonic() - appended_at < 0.4:
+        if time.monotonic() - appended_at < 0.8 * FLUSH_INTERVAL_S:
             assert other.sample_count(run.id) == 0  # still buffered: the timer commits
-        time.sleep(0.6 - (time.monotonic() - appended_at))
+        time.sleep(FLUSH_INTERVAL_S + 0.1 - (time.monotonic() - appended_at))
         assert other.sample_count(run.id) == 250
         assert np.isnan(other.load_samples(run.id).column("v_m_s")).all()  # NaN = missing
     with pytest.raises(Conflict):

@@ -47,8 +47,10 @@ _log = logging.getLogger(__name__)
 
 #: Rows held while the database cannot be written (s of a 100 Hz run of 23 columns: ~6 h).
 DEFAULT_BUFFER_BYTES = 64 * 1024 * 1024
-#: The commit interval: a SIGKILL loses at most the rows of the last one.
-FLUSH_INTERVAL_S = 0.5
+#: The commit interval (s): a SIGKILL of the server loses at most the rows appended in the
+#: last one (and the control process's 20 ms batch in flight). 0.25 s keeps commits cheap
+#: (4 a second, no fsync with WAL + synchronous=NORMAL); a short run's tail is its own chunk.
+FLUSH_INTERVAL_S = 0.25
 _RETRY_FIRST_S = 0.05
 _RETRY_MAX_S = 1.0
 #: On close, retry a locked database this long before the rows are dropped as gaps.

@@ -69,3 +69,27 @@ def raise_priority(rt_priority: int = RT_PRIORITY, nice: int = NICE) -> str:
     except OSError as exc:
         notes.append(f"nice {nice} {_why(exc)}")
     return f"cannot raise scheduling priority: {'; '.join(notes)}; running at {describe_scheduling()}"
+
+
+WEB_NICE = -5
+"""Nice value for the web server process (API, e-stop route, page): above the browser and any
+batch work on the host, never real-time, because its work per request is unbounded."""
+
+
+def raise_nice(nice: int = WEB_NICE) -> str:
+    """Lower this process's nice value to ``nice`` if it is higher; one line on the outcome.
+
+    For a process that must stay responsive but may also do unbounded work (the web server:
+    its e-stop route must not queue behind a loaded host), where ``SCHED_RR`` would let one
+    heavy request hold a CPU from everything else. Never raises.
+    """
+    current = os.getpriority(os.PRIO_PROCESS, 0)
+    if current <= nice:
+        return f"scheduling {describe_scheduling()}"
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as exc:
+        running = describe_scheduling()
+        return f"cannot raise scheduling priority: nice {nice} {_why(exc)}; running at {running}"
+    return f"scheduling {describe_scheduling()}"
+

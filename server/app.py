@@ -7,6 +7,7 @@ stops it in reverse; viser runs its own server thread beside uvicorn.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -14,6 +15,7 @@ from pathlib import Path
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import HTMLResponse
 
+from drivers.realtime import raise_nice
 from server.api import router
 from server.api_docs import install_docs
 from server.api_errors import ACCESS_ERRORS, install_error_handlers
@@ -43,6 +45,8 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
         page = None
         service = None
         try:
+            # Before the control process starts, which then raises itself to real time.
+            web_scheduling = f"omniball web server (pid {os.getpid()}): {raise_nice()}"
             db = open_database(settings.db)
             if settings.viser:
                 check_pinned_viser()  # before anything starts: the page must be guardable
@@ -68,7 +72,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                     link = viser_url if page else f"http://{host}:{settings.http_port}/docs"
                     print(f"open with token:  {link}?token={token}", flush=True)
                 print(f"robot:            {settings.robot.value} on {service.host.device}", flush=True)
-                for line in service.host.scheduling:
+                for line in (web_scheduling, *service.host.scheduling):
                     print(line, flush=True)
         except Exception as exc:
             _shutdown(page, service, db)

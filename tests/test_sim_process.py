@@ -16,6 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from drivers.realtime import WEB_NICE
 from drivers.sim.sim_process import SharedPose
 from planner.state import Pose2D
 from tests.serverproc import ROOT, ServerProc, start_server, wait_for
@@ -28,6 +29,7 @@ LINE = {
 }
 CONTROL_RE = re.compile(r"omniball control process \(pid (\d+)\): (.+)")
 SIM_RE = re.compile(r"omniball simulated controller \(emulator \+ plant, pid (\d+), own process\): (.+)")
+WEB_RE = re.compile(r"omniball web server \(pid (\d+)\): (.+)")
 SETPRIV = "/usr/bin/setpriv"
 POLICIES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_RR: "SCHED_RR", os.SCHED_FIFO: "SCHED_FIFO"}
 
@@ -89,6 +91,13 @@ def _lease(c: httpx.Client) -> dict[str, str]:
 def test_serve_logs_what_scheduling_the_control_process_got(sim_console: ServerProc) -> None:
     srv = sim_console
     control_pid, line, sim_pid = _log_pids(srv)
+    # The web server (the e-stop route's process) runs at WEB_NICE, never real time, and says so.
+    web = WEB_RE.search(srv.output())
+    assert web is not None and int(web.group(1)) == srv.proc.pid, srv.output()
+    assert os.sched_getscheduler(srv.proc.pid) == os.SCHED_OTHER
+    web_nice = os.getpriority(os.PRIO_PROCESS, srv.proc.pid)
+    assert web.group(2) == f"scheduling SCHED_OTHER nice {web_nice}", web.group(2)
+    assert web_nice <= WEB_NICE or web.group(2).startswith("cannot raise"), web.group(2)
     # The line says what the process really has, checked against the kernel.
     policy = os.sched_getscheduler(control_pid)
     if policy in (os.SCHED_RR, os.SCHED_FIFO):

@@ -17,7 +17,7 @@ from planner.params import MotionParams
 from planner.plan import WaypointMode
 from planner.waypoints import Waypoint
 from server.api_control import LEASE_RESPONSES, Lease, LeaseHeader, caller, control_router
-from server.api_errors import BODY_RESPONSES, NOT_FOUND, ErrorOut
+from server.api_errors import BODY_RESPONSES, NOT_FOUND, ErrorOut, FieldErrorsOut
 from server.api_models import (
     ParamSetIn,
     ParamsIn,
@@ -118,7 +118,7 @@ PLAN_REFUSALS: dict[int | str, dict[str, Any]] = {
     422: {"description": "a waypoint (loc body.waypoints.i) or a sample of the path (body.waypoints) "
           "outside the arena less the robot's radius, a plan longer than max_run_duration_s "
           "(body.duration_s) or one needing more than max_plan_samples samples (body.dt_s); "
-          "or a malformed body"},
+          "or a malformed body", "model": FieldErrorsOut},
 }  # fmt: skip
 
 

@@ -40,6 +40,8 @@ def install_docs(app: FastAPI, docs_url: str = "/docs", redoc_url: str = "/redoc
             swagger_js_url=f"{ASSETS_URL}/swagger-ui-bundle.js",
             swagger_css_url=f"{ASSETS_URL}/swagger-ui.css",
             swagger_favicon_url=f"{ASSETS_URL}/favicon.png",
+            # No badge from the online validator (validator.swagger.io): nothing leaves this host.
+            swagger_ui_parameters={"validatorUrl": None},
         )
 
     @app.get(oauth2_url, include_in_schema=False)

@@ -30,6 +30,21 @@ class ErrorOut(BaseModel):
     detail: str
 
 
+class FieldError(BaseModel):
+    """One refused field: ``loc`` its place (``["body", "waypoints", 2]``), ``msg`` the rule."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+    input: Any = None
+
+
+class FieldErrorsOut(BaseModel):
+    """A 422: every refused field."""
+
+    detail: list[FieldError]
+
+
 def _doc(description: str) -> dict[str, Any]:
     return {"description": description, "model": ErrorOut}
 

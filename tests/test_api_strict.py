@@ -16,7 +16,7 @@ from planner.geometry import PRESETS
 from server.api_models import Experiment, GeometryPreset
 from server.experiments import EXPERIMENTS
 from tests.serverproc import ServerProc, start_server
-from web.editing import EditRefused, normalize_heading_deg, validate_waypoint
+from web.editing import EditRefused, normalize_heading_deg, parse_number, validate_waypoint
 
 BIG = 2**63
 #: (entered, stored) headings in degrees.
@@ -207,3 +207,20 @@ def test_page_heading_normalised_where_it_enters(entered: float, shown: float) -
 def test_page_refuses_non_numbers(bad: object) -> None:
     with pytest.raises(EditRefused, match="heading_deg"):
         validate_waypoint(0.0, 0.0, bad, 10.0)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("typed", "why"),
+    [
+        ("1e400", "a finite number"), ("nan", "a finite number"), ("-inf", "a finite number"),
+        ("abc", "a number"), ("", "a number"), ("1,5", "a number"),
+    ],
+)  # fmt: skip
+def test_page_number_fields_refuse_what_is_no_finite_number(typed: str, why: str) -> None:
+    with pytest.raises(EditRefused, match=f"waypoints\\[0\\].heading_deg = {typed!r}: must be {why}"):
+        parse_number(typed, "waypoints[0].heading_deg")
+
+
+@pytest.mark.parametrize(("typed", "value"), [("1.5", 1.5), (" -2e-1 ", -0.2), ("540", 540.0), ("0", 0.0)])
+def test_page_number_fields_read_numbers(typed: str, value: float) -> None:
+    assert parse_number(typed, "x_m") == value

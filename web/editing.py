@@ -75,6 +75,18 @@ def wxyz_from_yaw(yaw_rad: float) -> tuple[float, float, float, float]:
     return (math.cos(yaw_rad / 2.0), 0.0, 0.0, math.sin(yaw_rad / 2.0))
 
 
+def parse_number(text: str, field: str) -> float:
+    """A number the operator typed (``"1.5"``, ``"-2e-1"``); EditRefused naming ``field`` when it
+    is no number (``"abc"``, empty) or not finite (``"nan"``, ``"inf"``, ``"1e400"``)."""
+    try:
+        value = float(text.strip())
+    except ValueError:
+        raise EditRefused(f"{field} = {text!r}: must be a number") from None
+    if not math.isfinite(value):
+        raise EditRefused(f"{field} = {text!r}: must be a finite number")
+    return value
+
+
 def validate_waypoint(
     x_m: float, y_m: float, heading_deg: float, half_size_m: float, *, where: str = "waypoint"
 ) -> Waypoint:

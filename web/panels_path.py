@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import viser
 
-from web.editing import PRESETS, EditRefused, WaypointList
+from web.editing import PRESETS, EditRefused, WaypointList, parse_number
 from web.formatting import waypoint_table_md
 from web.gui_util import set_value
 
@@ -35,11 +35,13 @@ class PathPanel:
         self.table = gui.add_markdown(waypoint_table_md([], None))
         self.selected = gui.add_dropdown("Selected", (NONE_SELECTED,))
         session.on_user_update(self.selected, self._on_select)
-        self.x = session.owned(gui.add_number("x (m)", 0.0, step=0.01))
-        self.y = session.owned(gui.add_number("y (m)", 0.0, step=0.01))
-        self.heading = session.owned(gui.add_number("heading (°)", 0.0, step=1.0))
-        for h in (self.x, self.y, self.heading):
-            session.on_user_update(h, self._on_number, "Waypoint refused")
+        # Text, read when "Set waypoint" is pressed: a browser number field silently drops what
+        # it cannot parse ("1e400" became 1400, "nan" a blank), so the page parses and refuses.
+        self.x = session.owned(gui.add_text("x (m)", "0"))
+        self.y = session.owned(gui.add_text("y (m)", "0"))
+        self.heading = session.owned(gui.add_text("heading (°)", "0", hint="kept in (-180°, 180°]"))
+        self.set_point = session.owned(gui.add_button("Set waypoint", icon=viser.Icon.CHECK))
+        session.on_click(self.set_point, self._on_number, "Waypoint refused")
         self.undo = session.owned(gui.add_button("Undo last edit", icon=viser.Icon.ARROW_BACK_UP))
         session.on_click(self.undo, lambda: self._undo_op("Undo"), "Edit refused")
         with gui.add_folder("Insert / delete / reorder"):
@@ -90,7 +92,9 @@ class PathPanel:
         now = time.monotonic()
         last = self._last_commit
         record = not (last is not None and last[0] == index and now - last[1] < COALESCE_S)
-        x, y, h = float(self.x.value), float(self.y.value), float(self.heading.value)
+        x = parse_number(self.x.value, f"waypoints[{index}].x_m")
+        y = parse_number(self.y.value, f"waypoints[{index}].y_m")
+        h = parse_number(self.heading.value, f"waypoints[{index}].heading_deg")
 
         def change(ed: WaypointList) -> int:
             ed.set(index, x, y, h, record=record)
@@ -173,8 +177,8 @@ class PathPanel:
         set_value(self.selected, NONE_SELECTED if snap.selected is None else str(snap.selected))
         if snap.selected is not None and snap.selected < len(rows):
             x, y, h = rows[snap.selected]
-            set_value(self.x, round(x, 4))
-            set_value(self.y, round(y, 4))
-            set_value(self.heading, round(h, 2))
+            set_value(self.x, str(round(x, 4)))
+            set_value(self.y, str(round(y, 4)))
+            set_value(self.heading, str(round(h, 2)))
         if snap.path is not None and not self.name.value:
             set_value(self.name, snap.path.name)

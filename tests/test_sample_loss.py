@@ -15,6 +15,8 @@ import httpx
 import numpy as np
 
 from tests.serverproc import ServerProc, start_server, wait_for
+from web.formatting import metrics_md, runs_table_md
+from web.service import RunSummary
 
 LINE = {
     "waypoints": [{"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}, {"x_m": 3.0, "y_m": 0.0, "heading_deg": 0.0}]
@@ -109,3 +111,17 @@ def test_a_lock_beyond_the_budget_records_the_gap(tmp_path: Path) -> None:
         assert "sample rows dropped" in srv.output()
     finally:
         srv.stop()
+
+
+def test_the_page_shows_a_run_with_gaps() -> None:
+    gaps = {"samples": 470.0, "lost_samples": 412.0, "sample_gaps": 1.0, "final_position_error_m": 0.004}
+    runs = [
+        RunSummary(8, "plan", "completed_with_gaps", 1.7e9, 1.7e9 + 5, "L", 3, 4.7, 4.6, gaps),
+        RunSummary(7, "plan", "completed", 1.7e9, 1.7e9 + 5, "L", 3, 4.7, 4.6, {"samples": 470.0}),
+    ]
+    table = runs_table_md(runs)
+    assert "| **completed_with_gaps** (412 samples lost) |" in table
+    assert "| completed |" in table and table.count("samples lost") == 1
+    review = metrics_md(runs[0])
+    assert "| lost samples | 412 |" in review and "| sample gaps | 1 |" in review
+    assert "| status | completed_with_gaps |" in review

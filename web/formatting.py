@@ -150,7 +150,7 @@ def _metric_value(key: str, value: float) -> str:
         return f"{math.degrees(value):.2f} °"
     if unit == "m" and key.endswith("error_m"):
         return f"{value * 1000.0:.1f} mm"
-    if key == "samples":
+    if key in ("samples", "lost_samples", "sample_gaps"):
         return f"{value:.0f}"
     return f"{value:.4g} {unit}".rstrip()
 
@@ -221,10 +221,12 @@ def runs_table_md(runs: Sequence[RunSummary], limit: int = 12) -> str:
     for r in list(runs)[:limit]:
         err = r.metrics.get("final_position_error_m")
         err_txt = "–" if err is None else f"{err * 1000.0:.0f} mm"
+        lost = r.metrics.get("lost_samples")  # rows the database could not store
+        status = r.status if not lost else f"**{r.status}** ({lost:.0f} samples lost)"
         rows.append(
             f"| {r.run_id} | {r.kind} | {_when(r.started_at)} | {r.path_name or '–'} | "
             f"{r.param_set_id if r.param_set_id is not None else '–'} | "
-            f"{_fmt_opt(r.duration_s, '.1f', '')} | {err_txt} | {r.status} |"
+            f"{_fmt_opt(r.duration_s, '.1f', '')} | {err_txt} | {status} |"
         )
     return "\n".join(rows)
 

@@ -286,7 +286,7 @@ def duty_on_pins(counts: Sequence[int]) -> tuple[int, ...]:
     as firmware/avr/hal_avr.c rounds it, read back as the harness reports it."""
     out = []
     for c in counts:
-        steps = (abs(c) * PWM_STEPS + 16383) // DUTY_FULL_SCALE
+        steps = (abs(c) * PWM_STEPS + 16384) >> 15
         v = (steps * DUTY_FULL_SCALE + PWM_STEPS // 2) // PWM_STEPS
         out.append(-v if c < 0 else v)
     return tuple(out)

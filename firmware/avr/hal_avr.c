@@ -23,10 +23,12 @@ static volatile uint8_t tick;
 static volatile int32_t enc[OMNI_MOTORS];
 
 ISR(USART0_RX_vect) {
+    static uint8_t in_body; /* the last byte was not a delimiter */
     uint8_t b = UDR0;
     uint8_t next = (uint8_t)((rx_head + 1u) & (RX_SIZE - 1u));
-    if (b == 0)
-        PROBE_PORT |= (uint8_t)(1u << PROBE_BIT);
+    if (b == 0 && in_body)
+        PROBE_PORT |= (uint8_t)(1u << PROBE_BIT); /* a frame ended: the latency probe starts */
+    in_body = b != 0;
     if (next != rx_tail) { /* full: the byte is lost, as on an overrun; the CRC catches it */
         rx_buf[rx_head] = b;
         rx_head = next;
@@ -146,8 +148,9 @@ void hal_apply_duty(const int16_t *duty, uint8_t n) {
     uint8_t on1 = 0, on4 = 0, dir = 0;
     for (uint8_t i = 0; i < OMNI_MOTORS && i < n; i++) {
         uint16_t mag = (uint16_t)(duty[i] < 0 ? -duty[i] : duty[i]);
-        /* Nearest of the 800 steps: counts * 800 / 32767, rounded; integers only. */
-        uint16_t steps = (uint16_t)(((uint32_t)mag * (PWM_TOP + 1u) + 16383UL) / 32767UL);
+        /* Nearest of the 800 steps: counts * 800 / 32768, rounded (a shift, not a 32-bit
+         * division: 4 of those were half the receive-to-apply time); 32767 gives 800. */
+        uint16_t steps = (uint16_t)(((uint32_t)mag * (PWM_TOP + 1u) + 16384UL) >> 15);
         val[i] = steps ? (uint16_t)(steps - 1u) : 0u;
         if (steps) { /* duty 0 leaves the pin disconnected from the timer, PORT = 0: off */
             if (i < 2)

@@ -35,20 +35,18 @@ int main(void) {
     for (;;) {
         uint8_t b;
         while (hal_uart_read(&b))
-            omni_ctrl_rx(&ctl, b, hal_micros());
+            if (omni_ctrl_rx(&ctl, b, hal_micros()))
+                PROBE_PORT &= (uint8_t)~(1u << PROBE_BIT); /* the frame is applied/answered */
         if (hal_tick_taken()) {
             omni_ctrl_poll(&ctl, hal_micros());
             wdt_reset();
         }
         cli();
-        if (!hal_uart_rx_pending()) {
-            PROBE_PORT &= (uint8_t)~(1u << PROBE_BIT); /* everything received is applied */
-            if (!hal_tick_pending()) {
-                sleep_enable();
-                sei(); /* the instruction after sei runs first: no wake-up is lost */
-                sleep_cpu();
-                sleep_disable();
-            }
+        if (!hal_uart_rx_pending() && !hal_tick_pending()) {
+            sleep_enable();
+            sei(); /* the instruction after sei runs first: no wake-up is lost */
+            sleep_cpu();
+            sleep_disable();
         }
         sei();
     }

@@ -10,8 +10,8 @@
  *   4   | D7  PH4 OC4B      | D25 PA3    | D19 PD2 INT2          | D29 PA7
  *
  * inputs (active low, internal pull-up): D40 PG1 over-current, D41 PG0 under-voltage.
- * D13 PB7 (the on-board LED): high from a frame delimiter arriving to the frame being applied
- *   (a latency probe; it flickers with traffic).
+ * D13 PB7 (the on-board LED): high from a frame's closing delimiter arriving (RX interrupt)
+ *   to the frame having been checked and applied (a latency probe; it flickers with traffic).
  * UART0: D0 RX0 / D1 TX0, the USB serial port of the board.
  *
  * PWM: timers 1 and 4 in fast PWM mode 14, TOP = ICRn = 799, no prescaler: 16 MHz / 800 =

@@ -165,18 +165,20 @@ static void handle_command(omni_ctrl_t *c, const omni_msg_t *m, uint32_t now_us)
     (void)hal_uart_write(c->reply, c->reply_len);
 }
 
-void omni_ctrl_rx(omni_ctrl_t *c, uint8_t byte, uint32_t now_us) {
+uint8_t omni_ctrl_rx(omni_ctrl_t *c, uint8_t byte, uint32_t now_us) {
     const uint8_t *body;
     uint8_t len;
     omni_msg_t m;
     int r = omni_reader_feed(&c->reader, byte, &body, &len);
     if (r < 0)
         c->c.frames_bad++;
-    if (r <= 0)
-        return;
+    if (r == 0)
+        return 0;
+    if (r < 0)
+        return 1;
     if (omni_decode(body, len, &m) != OMNI_OK) {
         c->c.frames_bad++; /* dropped silently: its seq cannot be trusted */
-        return;
+        return 1;
     }
     c->c.frames_ok++;
     if (m.type == OMNI_SETPOINT)
@@ -185,4 +187,5 @@ void omni_ctrl_rx(omni_ctrl_t *c, uint8_t byte, uint32_t now_us) {
         handle_command(c, &m, now_us);
     else
         c->c.messages_unexpected++;
+    return 1;
 }

@@ -43,8 +43,9 @@ typedef struct {
  * chip knows this was a clean power-on. */
 void omni_ctrl_init(omni_ctrl_t *c, uint8_t motor_count, uint16_t boot_faults, uint32_t now_us);
 
-/* One byte from the host, received at now_us. */
-void omni_ctrl_rx(omni_ctrl_t *c, uint8_t byte, uint32_t now_us);
+/* One byte from the host, received at now_us. Returns 1 if it ended a frame (the frame has
+ * been checked and, if valid, applied or answered), else 0. */
+uint8_t omni_ctrl_rx(omni_ctrl_t *c, uint8_t byte, uint32_t now_us);
 
 /* Timed work at now_us: fault inputs, the watchdog deadline, telemetry when due. Call it
  * after every wake-up (at least every millisecond). */

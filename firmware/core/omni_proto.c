@@ -1,12 +1,19 @@
 /* CRC, strict COBS and frame decoding of docs/protocol.md sections 2 and 3. */
 #include "omni_proto.h"
 
+/* Nibble table: crc16_xmodem of each 4-bit value shifted to the top (32 bytes, 2 lookups per
+ * byte, several times faster than the bitwise loop of protocol.md on an AVR). */
+static const uint16_t CRC_NIBBLE[16] = {
+    0x0000, 0x1021, 0x2042, 0x3063, 0x4084, 0x50a5, 0x60c6, 0x70e7,
+    0x8108, 0x9129, 0xa14a, 0xb16b, 0xc18c, 0xd1ad, 0xe1ce, 0xf1ef,
+};
+
 uint16_t omni_crc16_xmodem(const uint8_t *p, size_t n) {
     uint16_t crc = 0;
     while (n--) {
-        crc ^= (uint16_t)((uint16_t)(*p++) << 8);
-        for (uint8_t i = 0; i < 8; i++)
-            crc = (crc & 0x8000u) ? (uint16_t)((uint16_t)(crc << 1) ^ 0x1021u) : (uint16_t)(crc << 1);
+        uint8_t b = *p++;
+        crc = (uint16_t)((uint16_t)(crc << 4) ^ CRC_NIBBLE[(uint8_t)((crc >> 12) ^ (b >> 4))]);
+        crc = (uint16_t)((uint16_t)(crc << 4) ^ CRC_NIBBLE[(uint8_t)((crc >> 12) ^ (b & 0x0Fu))]);
     }
     return crc;
 }

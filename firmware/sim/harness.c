@@ -46,7 +46,9 @@
 #define F_CPU 16000000UL
 #define PACE_CYCLES 1600u        /* compare MCU time with the wall clock every 100 us */
 #define REPORT_CYCLES 16000u     /* duty report every 1 ms */
-#define ENC_STEP_CYCLES 80u      /* one quadrature step every 5 us, motors round robin */
+#define ENC_STEP_CYCLES 80u      /* a quadrature step every 5 us, motors round robin ... */
+#define ENC_MOTOR_CYCLES 320u    /* ... and each motor's steps at least 20 us apart (a real
+                                  * encoder at 12 500 counts/s; the ISR reads B in time) */
 #define MAX_LAG_NS 100000000LL   /* more than 100 ms behind: drop the debt, do not burst */
 
 /* ATmega2560 data-space addresses (avr/io.h: _SFR_MEM8/16 as is, _SFR_IO8 + 0x20). */
@@ -73,6 +75,7 @@ static avr_irq_t *uart_in;
 static avr_irq_t *enc_a[MOTORS], *enc_b[MOTORS], *fault_oc, *fault_uv;
 static int64_t enc_target[MOTORS], enc_pos[MOTORS];
 static uint8_t enc_phase[MOTORS], enc_next;
+static uint64_t enc_ready[MOTORS]; /* MCU cycle from which motor i may step again */
 static int enc_running;
 static uint64_t cycle_base;         /* MCU cycles before the last reset */
 static avr_cycle_count_t last_cycle;
@@ -185,8 +188,9 @@ static avr_cycle_count_t enc_step(avr_t *a, avr_cycle_count_t when, void *param)
     for (int tries = 0; tries < MOTORS; tries++) {
         int i = enc_next;
         enc_next = (uint8_t)((enc_next + 1) % MOTORS);
-        if (enc_pos[i] == enc_target[i])
+        if (enc_pos[i] == enc_target[i] || mcu_cycles() < enc_ready[i])
             continue;
+        enc_ready[i] = mcu_cycles() + ENC_MOTOR_CYCLES;
         int dir = enc_target[i] > enc_pos[i] ? 1 : -1;
         uint8_t p = enc_phase[i], q = (uint8_t)((p + (dir > 0 ? 1 : 3)) & 3u);
         enc_phase[i] = q;
@@ -198,6 +202,9 @@ static avr_cycle_count_t enc_step(avr_t *a, avr_cycle_count_t when, void *param)
         }
         return when + ENC_STEP_CYCLES;
     }
+    for (int i = 0; i < MOTORS; i++)
+        if (enc_pos[i] != enc_target[i])
+            return when + ENC_STEP_CYCLES; /* pending, only waiting for its spacing */
     enc_running = 0;
     return 0;
 }

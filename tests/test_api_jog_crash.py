@@ -6,6 +6,7 @@ import json
 import math
 import socket
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -14,7 +15,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.storage import open_database
-from tests.serverproc import LEASE, start_server, wait_for
+from tests.serverproc import LEASE, ServerProc, start_server, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -34,51 +35,57 @@ def _mean_pose(c: httpx.Client, n: int = 10) -> tuple[float, float]:
     return sum(xs) / n, sum(ys) / n
 
 
-def test_jog_moves_and_deadman_stops(tmp_path: Path) -> None:
-    srv = start_server(tmp_path)
-    try:
-        with srv.client(lease=True) as c, connect(
-            f"ws://127.0.0.1:{srv.http_port}/api/jog?lease={c.headers[LEASE]}"
-        ) as ws:
-            assert wait_for(lambda: _pose(c) is not None, 3.0)
-            start = _pose(c)
-            t_end = time.monotonic() + 1.5
-            while time.monotonic() < t_end:
-                ws.send(json.dumps({"vx": 1.0, "vy": 0.0, "wz": 0.0}))
-                assert json.loads(ws.recv())["ok"] is True
-                time.sleep(0.05)
-            moved = _pose(c)
-            assert moved["x_m"] - start["x_m"] > 0.2  # forward at up to 0.5 m/s with 0.65 m/s² ramp
-            st = c.get("/api/status").json()
-            assert st["mode"] == "jog" and st["active_run"]["kind"] == "jog"
-            # Silence: the deadman (200 ms) zeroes the command at once, as an e-stop does; the
-            # robot then stops at its own deceleration (0.5 m/s / 0.95 m/s² ≈ 0.53 s).
-            silent_at = time.monotonic()
-            assert wait_for(lambda: all(d == 0.0 for d in c.get("/api/status").json()["duty"]), 2.0)
-            stopped_after = time.monotonic() - silent_at
-            assert stopped_after < 0.25 + 0.53 + 0.3
-            # At rest by then: the mean of ten camera poses (σ 5 mm each) does not move.
-            time.sleep(max(0.0, silent_at + 0.25 + 0.53 + 0.3 - time.monotonic()))
-            a = _mean_pose(c)
-            time.sleep(0.3)
-            b = _mean_pose(c)
-            assert math.hypot(b[0] - a[0], b[1] - a[1]) < 0.01
-            bad = {"vx": 2.0, "vy": 0, "wz": 0}
-            ws.send(json.dumps(bad))
-            reply = json.loads(ws.recv())
-            assert reply["ok"] is False and "vx" in reply["error"]
+@pytest.fixture(scope="module")
+def page_console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
+    """The console on loopback with the page, for the jog test and the origin test (a server
+    start costs seconds of CPU on a 2-core machine)."""
+    srv = start_server(tmp_path_factory.mktemp("jog"), viser=True, timeout_s=90.0)
+    yield srv
+    assert srv.stop() == 0, srv.output()
 
-        # The jog session is stored as a run of kind jog with samples.
-        def jog_done() -> bool:
-            runs = c.get("/api/runs", params={"kind": "jog"}).json()
-            return bool(runs) and runs[0]["status"] == "completed"
 
-        with srv.client() as c:
-            assert wait_for(jog_done, 6.0)
-            run = c.get("/api/runs", params={"kind": "jog"}).json()[0]
-            assert c.get(f"/api/runs/{run['id']}/samples").json()["count"] > 100
-    finally:
-        srv.stop()
+def test_jog_moves_and_deadman_stops(page_console: ServerProc) -> None:
+    srv = page_console
+    with srv.client(lease=True) as c, connect(
+        f"ws://127.0.0.1:{srv.http_port}/api/jog?lease={c.headers[LEASE]}"
+    ) as ws:
+        assert wait_for(lambda: _pose(c) is not None, 3.0)
+        start = _pose(c)
+        t_end = time.monotonic() + 1.5
+        while time.monotonic() < t_end:
+            ws.send(json.dumps({"vx": 1.0, "vy": 0.0, "wz": 0.0}))
+            assert json.loads(ws.recv())["ok"] is True
+            time.sleep(0.05)
+        moved = _pose(c)
+        assert moved["x_m"] - start["x_m"] > 0.2  # forward at up to 0.5 m/s with 0.65 m/s² ramp
+        st = c.get("/api/status").json()
+        assert st["mode"] == "jog" and st["active_run"]["kind"] == "jog"
+        # Silence: the deadman (200 ms) zeroes the command at once, as an e-stop does; the
+        # robot then stops at its own deceleration (0.5 m/s / 0.95 m/s² ≈ 0.53 s).
+        silent_at = time.monotonic()
+        assert wait_for(lambda: all(d == 0.0 for d in c.get("/api/status").json()["duty"]), 2.0)
+        stopped_after = time.monotonic() - silent_at
+        assert stopped_after < 0.25 + 0.53 + 0.3
+        # At rest by then: the mean of ten camera poses (σ 5 mm each) does not move.
+        time.sleep(max(0.0, silent_at + 0.25 + 0.53 + 0.3 - time.monotonic()))
+        a = _mean_pose(c)
+        time.sleep(0.3)
+        b = _mean_pose(c)
+        assert math.hypot(b[0] - a[0], b[1] - a[1]) < 0.01
+        bad = {"vx": 2.0, "vy": 0, "wz": 0}
+        ws.send(json.dumps(bad))
+        reply = json.loads(ws.recv())
+        assert reply["ok"] is False and "vx" in reply["error"]
+
+    # The jog session is stored as a run of kind jog with samples.
+    def jog_done() -> bool:
+        runs = c.get("/api/runs", params={"kind": "jog"}).json()
+        return bool(runs) and runs[0]["status"] == "completed"
+
+    with srv.client() as c:
+        assert wait_for(jog_done, 6.0)
+        run = c.get("/api/runs", params={"kind": "jog"}).json()[0]
+        assert c.get(f"/api/runs/{run['id']}/samples").json()["count"] > 100
 
 
 def test_sigkill_mid_run_then_restart_marks_interrupted(tmp_path: Path) -> None:
@@ -143,20 +150,17 @@ def test_token_required_off_loopback(tmp_path: Path) -> None:
         srv.stop()
 
 
-def test_websocket_origin_checked(tmp_path: Path) -> None:
+def test_websocket_origin_checked(page_console: ServerProc) -> None:
     # With the page: its origin is the one foreign origin allowed (none with --no-viser).
-    srv = start_server(tmp_path, viser=True, timeout_s=90.0)
-    try:
-        with pytest.raises(InvalidStatus):
-            with connect(f"ws://127.0.0.1:{srv.http_port}/api/telemetry", origin="http://evil.example"):  # type: ignore[arg-type]
-                pass
-        with connect(
-            f"ws://127.0.0.1:{srv.http_port}/api/telemetry", origin=f"http://127.0.0.1:{srv.viser_port}"
-        ) as ws:  # type: ignore[arg-type]
-            msg = json.loads(ws.recv())
-            assert msg["link"] == "connected"
-        with pytest.raises(InvalidStatus):
-            with connect(f"ws://127.0.0.1:{srv.http_port}/api/jog?client=viser-1&key=forged"):
-                pass
-    finally:
-        srv.stop()
+    srv = page_console
+    with pytest.raises(InvalidStatus):
+        with connect(f"ws://127.0.0.1:{srv.http_port}/api/telemetry", origin="http://evil.example"):  # type: ignore[arg-type]
+            pass
+    with connect(
+        f"ws://127.0.0.1:{srv.http_port}/api/telemetry", origin=f"http://127.0.0.1:{srv.viser_port}"
+    ) as ws:  # type: ignore[arg-type]
+        msg = json.loads(ws.recv())
+        assert msg["link"] == "connected"
+    with pytest.raises(InvalidStatus):
+        with connect(f"ws://127.0.0.1:{srv.http_port}/api/jog?client=viser-1&key=forged"):
+            pass

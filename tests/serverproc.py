@@ -85,8 +85,11 @@ def start_server(
     db: Path | None = None,
     host: str = "127.0.0.1",
     viser: bool = False,
-    timeout_s: float = 30.0,
+    timeout_s: float = 120.0,
 ) -> ServerProc:
+    """Start ``serve`` and wait until it answers with the link connected. ``timeout_s`` is a
+    readiness bound, not a speed check: on a 2-core machine shared with other test runs a
+    start has taken over 60 s (30 s made the tests that kept the default fail)."""
     http_port, viser_port = free_port(), free_port()
     db = db or tmp / "console.db"
     log = tmp / f"server-{http_port}.log"

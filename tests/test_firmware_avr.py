@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import os
 import re
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -108,3 +111,45 @@ def test_two_harnesses_get_their_own_ptys_and_stop_on_signal() -> None:
                 h.close()
     for pid in pids:  # reaped: no zombie, no orphan
         assert not os.path.exists(f"/proc/{pid}")
+
+
+def test_sim_firmware_cli_prints_the_pty_and_exits_0_on_ctrl_c(tmp_path: Path) -> None:
+    build("avr")
+    build("sim")
+    link = tmp_path / "ttyAVR"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "sim-firmware", "--mcu", "avr", "--link", str(link)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == str(link)
+        assert os.path.realpath(link).startswith("/dev/pts/")
+        h = SerialHost(str(link))
+        try:
+            hello = h.command(C.HELLO, timeout_s=0.2, tries=5)
+            assert isinstance(hello, Ack) and hello.motor_count == 4
+        finally:
+            h.close()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    assert not link.exists()
+
+
+def test_sim_firmware_cli_refuses_a_baud_the_firmware_is_not_built_for() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "server.cli", "sim-firmware", "--mcu", "avr", "--baud", "9600"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert proc.returncode == 2 and "--baud" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1

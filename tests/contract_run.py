@@ -51,7 +51,10 @@ def run_fuzz(
         "--workers", "1", "--generation-database", "none", "--no-color", "--request-timeout", "60",
         "--report", "junit", "--report-dir", str(report_dir),
     ]  # fmt: skip
-    proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=timeout_s, check=False)
+    # In report_dir: schemathesis keeps a cache folder (.schemathesis/) where it runs.
+    proc = subprocess.run(
+        args, capture_output=True, text=True, env=env, timeout=timeout_s, check=False, cwd=report_dir
+    )
     out = proc.stdout + proc.stderr
     failures = {m[1]: int(m[2]) for m in re.finditer(r"❌ (ST\d+ [^:\n]+): (\d+)", out)}
     cases = next((line.strip() for line in out.splitlines() if " generated, " in line), "")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -121,7 +120,8 @@ def test_l_path_run_end_to_end(server: ServerProc, tmp_path: Path) -> None:
 def test_estop_mid_run_latches(server: ServerProc) -> None:
     with server.client(lease=True) as c, server.client() as someone_else:
         run_id = c.post("/api/runs", json={"waypoints": _example("line_3m.json")}).json()["id"]
-        time.sleep(1.0)
+        # Mid-run: the robot is being driven.
+        assert wait_for(lambda: any(abs(d) > 0.05 for d in c.get("/api/status").json()["duty"]), 5.0)
         # E-stop needs no lease: a client that does not hold control stops the robot.
         assert someone_else.post("/api/estop", json={}).status_code == 200
         st = c.get("/api/status").json()

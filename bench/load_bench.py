@@ -243,7 +243,7 @@ def report(args: argparse.Namespace, runs: list[RunResult], events: list[dict[st
           "(lower..upper bound)")
     if jog.reply_ms:
         print(f"jog message send-to-reply: median {float(np.median(jog.reply_ms)):.0f} ms, "
-              f"max {max(jog.reply_ms):.0f} ms ({len(jog.reply_ms)} messages)")
+              f"max {max(jog.reply_ms):.0f} ms ({len(jog.reply_ms)} replies to {jog.sent} messages sent)")
     worst_trip = max(estop.round_trip_ms, default=math.nan)
     print(f"e-stop ({len(estop.round_trip_ms)} presses): round trip median "
           f"{float(np.median(estop.round_trip_ms)):.0f} ms, max {worst_trip:.0f} ms; handler answered "

@@ -7,6 +7,7 @@ bench's ``POST /api/estop`` round trip and the handler's own ``answered_ms``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import threading
@@ -36,7 +37,9 @@ class JogResult:
 
     run_id: int
     reply_ms: list[float]
-    """Each accepted message's send-to-reply time (the web server's latency under the load)."""
+    """Each accepted reply's time since the newest message sent before it (the web server's
+    latency under the load, as the page sees it: it sends at 20 Hz without waiting)."""
+    sent: int
     start_lo: float
     start_hi: float
     zero_lo: float
@@ -44,14 +47,18 @@ class JogResult:
 
 
 def _ramp_times(s: dict[str, np.ndarray[Any, np.dtype[np.float64]]], t_last: float) -> tuple[float, float]:
-    t, vx = s["t_s"], s["cmd_vx_m_s"]
-    after = t > t_last
-    peak = float(np.nanmax(vx[~after])) if (~after).any() else float(np.nanmax(vx))
-    falling = np.nonzero(after & (vx < peak - 1e-9))[0]
-    zero = np.nonzero(after & (np.abs(vx) < 1e-9))[0]
-    start = float(t[falling[0]] - t_last) if len(falling) else math.nan
-    stopped = float(t[zero[0]] - t_last) if len(zero) else math.nan
-    return start, stopped
+    """(start, zero) of the final stop after ``t_last`` (s, run time): the tick from which the
+    command stays zero, and the start of the decrease that led there. The final one, because on
+    a host loaded enough to delay input past the dead-man, it also fired while input flowed."""
+    t, vx = s["t_s"], np.nan_to_num(s["cmd_vx_m_s"])
+    moving = np.nonzero(np.abs(vx) > 1e-9)[0]
+    if not len(moving) or moving[-1] + 1 >= len(vx):
+        return math.nan, math.nan  # never moved, or never came back to zero
+    i_zero = int(moving[-1]) + 1
+    i_down = i_zero
+    while i_down > 0 and vx[i_down - 1] > vx[i_down] and t[i_down - 1] > t_last:
+        i_down -= 1
+    return float(t[i_down] - t_last), float(t[i_zero] - t_last)
 
 
 def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> JogResult:
@@ -76,24 +83,33 @@ def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> Jo
     lease = headers.get("X-Control-Lease")
     if lease:
         url += f"?lease={lease}"
-    first_sent = first_reply = last_sent = math.nan
-    refused = 0
-    reply_ms: list[float] = []
+    sends: list[float] = []
+    replies: list[tuple[float, bool]] = []  # (receive time, ok)
+
+    def read_replies(ws: Any) -> None:  # the page does not wait for replies either
+        with contextlib.suppress(Exception):
+            while True:
+                text = str(ws.recv(timeout=10.0))
+                replies.append((time.monotonic(), '"ok":true' in text))
+
     with connect(url, additional_headers=headers or None) as ws:
+        reader = threading.Thread(target=read_replies, args=(ws,), daemon=True)
+        reader.start()
         due = time.monotonic()
         end = due + 2.0
         while time.monotonic() < end:
             ws.send(json.dumps({"vx": 1.0, "vy": 0.0, "wz": 0.0}))
-            last_sent = time.monotonic()
-            ok = '"ok":true' in str(ws.recv(timeout=60.0))
-            refused += not ok
-            if ok:
-                reply_ms.append((time.monotonic() - last_sent) * 1e3)
-            if ok and math.isnan(first_sent):  # the run starts with the first accepted input
-                first_sent, first_reply = last_sent, time.monotonic()
+            sends.append(time.monotonic())
             due += 1.0 / JOG_HZ
             time.sleep(max(0.0, due - time.monotonic()))
         time.sleep(2.0)  # silence: the dead-man must stop the robot; the socket stays open
+    reader.join(timeout=15.0)
+    refused = sum(not ok for _, ok in replies)
+    accepted = [t for t, ok in replies if ok]
+    first_sent, last_sent = sends[0], sends[-1]
+    first_reply = accepted[0] if accepted else math.nan
+    # A reply answers the newest message received before it; each against the last send before it.
+    reply_ms = [(t - max(x for x in sends if x <= t)) * 1e3 for t in accepted if t >= first_sent]
     if refused:
         print(f"  jog: {refused} input messages refused (lease lost?)")
     wait_idle(c, timeout_s=60.0)
@@ -105,7 +121,7 @@ def jog_deadman(srv: ServerProc, c: httpx.Client, headers: dict[str, str]) -> Jo
     t0_hi = min([first_reply, *offsets])
     start_hi, zero_hi = _ramp_times(s, last_sent - t0_hi)
     start_lo, zero_lo = _ramp_times(s, last_sent - first_sent)
-    return JogResult(run_id, reply_ms, start_lo, start_hi, zero_lo, zero_hi)
+    return JogResult(run_id, reply_ms, len(sends), start_lo, start_hi, zero_lo, zero_hi)
 
 
 @dataclass

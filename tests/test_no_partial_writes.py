@@ -43,7 +43,7 @@ def counts(db: Path) -> dict[str, int]:
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
     # No pose source: a closed-loop run is refused (422) after the request is parsed.
-    proc = start_server(tmp_path_factory.mktemp("nopartial"), "--pose", "none")
+    proc = start_server(tmp_path_factory.mktemp("nopartial"), "--pose", "none", timeout_s=120.0)
     try:
         yield proc
     finally:
@@ -201,3 +201,28 @@ def test_get_routes_never_write(srv: ServerProc) -> None:
     assert statuses["/api/status"] == 200 and statuses[f"/api/runs/{rid}/samples"] == 200
     assert counts(srv.db) == before_counts
     assert dump(srv.db) == before
+
+
+def test_transaction_is_all_or_nothing(tmp_path: Path) -> None:
+    """``Database.transaction()``: several repository calls commit together or not at all; a
+    call that fails inside it is rolled back alone (a savepoint); reads on the same thread see
+    the transaction's rows, other connections do not until it commits."""
+    from server.storage import Conflict, open_database
+
+    with open_database(tmp_path / "tx.db") as db:
+        before = dump(db.path)
+        with pytest.raises(RuntimeError), db.transaction():
+            pv = db.create_path("first", LINE)
+            assert db.get_path(pv.path_id).name == "first"  # this thread sees it
+            assert counts(db.path)["paths"] == 0  # another connection does not
+            db.start_run("plan", path_id=pv.path_id, sample_columns=["t_s"])
+            raise RuntimeError("refused after two writes")
+        assert dump(db.path) == before and db.running_run() is None
+        with db.transaction():
+            kept = db.create_path("kept", LINE)
+            db.delete_path(kept.path_id)
+            with pytest.raises(Conflict):
+                db.delete_path(kept.path_id)  # already deleted: only this call rolls back
+            db.update_path(db.create_path("other", LINE).path_id, "renamed", LINE)
+        assert db.get_path(kept.path_id).deleted is True
+        assert [(p.name, p.version) for p in db.list_paths()] == [("renamed", 2)]

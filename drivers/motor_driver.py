@@ -49,7 +49,13 @@ class LinkStats:
 class DriverStatus:
     """Snapshot of the driver. state/faults are the last values the controller reported
     (None / NONE before the first answer); telemetry_age_s is seconds since the newest
-    telemetry frame arrived, None if none did."""
+    telemetry frame arrived, None if none did.
+
+    What every controller reports: link, state, faults, telemetry encoders and applied duty,
+    the link counters. A controller without setpoint echoes (RoboClaw) reports
+    ``telemetry.last_seq`` as 0 and ``time_us`` on the host clock since connect, its RTT as
+    command-to-acknowledgement time, and drivers without an arming command (RoboClaw) keep
+    ARMED/DISARMED and the latched ESTOP/LINK host-side."""
 
     link: LinkState
     state: ControllerState | None
@@ -59,6 +65,9 @@ class DriverStatus:
     armed_since_connect: bool
     stats: LinkStats
     last_error: str | None = None  # most recent link failure, kept after recovery
+    #: Controller faults that have no Fault bit (e.g. a RoboClaw's OVERTEMP, LOGIC_BATTERY_LOW);
+    #: while any is set the state is FAULT. Always () for the omniball protocol.
+    detail: tuple[str, ...] = ()
 
 
 class MotorDriver(Protocol):

@@ -97,6 +97,14 @@ class NullPlant:
         return tuple(round(p) for p in self._pos)
 
 
+def step_plant(plant: Plant, duty: Sequence[float], span_s: float) -> None:
+    """Drive ``plant`` with ``duty`` for ``span_s`` seconds in equal sub-steps of at most
+    MAX_SUBSTEP_S: the plant coupling every controller emulator shares."""
+    steps = max(1, math.ceil(span_s / MAX_SUBSTEP_S - 1e-9))
+    for _ in range(steps):
+        plant.step(duty, span_s / steps)
+
+
 @dataclass(frozen=True, slots=True)
 class FirmwareCounters:
     """Event counts since construction (they survive reboots); `injected` = fault injection.
@@ -337,9 +345,7 @@ class FirmwareEmulator(FaultCommands):
     def _step_plant_to(self, t_s: float) -> None:
         span = t_s - self._now()
         if span > 0.0:
-            steps = max(1, math.ceil(span / MAX_SUBSTEP_S - 1e-9))
-            for _ in range(steps):
-                self._plant.step(self._duty_float, span / steps)
+            step_plant(self._plant, self._duty_float, span)
             self._now_s = t_s
 
     def _set_duty(self, counts: tuple[int, ...]) -> None:

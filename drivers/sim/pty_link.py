@@ -27,7 +27,7 @@ from collections.abc import Callable, Sequence
 
 from drivers.sim.faults import FaultConfig, InvalidFaultConfig
 from drivers.sim.firmware import FirmwareEmulator, NullPlant, Plant
-from drivers.sim.wire_link import BITS_PER_BYTE, LinkCounters, WireFirmware
+from drivers.sim.wire_link import BITS_PER_BYTE, LinkCounters, WireEmulator, WireFirmware
 
 __all__ = ["BITS_PER_BYTE", "LinkCounters", "PtyFirmware", "main"]
 
@@ -41,7 +41,7 @@ class PtyFirmware(WireFirmware):
 
     def __init__(
         self,
-        emulator: FirmwareEmulator,
+        emulator: WireEmulator,
         *,
         baudrate: int = 115200,
         link_path: str | None = None,

@@ -25,8 +25,7 @@ import socket
 from collections.abc import Callable
 from pathlib import Path
 
-from drivers.sim.firmware import FirmwareEmulator
-from drivers.sim.wire_link import WireFirmware
+from drivers.sim.wire_link import WireEmulator, WireFirmware
 
 _BACKLOG = 2
 
@@ -36,7 +35,7 @@ class SocketFirmware(WireFirmware):
 
     def __init__(
         self,
-        emulator: FirmwareEmulator,
+        emulator: WireEmulator,
         *,
         socket_path: str | Path,
         baudrate: int = 115200,

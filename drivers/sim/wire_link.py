@@ -1,4 +1,5 @@
-"""Runs a `FirmwareEmulator` in real time behind a host-facing byte stream, paced like a UART.
+"""Runs a controller emulator (a :class:`WireEmulator`) in real time behind a host-facing byte
+stream, paced like a UART.
 
 One thread owns the host end: it reads host bytes, feeds them to the emulator with
 `time.monotonic()`, and writes the emulator's output paced at the configured baud rate (8N1,
@@ -21,8 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-
-from drivers.sim.firmware import FirmwareEmulator
+from typing import Protocol
 
 BITS_PER_BYTE = 10
 """8N1: start bit, 8 data bits, stop bit."""
@@ -61,6 +61,19 @@ class _WirePacer:
         self._start_s = -math.inf
 
 
+class WireEmulator(Protocol):
+    """A clock-free controller emulator the loop can serve: the omniball
+    :class:`drivers.sim.firmware.FirmwareEmulator` or the RoboClaw
+    :class:`drivers.sim.roboclaw_emulator.RoboClawEmulator`. Times are seconds on the caller's
+    monotonic clock."""
+
+    def receive(self, data: bytes, now_s: float) -> None: ...
+    def advance(self, now_s: float) -> None: ...
+    def take_output(self, max_bytes: int | None = None) -> bytes: ...
+    def next_event_s(self) -> float: ...
+    def power_on(self) -> None: ...
+
+
 @dataclass(frozen=True, slots=True)
 class LinkCounters:
     """Byte counts on the host end since construction."""
@@ -74,7 +87,7 @@ class LinkCounters:
 
 
 class WireFirmware:
-    """A firmware emulator served on a host end; use as a context manager or start()/stop().
+    """A controller emulator served on a host end; use as a context manager or start()/stop().
 
     tx_fifo_bytes models the controller's UART TX FIFO: whole frames are pulled from the
     emulator only while it has room (at least one frame at a time), so at a low baud rate
@@ -91,7 +104,7 @@ class WireFirmware:
 
     def __init__(
         self,
-        emulator: FirmwareEmulator,
+        emulator: WireEmulator,
         *,
         baudrate: int = 115200,
         tx_fifo_bytes: int = 16,

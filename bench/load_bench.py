@@ -36,7 +36,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -75,43 +75,57 @@ ESTOP_PRESSES = 10
 
 @dataclass
 class Pollers:
-    """``n`` threads each polling /api/status at ``hz`` on absolute deadlines."""
+    """``n`` threads each polling /api/status at ``hz`` on absolute deadlines, in a process of
+    their own: in the bench's process their GIL would delay the bench's own timings."""
 
     base: str
     n: int
     hz: float
-    stop: threading.Event = field(default_factory=threading.Event)
-    threads: list[threading.Thread] = field(default_factory=list)
     requests: int = 0
     errors: int = 0
-    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _proc: subprocess.Popen[str] | None = None
 
     def start(self) -> None:
-        for i in range(self.n):
-            t = threading.Thread(target=self._poll, name=f"poller-{i}", daemon=True)
-            t.start()
-            self.threads.append(t)
+        self._proc = subprocess.Popen(
+            [sys.executable, __file__, "--poll-only", self.base, str(self.n), str(self.hz)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )
 
-    def _poll(self) -> None:
-        period = 1.0 / self.hz
-        with httpx.Client(base_url=self.base, timeout=5.0) as c:
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        out, _ = self._proc.communicate("stop\n", timeout=60)  # stdin closed: stop and count
+        self.requests, self.errors = (int(v) for v in out.split())
+
+
+def _poll_forever(base: str, n: int, hz: float) -> None:
+    """The pollers' process: poll until stdin closes, then print ``requests errors``."""
+    stop = threading.Event()
+    counts = [0, 0]
+    lock = threading.Lock()
+
+    def poll() -> None:
+        with httpx.Client(base_url=base, timeout=5.0) as c:
             due = time.monotonic()
-            while not self.stop.is_set():
-                ok = True
+            while not stop.is_set():
                 try:
                     ok = c.get("/api/status").status_code == 200
                 except httpx.HTTPError:
                     ok = False
-                with self._lock:
-                    self.requests += 1
-                    self.errors += 0 if ok else 1
-                due += period
-                self.stop.wait(max(0.0, due - time.monotonic()))
+                with lock:
+                    counts[0] += 1
+                    counts[1] += 0 if ok else 1
+                due += 1.0 / hz
+                stop.wait(max(0.0, due - time.monotonic()))
 
-    def close(self) -> None:
-        self.stop.set()
-        for t in self.threads:
-            t.join(timeout=10)
+    threads = [threading.Thread(target=poll, daemon=True) for _ in range(n)]
+    for t in threads:
+        t.start()
+    sys.stdin.read()
+    stop.set()
+    for t in threads:
+        t.join(timeout=10)
+    print(counts[0], counts[1])
 
 
 @contextmanager
@@ -298,4 +312,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    if len(sys.argv) == 5 and sys.argv[1] == "--poll-only":
+        _poll_forever(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]))
+    else:
+        main()

@@ -20,12 +20,14 @@ from pathlib import Path
 
 from drivers.motor_driver import MotorDriver
 from drivers.pose_source import PoseSample, PoseSource
+from drivers.roboclaw import RoboClawDriver
 from drivers.serial_driver import SerialMotorDriver
 from drivers.sim.avr_link import AvrFirmware
 from drivers.sim.camera import SimulatedCamera, TruePoseSource
 from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
 from drivers.sim.pty_link import PtyFirmware
+from drivers.sim.roboclaw_emulator import roboclaw_bus
 from drivers.sim.sim_process import SimProcess
 from drivers.sim.truth import TruthParams, truth_preset
 from planner.geometry import DriveGeometry
@@ -135,7 +137,7 @@ def _build_sim(settings: Settings, geometry: DriveGeometry) -> Hardware:
     if settings.control == "process":
         sim = SimProcess.start_in_private_dir(
             truth, motor_count=geometry.motor_count, baudrate=settings.baud, seed=settings.seed,
-            mcu=settings.mcu,
+            mcu="roboclaw" if settings.controller == "roboclaw" else settings.mcu,
         )
         device, true_pose = sim.device_path, sim.pose
     elif settings.mcu == "avr":
@@ -145,14 +147,22 @@ def _build_sim(settings: Settings, geometry: DriveGeometry) -> Hardware:
         device, true_pose = avr.device_path, robot
     else:
         robot = SimulatedRobot(truth, motor_count=geometry.motor_count)
-        emulator = FirmwareEmulator(robot, seed=settings.seed)
+        emulator = (
+            roboclaw_bus(robot, truth, seed=settings.seed)
+            if settings.controller == "roboclaw"
+            else FirmwareEmulator(robot, seed=settings.seed)
+        )
         # A stable name for this process's emulator, so a replug re-points it (tests use that).
         link = str(Path(tempfile.gettempdir()) / f"omniball-sim-{os.getpid()}-{next(_SIM_IDS)}.pty")
         firmware = PtyFirmware(emulator, baudrate=settings.baud, link_path=link)
         firmware.start()
         device, true_pose = firmware.device_path, robot
     try:
-        driver = SerialMotorDriver(device, motor_count=geometry.motor_count, baudrate=settings.baud)
+        driver = (
+            roboclaw_driver(settings, geometry, device, truth.encoder_counts_per_m)
+            if settings.controller == "roboclaw"
+            else SerialMotorDriver(device, motor_count=geometry.motor_count, baudrate=settings.baud)
+        )
         driver.connect()
         pose = _sim_pose_source(settings, true_pose)
     except Exception:
@@ -166,12 +176,33 @@ def _build_sim(settings: Settings, geometry: DriveGeometry) -> Hardware:
     return Hardware(driver, pose, device, firmware=firmware, robot=robot, sim=sim, avr=avr)
 
 
+def roboclaw_driver(
+    settings: Settings, geometry: DriveGeometry, device: str, default_counts_per_m: float | None = None
+) -> RoboClawDriver:
+    """The RoboClaw driver of ``settings.motor_map``; in speed mode each ball's counts/s at full
+    duty is its counts_per_m over its duty gain (``default_counts_per_m`` where the map has none)."""
+    motors = settings.motor_map
+    speed = None
+    if settings.roboclaw_mode == "speed":
+        speed = []
+        for m, ball in zip(motors, geometry.balls, strict=True):
+            cpm = m.counts_per_m if m.counts_per_m is not None else default_counts_per_m
+            if cpm is None:  # validated() refuses this for real RoboClaws
+                raise ValueError(f"motors.{m.ball}.counts_per_m: missing in speed mode")
+            speed.append(cpm / ball.gain_duty_per_m_s)
+    return RoboClawDriver(device, motors=motors, baudrate=settings.baud, speed_counts_per_s=speed)
+
+
 def build_hardware(settings: Settings, geometry: DriveGeometry) -> Hardware:
     """Open the robot link; in sim mode first start the emulator on a fresh pty."""
     if settings.robot is RobotKind.SIM:
         return _build_sim(settings, geometry)
     pose = open_camera(settings) if settings.pose == "camera" else NoPoseSource()
-    driver = SerialMotorDriver(settings.device, motor_count=geometry.motor_count, baudrate=settings.baud)
+    driver: MotorDriver = (
+        roboclaw_driver(settings, geometry, settings.device)
+        if settings.robot is RobotKind.ROBOCLAW
+        else SerialMotorDriver(settings.device, motor_count=geometry.motor_count, baudrate=settings.baud)
+    )
     try:
         driver.connect()
     except Exception:

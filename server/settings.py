@@ -12,6 +12,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from drivers.errors import InvalidField
+from drivers.roboclaw_map import MotorChannel, default_motor_map, parse_motor_map
 from drivers.sim.truth import TRUTH_PRESETS
 from planner.geometry import PRESETS
 from server.errors import UserError
@@ -27,6 +29,11 @@ class SettingsError(UserError, ValueError):
 class RobotKind(StrEnum):
     SIM = "sim"
     SERIAL = "serial"
+    ROBOCLAW = "roboclaw"
+
+
+#: Baud rates of RoboClaw packet serial that the console drives (set the same in Motion Studio).
+ROBOCLAW_BAUDS = (38400, 115200, 460800)
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,6 +44,15 @@ class Settings:
     #: The controller behind the simulated robot's pty: "python" (the emulator) or "avr" (the
     #: reference C firmware on a simulated ATmega2560, firmware/; baud 115200 or 1000000).
     mcu: str = "python"
+    #: The controller behind ``robot = "sim"``: "omniball" (the omniball protocol) or
+    #: "roboclaw" (emulated RoboClaws at 0x80 and 0x81, packet serial).
+    controller: str = "omniball"
+    #: RoboClaw setpoints: "duty" (DutyM1M2) or "speed" (SpeedM1M2; needs counts_per_m per ball).
+    roboclaw_mode: str = "duty"
+    #: The RoboClaw motor map, TOML only: ball = "0x80:M1" or { channel, sign, counts_per_m }.
+    motors: dict[str, object] | None = None
+    #: The parsed motor map in the geometry's ball order (filled by validated()).
+    motor_map: tuple[MotorChannel, ...] = ()
     device: str = "/dev/ttyUSB0"
     baud: int = 115200
     preset: str = "atom"
@@ -135,7 +151,7 @@ class Settings:
         if s.preset not in TRUTH_PRESETS:
             raise SettingsError(f"preset = {s.preset!r}: must be one of {list(TRUTH_PRESETS)}")
         s = replace(s, allowed_hosts=tuple(_host_name(h) for h in s.allowed_hosts))
-        return s
+        return _roboclaw(s)
 
     @property
     def is_loopback(self) -> bool:
@@ -146,6 +162,38 @@ class Settings:
     @property
     def token_path(self) -> Path:
         return Path(self.token_file) if self.token_file else Path(self.db).with_suffix(".token")
+
+
+def _roboclaw(s: Settings) -> Settings:
+    """The RoboClaw settings checked and the motor map parsed (errors name the field)."""
+    if s.controller not in ("omniball", "roboclaw"):
+        raise SettingsError(f"controller = {s.controller!r}: must be 'omniball' or 'roboclaw'")
+    if s.roboclaw_mode not in ("duty", "speed"):
+        raise SettingsError(f"roboclaw_mode = {s.roboclaw_mode!r}: must be 'duty' or 'speed'")
+    if s.controller == "roboclaw" and s.robot is not RobotKind.SIM:
+        raise SettingsError(
+            "controller = 'roboclaw': for the simulated robot only; real RoboClaws are robot = 'roboclaw'"
+        )
+    if s.controller == "roboclaw" and s.mcu != "python":
+        raise SettingsError(f"mcu = {s.mcu!r}: the emulated RoboClaws need mcu = 'python'")
+    on_roboclaw = s.robot is RobotKind.ROBOCLAW or s.controller == "roboclaw"
+    if not on_roboclaw:
+        return s
+    if s.baud not in ROBOCLAW_BAUDS:
+        raise SettingsError(f"baud = {s.baud}: RoboClaw packet serial here is one of {ROBOCLAW_BAUDS}")
+    balls = [b.name for b in PRESETS[s.geometry].balls]
+    if s.motors is None:
+        if s.robot is RobotKind.ROBOCLAW:
+            raise SettingsError(
+                "motors = None: robot = 'roboclaw' needs a [omniball.motors] table mapping each ball "
+                f"of {balls} to a channel such as '0x80:M1'"
+            )
+        return replace(s, motor_map=default_motor_map(balls))
+    try:
+        speed = s.roboclaw_mode == "speed" and s.robot is RobotKind.ROBOCLAW
+        return replace(s, motor_map=parse_motor_map(s.motors, balls, speed_mode=speed))
+    except InvalidField as exc:
+        raise SettingsError(f"{exc.field} = {exc.value!r}: {exc.rule}") from None
 
 
 _HOST_CHARS = frozenset("abcdefghijklmnopqrstuvwxyz0123456789-.:")
@@ -187,6 +235,12 @@ _FIELDS = {f.name: f for f in fields(Settings)}
 
 
 def _coerce(name: str, raw: object) -> object:
+    if name == "motor_map":
+        raise SettingsError("motor_map: not a setting (the motor map is the [omniball.motors] table)")
+    if name == "motors":
+        if not isinstance(raw, dict):
+            raise SettingsError(f"motors = {raw!r}: must be a TOML table (ball = \"0x80:M1\")")
+        return raw
     default = getattr(Settings(), name)
     kind = type(default) if default is not None else str
     if isinstance(default, bool):

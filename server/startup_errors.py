@@ -26,7 +26,7 @@ def startup_error(exc: BaseException, settings: Settings) -> BaseException:
         source = settings.camera_replay if settings.camera_replay is not None else settings.camera_device
         name = "camera_replay" if settings.camera_replay is not None else "camera_device"
         return StartupError(setting_error(name, source, exc))
-    if isinstance(exc, DriverError) and settings.robot is RobotKind.SERIAL:
+    if isinstance(exc, DriverError) and settings.robot in (RobotKind.SERIAL, RobotKind.ROBOCLAW):
         return StartupError(setting_error("device", settings.device, exc))
     if isinstance(exc, ViserGuardError):
         return StartupError(one_line(f"viser: {exc}"))

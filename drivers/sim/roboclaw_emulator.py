@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from drivers.cobs import crc16_xmodem
 from drivers.sim.faults import FaultCommands, FaultConfig, FaultInjector, TxQueue
 from drivers.sim.firmware import Plant, step_plant
+from drivers.sim.truth import TruthParams
 
 BUS_ADDRESSES = range(0x80, 0x88)
 INTER_BYTE_GAP_S = 0.010
@@ -363,6 +364,15 @@ class RoboClawEmulator(FaultCommands):
         if cmd == 90:
             return struct.pack(">I", u.errors)
         return struct.pack(">ii", *speeds)  # 108 GetSpeeds
+
+
+def roboclaw_bus(plant: Plant, truth: TruthParams, *, seed: int = 0) -> RoboClawEmulator:
+    """RoboClaws at 0x80, 0x81, ... (two motors each) for ``plant``, whose QPPS is the
+    plant's encoder counts/s at full duty (its counts per metre over the duty gain)."""
+    units = (plant.motor_count + 1) // 2
+    gains = [b.gain_duty_per_m_s for b in truth.geometry.balls]
+    qpps = truth.encoder_counts_per_m * len(gains) / sum(gains)
+    return RoboClawEmulator(plant, addresses=tuple(range(0x80, 0x80 + units)), qpps=qpps, seed=seed)
 
 
 def _wrap_i32(x: int) -> int:

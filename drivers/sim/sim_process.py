@@ -41,8 +41,10 @@ from drivers.realtime import raise_priority
 from drivers.sim.avr_link import AvrFirmware, AvrFirmwareError
 from drivers.sim.firmware import FirmwareEmulator
 from drivers.sim.plant import SimulatedRobot
+from drivers.sim.roboclaw_emulator import roboclaw_bus
 from drivers.sim.socket_link import SocketFirmware
 from drivers.sim.truth import TruthParams
+from drivers.sim.wire_link import WireEmulator
 from planner.state import Pose2D
 
 _LAYOUT = struct.Struct("<Qdddd")  # sequence, t_s, x_m, y_m, heading_rad
@@ -125,7 +127,8 @@ class SimConfig:
     pose_path: str
     seed: int = 0
     #: "python": the firmware emulator on the socket; "avr": the C firmware on simavr behind
-    #: its own pty (drivers.sim.avr_link), whose path the ready line carries.
+    #: its own pty (drivers.sim.avr_link), whose path the ready line carries; "roboclaw":
+    #: emulated RoboClaws (drivers.sim.roboclaw_emulator) on the socket.
     mcu: str = "python"
 
     def to_json(self) -> str:
@@ -250,7 +253,9 @@ def _serve(config: SimConfig) -> int:
         if config.mcu == "avr":  # the C firmware on simavr: the plant follows its pins
             link = AvrFirmware(robot, baudrate=config.baudrate, on_step=publish)
         else:
-            emulator = FirmwareEmulator(robot, seed=config.seed)
+            emulator: WireEmulator = FirmwareEmulator(robot, seed=config.seed)
+            if config.mcu == "roboclaw":  # RoboClaws at 0x80, 0x81, ... two motors each
+                emulator = roboclaw_bus(robot, config.truth)
             link = SocketFirmware(
                 emulator, socket_path=config.socket_path, baudrate=config.baudrate, on_step=publish
             )
@@ -260,7 +265,9 @@ def _serve(config: SimConfig) -> int:
         return 1
     # The scheduling line goes up with the ready line: only `serve` prints it (a CLI command's
     # stdout is its result and its stderr one line on error).
-    what = "AVR firmware on simavr + plant" if config.mcu == "avr" else "emulator + plant"
+    what = {"avr": "AVR firmware on simavr + plant", "roboclaw": "RoboClaw emulator + plant"}.get(
+        config.mcu, "emulator + plant"
+    )
     scheduling = f"omniball simulated controller ({what}, pid {os.getpid()}, own process): {sched}"
     print(json.dumps({"device": link.device_path, "pid": os.getpid(), "scheduling": scheduling}), flush=True)
     try:

@@ -20,7 +20,14 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p = sub.add_parser("serve", help="start the console (API + 3D page)")
     p.add_argument("--config", help="TOML settings file (also OMNIBALL_CONFIG)")
     p.add_argument(
-        "--robot", choices=["sim", "serial"], help="sim (default): simulated robot on a pty; serial: hardware"
+        "--robot",
+        choices=["sim", "serial", "roboclaw"],
+        help="sim (default): simulated robot; serial: omniball-protocol hardware; roboclaw: RoboClaws",
+    )
+    p.add_argument(
+        "--controller",
+        choices=["omniball", "roboclaw"],
+        help="with --robot sim: the omniball emulator (default) or emulated RoboClaws (0x80, 0x81)",
     )
     p.add_argument(
         "--mcu", choices=["python", "avr"], help="with --robot sim: python emulator (default) or AVR firmware"
@@ -84,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         k: getattr(args, k)
         for k in (
             "robot",
+            "controller",
             "mcu",
             "device",
             "baud",

@@ -19,7 +19,7 @@ def _run_line(tmp: Path, mcu: str) -> tuple[dict[str, float], float, str]:
     """Start a console on ``mcu``, run examples/line_3m.json; (metrics, wall s, server log)."""
     waypoints = json.loads((ROOT / "examples" / "line_3m.json").read_text())["waypoints"]
     tmp.mkdir()
-    srv = start_server(tmp, "--mcu", mcu, timeout_s=60.0)
+    srv = start_server(tmp, "--mcu", mcu, timeout_s=90.0)  # a loaded CI box starts slowly
     try:
         with srv.client(lease=True) as c:
             t0 = time.monotonic()

@@ -39,6 +39,7 @@ PWM_STEPS = 800
 """PWM resolution of the firmware (timers 1 and 4, TOP = 799): one step = 32767 / 800 counts."""
 _MAX_PLANT_STEP_S = 0.001
 _START_TIMEOUT_S = 10.0
+_BOOT_S = 0.02  # MCU time by which the firmware has set up its UART (it does in microseconds)
 
 
 class AvrFirmwareError(RuntimeError):
@@ -124,6 +125,7 @@ class AvrFirmware:
         self._stats_lines: list[str] = []
         self._stats_event = threading.Event()
         self._error: BaseException | None = None
+        self._booted = threading.Event()
         self.device_path = ""
 
     # --- lifecycle -----------------------------------------------------------------------
@@ -151,6 +153,11 @@ class AvrFirmware:
         self.device_path = line
         self._thread = threading.Thread(target=self._run, name="avr-plant", daemon=True)
         self._thread.start()
+        # Return once the firmware has booted (its UART is up), so the host's first HELLO
+        # does not race simavr's start on a loaded machine.
+        if not self._booted.wait(_START_TIMEOUT_S):
+            err = self._stop_proc()
+            raise AvrFirmwareError(f"omniball_sim started but the MCU did not run: {err or 'no report'}")
 
     def stop(self) -> None:
         """SIGTERM the harness and reap it; idempotent. Raises if the plant thread failed."""
@@ -262,6 +269,8 @@ class AvrFirmware:
         with self._lock:
             prev_s, prev_duty = self._mcu_s, self._duty
             self._mcu_s, self._duty = mcu_s, duty
+        if mcu_s >= _BOOT_S:
+            self._booted.set()
         span = mcu_s - prev_s
         if span > 0:
             # The duty reported now was on the pins since about the previous report.

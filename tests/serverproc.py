@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -16,6 +18,15 @@ import httpx
 ROOT = Path(__file__).resolve().parent.parent
 #: The header that carries the server-issued control lease.
 LEASE = "X-Control-Lease"
+
+
+@functools.cache
+def tls() -> ssl.SSLContext:
+    """One TLS context for every test client (``verify=tls()``). Without it httpx builds a new
+    one for each ``Client`` and each ``httpx.get``, loading the CA bundle: 60-90 ms of CPU
+    each (seconds of wall time on a loaded 2-core machine), which polling loops paid every
+    0.1 s. These clients speak plain HTTP to loopback, so the context is never used."""
+    return httpx.create_ssl_context()
 
 
 def free_port() -> int:
@@ -38,6 +49,7 @@ class ServerProc:
         (``POST /api/control`` with takeover, named ``name``) and sends header
         ``X-Control-Lease`` with every request; the secret is ``client.headers[LEASE]``."""
         kw.setdefault("timeout", 10.0)
+        kw.setdefault("verify", tls())
         c = httpx.Client(base_url=self.base, **kw)  # type: ignore[arg-type]
         if lease:
             body: dict[str, object] = {"takeover": True}
@@ -115,19 +127,20 @@ def start_server(
     proc = subprocess.Popen(args, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, text=True, env=env)
     base = f"http://127.0.0.1:{http_port}"
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}: {log.read_text()}")
-        try:
-            # Off loopback every request needs the token (written at start next to the DB).
-            token = _read_token(db)
-            auth = {"Authorization": f"Bearer {token}"} if token else {}
-            r = httpx.get(base + "/api/status", timeout=1.0, headers=auth)
-            if r.status_code == 200 and r.json()["link"] == "connected":
-                return ServerProc(proc, base, http_port, viser_port, db, log)
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
+    with httpx.Client(timeout=1.0, verify=tls()) as poll:
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise RuntimeError(f"server exited with {proc.returncode}: {log.read_text()}")
+            try:
+                # Off loopback every request needs the token (written at start next to the DB).
+                token = _read_token(db)
+                auth = {"Authorization": f"Bearer {token}"} if token else {}
+                r = poll.get(base + "/api/status", headers=auth)
+                if r.status_code == 200 and r.json()["link"] == "connected":
+                    return ServerProc(proc, base, http_port, viser_port, db, log)
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
     proc.kill()
     raise RuntimeError(f"server did not become ready: {log.read_text()}")
 

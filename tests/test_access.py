@@ -20,7 +20,7 @@ from planner.params import ATOM_GEN2
 from server.access_policy import AccessConfig, Allow, Decision, Incoming, Reply, decide
 from server.storage import Provenance, open_database
 from server.viser_guard import ViserGuardError, guarded_start
-from tests.serverproc import ServerProc, start_server
+from tests.serverproc import ServerProc, start_server, tls
 
 VISER_PROTOCOL = "viser-v1.1.1"
 EVIL = "http://evil.example"
@@ -188,7 +188,8 @@ def test_forged_host_is_refused_on_http_api_ws_and_viser(lo: ServerProc) -> None
             )
             assert r.status_code == 421 and "evil.example" in r.json()["detail"], (path, r.text)
         assert c.get("/api/runs").json() == runs_before
-        r = httpx.get(f"http://127.0.0.1:{lo.viser_port}/", headers={"Host": f"evil.example:{lo.viser_port}"})
+        evil = {"Host": f"evil.example:{lo.viser_port}"}
+        r = httpx.get(f"http://127.0.0.1:{lo.viser_port}/", headers=evil, verify=tls())
         assert r.status_code == 421
     for port, path in ((lo.http_port, "/api/telemetry"), (lo.http_port, "/api/jog"), (lo.viser_port, "/")):
         status, head = raw_handshake(port, path, {"Host": f"evil.example:{port}"})
@@ -196,7 +197,9 @@ def test_forged_host_is_refused_on_http_api_ws_and_viser(lo: ServerProc) -> None
         status, head = raw_handshake(port, path, {})  # no Host at all (uvicorn itself says 400)
         assert status in (400, 421), (path, head)
     # A name given with --allow-host is served, on both ports.
-    with httpx.Client(base_url=lo.base, headers={"Host": f"console.example:{lo.http_port}"}) as c:
+    with httpx.Client(
+        base_url=lo.base, headers={"Host": f"console.example:{lo.http_port}"}, verify=tls()
+    ) as c:
         assert c.get("/api/status").status_code == 200
         origin = f"http://console.example:{lo.viser_port}"
         assert c.post("/api/estop", headers={"Origin": origin}).status_code == 200
@@ -245,11 +248,13 @@ def test_off_loopback_everything_needs_the_token(wide: ServerProc) -> None:
         v + "/",
         v + "/index.html",
     ):
-        r = httpx.get(url)
+        r = httpx.get(url, verify=tls())
         assert r.status_code == 401, url
-        assert httpx.get(url, headers={"Cookie": "omniball_token=wrong"}).status_code == 401, url
-        assert httpx.get(url, headers={"Authorization": f"Bearer {token}"}).status_code == 200, url
-    assert httpx.post(wide.base + "/api/estop").status_code == 401
+        wrong = {"Cookie": "omniball_token=wrong"}
+        assert httpx.get(url, headers=wrong, verify=tls()).status_code == 401, url
+        bearer = {"Authorization": f"Bearer {token}"}
+        assert httpx.get(url, headers=bearer, verify=tls()).status_code == 200, url
+    assert httpx.post(wide.base + "/api/estop", verify=tls()).status_code == 401
     for port, path in ((wide.http_port, "/api/telemetry"), (wide.viser_port, "/")):
         status, head = raw_handshake(port, path, {"Host": f"127.0.0.1:{port}"})
         assert status == 401, (path, head)
@@ -258,7 +263,7 @@ def test_off_loopback_everything_needs_the_token(wide: ServerProc) -> None:
 
 
 def test_off_loopback_browser_gets_a_login_page(wide: ServerProc) -> None:
-    r = httpx.get(f"http://127.0.0.1:{wide.viser_port}/", headers={"Accept": "text/html,*/*"})
+    r = httpx.get(f"http://127.0.0.1:{wide.viser_port}/", headers={"Accept": "text/html,*/*"}, verify=tls())
     assert r.status_code == 401
     assert r.headers["content-type"].startswith("text/html")
     assert "<form method='get'" in r.text and "name='token'" in r.text
@@ -271,14 +276,14 @@ def test_token_link_sets_a_strict_cookie_that_opens_both_ports(wide: ServerProc)
     addrs = ["127.0.0.1", *([ip] if (ip := lan_ip()) else [])]
     for addr in addrs:
         page = f"http://{addr}:{wide.viser_port}"
-        r = httpx.get(f"{page}/?token={token}&x=1", headers={"Accept": "text/html"})
+        r = httpx.get(f"{page}/?token={token}&x=1", headers={"Accept": "text/html"}, verify=tls())
         assert r.status_code == 303, r.text
         assert r.headers["location"] == "/?x=1"
         cookie = r.headers["set-cookie"]
         assert cookie.startswith(f"omniball_token={token};")
         assert "HttpOnly" in cookie and "SameSite=Strict" in cookie and "Path=/" in cookie
         jar = {"Cookie": f"omniball_token={token}"}
-        index = httpx.get(page + "/", headers=jar)
+        index = httpx.get(page + "/", headers=jar, verify=tls())
         assert index.status_code == 200 and "<html" in index.text.lower()
         # The page's websocket connects with the cookie alone, and so does the API's.
         with connect(
@@ -295,7 +300,8 @@ def test_token_link_sets_a_strict_cookie_that_opens_both_ports(wide: ServerProc)
         ) as ws:
             assert "link" in json.loads(ws.recv(timeout=10.0))
         # The same cookie opens the API port (cookies are per host, not per port).
-        assert httpx.get(f"http://{addr}:{wide.http_port}/api/status", headers=jar).status_code == 200
+        api = f"http://{addr}:{wide.http_port}/api/status"
+        assert httpx.get(api, headers=jar, verify=tls()).status_code == 200
 
 
 def test_token_link_is_printed_at_every_start(tmp_path: Path) -> None:
@@ -314,7 +320,7 @@ def test_token_link_is_printed_at_every_start(tmp_path: Path) -> None:
 
 
 def test_openapi_documents_the_access_refusals(lo: ServerProc) -> None:
-    spec = httpx.get(lo.base + "/openapi.json").json()
+    spec = httpx.get(lo.base + "/openapi.json", verify=tls()).json()
     post = spec["paths"]["/api/estop/clear"]["post"]["responses"]
     assert {"401", "403", "415"} <= set(post)
 
@@ -337,7 +343,7 @@ def test_guard_puts_the_policy_in_front_of_a_real_viser_server() -> None:
     )
     try:
         port = servers[0].get_port()
-        r = httpx.get(f"http://127.0.0.1:{port}/")
+        r = httpx.get(f"http://127.0.0.1:{port}/", verify=tls())
         assert r.status_code == 403 and r.json()["detail"] == "refused by test"
         status, _ = raw_handshake(port, "/", {"Host": f"127.0.0.1:{port}"})
         assert status == 403

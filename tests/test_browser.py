@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.serverproc import ServerProc, start_server
+from tests.serverproc import ServerProc, start_server, tls
 
 pytestmark = pytest.mark.browser
 
@@ -77,17 +77,18 @@ def _wait(pred: Callable[[], Any], timeout_s: float, what: str, interval_s: floa
 
 
 def _status(srv: ServerProc) -> dict[str, Any]:
-    data: dict[str, Any] = httpx.get(srv.base + "/api/status", timeout=5.0).json()
+    data: dict[str, Any] = httpx.get(srv.base + "/api/status", timeout=5.0, verify=tls()).json()
     return data
 
 
 def _runs(srv: ServerProc) -> list[dict[str, Any]]:
-    data: list[dict[str, Any]] = httpx.get(srv.base + "/api/runs", timeout=5.0).json()
+    data: list[dict[str, Any]] = httpx.get(srv.base + "/api/runs", timeout=5.0, verify=tls()).json()
     return data
 
 
 def _run_events(srv: ServerProc, run_id: int) -> list[dict[str, Any]]:
-    events: list[dict[str, Any]] = httpx.get(srv.base + "/api/events?limit=500", timeout=5.0).json()
+    url = srv.base + "/api/events?limit=500"
+    events: list[dict[str, Any]] = httpx.get(url, timeout=5.0, verify=tls()).json()
     return [e for e in events if e.get("run_id") == run_id]
 
 
@@ -425,7 +426,7 @@ def test_closed_loop_run_from_the_run_tab_ends_on_the_goal(server: ServerProc, c
     st = _wait(lambda: (s := _status(server))["active_run"] and s, 15.0, "the run to start")
     run_id = st["active_run"]["id"]
     _wait(lambda: _status(server)["active_run"] is None, 30.0, "the run to end")
-    run = httpx.get(f"{server.base}/api/runs/{run_id}", timeout=5.0).json()
+    run = httpx.get(f"{server.base}/api/runs/{run_id}", timeout=5.0, verify=tls()).json()
     assert run["status"] == "completed", f"{run}\n{_run_events(server, run_id)}"
     assert run["meta"]["closed_loop"] is True, run["meta"]
     # Closed loop ends on the goal (the open-loop run above is allowed 35 cm).
@@ -465,7 +466,7 @@ def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc,
     found = re.search(r"#(\d+)", status.inner_text())
     assert found is not None
     url = f"{server.base}/api/calibrations/{found[1]}"
-    job = lambda: httpx.get(url, timeout=5.0).json()  # noqa: E731
+    job = lambda: httpx.get(url, timeout=5.0, verify=tls()).json()  # noqa: E731
     body = _wait(lambda: (b := job())["status"] != "running" and b, 60.0, "the calibration to finish")
     assert body["status"] in ("converged", "stable", "max_iterations"), body
     result = body["result"]
@@ -473,7 +474,7 @@ def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc,
     (iteration,) = result["iterations"]
     assert [(e["experiment"], e["repeat"]) for e in iteration["experiments"]] == [("rotate90", 1)]
     (run,) = iteration["experiments"][0]["runs"]
-    stored = httpx.get(f"{server.base}/api/runs/{run['run_id']}", timeout=5.0).json()
+    stored = httpx.get(f"{server.base}/api/runs/{run['run_id']}", timeout=5.0, verify=tls()).json()
     assert stored["meta"]["executor"].startswith("virtual "), stored["meta"]
     table = page.locator("table").filter(has_text="linear.max_speed_m_s")
     table.wait_for()
@@ -489,7 +490,7 @@ def test_calibrate_tab_runs_a_job_shows_the_diff_and_accepts(server: ServerProc,
     page.set_viewport_size(size)
     page.get_by_role("button", name="Accept (activate)").click()
     new_id = result["new_param_set_id"]
-    params = lambda: httpx.get(server.base + "/api/params", timeout=5.0).json()  # noqa: E731
+    params = lambda: httpx.get(server.base + "/api/params", timeout=5.0, verify=tls()).json()  # noqa: E731
     _wait(lambda: any(p["active"] and p["id"] == new_id for p in params()), 10.0, "the new set to be active")
     page.get_by_text("New parameter set accepted").wait_for()
     _tab(page, "Params")

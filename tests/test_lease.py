@@ -20,7 +20,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.ownership import NotOwnerError, Ownership, UnknownLeaseError
-from tests.serverproc import LEASE, ServerProc, start_server, wait_for
+from tests.serverproc import LEASE, ServerProc, start_server, tls, wait_for
 from web.service import ClientInfo, ClientKind
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -246,7 +246,7 @@ def test_page_takeover_asks_and_tells_the_previous_owner(tmp_path: Path) -> None
 
 
 def _owner(srv: ServerProc) -> str | None:
-    owner: str | None = httpx.get(srv.base + "/api/status", timeout=5.0).json()["owner"]
+    owner: str | None = httpx.get(srv.base + "/api/status", timeout=5.0, verify=tls()).json()["owner"]
     return owner
 
 
@@ -280,6 +280,6 @@ def _takeover_between_two_pages(srv: ServerProc, first: Any, second: Any, shots:
     first.get_by_text(re.compile(rf"Control taken by {re.escape(taker)} at {HMS}")).last.wait_for()
     first.get_by_role("button", name="Take control").wait_for()
     first.screenshot(path=str(shots / "takeover-notice.png"))
-    events = httpx.get(srv.base + "/api/events", timeout=5.0).json()
+    events = httpx.get(srv.base + "/api/events", timeout=5.0, verify=tls()).json()
     moves = [e["detail"] for e in events if e["kind"] == "ownership" and e["detail"]["why"] == "takeover"]
     assert moves == [{"from": holder, "to": taker, "why": "takeover"}], moves

@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.serverproc import ServerProc, free_port, start_server
+from tests.serverproc import ServerProc, free_port, start_server, tls
 from tests.test_browser import (
     CHROMIUM,
     FIVE_FRAMES_JS,
@@ -218,7 +218,8 @@ class InProcessConsole:
         self.thread.start()
         _wait(lambda: self.server.started, 60.0, "uvicorn")
         self.base = f"http://127.0.0.1:{self.http_port}"
-        _wait(lambda: httpx.get(self.base + "/api/status").json()["link"] == "connected", 30.0, "the link")
+        status = lambda: httpx.get(self.base + "/api/status", verify=tls()).json()  # noqa: E731
+        _wait(lambda: status()["link"] == "connected", 30.0, "the link")
 
     @property
     def service(self) -> Any:

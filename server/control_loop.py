@@ -271,9 +271,11 @@ class ControlLoop:
         self._end_at = now + stop_s + SETTLE_S
 
     def clear_estop(self) -> None:
+        """Clear the controller's latched fault or e-stop; the status message goes with it."""
         self._driver.clear_fault()
         with self._lock:
             self._estopped = False
+            self._last_fault = None
 
     def snapshot(self) -> LoopSnapshot:
         with self._lock:

@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 
 from drivers.motor_driver import DriverStatus, LinkState
+from drivers.protocol import ControllerState, Fault
 from server.storage import Database, EventKind
 
 _log = logging.getLogger("omniball.events")
@@ -60,7 +61,11 @@ class EventLog:
 class LinkWatch:
     """Calls ``on_change(up, link)`` once per debounced change of the link: down when the link
     has not been CONNECTED for ``debounce_s``, up when it has been CONNECTED for ``debounce_s``.
-    The first state that lasts ``debounce_s`` is the baseline and is not reported."""
+    The first state that lasts ``debounce_s`` is the baseline and is not reported.
+
+    ``on_fault(faults)``, if given, is called once each time the controller enters FAULT (a
+    latched state, so not debounced) with the flags it reported; the first observation is
+    the baseline."""
 
     def __init__(
         self,
@@ -70,9 +75,12 @@ class LinkWatch:
         debounce_s: float = LINK_DEBOUNCE_S,
         period_s: float = LINK_WATCH_PERIOD_S,
         clock: Callable[[], float] = time.monotonic,
+        on_fault: Callable[[Fault], None] | None = None,
     ) -> None:
         self._status = status
         self._on_change = on_change
+        self._on_fault = on_fault
+        self._faulted: bool | None = None
         self._debounce = debounce_s
         self._period = period_s
         self._clock = clock
@@ -102,11 +110,20 @@ class LinkWatch:
             if not first:  # the state that first lasts is the baseline (start-up), not a change
                 self._on_change(up, link)
 
+    def observe_controller(self, state: ControllerState | None, faults: Fault) -> None:
+        """Feed one controller state (the thread does this every ``period_s``)."""
+        faulted = state is ControllerState.FAULT
+        if self._faulted is False and faulted and self._on_fault is not None:
+            self._on_fault(faults)
+        self._faulted = faulted
+
     def _run(self) -> None:
         last_error = ""
         while not self._stop.wait(self._period):
             try:
-                self.observe(self._status().link, self._clock())
+                st = self._status()
+                self.observe(st.link, self._clock())
+                self.observe_controller(st.state, st.faults)
                 last_error = ""
             except Exception as exc:  # e.g. a dead control host: keep watching, log each new error
                 if str(exc) != last_error:

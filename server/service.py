@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.motor_driver import LinkState
+from drivers.protocol import Fault
 from planner.errors import PlannerError
 from planner.geometry import PRESETS, DriveGeometry, preset
 from planner.params import ATOM_GEN2, DofLimits, MotionParams
@@ -28,7 +29,7 @@ from server.executors import Executor
 from server.live_executor import LiveExecutor
 from server.metrics import sample_columns
 from server.ownership import NotOwnerError, Ownership, UnknownLeaseError
-from server.service_events import FaultEvents
+from server.service_events import FaultEvents, fault_flags
 from server.service_records import RecordsMixin
 from server.service_runs import END_TO_STATUS, RunsMixin
 from server.settings import Settings
@@ -83,7 +84,9 @@ class ConsoleService(RunsMixin, RecordsMixin):
         except BaseException:
             self._db_lock.release()
             raise
-        self._link_watch = LinkWatch(self.host.driver_status, self._link_changed)
+        self._link_watch = LinkWatch(
+            self.host.driver_status, self._link_changed, on_fault=self._controller_faulted
+        )
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -112,6 +115,18 @@ class ConsoleService(RunsMixin, RecordsMixin):
     def _link_changed(self, up: bool, link: LinkState) -> None:
         """LinkWatch: the link went up or down (debounced); log it once."""
         self._events.add(EventKind.LINK_UP if up else EventKind.LINK_DOWN, {"link": link.value})
+
+    def _controller_faulted(self, faults: Fault) -> None:
+        """LinkWatch: the controller latched FAULT. A run logs its own fault when it ends; an idle
+        console logs it here, so a fault nobody was driving through is on the record too."""
+        if self.host.snapshot().run_id is not None:
+            return
+        flags = list(fault_flags(faults))
+        what = ", ".join(flags) or "no flags"
+        self._events.add(
+            EventKind.FAULT,
+            {"detail": f"controller fault while idle ({what})", "flags": flags, "controller": "FAULT"},
+        )
 
     def _rows(self, run_id: int, block: npt.NDArray[np.float64]) -> None:
         self.db.append_samples(run_id, block)
@@ -376,7 +391,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
 
     @functools.cached_property
     def fault_events(self) -> FaultEvents:
-        return FaultEvents(self.host, self.db, self._require_owner, self.clear_estop)
+        return FaultEvents(self.host, self.db, self._require_owner, self.clear_estop, self.client_label)
 
     def fault(self) -> FaultInfo | None:
         return self.fault_events.fault()

@@ -88,7 +88,8 @@ class FaultEvents:
     """Fault state, fault clearing and the safety event log. Thread-safe.
 
     ``require_owner(client)`` raises ``NotOwner``; ``clear_estop(client)`` is the service's
-    e-stop clearing (used when the stop is an e-stop, so it is recorded as one)."""
+    e-stop clearing (used when the stop is an e-stop, so it is recorded as one); ``label(client)``
+    is the session's readable name, what the log records (never the session's secret)."""
 
     def __init__(
         self,
@@ -96,10 +97,12 @@ class FaultEvents:
         db: Database,
         require_owner: Callable[[str], None],
         clear_estop: Callable[[str], None],
+        label: Callable[[str], str],
         *,
         clock: Callable[[], float] = time.time,
     ) -> None:
         self._host = host
+        self._label = label
         self._db = db
         self._require_owner = require_owner
         self._clear_estop = clear_estop
@@ -154,7 +157,11 @@ class FaultEvents:
             try:
                 self._db.add_event(
                     EventKind.FAULT,
-                    {"cleared": list(info.flags), "controller": info.controller, "client": client},
+                    {
+                        "cleared": list(info.flags),
+                        "controller": info.controller,
+                        "client": self._label(client),
+                    },
                 )
             except StorageError:
                 pass  # the fault is cleared; a failed log write must not say otherwise

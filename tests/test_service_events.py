@@ -89,8 +89,16 @@ def test_link_fault_is_shown_with_flags_and_since_and_the_owner_clears_it(
     svc.clear_fault(owner)
     assert wait_for(lambda: emu.state is ControllerState.DISARMED and emu.faults == Fault.NONE, 2.0)
     assert wait_for(lambda: svc.fault() is None, 2.0)
-    newest = svc.events(5)[0]
+    events = svc.events(5)
+    newest = events[0]
     assert newest.kind == "fault" and "fault cleared" in newest.text and "LINK" in newest.text
+    # Who cleared it, by the session's readable name: never its secret, which would let any
+    # reader of the log act as the owner.
+    assert owner not in newest.text and "op" in newest.text, newest.text
+    assert all(owner not in str(e.detail) for e in svc.db.list_events(limit=50))
+    # The onset was logged too, once, although no run was active to log it.
+    onsets = [e for e in svc.events(20) if e.kind == "fault" and "while idle" in e.text]
+    assert len(onsets) == 1 and "LINK" in onsets[0].text, [e.text for e in events]
 
 
 def _wait_fault(svc: ConsoleService, pred: Any, timeout_s: float = 3.0) -> Any:
@@ -118,8 +126,10 @@ def test_estop_is_a_fault_cleared_as_an_estop_and_a_dead_link_cannot_be_cleared(
     svc.estop(owner)
     info = _wait_fault(svc, lambda f: f.controller == "ESTOP")
     assert info.estopped and info.clearable and "ESTOP" in info.flags
+    assert "e-stop" in svc.status().message
     svc.clear_fault(owner)
     assert not svc.host.snapshot().estopped
+    assert "e-stop" not in svc.status().message  # cleared: the status no longer says it
     assert wait_for(lambda: svc.fault() is None, 2.0)
     kinds = [e.kind for e in svc.events(10)]
     assert kinds[:2] == ["estop_clear", "estop"]  # recorded as an e-stop, newest first

@@ -140,10 +140,16 @@ def test_every_command_and_nak_reason(ctl: Controller, host: SerialHost) -> None
 
 def test_undefined_command_code_is_dropped_silently(ctl: Controller, host: SerialHost) -> None:
     """Code 7 is not a CommandCode: the enum check of section 2 drops the frame, no reply."""
-    payload = bytes([PROTOCOL_VERSION, 3, 0x34, 0x12, 7, 0, 0, 0, 0])
-    raw = payload + crc16_xmodem(payload).to_bytes(2, "little")
+    payload = bytearray(encode_payload(Command(0x1234, C.ESTOP, 0)))
+    payload[4] = 7  # the code byte (section 3.3): ESTOP, the last defined code, + 1
+    raw = bytes(payload) + crc16_xmodem(bytes(payload)).to_bytes(2, "little")
     assert raw_replies(host, b"\x00" + cobs_encode(raw) + b"\x00", expect=0) == []
-    assert isinstance(host.command(C.HELLO), Ack)  # and the link still works
+    # The same frame with the code put back is answered: only the code made it invalid.
+    payload[4] = int(C.ESTOP)
+    raw = bytes(payload) + crc16_xmodem(bytes(payload)).to_bytes(2, "little")
+    assert raw_replies(host, b"\x00" + cobs_encode(raw) + b"\x00") == [
+        Ack(0x1234, C.ESTOP, S.ESTOP, Fault.ESTOP)
+    ]
 
 
 def test_retry_is_answered_from_the_cache_not_executed_twice(ctl: Controller, host: SerialHost) -> None:
@@ -412,9 +418,3 @@ def test_serial_driver_end_to_end(ctl: Controller) -> None:
     finally:
         drv.close()
     assert ctl.wait_pins(ZERO) == ZERO
-
-
-def test_payload_helpers_agree() -> None:
-    """The raw frame the undefined-code test builds is the encoder's frame with code 7."""
-    ref = encode_payload(Command(0x1234, C.ESTOP, 0))
-    assert ref[:4] == bytes([PROTOCOL_VERSION, 3, 0x34, 0x12]) and ref[4] == 6

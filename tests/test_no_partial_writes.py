@@ -104,12 +104,14 @@ def test_refused_requests_leave_the_database_as_it_was(srv: ServerProc) -> None:
         _finish(c, run.json()["id"])
         before, before_counts = _settled(srv.db), counts(srv.db)
         changed = []
+        last = before  # each change is charged to the request that made it
         for method, url, body, status in _refusals_idle(c, other, gone):
             r = _send(c, method, url, body)
             # The exact code is the API contract's business (test_api); here: refused.
             assert 400 <= r.status_code < 500, (method, url, body, status, r.status_code, r.text)
-            if (now := dump(srv.db)) != before:
-                changed.append((method, url, body, sorted(set(now) ^ set(before))))
+            if (now := dump(srv.db)) != last:
+                changed.append((method, url, body, sorted(set(now) ^ set(last))))
+                last = now
         # Requests from a client without the control lease: refused before any write.
         for method, url, body in (
             ("POST", "/api/runs", {"waypoints": FAR}),
@@ -123,8 +125,9 @@ def test_refused_requests_leave_the_database_as_it_was(srv: ServerProc) -> None:
         ):
             r = _send(other, method, url, body)
             assert r.status_code in (403, 409), (method, url, r.status_code, r.text)
-            if (now := dump(srv.db)) != before:
-                changed.append((method, url, body, sorted(set(now) ^ set(before))))
+            if (now := dump(srv.db)) != last:
+                changed.append((method, url, body, sorted(set(now) ^ set(last))))
+                last = now
         time.sleep(0.5)  # events are written off the request's thread: give them time to land
         assert changed == []
         assert counts(srv.db) == before_counts
@@ -140,18 +143,22 @@ def test_refused_run_during_a_run_adds_no_path_or_run(srv: ServerProc) -> None:
         assert wait_for(lambda: c.get("/api/status").json()["active_run"] is not None, 5.0, 0.02)
         # Samples stream meanwhile; every other row must stay as it was.
         before = dump(srv.db, samples=False)
+        # Waypoints no earlier request used: the old code stored them as a new ad-hoc path.
+        fresh = [{**w, "y_m": w["y_m"] + 0.5} for w in FAR]
         refused = [
-            ("POST", "/api/runs", {"waypoints": FAR}),  # a new ad-hoc path
+            ("POST", "/api/runs", {"waypoints": fresh}),
             ("POST", "/api/runs", {"path_id": stored}),
-            ("POST", "/api/runs", {"waypoints": FAR, "closed_loop": True}),
+            ("POST", "/api/runs", {"waypoints": [*fresh, *LINE], "closed_loop": True}),
             ("POST", "/api/calibrations", {"executor": "virtual"}),
         ]
         changed = []
+        last = before
         for method, url, body in refused:
             r = _send(c, method, url, body)
             assert r.status_code in (409, 422), (body, r.status_code, r.text)
-            if dump(srv.db, samples=False) != before:
-                changed.append(body)
+            if (now := dump(srv.db, samples=False)) != last:
+                changed.append((body, sorted(set(now) ^ set(last))))
+                last = now
         assert c.get("/api/status").json()["active_run"]["id"] == rid, "the refusals ran out the run"
         assert changed == []
         assert c.post(f"/api/runs/{rid}/abort").status_code == 200

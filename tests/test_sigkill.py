@@ -53,15 +53,22 @@ def test_sigkill_mid_run_loses_at_most_one_commit_interval(tmp_path: Path) -> No
                 if st["active_run"] is not None and st["active_run"]["elapsed_s"] >= 2.0:
                     break
                 time.sleep(0.02)
-        elapsed_s = st["active_run"]["elapsed_s"] + (time.monotonic() - polled_at)
+        # The control process sends a period's rows before its status: every row up to
+        # ``polled_s`` had reached the sample writer when that status was read.
+        polled_s = st["active_run"]["elapsed_s"]
+        killed_s = polled_s + (time.monotonic() - polled_at)
         srv.kill()  # SIGKILL: no shutdown, no final commit
     finally:
         srv.stop()
     status, t = _stored(db, rid)
     assert status == "running"  # as the killed server left it
-    lost_s = elapsed_s - float(t[-1])
-    print(f"SIGKILL at {elapsed_s:.3f} s into the run: last stored sample {t[-1]:.3f} s, lost {lost_s:.3f} s")
-    assert lost_s <= FLUSH_INTERVAL_S + IN_FLIGHT_S, lost_s
+    print(
+        f"SIGKILL {killed_s:.3f} s into the run: last stored sample {t[-1]:.3f} s, lost "
+        f"{killed_s - float(t[-1]):.3f} s ({polled_s - float(t[-1]):.3f} s of rows the writer had)"
+    )
+    # What had reached the writer is stored but for one commit interval (a starved server
+    # receives late too: that part is the pipe's, not the database's).
+    assert polled_s - float(t[-1]) <= FLUSH_INTERVAL_S + IN_FLIGHT_S, (polled_s, float(t[-1]))
     assert len(t) > 150 and float(np.diff(t).max()) < 0.1  # committed rows have no hole
 
     again = start_server(tmp_path, db=db, timeout_s=120.0)

@@ -146,6 +146,8 @@ class RoboClawDriver:
         self._pwm = [0] * self.motor_count
         self._read_t: float | None = None
         self._last_ok: dict[int, float] = {}  # address -> last answered packet (clock s)
+        #: When the newest answered packet started on the wire (clock s; for measurements).
+        self.last_sent_s = 0.0
         self._cycle = 0
         self._failures = 0
         self._n = dict.fromkeys(("sent", "answered", "failed", "lost", "reconnects"), 0)
@@ -304,6 +306,7 @@ class RoboClawDriver:
                 self._failures = 0
                 if args and isinstance(args[0], int):
                     self._last_ok[args[0]] = self._clock()  # feeds that unit's serial timeout
+                    self.last_sent_s = t0
                 self._rtts.append((self._clock() - t0) * 1e3)
         return result
 

@@ -1,0 +1,240 @@
+"""RoboClaw: the real ``basicmicro`` library and RoboClawDriver against the packet-serial
+emulator on a real pty; known CRC values; bad motor maps as one-line CLI errors (exit 2)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import serial
+from basicmicro import Basicmicro
+
+from drivers.cobs import crc16_xmodem
+from drivers.errors import HandshakeError
+from drivers.protocol import ControllerState, Fault
+from drivers.roboclaw import RoboClawDriver, map_errors, timeout_steps
+from drivers.roboclaw_map import default_motor_map
+from drivers.sim.firmware import NullPlant
+from drivers.sim.pty_link import PtyFirmware
+from drivers.sim.roboclaw_emulator import ERR_CURRENT_M2, ERR_ESTOP, ERR_TEMP, RoboClawEmulator
+from tests.serverproc import ROOT, wait_for
+
+BALLS = ("front", "left", "rear", "right")
+
+
+@pytest.fixture(scope="module")
+def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[RoboClawEmulator, PtyFirmware]]:
+    """Two RoboClaws on one pty, behind a stable symlink (a replug makes a new pty)."""
+    emu = RoboClawEmulator(NullPlant(4), addresses=(0x80, 0x81))
+    link_path = str(tmp_path_factory.mktemp("roboclaw") / "bus.pty")
+    with PtyFirmware(emu, baudrate=115200, link_path=link_path) as link:
+        yield emu, link
+
+
+@pytest.fixture()
+def lib(bus: tuple[RoboClawEmulator, PtyFirmware]) -> Iterator[Basicmicro]:
+    emu, link = bus
+    emu.power_on()
+    b = Basicmicro(link.device_path, 115200, retries=2)
+    assert b.Open()
+    yield b
+    b.close()
+
+
+def test_crc16_xmodem_known_values() -> None:
+    # The CRC-16/XMODEM check value (poly 0x1021, init 0) that RoboClaw packets use.
+    assert crc16_xmodem(b"123456789") == 0x31C3
+
+
+def test_basicmicro_reads_and_writes_every_address(
+    lib: Basicmicro, bus: tuple[RoboClawEmulator, PtyFirmware]
+) -> None:
+    emu, _ = bus
+    for addr in (0x80, 0x81):
+        ok, version = lib.ReadVersion(addr)
+        assert ok and "Roboclaw" in version
+    assert lib.DutyM1M2(0x80, 16000, -8000) is True
+    assert lib.DutyM1M2(0x81, -32767, 32767) is True
+    assert emu.applied_duty(0x80) == (16000, -8000)
+    assert emu.applied_duty(0x81) == (-32767, 32767)
+    assert lib.ReadPWMs(0x80) == (True, 16000, -8000)
+    time.sleep(0.05)
+    ok, e1, e2 = lib.GetEncoders(0x80)
+    assert ok and 0 < e1 < 1 << 31 and e2 >= 1 << 31  # basicmicro returns them unsigned
+    ok, s1, s2 = lib.GetSpeeds(0x81)
+    assert ok and s1 >= 1 << 31 and 0 < s2 < 1 << 31
+    assert lib.ReadMainBatteryVoltage(0x80) == (1, 120)
+    assert lib.ReadError(0x80) == (1, 0)
+    emu.inject_error(0x81, ERR_TEMP)
+    assert lib.ReadError(0x81) == (1, ERR_TEMP)
+    assert emu.applied_duty(0x81) == (0, 0)  # an error stops the unit
+    assert lib.SetTimeout(0x80, 0.2) is True
+    assert lib.GetTimeout(0x80) == (True, 0.2)
+
+
+def _raw(link: PtyFirmware) -> serial.Serial:
+    return serial.Serial(link.device_path, 115200, timeout=0.1)
+
+
+def test_bad_crc_other_address_and_slow_bytes_get_no_answer(
+    bus: tuple[RoboClawEmulator, PtyFirmware],
+) -> None:
+    emu, link = bus
+    emu.power_on()
+    good = bytes((0x80, 34)) + struct.pack(">hh", 1000, 2000)
+    good += struct.pack(">H", crc16_xmodem(good))
+    with _raw(link) as port:
+        before = emu.counters
+        port.write(good[:-1] + bytes((good[-1] ^ 1,)))  # wrong CRC
+        assert port.read(1) == b""
+        other = bytes((0x85, 34)) + good[2:6]
+        port.write(other + struct.pack(">H", crc16_xmodem(other)))  # nobody at 0x85
+        assert port.read(1) == b""
+        port.write(good[:3])  # bytes 15 ms apart: the first part is dropped
+        time.sleep(0.015)
+        port.write(good[3:])
+        assert port.read(1) == b""
+        assert emu.applied_duty(0x80) == (0, 0)
+        port.write(good)
+        assert port.read(1) == b"\xff"
+        assert emu.applied_duty(0x80) == (1000, 2000)
+        after = emu.counters
+    assert after.crc_errors > before.crc_errors
+    assert after.other_address == before.other_address + 1
+    # The split packet's first part, and maybe its tail left waiting for a packet's end.
+    assert after.gap_drops >= before.gap_drops + 1
+
+
+def test_serial_timeout_stops_the_motors_within_one_step(bus: tuple[RoboClawEmulator, PtyFirmware]) -> None:
+    """A host that goes silent: the motors stop after the set timeout (200 ms), measured from
+    the last packet's answer, within one 100 ms step."""
+    emu, link = bus
+    emu.power_on()
+    with RoboClawDriver(link.device_path, motors=default_motor_map(BALLS), watchdog_s=0.2) as drv:
+        assert emu.timeout_s(0x80) == emu.timeout_s(0x81) == 0.2
+        drv.arm()
+        for _ in range(30):
+            drv.send_duty([0.5, -0.5, 0.25, 0.1])
+            time.sleep(0.01)
+        assert wait_for(lambda: emu.applied_duty(0x81) == (8192, 3277), 1.0)
+        time.sleep(0.05)  # the worker finishes its cycles; then the bus is silent
+        last = drv.last_sent_s
+        assert wait_for(lambda: emu.applied_duty(0x80) == emu.applied_duty(0x81) == (0, 0), 1.0, 0.001)
+        stop_s = time.monotonic() - last
+        print(f"serial timeout 0.2 s: motors stopped {stop_s * 1e3:.0f} ms after the host's last packet")
+        assert 0.2 <= stop_s <= 0.3
+        drv.send_duty([0.5, 0.5, 0.5, 0.5])  # the host is back: LINK is latched, nothing drives
+        assert wait_for(lambda: drv.status().state is ControllerState.FAULT, 1.0)
+        assert drv.status().faults & Fault.LINK
+        time.sleep(0.05)
+        assert emu.applied_duty(0x80) == (0, 0)
+
+
+def test_estop_latches_and_replug_never_drives_before_arm(bus: tuple[RoboClawEmulator, PtyFirmware]) -> None:
+    emu, link = bus
+    emu.power_on()
+    with RoboClawDriver(link.device_path, motors=default_motor_map(BALLS)) as drv:
+        drv.arm()
+        drv.send_duty([0.3] * 4)
+        assert wait_for(lambda: emu.applied_duty(0x81) == (9830, 9830), 1.0)
+        drv.estop()
+        assert emu.applied_duty(0x80) == emu.applied_duty(0x81) == (0, 0)  # at once, not next cycle
+        for _ in range(10):
+            drv.send_duty([0.3] * 4)
+            time.sleep(0.01)
+        assert emu.applied_duty(0x80) == (0, 0)
+        assert drv.status().state is ControllerState.ESTOP
+        drv.clear_fault()
+        link.unplug()
+        for _ in range(40):
+            drv.send_duty([0.3] * 4)
+            time.sleep(0.01)
+        assert drv.status().link.value == "disconnected"
+        link.replug()
+        assert wait_for(lambda: drv.status().link.value == "connected", 5.0)
+        for _ in range(20):
+            drv.send_duty([0.3] * 4)
+            time.sleep(0.01)
+        assert emu.applied_duty(0x80) == (0, 0)  # reconnected, not armed: zero duty
+        assert drv.status().stats.reconnects == 1
+        drv.arm()
+        drv.send_duty([0.3] * 4)
+        assert wait_for(lambda: emu.applied_duty(0x80) == (9830, 9830), 1.0)
+
+
+def test_errors_map_onto_the_seam(bus: tuple[RoboClawEmulator, PtyFirmware]) -> None:
+    assert map_errors(ERR_ESTOP | ERR_CURRENT_M2) == (Fault.ESTOP | Fault.OVERCURRENT, ())
+    assert map_errors(ERR_TEMP) == (Fault.NONE, ("OVERTEMP",))
+    assert [timeout_steps(s) for s in (0.2, 0.201, 0.05, 2.3)] == [2, 3, 1, 23]
+    emu, link = bus
+    emu.power_on()
+    with RoboClawDriver(link.device_path, motors=default_motor_map(BALLS)) as drv:
+        emu.inject_error(0x81, ERR_TEMP)
+        for _ in range(20):
+            drv.send_duty([0.0] * 4)
+            time.sleep(0.01)
+        st = drv.status()
+        assert st.state is ControllerState.FAULT and st.detail == ("OVERTEMP",)
+        emu.clear_error(0x81)
+
+
+def test_version_read_names_the_address_that_does_not_answer(
+    bus: tuple[RoboClawEmulator, PtyFirmware],
+) -> None:
+    _, link = bus
+    motors = default_motor_map((*BALLS, "spare"))  # the fifth ball would be on 0x82
+    drv = RoboClawDriver(link.device_path, motors=motors, reconnect=False)
+    with pytest.raises(HandshakeError, match=r"RoboClaw 0x82 did not answer ReadVersion \(cmd 21\)"):
+        drv.connect()
+    drv.close()
+
+
+def test_sim_roboclaw_prints_its_pty_and_answers_basicmicro() -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "sim-roboclaw"], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        b = Basicmicro(path, 115200)
+        assert b.Open() and b.ReadVersion(0x81)[0]
+        b.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(10) == 0
+
+
+@pytest.mark.parametrize(
+    ("toml", "line"),
+    [
+        ('[omniball.motors]\nfront = "0x88:M1"\n', "unknown address 0x88: RoboClaw addresses are 0x80-0x87"),
+        (
+            '[omniball.motors]\nfront = "0x80:M1"\nleft = "0x80:M1"\nrear = "0x81:M1"\nright = "0x81:M2"\n',
+            "motors.left = '0x80:M1': 0x80:M1 is already mapped to ball 'front'",
+        ),
+        (
+            'roboclaw_mode = "speed"\n[omniball.motors]\nfront = "0x80:M1"\nleft = "0x80:M2"\n'
+            'rear = "0x81:M1"\nright = { channel = "0x81:M2", counts_per_m = 9000 }\n',
+            "motors.front.counts_per_m = None: missing: speed mode needs counts_per_m",
+        ),
+        ("", "motors = None: robot = 'roboclaw' needs a [omniball.motors] table"),
+    ],
+)
+def test_bad_motor_map_is_one_line_exit_2(tmp_path: Path, toml: str, line: str) -> None:
+    cfg = tmp_path / "rc.toml"
+    cfg.write_text('[omniball]\nrobot = "roboclaw"\ndevice = "/dev/null"\n' + toml)
+    env = dict(os.environ)
+    out = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--config", str(cfg), "--db", str(tmp_path / "c.db")],
+        cwd=ROOT, capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and line in lines[0], out.stderr

@@ -49,7 +49,7 @@
 #define ENC_STEP_CYCLES 80u      /* a quadrature step every 5 us, motors round robin ... */
 #define ENC_MOTOR_CYCLES 320u    /* ... and each motor's steps at least 20 us apart (a real
                                   * encoder at 12 500 counts/s; the ISR reads B in time) */
-#define MAX_LAG_NS 100000000LL   /* more than 100 ms behind: drop the debt, do not burst */
+#define MAX_LAG_NS 100000000LL   /* behind by up to 100 ms: catch up; more: drop the debt */
 
 /* ATmega2560 data-space addresses (avr/io.h: _SFR_MEM8/16 as is, _SFR_IO8 + 0x20). */
 #define R_TCCR1A 0x80

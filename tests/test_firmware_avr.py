@@ -153,3 +153,22 @@ def test_sim_firmware_cli_refuses_a_baud_the_firmware_is_not_built_for() -> None
     )
     assert proc.returncode == 2 and "--baud" in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_mcu_setting_is_validated() -> None:
+    from server.settings import SettingsError, load_settings
+
+    assert load_settings({"mcu": "avr"}, env={}).mcu == "avr"
+    assert load_settings({}, env={"OMNIBALL_MCU": "avr"}).mcu == "avr"
+    bad = [
+        ({"mcu": "esp32"}, "mcu"),
+        ({"mcu": "avr", "robot": "serial"}, "robot = 'sim'"),
+        ({"mcu": "avr", "baud": 57600}, "115200 or 1000000"),
+    ]
+    for flags, words in bad:
+        try:
+            load_settings(flags, env={})
+        except SettingsError as e:
+            assert words in str(e), (flags, str(e))
+        else:
+            raise AssertionError(f"{flags} was accepted")

@@ -77,7 +77,8 @@ class ParamSetOut(BaseModel):
 
 
 class RunOut(BaseModel):
-    """``status``: running, or how it ended (completed, aborted, estopped, faulted, interrupted, …)."""
+    """``status``: running, or how it ended (completed, completed_with_gaps, aborted, estopped,
+    faulted, interrupted). A run with gaps has ``lost_samples`` and ``sample_gaps`` in ``metrics``."""
 
     id: int
     kind: str

@@ -175,6 +175,7 @@ class RoboClawDriver:
 
     def disarm(self) -> None:
         with self._lock:
+            self._check_silence_locked(self._clock())
             self._armed = False
         self.stop()
 
@@ -192,11 +193,13 @@ class RoboClawDriver:
                 raise InvalidField(f"duties[{i}]", d, "must be finite")
             counts.append(duty_to_counts(d))
         with self._lock:
+            self._check_silence_locked(self._clock())
             self._duty = tuple(counts)
         self._tick.set()
 
     def stop(self) -> None:
         with self._lock:
+            self._check_silence_locked(self._clock())
             self._duty = (0,) * self.motor_count
         self._tick.set()
 
@@ -214,6 +217,7 @@ class RoboClawDriver:
     def status(self) -> DriverStatus:
         now = self._clock()
         with self._lock:
+            self._check_silence_locked(now)
             link = self._link
             if link is LinkState.CONNECTED and now - (self._read_t or self._connected_t) > STALE_S:
                 link = LinkState.STALE
@@ -265,6 +269,16 @@ class RoboClawDriver:
         self.close()
 
     # ------------------------------------------------------------ state
+    def _check_silence_locked(self, now: float) -> None:
+        """Armed, and a unit heard nothing valid past its serial timeout: it has stopped its
+        motors, so LINK latches. Checked by every call (the first after a frozen host wins)."""
+        if not self._armed or self._link is not LinkState.CONNECTED:
+            return
+        quiet = now - min(self._last_ok.get(a, self._connected_t) for a in self.addresses)
+        if quiet > self.timeout_steps / 10:
+            self._armed = False
+            self._latched |= Fault.LINK
+
     def _faults_locked(self) -> tuple[Fault, tuple[str, ...]]:
         faults = self._latched
         for f, _ in self._ctrl_faults.values():
@@ -382,11 +396,7 @@ class RoboClawDriver:
     def _bus_cycle(self) -> None:
         now = self._clock()
         with self._lock:
-            quiet = now - min(self._last_ok.get(a, self._connected_t) for a in self.addresses)
-            if self._armed and quiet > self.timeout_steps / 10:
-                # A unit heard nothing valid past its serial timeout: it has stopped its motors.
-                self._armed = False
-                self._latched |= Fault.LINK
+            self._check_silence_locked(now)
             duty = self._duty if self._armed else (0,) * self.motor_count
         for addr in self.addresses:
             pair = [0, 0]

@@ -1,0 +1,148 @@
+"""The whole console on emulated RoboClaws (``serve --robot sim --controller roboclaw``: two
+addresses, 0x80 and 0x81, four motors, in the simulator's own process over its Unix socket):
+a run, jog with the dead-man, e-stop, and the serial timeout stopping the motors when the host
+goes silent. One server for the module."""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import os
+import re
+import signal
+import statistics
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+from websockets.sync.connection import Connection
+
+from drivers.sim.sim_process import SharedPose
+from tests.serverproc import ServerProc, start_server, wait_for
+
+LINE = [{"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}, {"x_m": 0.4, "y_m": 0.0, "heading_deg": 0.0}]
+SOCKET_RE = re.compile(r"robot:\s+sim on unix://(\S+)/controller\.sock")
+CONTROL_RE = re.compile(r"omniball control process \(pid (\d+)\)")
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc]:
+    server = start_server(tmp_path_factory.mktemp("roboclaw-console"), "--controller", "roboclaw")
+    yield server
+    assert server.stop() == 0, server.output()
+
+
+def _lease(c: httpx.Client) -> dict[str, str]:
+    r = c.post("/api/control", json={"takeover": True})
+    assert r.status_code == 200, r.text
+    lease = r.json().get("lease")
+    return {"X-Control-Lease": lease} if lease else {}
+
+
+def _jog_url(srv: ServerProc, headers: dict[str, str]) -> str:
+    lease = headers.get("X-Control-Lease")
+    return f"ws://127.0.0.1:{srv.http_port}/api/jog" + (f"?lease={lease}" if lease else "")
+
+
+def _drain(ws: Connection) -> None:
+    """Read (and drop) the jog socket's replies until it closes."""
+
+    def run() -> None:
+        with contextlib.suppress(ConnectionClosed):
+            while True:
+                ws.recv()
+
+    threading.Thread(target=run, daemon=True).start()
+
+
+def test_a_run_moves_the_robot_on_roboclaws(srv: ServerProc) -> None:
+    assert "RoboClaw emulator + plant" in srv.output()
+    with srv.client() as c:
+        h = _lease(c)
+        r = c.post("/api/runs", json={"waypoints": LINE}, headers=h)
+        assert r.status_code in (200, 201), r.text
+        run_id = int(r.json()["id"])
+        assert wait_for(lambda: c.get(f"/api/runs/{run_id}").json()["status"] != "running", 30.0)
+        run = c.get(f"/api/runs/{run_id}").json()
+        assert run["status"] == "completed", run
+        assert run["metrics"]["final_position_error_m"] < 0.1
+        st = c.get("/api/status").json()
+        assert st["pose"]["x_m"] > 0.3  # it drove the 0.4 m line
+        t = c.get(f"/api/runs/{run_id}/samples").json()["data"]["t_s"]
+    steps = [b - a for a, b in itertools.pairwise(t)]
+    err_ms = sorted(abs(s - 0.01) * 1e3 for s in steps)
+    print(
+        "loop period error over RoboClaw 115200, 4 motors on 0x80/0x81: "
+        f"median {statistics.median(err_ms):.2f} ms, p99 {err_ms[int(0.99 * (len(err_ms) - 1))]:.2f} ms, "
+        f"max {err_ms[-1]:.2f} ms ({len(steps)} periods)"
+    )
+
+
+def test_jog_with_the_deadman_then_estop(srv: ServerProc) -> None:
+    with srv.client() as c:
+        h = _lease(c)
+        with connect(_jog_url(srv, h)) as ws:
+            _drain(ws)
+            for _ in range(30):
+                ws.send(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
+                time.sleep(0.05)
+            moving = c.get("/api/status").json()
+            assert moving["mode"] == "jog" and any(abs(d) > 0.02 for d in moving["applied_duty"]), moving
+            # Quiet: the dead-man stops it (applied duty read back from the RoboClaws).
+            assert wait_for(lambda: all(d == 0 for d in c.get("/api/status").json()["applied_duty"]), 3.0)
+            for _ in range(10):
+                ws.send(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
+                time.sleep(0.05)
+            assert c.post("/api/estop", json={}).status_code == 200
+            for _ in range(10):
+                ws.send(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
+                time.sleep(0.05)
+            st = c.get("/api/status").json()
+            assert st["estopped"] and st["controller_state"] == "ESTOP", st
+            assert wait_for(lambda: all(d == 0 for d in c.get("/api/status").json()["applied_duty"]), 2.0)
+        assert c.post("/api/estop/clear", json={}, headers=h).status_code == 200
+        assert wait_for(lambda: not c.get("/api/status").json()["estopped"], 5.0)
+
+
+def test_serial_timeout_stops_the_motors_when_the_host_goes_silent(srv: ServerProc) -> None:
+    """Freeze the control process mid-jog (SIGSTOP): the RoboClaws hear nothing, stop at their
+    200 ms serial timeout, and the plant (in the simulator process) comes to rest; when the host
+    wakes the driver latches LINK and the console reports the fault."""
+    sock_dir, control = SOCKET_RE.search(srv.output()), CONTROL_RE.search(srv.output())
+    assert sock_dir is not None and control is not None, srv.output()
+    pose = SharedPose(Path(sock_dir.group(1)) / "pose")
+    pid = int(control.group(1))
+    with srv.client() as c:
+        h = _lease(c)
+        with connect(_jog_url(srv, h)) as ws:
+            _drain(ws)
+            for _ in range(20):
+                ws.send(json.dumps({"vx": 0.3, "vy": 0.0, "wz": 0.0}))
+                time.sleep(0.05)
+            assert any(abs(d) > 0.05 for d in c.get("/api/status").json()["applied_duty"])
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                t_stop = time.monotonic()
+                x0 = pose.true_pose().x_m
+                time.sleep(0.7)  # timeout 0.2 s + the plant's deceleration from 0.3 m/s
+                x1 = pose.true_pose().x_m
+                time.sleep(0.4)
+                x2 = pose.true_pose().x_m
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            # Without the timeout it would go on at 0.3 m/s: 0.12 m in the last 0.4 s.
+            assert abs(x2 - x1) < 0.005, (x0, x1, x2, time.monotonic() - t_stop)
+            # No new jog message: one would start a new session, which clears the fault and arms.
+            ok = wait_for(lambda: c.get("/api/status").json()["controller_state"] == "FAULT", 5.0)
+            assert ok, c.get("/api/status").json()
+        jog = c.get("/api/runs", params={"kind": "jog"}).json()[0]
+        assert wait_for(lambda: c.get(f"/api/runs/{jog['id']}").json()["status"] == "faulted", 5.0), jog
+        message = str(c.get("/api/status").json()["message"])
+        assert "faults LINK" in message, message
+    pose.close()

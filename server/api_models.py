@@ -41,8 +41,9 @@ Coord = Annotated[float, Field(allow_inf_nan=False, ge=-1.0e4, le=1.0e4)]
 Heading = Annotated[
     float, Field(allow_inf_nan=False, ge=-1.0e6, le=1.0e6), AfterValidator(normalize_heading_deg)
 ]
-#: A limit: at least 1e-6 (in degrees, a smaller one would underflow to 0 in radians).
-Positive = Annotated[float, Field(allow_inf_nan=False, ge=1.0e-6, le=1.0e4)]
+Positive = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=1.0e4)]
+#: An angular limit: at least 1e-9 (degrees; a subnormal one would be 0 in radians).
+PositiveDeg = Annotated[float, Field(allow_inf_nan=False, ge=1.0e-9, le=1.0e4)]
 #: A record's name: at least one character that is not white space in Python's or the regex
 #: engine's sense (the service refuses a blank name).
 Name = Annotated[
@@ -71,9 +72,9 @@ class LinearIn(_Strict):
 
 
 class AngularIn(_Strict):
-    max_speed_deg_s: Positive
-    accel_deg_s2: Positive
-    decel_deg_s2: Positive
+    max_speed_deg_s: PositiveDeg
+    accel_deg_s2: PositiveDeg
+    decel_deg_s2: PositiveDeg
 
 
 class ParamsIn(_Strict):

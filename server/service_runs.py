@@ -296,8 +296,14 @@ class RunsMixin:
         self, run_id: int, status: EndStatus, metrics: dict[str, float], reason: str | None
     ) -> None:
         """The run's end and its events, one transaction, retried with back-off while another
-        connection holds the file (up to END_RETRY_S), so a lock does not leave it running."""
+        connection holds the file (up to END_RETRY_S), so a lock does not leave it running.
+        Its samples are stored first (or their gaps recorded): a run that has ended has all
+        its samples, and ``completed_with_gaps`` is known when it ends."""
         give_up, delay = time.monotonic() + END_RETRY_S, 0.05
+        try:
+            self.db.sample_writer().flush(timeout_s=END_RETRY_S)
+        except StorageError as exc:  # a failed commit (its rows are a gap) or a lock that stays
+            _log.error("run %d ended %s; its samples: %s", run_id, status.value, exc)
         while True:
             try:
                 with self.db.transaction():

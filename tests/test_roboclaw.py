@@ -24,6 +24,7 @@ from drivers.roboclaw_map import default_motor_map
 from drivers.sim.firmware import NullPlant
 from drivers.sim.pty_link import PtyFirmware
 from drivers.sim.roboclaw_emulator import ERR_CURRENT_M2, ERR_ESTOP, ERR_TEMP, RoboClawEmulator
+from server.settings import SettingsError, load_settings
 from tests.serverproc import ROOT, wait_for
 
 BALLS = ("front", "left", "rear", "right")
@@ -211,30 +212,67 @@ def test_sim_roboclaw_prints_its_pty_and_answers_basicmicro() -> None:
         assert proc.wait(10) == 0
 
 
+_HEAD = '[omniball]\nrobot = "roboclaw"\ndevice = "/dev/null"\n'
+_MAP = '[omniball.motors]\nfront = "0x80:M1"\nleft = "0x80:M2"\nrear = "0x81:M1"\n'
+
+
 @pytest.mark.parametrize(
     ("toml", "line"),
     [
-        ('[omniball.motors]\nfront = "0x88:M1"\n', "unknown address 0x88: RoboClaw addresses are 0x80-0x87"),
+        ('[omniball.motors]\nfront = "0x88:M1"\n', "motors.front = '0x88:M1': unknown address 0x88"),
+        (_MAP + 'right = "0x81:M1"\n', "motors.right = '0x81:M1': 0x81:M1 is already mapped to ball 'rear'"),
         (
-            '[omniball.motors]\nfront = "0x80:M1"\nleft = "0x80:M1"\nrear = "0x81:M1"\nright = "0x81:M2"\n',
-            "motors.left = '0x80:M1': 0x80:M1 is already mapped to ball 'front'",
-        ),
-        (
-            'roboclaw_mode = "speed"\n[omniball.motors]\nfront = "0x80:M1"\nleft = "0x80:M2"\n'
-            'rear = "0x81:M1"\nright = { channel = "0x81:M2", counts_per_m = 9000 }\n',
+            'roboclaw_mode = "speed"\n' + _MAP + 'right = { channel = "0x81:M2", counts_per_m = 9000 }\n',
             "motors.front.counts_per_m = None: missing: speed mode needs counts_per_m",
         ),
+        (_MAP + 'right = { channel = "0x81:M2", sign = 2 }\n', "motors.right.sign = 2: must be 1 or -1"),
+        (_MAP, "motors.right = None: missing: every ball needs a channel"),
+        (_MAP + 'right = "0x81:M2"\nspare = "0x82:M1"\n', "motors.spare = '0x82:M1': unknown ball"),
         ("", "motors = None: robot = 'roboclaw' needs a [omniball.motors] table"),
+        ("baud = 9600\n" + _MAP + 'right = "0x81:M2"\n', "baud = 9600: RoboClaw packet serial"),
     ],
 )
-def test_bad_motor_map_is_one_line_exit_2(tmp_path: Path, toml: str, line: str) -> None:
+def test_bad_settings_name_the_field(tmp_path: Path, toml: str, line: str) -> None:
     cfg = tmp_path / "rc.toml"
-    cfg.write_text('[omniball]\nrobot = "roboclaw"\ndevice = "/dev/null"\n' + toml)
-    env = dict(os.environ)
+    cfg.write_text(_HEAD + toml)
+    with pytest.raises(SettingsError) as err:
+        load_settings({}, config=str(cfg), env={})
+    assert line in str(err.value) and "\n" not in str(err.value)
+
+
+def test_bad_motor_map_is_one_line_exit_2(tmp_path: Path) -> None:
+    cfg = tmp_path / "rc.toml"
+    cfg.write_text(_HEAD + _MAP + 'right = "0x80:M1"\n')
     out = subprocess.run(
         [sys.executable, "-m", "server.cli", "serve", "--config", str(cfg), "--db", str(tmp_path / "c.db")],
-        cwd=ROOT, capture_output=True, text=True, timeout=60, env=env,
+        cwd=ROOT, capture_output=True, text=True, timeout=60, env=dict(os.environ),
     )  # fmt: skip
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and line in lines[0], out.stderr
+    assert (
+        len(lines) == 1 and "motors.right = '0x80:M1': 0x80:M1 is already mapped to ball 'front'" in lines[0]
+    )
+
+
+def test_garbled_and_dropped_answers_are_counted_and_the_link_holds(
+    bus: tuple[RoboClawEmulator, PtyFirmware],
+) -> None:
+    emu, link = bus
+    emu.power_on()
+    # retries=1: a damaged answer is a failed call the driver counts (basicmicro's own retry
+    # would hide it); at these rates about 1 call in 30 fails, never 3 in a row (link lost).
+    with RoboClawDriver(link.device_path, motors=default_motor_map(BALLS), retries=1) as drv:
+        drv.arm()
+        emu.inject_garble(0.002)
+        emu.inject_drop(0.001)
+        try:
+            for _ in range(150):
+                drv.send_duty([0.2] * 4)
+                time.sleep(0.01)
+        finally:
+            emu.inject_garble(0.0)
+            emu.inject_drop(0.0)
+        st = drv.status()
+        assert st.stats.crc_errors > 0 and st.stats.frames_received > 0
+        assert st.link.value in ("connected", "stale") and st.stats.reconnects == 0
+        assert emu.applied_duty(0x80) == (6553, 6553)

@@ -1,18 +1,26 @@
 """Consistent Overhead Byte Stuffing (COBS) and the frame CRC.
 
-Hand-written rather than taken from the ``cobs`` package: it is ~40 lines, the firmware
-has to implement the exact same algorithm in C anyway, and a strict decoder (reject a
-zero byte or a code that runs past the end) matters for error detection, which the
-package's lenient decoder does not guarantee. No dependency is added for it.
+Encode and decode are the PyPI ``cobs`` package's C extension (``cobs.cobs``), about 30×
+faster than a pure-Python codec (0.1 µs a frame against 3–4 µs). Its decoder is strict:
+it raises ``cobs.cobs.DecodeError`` on a 0x00 inside the body ("zero byte found in input")
+and on a code byte that runs past the end ("not enough input bytes for length code"). The
+one input it accepts and we do not is the empty body, which it decodes to ``b""``: this
+wrapper refuses it, so that every malformed body raises :class:`CobsDecodeError`. Its
+encoder omits the closing 0x01 after a final run of 254·k non-zero bytes; the wrapper adds
+it, so the output is byte for byte the classic codec's. The
+firmware implements the same algorithm in C; the conformance vectors (tests/test_conformance.py)
+hold both to the same bytes.
 """
 
 from __future__ import annotations
 
 import binascii
 
+from cobs import cobs as _cobs
+
 
 class CobsDecodeError(ValueError):
-    """The COBS body is malformed (contains 0x00 or a code byte overruns the body)."""
+    """The COBS body is malformed (empty, contains 0x00 or a code byte overruns the body)."""
 
 
 def crc16_xmodem(data: bytes) -> int:
@@ -22,41 +30,23 @@ def crc16_xmodem(data: bytes) -> int:
 
 def cobs_encode(data: bytes) -> bytes:
     """Return COBS(data): no 0x00 in the output, len(data) + 1 + len(data) // 254 bytes max."""
-    out = bytearray()
-    block = bytearray()
-    for byte in data:
-        if byte == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(byte)
-            if len(block) == 254:
-                out.append(0xFF)
-                out += block
-                block.clear()
-    out.append(len(block) + 1)
-    out += block
-    return bytes(out)
+    out: bytes = _cobs.encode(data)
+    if len(data) >= 254:
+        # The package ends a final 254·k-byte run of non-zero bytes at its 0xFF block; our
+        # codec (and the firmware's) adds the closing code 0x01. Both decoders accept either,
+        # but the bytes must be ours. Frames (at most 128 B) never get here.
+        tail = len(data) - 1 - data.rfind(0)
+        if tail and tail % 254 == 0:
+            out += b"\x01"
+    return out
 
 
 def cobs_decode(body: bytes) -> bytes:
-    """Invert :func:`cobs_encode`; raise CobsDecodeError on a malformed body."""
+    """Invert :func:`cobs_encode`; raise CobsDecodeError on a malformed body (empty included)."""
     if not body:
         raise CobsDecodeError("empty COBS body")
-    if 0 in body:
-        raise CobsDecodeError("0x00 inside COBS body")
-    out = bytearray()
-    i = 0
-    n = len(body)
-    while i < n:
-        code = body[i]
-        end = i + code
-        if end > n:
-            raise CobsDecodeError(f"code {code} at offset {i} overruns body of {n} bytes")
-        out += body[i + 1 : end]
-        i = end
-        # 0xFF blocks carry no implicit zero; nor does the final block.
-        if code != 0xFF and i < n:
-            out.append(0)
-    return bytes(out)
+    try:
+        out: bytes = _cobs.decode(body)
+    except _cobs.DecodeError as exc:
+        raise CobsDecodeError(str(exc)) from None
+    return out

@@ -276,3 +276,17 @@ def test_garbled_and_dropped_answers_are_counted_and_the_link_holds(
         assert st.stats.crc_errors > 0 and st.stats.frames_received > 0
         assert st.link.value in ("connected", "stale") and st.stats.reconnects == 0
         assert emu.applied_duty(0x80) == (6553, 6553)
+
+
+def test_speed_mode_sends_counts_per_second(bus: tuple[RoboClawEmulator, PtyFirmware]) -> None:
+    """SpeedM1M2 (cmd 37): duty x counts/s at full duty; the emulator applies speed / QPPS."""
+    emu, link = bus
+    emu.power_on()
+    motors = default_motor_map(BALLS)
+    with RoboClawDriver(link.device_path, motors=motors, speed_counts_per_s=[12_000.0] * 4) as drv:
+        drv.arm()
+        drv.send_duty([0.5, -0.25, 0.0, 1.0])
+        assert wait_for(lambda: emu.applied_duty(0x80) == (16384, -8192), 1.0)  # 6000 and -3000 counts/s
+        assert wait_for(lambda: emu.applied_duty(0x81) == (0, 32767), 1.0)
+        drv.stop()  # zero in speed mode is DutyM1M2(0, 0): no PID holding a position
+        assert wait_for(lambda: emu.applied_duty(0x80) == emu.applied_duty(0x81) == (0, 0), 1.0)

@@ -25,7 +25,9 @@ from web.service import ClientInfo, ClientKind
 
 #: How the event log and run records name the command line as control client.
 CLI_CLIENT = ClientInfo("omniball CLI", ClientKind.CLI, "local")
-_ROBOT_FLAGS = ("config", "robot", "device", "baud", "pose", "camera_device", "camera_replay", "layout")
+_ROBOT_FLAGS = (
+    "config", "robot", "controller", "device", "baud", "pose", "camera_device", "camera_replay", "layout",
+)  # fmt: skip
 
 
 def add_live_flags(p: argparse.ArgumentParser) -> None:
@@ -36,7 +38,12 @@ def add_live_flags(p: argparse.ArgumentParser) -> None:
         help="run on the configured robot in real time (default: the simulator's virtual clock)",
     )
     g.add_argument("--config", help="TOML settings file, as for serve (also OMNIBALL_CONFIG)")
-    g.add_argument("--robot", choices=["sim", "serial"], help="sim (default): simulator on a pty; serial")
+    g.add_argument(
+        "--robot", choices=["sim", "serial", "roboclaw"], help="sim (default): simulator; serial; roboclaw"
+    )
+    g.add_argument(
+        "--controller", choices=["omniball", "roboclaw"], help="with --robot sim: the emulated controller"
+    )
     g.add_argument("--device", help="serial device or pyserial URL for --robot serial")
     g.add_argument("--baud", type=int, help="serial baud rate (default 115200)")
     g.add_argument("--pose", choices=["auto", "camera", "none"], help="measured pose source (default auto)")

@@ -127,7 +127,7 @@ class FaultEvents:
                 self._since_s = now - _quiet_s(drv)
             since = self._since_s
         return FaultInfo(
-            flags=fault_flags(drv.faults),
+            flags=fault_flags(drv.faults) + drv.detail,  # detail: faults with no Fault bit
             link=drv.link.value,
             controller=state.name if state is not None else None,
             estopped=snap.estopped,

@@ -26,6 +26,8 @@ from server.storage import LATEST_VERSION, StorageError, open_database
 
 OMNIBALL = str(Path(sys.executable).parent / "omniball")
 LAYOUT = str(Path(__file__).resolve().parent.parent / "examples" / "camera_layout.json")
+#: A refusal takes a CLI start (a second or two, more on a loaded machine); a run goes on.
+TIMEOUT_S = 60.0
 WAYPOINTS = '{"waypoints": [{"x_m": 0, "y_m": 0, "heading_deg": 0}, {"x_m": 1, "y_m": 0, "heading_deg": 0}]}'
 
 
@@ -178,7 +180,13 @@ def _fixtures(d: Path) -> None:
     (d / "adir").mkdir()
 
 
-def _run(case: Case, d: Path) -> subprocess.CompletedProcess[str]:
+@dataclass(frozen=True)
+class Result:
+    returncode: int | None  # None: still running after TIMEOUT_S (killed)
+    stderr: str
+
+
+def _run(case: Case, d: Path) -> Result:
     env = dict(os.environ, **dict(case.env))
     env.pop("OMNIBALL_CONFIG", None)
     argv = list(case.argv)
@@ -192,15 +200,26 @@ def _run(case: Case, d: Path) -> subprocess.CompletedProcess[str]:
             ["--http-port", port] if case.busy_port == "http" else ["--http-port", "0", "--viser-port", port]
         )
     try:
-        return subprocess.run(
+        proc = subprocess.Popen(
             [OMNIBALL, *argv],
             cwd=d,
             env=env,
-            capture_output=True,
-            text=True,
-            timeout=90,
             stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
+        try:
+            _out, err = proc.communicate(timeout=TIMEOUT_S)
+        except subprocess.TimeoutExpired:  # it did not refuse the input: it ran on
+            proc.send_signal(signal.SIGINT)  # a console stops its children on Ctrl-C
+            try:
+                _out, err = proc.communicate(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _out, err = proc.communicate()
+            return Result(None, err)
+        return Result(proc.returncode, err)
     finally:
         if holder is not None:
             holder.close()
@@ -209,7 +228,7 @@ def _run(case: Case, d: Path) -> subprocess.CompletedProcess[str]:
 @pytest.fixture(scope="module")
 def results(
     tmp_path_factory: pytest.TempPathFactory,
-) -> Iterator[dict[str, subprocess.CompletedProcess[str] | None]]:
+) -> Iterator[dict[str, Result | None]]:
     d = tmp_path_factory.mktemp("cli-errors")
     _fixtures(d)
     undo = _make_read_only(d / "ro.db")
@@ -217,7 +236,7 @@ def results(
         cases = [c for c in CASES if undo is not None or c.name != "serve-db-read-only"]
         with ThreadPoolExecutor(max_workers=3) as pool:
             done = dict(zip([c.name for c in cases], pool.map(lambda c: _run(c, d), cases), strict=True))
-        out: dict[str, subprocess.CompletedProcess[str] | None] = {c.name: None for c in CASES}
+        out: dict[str, Result | None] = {c.name: None for c in CASES}
         out.update(done)
         yield out
     finally:
@@ -226,10 +245,11 @@ def results(
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
-def test_one_line_exit_2(case: Case, results: dict[str, subprocess.CompletedProcess[str] | None]) -> None:
+def test_one_line_exit_2(case: Case, results: dict[str, Result | None]) -> None:
     r = results[case.name]
     if r is None:
         pytest.skip("cannot make a file read-only on this machine (root without chattr)")
+    assert r.returncode is not None, f"{case.name}: still running after {TIMEOUT_S} s:\n{r.stderr[-2000:]}"
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, f"{case.name}: {len(lines)} stderr lines:\n{r.stderr[-3000:]}"
     assert r.returncode == 2, f"{case.name}: exit {r.returncode}: {lines}"

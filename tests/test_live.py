@@ -221,7 +221,10 @@ def test_cli_experiment_live_closed_loop(tmp_path: Path) -> None:
         (("experiment", "rotate90", "--live", "--seed", "3"), "--seed: the live robot has no noise seed"),
         (("experiment", "rotate90", "--live", "--pose", "none"), "no measured pose"),
         (("calibrate", "--pose", "camera"), "--pose = 'camera': only with --live"),
-        (("calibrate", "--live", "--robot", "serial", "--device", "/nonexistent/tty"), "robot serial"),
+        (
+            ("calibrate", "--live", "--robot", "serial", "--device", "/nonexistent/tty"),
+            "device = '/nonexistent/tty'",
+        ),
     ],
 )
 def test_cli_live_errors_are_one_line_exit_2(tmp_path: Path, argv: tuple[str, ...], message: str) -> None:

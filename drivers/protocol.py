@@ -226,21 +226,56 @@ Message = Setpoint | Telemetry | Command | Ack | Nak
 
 
 # ---------------------------------------------------------------- encode / decode
+# Compiled layouts, header included, per motor count: formatting and parsing a format string
+# per frame cost more than packing the frame.
+_COUNTS = range(1, MAX_MOTORS + 1)
+_SETPOINT_S = {n: struct.Struct(HEADER_FMT + SETPOINT_FMT.format(n=n)[1:]) for n in _COUNTS}
+_TELEMETRY_S = {n: struct.Struct(HEADER_FMT + TELEMETRY_FMT.format(n=n)[1:]) for n in _COUNTS}
+_SETPOINT_BODY_S = {n: struct.Struct(SETPOINT_FMT.format(n=n)) for n in _COUNTS}
+_TELEMETRY_BODY_S = {n: struct.Struct(TELEMETRY_FMT.format(n=n)) for n in _COUNTS}
+_CRC = struct.Struct("<H")
+_V = PROTOCOL_VERSION
+_T_SETPOINT, _T_TELEMETRY = int(MsgType.SETPOINT), int(MsgType.TELEMETRY)
+
+
+def _frame(payload: bytes) -> bytes:
+    return b"\x00" + cobs_encode(payload + _CRC.pack(crc16_xmodem(payload))) + b"\x00"
+
+
+def encode_setpoint(seq: int, enable: bool, duty: tuple[int, ...]) -> bytes:
+    """Wire frame of ``Setpoint(seq, enable, duty)`` without building the message: the
+    per-tick path of a host whose values are already checked (seq a u16, duty from
+    :func:`duty_to_counts`). Same bytes as ``encode(Setpoint(...))``."""
+    layout = _SETPOINT_S.get(len(duty))
+    if layout is None:
+        _check_vector("Setpoint.duty", duty, -DUTY_FULL_SCALE, DUTY_FULL_SCALE)
+    flags = SETPOINT_FLAG_ENABLE if enable else 0
+    return _frame(layout.pack(_V, _T_SETPOINT, seq, flags, len(duty), *duty))  # type: ignore[union-attr]
+
+
+def encode_telemetry(
+    last_seq: int, time_us: int, encoders: tuple[int, ...], duty: tuple[int, ...], faults: int, state: int
+) -> bytes:
+    """Wire frame of ``Telemetry(...)`` without building the message: the per-tick path of a
+    controller whose state is valid by construction. Same bytes as ``encode(Telemetry(...))``."""
+    n = len(encoders)
+    return _frame(
+        _TELEMETRY_S[n].pack(_V, _T_TELEMETRY, last_seq, time_us, n, *encoders, *duty, faults, state)
+    )
+
+
 def encode_payload(msg: Message) -> bytes:
     """Return the un-framed payload (header + body, no CRC) of ``msg``."""
     if isinstance(msg, Setpoint):
         n = len(msg.duty)
         flags = SETPOINT_FLAG_ENABLE if msg.enable else 0
-        body = struct.pack(SETPOINT_FMT.format(n=n), msg.seq, flags, n, *msg.duty)
-        kind = MsgType.SETPOINT
-    elif isinstance(msg, Telemetry):
+        return _SETPOINT_S[n].pack(_V, _T_SETPOINT, msg.seq, flags, n, *msg.duty)
+    if isinstance(msg, Telemetry):
         n = len(msg.encoders)
-        fmt = TELEMETRY_FMT.format(n=n)
-        body = struct.pack(
-            fmt, msg.last_seq, msg.time_us, n, *msg.encoders, *msg.duty, msg.faults, msg.state
+        return _TELEMETRY_S[n].pack(
+            _V, _T_TELEMETRY, msg.last_seq, msg.time_us, n, *msg.encoders, *msg.duty, msg.faults, msg.state
         )
-        kind = MsgType.TELEMETRY
-    elif isinstance(msg, Command):
+    if isinstance(msg, Command):
         body = struct.pack(COMMAND_FMT, msg.seq, msg.code, msg.arg)
         kind = MsgType.COMMAND
     elif isinstance(msg, Ack):
@@ -259,8 +294,41 @@ def encode_payload(msg: Message) -> bytes:
 
 def encode(msg: Message) -> bytes:
     """Return the complete wire frame of ``msg``, including both 0x00 delimiters."""
-    payload = encode_payload(msg)
-    return b"\x00" + cobs_encode(payload + struct.pack("<H", crc16_xmodem(payload))) + b"\x00"
+    return _frame(encode_payload(msg))
+
+
+_new = object.__new__
+_set = object.__setattr__
+
+
+def _trusted_setpoint(seq: int, enable: bool, duty: tuple[int, ...]) -> Setpoint:
+    """A Setpoint whose fields the decoder has checked: skips ``__post_init__``."""
+    sp: Setpoint = _new(Setpoint)
+    _set(sp, "seq", seq)
+    _set(sp, "enable", enable)
+    _set(sp, "duty", duty)
+    return sp
+
+
+def _trusted_telemetry(
+    last_seq: int, time_us: int, encoders: tuple[int, ...], duty: tuple[int, ...],
+    faults: Fault, state: ControllerState,
+) -> Telemetry:  # fmt: skip
+    """A Telemetry whose fields the decoder has checked: skips ``__post_init__``."""
+    tm: Telemetry = _new(Telemetry)
+    _set(tm, "last_seq", last_seq)
+    _set(tm, "time_us", time_us)
+    _set(tm, "encoders", encoders)
+    _set(tm, "duty", duty)
+    _set(tm, "faults", faults)
+    _set(tm, "state", state)
+    return tm
+
+
+def _check_wire_duty(kind: str, duty: tuple[int, ...]) -> None:
+    # int16 admits -32768, one count beyond full scale; the rest of the range is the layout's.
+    if min(duty) < -DUTY_FULL_SCALE:
+        _check_vector(f"{kind}.duty", duty, -DUTY_FULL_SCALE, DUTY_FULL_SCALE)
 
 
 def _counted(data: bytes, head_fmt: str, field: str) -> int:
@@ -275,19 +343,28 @@ def _counted(data: bytes, head_fmt: str, field: str) -> int:
 
 
 def _decode_body(kind: int, data: bytes) -> Message:
+    # SETPOINT and TELEMETRY arrive every tick: the struct layout already bounds every field
+    # but the duty's -32768, the flags, the fault bits and the state; those are checked here
+    # (the bytes' point of entry) and the message is built without re-checking the rest.
     if kind == MsgType.SETPOINT:
         n = _counted(data, "<HBB", "SETPOINT")
-        seq, flags, _, *duty = struct.unpack(SETPOINT_FMT.format(n=n), data)
+        seq, flags, _, *duty = _SETPOINT_BODY_S[n].unpack(data)
         if flags & ~SETPOINT_FLAG_ENABLE:
             raise FrameError(f"SETPOINT: unknown flag bits {flags:#04x}")
-        return Setpoint(seq, bool(flags & SETPOINT_FLAG_ENABLE), tuple(duty))
+        sp_duty = tuple(duty)
+        _check_wire_duty("Setpoint", sp_duty)
+        return _trusted_setpoint(seq, flags == SETPOINT_FLAG_ENABLE, sp_duty)
     if kind == MsgType.TELEMETRY:
         n = _counted(data, "<HIB", "TELEMETRY")
-        last_seq, time_us, _, *rest = struct.unpack(TELEMETRY_FMT.format(n=n), data)
-        return Telemetry(
-            last_seq, time_us, tuple(rest[:n]), tuple(rest[n : 2 * n]),
-            Fault(rest[2 * n]), ControllerState(rest[2 * n + 1]),
-        )  # fmt: skip
+        last_seq, time_us, _, *rest = _TELEMETRY_BODY_S[n].unpack(data)
+        tm_duty = tuple(rest[n : 2 * n])
+        _check_wire_duty("Telemetry", tm_duty)
+        faults = rest[2 * n]
+        if faults & ~FAULT_MASK:
+            _check_faults("Telemetry.faults", Fault(faults))
+        return _trusted_telemetry(
+            last_seq, time_us, tuple(rest[:n]), tm_duty, Fault(faults), ControllerState(rest[2 * n + 1])
+        )
     if kind == MsgType.COMMAND:
         seq, code, arg = struct.unpack(COMMAND_FMT, data)
         return Command(seq, CommandCode(code), arg)
@@ -307,12 +384,12 @@ def decode_frame(body: bytes) -> Message:
     if len(body) > MAX_BODY_BYTES:
         raise FrameError(f"frame body of {len(body)} bytes exceeds {MAX_BODY_BYTES}")
     try:
-        raw = cobs_decode(bytes(body))
+        raw = cobs_decode(body)
     except CobsDecodeError as exc:
         raise FrameError(f"COBS: {exc}") from None
     if len(raw) < 4:
         raise FrameError(f"decoded frame of {len(raw)} bytes is shorter than 4")
-    payload, (crc,) = raw[:-2], struct.unpack("<H", raw[-2:])
+    payload, (crc,) = raw[:-2], _CRC.unpack(raw[-2:])
     computed = crc16_xmodem(payload)
     if computed != crc:
         raise FrameError(f"CRC mismatch: frame says {crc:#06x}, computed {computed:#06x}")
@@ -358,15 +435,13 @@ class FrameReader:
     def feed(self, data: bytes) -> list[Message]:
         """Consume ``data`` and return every message completed by it, in order."""
         out: list[Message] = []
-        start = 0
-        while start <= len(data):
-            zero = data.find(0, start)
-            chunk = data[start:] if zero < 0 else data[start:zero]
-            self._append(chunk)
-            if zero < 0:
-                break
+        parts = data.split(b"\x00")
+        if parts[0]:
+            self._append(parts[0])
+        for part in parts[1:]:
             self._end_frame(out)
-            start = zero + 1
+            if part:
+                self._append(part)
         return out
 
     def _append(self, chunk: bytes) -> None:

@@ -42,9 +42,9 @@ from drivers.protocol import (
     Nak,
     NakReason,
     Setpoint,
-    Telemetry,
     counts_to_duty,
     encode,
+    encode_telemetry,
     seq_newer,
 )
 from drivers.sim.faults import FaultCommands, FaultConfig, FaultCounters, FaultInjector, TxQueue
@@ -221,7 +221,7 @@ class FirmwareEmulator(FaultCommands):
                 if t_tel <= t_evt:
                     self._tel_index += 1
                     self._c["telemetry_sent"] += 1
-                    self._tx.push(encode(self._telemetry()), self._now(), telemetry=True)
+                    self._tx.push(self._telemetry_frame(), self._now(), telemetry=True)
             self._step_plant_to(float(now_s))
 
     def take_output(self, max_bytes: int | None = None) -> bytes:
@@ -257,7 +257,7 @@ class FirmwareEmulator(FaultCommands):
     def reset_mid_frame(self) -> None:
         """Send the first half of a telemetry frame, then reboot with Fault.RESET set."""
         with self._lock:
-            frame = encode(self._telemetry())
+            frame = self._telemetry_frame()
             self._tx.push(frame[: len(frame) // 2], self._now())
             self._c["resets"] += 1
             self._reboot(Fault.RESET)
@@ -361,15 +361,17 @@ class FirmwareEmulator(FaultCommands):
         self._faults |= Fault.LINK
         self._c["watchdog_trips"] += 1
 
-    def _telemetry(self) -> Telemetry:
-        enc = zip(self._plant.encoder_counts(), self._encoder_offset, strict=True)
-        return Telemetry(
-            last_seq=self._last_seq if self._last_seq is not None else 0,
-            time_us=round((self._now() - self._boot_s) * 1e6) % (1 << 32),
-            encoders=tuple(_wrap_i32(e - o) for e, o in enc),
-            duty=self._duty_counts,
-            faults=self._faults,
-            state=self._state,
+    def _telemetry_frame(self) -> bytes:
+        """This tick's TELEMETRY frame, packed straight from the state (valid by construction:
+        no Telemetry message is built per tick)."""
+        off = self._encoder_offset
+        return encode_telemetry(
+            self._last_seq if self._last_seq is not None else 0,
+            round((self._now() - self._boot_s) * 1e6) % (1 << 32),
+            tuple([_wrap_i32(e - o) for e, o in zip(self._plant.encoder_counts(), off, strict=True)]),
+            self._duty_counts,
+            self._faults,
+            self._state,
         )
 
     def _handle(self, msg: Message) -> None:

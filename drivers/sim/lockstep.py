@@ -28,10 +28,10 @@ from drivers.protocol import (
     ControllerState,
     FrameReader,
     Nak,
-    Setpoint,
     Telemetry,
     duty_to_counts,
     encode,
+    encode_setpoint,
 )
 from drivers.sim.camera import SimulatedCamera
 from drivers.sim.faults import FaultConfig
@@ -123,7 +123,8 @@ class LockstepLink:
     def send_duty(self, duties: Sequence[float], *, enable: bool = True) -> int:
         """Send one SETPOINT with ``duties`` in [-1, 1] (clamped) per motor; returns its seq."""
         self._sp_seq = (self._sp_seq + 1) & 0xFFFF
-        frame = encode(Setpoint(self._sp_seq, enable, tuple([duty_to_counts(d) for d in duties])))
+        # encode_setpoint: seq is ours and duty_to_counts checks and clamps every duty.
+        frame = encode_setpoint(self._sp_seq, bool(enable), tuple([duty_to_counts(d) for d in duties]))
         self.emulator.receive(frame, self._now)
         self.setpoints_sent += 1
         return self._sp_seq

@@ -27,76 +27,27 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from contextlib import suppress
 from types import TracebackType
 from typing import Any, Self
 
 import serial
-from basicmicro import Basicmicro
 from basicmicro.exceptions import BasicmicroError
 
 from drivers.errors import CommandRejected, DriverError, HandshakeError, InvalidField, LinkError
 from drivers.motor_driver import DriverStatus, LinkState, LinkStats
 from drivers.protocol import CommandCode, ControllerState, Fault, NakReason, Telemetry, duty_to_counts
+from drivers.roboclaw_bus import Bus, map_errors, timeout_steps
 from drivers.roboclaw_map import MotorChannel, addresses_of
 from drivers.serial_link import BACKOFF_MAX_S, BACKOFF_MIN_S
-from drivers.urlhandler import register as register_url_handlers
 
-register_url_handlers()  # unix:// (the simulated bus's socket) beside pyserial's own URLs
+__all__ = ["RoboClawDriver", "map_errors", "timeout_steps"]
 logging.getLogger("basicmicro").setLevel(logging.CRITICAL)  # failures are reported by status()
 
 POLL_S = 0.02
+HANDSHAKE_TRIES = 3  # ReadVersion calls (each with basicmicro's retries) before giving up
 LOST_AFTER_FAILURES = 3
 STALE_S = 0.1
 _U32 = 1 << 32
-
-# ReadError bits (low 16: errors) → the seam's Fault bits; the rest are named in detail.
-_FAULT_BITS = ((0x0001, Fault.ESTOP), (0x1000, Fault.OVERCURRENT), (0x2000, Fault.OVERCURRENT),
-               (0x4000, Fault.UNDERVOLTAGE))  # fmt: skip
-_DETAIL_BITS = ((0x0002, "OVERTEMP"), (0x0004, "OVERTEMP2"), (0x0008, "MAIN_BATTERY_HIGH"),
-                (0x0010, "LOGIC_BATTERY_HIGH"), (0x0020, "LOGIC_BATTERY_LOW"), (0x0100, "SPEED_M1"),
-                (0x0200, "SPEED_M2"), (0x0400, "POSITION_M1"), (0x0800, "POSITION_M2"),
-                (0x8000, "MAIN_BATTERY_HIGH"))  # fmt: skip
-
-
-def timeout_steps(watchdog_s: float) -> int:
-    """The smallest RoboClaw serial-timeout step count (100 ms each, 1..255) >= watchdog_s."""
-    if not (math.isfinite(watchdog_s) and 0 < watchdog_s <= 25.5):
-        raise InvalidField("watchdog_s", watchdog_s, "must be > 0 and <= 25.5 s")
-    return max(1, math.ceil(watchdog_s * 10 - 1e-9))
-
-
-def map_errors(bits: int) -> tuple[Fault, tuple[str, ...]]:
-    """ReadError's word → (Fault bits, names of the errors without a Fault bit)."""
-    faults = Fault.NONE
-    for bit, fault in _FAULT_BITS:
-        if bits & bit:
-            faults |= fault
-    names = tuple(dict.fromkeys(name for bit, name in _DETAIL_BITS if bits & bit))
-    return faults, names
-
-
-class _Bus(Basicmicro):  # type: ignore[misc]  # basicmicro is untyped
-    """basicmicro over any pyserial URL (its own Open takes device paths only) with a short
-    reply timeout (its own waits 1 s for a missing answer)."""
-
-    def __init__(self, url: str, baudrate: int, reply_timeout_s: float, retries: int) -> None:
-        super().__init__(url, baudrate, timeout=reply_timeout_s, retries=retries)
-        self.open_error = ""
-
-    def Open(self) -> bool:  # basicmicro's name
-        self.close()
-        try:
-            self._port = serial.serial_for_url(
-                self.comport, baudrate=self.rate, timeout=self.timeout, write_timeout=0.1
-            )
-        except (serial.SerialException, OSError, ValueError) as exc:
-            self.open_error = str(exc)
-            return False
-        with suppress(serial.SerialException, OSError):
-            self._port.reset_input_buffer()
-        self._connected = True
-        return True
 
 
 class RoboClawDriver:
@@ -111,7 +62,7 @@ class RoboClawDriver:
         baudrate: int = 115200,
         speed_counts_per_s: Sequence[float] | None = None,
         watchdog_s: float = 0.2,
-        reply_timeout_s: float = 0.03,
+        reply_timeout_s: float = 0.05,
         retries: int = 2,
         reconnect: bool = True,
         clock: Callable[[], float] = time.monotonic,
@@ -126,7 +77,7 @@ class RoboClawDriver:
         self.addresses = addresses_of(self.motors)
         self.timeout_steps = timeout_steps(watchdog_s)
         self._speed = None if speed_counts_per_s is None else tuple(float(c) for c in speed_counts_per_s)
-        self._bus = _Bus(url, baudrate, reply_timeout_s, retries)
+        self._bus = Bus(url, baudrate, reply_timeout_s, retries)
         self._baudrate = baudrate
         self._reconnect = reconnect
         self._clock = clock
@@ -337,7 +288,11 @@ class RoboClawDriver:
             self._drop(f"cannot open {self.url}: {self._bus.open_error}")
             raise LinkError(f"cannot open {self.url}: {self._bus.open_error}")
         for addr in self.addresses:
-            if self._call(f"ReadVersion {addr:#04x}", self._bus.ReadVersion, addr) is None:
+            answered = any(
+                self._call(f"ReadVersion {addr:#04x}", self._bus.ReadVersion, addr) is not None
+                for _ in range(HANDSHAKE_TRIES)
+            )
+            if not answered:
                 why = (
                     f"RoboClaw {addr:#04x} did not answer ReadVersion (cmd 21) on {self.url} at "
                     f"{self._baudrate} baud: check its address, packet serial mode and baud rate"

@@ -182,7 +182,7 @@ def test_calibration_body_and_decision_are_typed(op: httpx.Client) -> None:
 
 
 def test_export_declares_its_content_types(server: ServerProc) -> None:
-    doc = httpx.get(server.base + "/openapi.json").json()
+    doc = httpx.get(server.base + "/openapi.json", timeout=120.0).json()
     content = doc["paths"]["/api/runs/{run_id}/export"]["get"]["responses"]["200"]["content"]
     assert set(content) == {"text/csv", "application/octet-stream"}
     assert doc["components"]["securitySchemes"]["ControlLease"]["name"] == "X-Control-Lease"

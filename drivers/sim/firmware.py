@@ -99,7 +99,13 @@ class NullPlant:
 
 def step_plant(plant: Plant, duty: Sequence[float], span_s: float) -> None:
     """Drive ``plant`` with ``duty`` for ``span_s`` seconds in equal sub-steps of at most
-    MAX_SUBSTEP_S: the plant coupling every controller emulator shares."""
+    MAX_SUBSTEP_S: the plant coupling every controller emulator shares. A plant whose
+    ``step`` is exact for a span of any length (class attribute ``steps_any_span = True``,
+    e.g. the event-driven SimulatedRobot) gets the whole span, between two duty changes or
+    observations, in one call."""
+    if getattr(plant, "steps_any_span", False):
+        plant.step(duty, span_s)
+        return
     steps = max(1, math.ceil(span_s / MAX_SUBSTEP_S - 1e-9))
     for _ in range(steps):
         plant.step(duty, span_s / steps)

@@ -61,6 +61,9 @@ class SimulatedRobot:
     ``seed`` overrides ``truth.seed`` for the slip noise. Time only advances through ``step``.
     """
 
+    steps_any_span = True
+    """``step`` is exact for any ``dt_s``: the emulators hold a duty for a whole span in one call."""
+
     def __init__(
         self,
         truth: TruthParams,

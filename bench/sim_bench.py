@@ -7,6 +7,10 @@ Prints (medians over ``--rounds``):
     drives it: ``step`` every 1 ms, the duty of the paper's plans changing every 10 ms, the
     encoders read every 10 ms (target >= 1000x real time);
   * the same through the whole lockstep link (protocol bytes, emulator, camera);
+  * the same through the whole lockstep link (protocol bytes, emulator, camera), target
+    >= 1000x real time on the atom preset (issue 18), printed MET / NOT MET;
+  * the wall time of ``omniball experiment all --repeat 20`` in a fresh process (start-up
+    and storage included; a throw-away SQLite file), against 1.5 s, unless ``--no-cli``;
   * the open-loop errors of the ``atom`` preset on the paper's three experiments, mean and
     standard deviation over ``--seeds`` seeds, next to the paper's §VII figures.
 Run: ``.venv/bin/python bench/sim_bench.py``.
@@ -16,7 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,6 +38,8 @@ from planner.waypoints import waypoints_from_json
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 EXPERIMENTS = ("rotate_90", "line_3m", "l_path_3x3")
+TARGET_LOCKSTEP_X = 1000.0
+TARGET_EXPERIMENT_ALL_S = 1.5
 PAPER = {
     "rotate_90": "4° ± 1.2°",
     "line_3m": "12 cm ± 3 cm",
@@ -75,6 +85,27 @@ def lockstep_speed(truth: TruthParams, plans: list[Plan], rounds: int) -> float:
     return statistics.median(results)
 
 
+def experiment_all_wall_s() -> tuple[float, float]:
+    """Wall time (s) of ``omniball experiment all --repeat 20`` in a new process, and of
+    ``python -c pass`` (the interpreter's own start-up) measured next to it."""
+    exe = Path(sys.executable).with_name("omniball")
+    with tempfile.TemporaryDirectory() as tmp:
+        db = os.path.join(tmp, "bench.db")
+        t0 = time.perf_counter()
+        subprocess.run(
+            [str(exe), "experiment", "all", "--repeat", "20", "--db", db, "--json"],
+            check=True, stdout=subprocess.DEVNULL,
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "pass"], check=True)
+    return wall, time.perf_counter() - t0
+
+
+def _met(ok: bool) -> str:
+    return "MET" if ok else "NOT MET"
+
+
 def open_loop_figures(plans: dict[str, Plan], seeds: int) -> dict[str, dict[str, float]]:
     atom = truth_preset("atom")
     out: dict[str, dict[str, float]] = {}
@@ -97,6 +128,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--no-cli", action="store_true", help="skip the experiment-all CLI timing")
     args = ap.parse_args()
     plans = {name: load_plan(name) for name in EXPERIMENTS}
     result: dict[str, object] = {}
@@ -106,6 +138,8 @@ def main() -> None:
         result[f"lockstep_x_realtime_{preset_name}"] = lockstep_speed(
             truth, list(plans.values()), max(1, args.rounds // 2)
         )
+    if not args.no_cli:
+        result["experiment_all_repeat20_wall_s"], result["python_startup_s"] = experiment_all_wall_s()
     figures = open_loop_figures(plans, args.seeds)
     result["atom_open_loop"] = figures
     if args.json:
@@ -113,8 +147,19 @@ def main() -> None:
         return
     for key in ("plant_x_realtime_ideal", "plant_x_realtime_atom"):
         print(f"{key:32s} {result[key]:8.0f}x real time (target >= 1000x)")
-    for key in ("lockstep_x_realtime_ideal", "lockstep_x_realtime_atom"):
-        print(f"{key:32s} {result[key]:8.0f}x real time (protocol + emulator + camera)")
+    print(f"{'lockstep_x_realtime_ideal':32s} {result['lockstep_x_realtime_ideal']:8.0f}x real time")
+    atom_x = float(result["lockstep_x_realtime_atom"])  # type: ignore[arg-type]
+    print(
+        f"{'lockstep_x_realtime_atom':32s} {atom_x:8.0f}x real time (protocol + emulator + camera; "
+        f"target >= {TARGET_LOCKSTEP_X:.0f}x) {_met(atom_x >= TARGET_LOCKSTEP_X)}"
+    )
+    if "experiment_all_repeat20_wall_s" in result:
+        wall = float(result["experiment_all_repeat20_wall_s"])  # type: ignore[arg-type]
+        print(
+            f"{'omniball experiment all -r 20':32s} {wall:8.2f} s wall, start-up included "
+            f"(python -c pass {result['python_startup_s']:.2f} s; target <= {TARGET_EXPERIMENT_ALL_S} s) "
+            f"{_met(wall <= TARGET_EXPERIMENT_ALL_S)}"
+        )
     print(f"atom open loop, mean ± std over seeds 0..{args.seeds - 1} (camera-measured):")
     for name, f in figures.items():
         print(

@@ -15,7 +15,8 @@ mode. In the same run it times
 Figures are medians over repetitions (``--reps``) of wall time (and of this process's CPU
 time, which on a loaded machine leaves out the time spent waiting for a core), and µs per
 output sample (from the wall time). Targets:
-1000 moves at 10 ms in ≤ 25 ms; ≥ 10× the Python loop; per sample no slower than at_time.
+1000 moves at 10 ms in ≤ 25 ms; 1 move (2 waypoints) at 10 ms in ≤ 0.1 ms; ≥ 10× the Python
+loop; per sample no slower than at_time.
 
 Usage: ``.venv/bin/python bench/plan_bench.py [--reps N] [--quick]``
 """
@@ -45,6 +46,7 @@ from planner.waypoints import Waypoint
 
 TARGET_MS_1000_AT_10MS = 25.0
 TARGET_SPEEDUP_VS_PYTHON = 10.0
+TARGET_MS_SINGLE_MOVE_AT_10MS = 0.1  # issue 18: no fixed cost
 
 
 def random_waypoints(moves: int, seed: int = 7) -> list[Waypoint]:
@@ -370,6 +372,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 rows.append(row)
     print()
     for row in rows:
+        if row.moves == 1 and row.dt == 0.01:
+            verdict = "MET" if row.t_plan * 1e3 <= TARGET_MS_SINGLE_MOVE_AT_10MS else "NOT MET"
+            print(
+                f"target: 1 move (2 waypoints) @10 ms ({row.mode.value}) "
+                f"≤ {TARGET_MS_SINGLE_MOVE_AT_10MS:g} ms: "
+                f"{row.t_plan * 1e3:.3f} ms wall {verdict} (CPU {row.cpu_plan * 1e3:.3f} ms)"
+            )
         if row.moves == 1000 and row.dt == 0.01:
             verdict = "MET" if row.t_plan * 1e3 <= TARGET_MS_1000_AT_10MS else "MISSED"
             print(

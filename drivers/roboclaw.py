@@ -90,6 +90,7 @@ class RoboClawDriver:
         self._link = LinkState.DISCONNECTED
         self._connected_t = 0.0
         self._armed = False
+        self._armed_t = 0.0
         self._latched = Fault.NONE  # ESTOP / LINK, the driver's own until clear_fault
         self._ctrl_faults: dict[int, tuple[Fault, tuple[str, ...]]] = {}
         self._duty = (0,) * self.motor_count  # requested, counts, ball order
@@ -123,6 +124,7 @@ class RoboClawDriver:
             if self._faults_locked()[0] != Fault.NONE or self._detail_locked():
                 raise CommandRejected(CommandCode.ARM, NakReason.LATCHED, 0)
             self._armed = True
+            self._armed_t = self._clock()
 
     def disarm(self) -> None:
         with self._lock:
@@ -225,7 +227,9 @@ class RoboClawDriver:
         motors, so LINK latches. Checked by every call (the first after a frozen host wins)."""
         if not self._armed or self._link is not LinkState.CONNECTED:
             return
-        quiet = now - min(self._last_ok.get(a, self._connected_t) for a in self.addresses)
+        # From the arming at the earliest: a timeout while disarmed stopped zero duty.
+        heard = min(self._last_ok.get(a, self._connected_t) for a in self.addresses)
+        quiet = now - max(heard, self._armed_t)
         if quiet > self.timeout_steps / 10:
             self._armed = False
             self._latched |= Fault.LINK

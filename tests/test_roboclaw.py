@@ -100,19 +100,26 @@ def test_bad_crc_other_address_and_slow_bytes_get_no_answer(
         other = bytes((0x85, 34)) + good[2:6]
         port.write(other + struct.pack(">H", crc16_xmodem(other)))  # nobody at 0x85
         assert port.read(1) == b""
-        port.write(good[:3])  # bytes 15 ms apart: the first part is dropped
-        time.sleep(0.015)
-        port.write(good[3:])
-        assert port.read(1) == b""
-        assert emu.applied_duty(0x80) == (0, 0)
         port.write(good)
         assert port.read(1) == b"\xff"
         assert emu.applied_duty(0x80) == (1000, 2000)
         after = emu.counters
     assert after.crc_errors > before.crc_errors
     assert after.other_address == before.other_address + 1
-    # The split packet's first part, and maybe its tail left waiting for a packet's end.
-    assert after.gap_drops >= before.gap_drops + 1
+
+
+def test_a_packet_with_bytes_more_than_10_ms_apart_is_dropped() -> None:
+    """On the emulator's own clock (a pty's delivery times are the kernel's, not the host's)."""
+    emu = RoboClawEmulator(NullPlant(4))
+    packet = bytes((0x80, 34)) + struct.pack(">hh", 1000, 2000)
+    packet += struct.pack(">H", crc16_xmodem(packet))
+    emu.receive(packet[:3], 1.0)
+    emu.receive(packet[3:], 1.0105)  # 10.5 ms later: the first part is dropped
+    assert emu.applied_duty(0x80) == (0, 0) and emu.take_output() == b""
+    assert emu.counters.gap_drops == 1
+    emu.receive(packet[:3], 2.0)
+    emu.receive(packet[3:], 2.0095)  # 9.5 ms: one packet
+    assert emu.applied_duty(0x80) == (1000, 2000) and emu.take_output() == b"\xff"
 
 
 def test_serial_timeout_stops_the_motors_within_one_step(bus: tuple[RoboClawEmulator, PtyFirmware]) -> None:
@@ -128,11 +135,15 @@ def test_serial_timeout_stops_the_motors_within_one_step(bus: tuple[RoboClawEmul
         for _ in range(30):
             drv.send_duty([0.5, -0.5, 0.25, 0.1])
             time.sleep(0.01)
-        assert wait_for(lambda: emu.applied_duty(0x81) == (8192, 3277), 1.0)
+        assert wait_for(lambda: emu.applied_duty(0x81) == (8192, 3277), 5.0)
         time.sleep(0.05)  # the worker finishes its cycles; then the bus is silent
         last = drv.last_sent_s
-        assert wait_for(lambda: emu.applied_duty(0x80) == emu.applied_duty(0x81) == (0, 0), 1.0, 0.001)
-        stop_s = time.monotonic() - last
+        assert wait_for(lambda: emu.applied_duty(0x80) == emu.applied_duty(0x81) == (0, 0), 2.0)
+        stops = [emu.timed_out_at_s(a) for a in (0x80, 0x81)]
+        assert None not in stops
+        # From the host's last packet (its start on the host clock) to the later unit's stop,
+        # on the same clock: the set 200 ms plus that packet's time on the wire and in the pty.
+        stop_s = max(s for s in stops if s is not None) - last
         print(f"serial timeout 0.2 s: motors stopped {stop_s * 1e3:.0f} ms after the host's last packet")
         assert 0.2 <= stop_s <= 0.3
         drv.send_duty([0.5, 0.5, 0.5, 0.5])  # the host is back: LINK is latched, nothing drives
@@ -281,11 +292,14 @@ def test_garbled_and_dropped_answers_are_counted_and_the_link_holds(
         st = drv.status()
         assert st.stats.crc_errors > 0 and st.stats.frames_received > 0
         assert st.link.value in ("connected", "stale") and st.stats.reconnects == 0
-        # A slow failed call can let a unit's serial timeout pass (LINK latches): re-arm.
+        # A slow failed call can let a unit's serial timeout pass (LINK latches): re-arm, after
+        # a pause longer than the timeout (harmless while disarmed: nothing was driving).
         drv.clear_fault()
+        time.sleep(0.3)
         drv.arm()
         drv.send_duty([0.2] * 4)
         assert wait_for(lambda: emu.applied_duty(0x80) == (6553, 6553), 2.0)
+        assert drv.status().faults == Fault.NONE
 
 
 def test_speed_mode_sends_counts_per_second(bus: tuple[RoboClawEmulator, PtyFirmware]) -> None:

@@ -61,6 +61,29 @@ def _drain(ws: Connection) -> None:
     threading.Thread(target=run, daemon=True).start()
 
 
+@contextlib.contextmanager
+def _jogging(ws: Connection, vx_m_s: float) -> Iterator[None]:
+    """Jog messages at 20 Hz (the dead-man's 200 ms never runs out) while the block runs."""
+    stop = threading.Event()
+
+    def jog() -> None:
+        while not stop.is_set():
+            ws.send(json.dumps({"vx": vx_m_s, "vy": 0.0, "wz": 0.0}))
+            time.sleep(0.05)
+
+    jogger = threading.Thread(target=jog, daemon=True)
+    jogger.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        jogger.join()
+
+
+def _applied_moving(c: httpx.Client, above: float) -> bool:
+    return any(abs(d) > above for d in c.get("/api/status").json()["applied_duty"])
+
+
 def test_a_run_moves_the_robot_on_roboclaws(srv: ServerProc) -> None:
     assert "RoboClaw emulator + plant" in srv.output()
     with srv.client() as c:
@@ -89,23 +112,20 @@ def test_jog_with_the_deadman_then_estop(srv: ServerProc) -> None:
         h = _lease(c)
         with connect(_jog_url(srv, h)) as ws:
             _drain(ws)
-            for _ in range(30):
-                ws.send(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
-                time.sleep(0.05)
-            moving = c.get("/api/status").json()
-            assert moving["mode"] == "jog" and any(abs(d) > 0.02 for d in moving["applied_duty"]), moving
-            # Quiet: the dead-man stops it (applied duty read back from the RoboClaws).
+            with _jogging(ws, 0.2):
+                # Applied duty is read back from the RoboClaws (ReadPWMs), round robin.
+                assert wait_for(lambda: _applied_moving(c, 0.02), 10.0)
+                assert c.get("/api/status").json()["mode"] == "jog"
+            # Quiet: the dead-man stops it.
             assert wait_for(lambda: all(d == 0 for d in c.get("/api/status").json()["applied_duty"]), 3.0)
-            for _ in range(10):
-                ws.send(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
-                time.sleep(0.05)
-            assert c.post("/api/estop", json={}).status_code == 200
-            for _ in range(10):
-                ws.send(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
-                time.sleep(0.05)
-            st = c.get("/api/status").json()
-            assert st["estopped"] and st["controller_state"] == "ESTOP", st
-            assert wait_for(lambda: all(d == 0 for d in c.get("/api/status").json()["applied_duty"]), 2.0)
+            with _jogging(ws, 0.2):  # e-stop while the operator keeps jogging
+                assert wait_for(lambda: _applied_moving(c, 0.02), 10.0)
+                assert c.post("/api/estop", json={}).status_code == 200
+                assert wait_for(lambda: c.get("/api/status").json()["controller_state"] == "ESTOP", 2.0)
+                assert c.get("/api/status").json()["estopped"]
+                assert wait_for(lambda: not _applied_moving(c, 0.0), 2.0)
+                time.sleep(0.3)
+                assert not _applied_moving(c, 0.0)  # latched: the jog messages drive nothing
         assert c.post("/api/estop/clear", json={}, headers=h).status_code == 200
         assert wait_for(lambda: not c.get("/api/status").json()["estopped"], 5.0)
 
@@ -122,11 +142,10 @@ def test_serial_timeout_stops_the_motors_when_the_host_goes_silent(srv: ServerPr
         h = _lease(c)
         with connect(_jog_url(srv, h)) as ws:
             _drain(ws)
-            for _ in range(20):
-                ws.send(json.dumps({"vx": 0.3, "vy": 0.0, "wz": 0.0}))
-                time.sleep(0.05)
-            assert any(abs(d) > 0.05 for d in c.get("/api/status").json()["applied_duty"])
-            os.kill(pid, signal.SIGSTOP)
+            with _jogging(ws, 0.3):
+                assert wait_for(lambda: _applied_moving(c, 0.05), 10.0)
+                time.sleep(0.5)  # at speed
+                os.kill(pid, signal.SIGSTOP)  # mid-jog: the last message is under 50 ms old
             try:
                 t_stop = time.monotonic()
                 x0 = pose.true_pose().x_m

@@ -94,6 +94,8 @@ class _Unit:
         self.enc_offset = [0, 0]
         self.speed = [0.0, 0.0]  # counts/s, measured
         self.speed_ref: tuple[float, list[int]] | None = None
+        self.timed_out_s: float | None = None  # when the serial timeout last stopped it
+        self.last_packet_s: float | None = None
 
 
 class RoboClawEmulator(FaultCommands):
@@ -169,6 +171,7 @@ class RoboClawEmulator(FaultCommands):
                 for u in self._units.values():
                     if self._deadline_of(u) <= t_evt:
                         u.duty = [0, 0]
+                        u.timed_out_s = t_evt
                         self._c["timeouts"] += 1
             self._step_to(float(now_s))
 
@@ -219,6 +222,11 @@ class RoboClawEmulator(FaultCommands):
         with self._lock:
             d = self._units[address].duty
             return d[0], d[1]
+
+    def timed_out_at_s(self, address: int) -> float | None:
+        """When the serial timeout last stopped the unit at ``address`` (caller's clock)."""
+        with self._lock:
+            return self._units[address].timed_out_s
 
     def timeout_s(self, address: int) -> float:
         """The unit's serial timeout (s); 0 = off."""

@@ -1,8 +1,9 @@
 """Virtual-clock simulation: host ↔ real protocol bytes ↔ ``FirmwareEmulator`` ↔ ``SimulatedRobot``,
 watched by a ``SimulatedCamera``. No threads, no pty, no wall clock: time moves only when the
-host calls ``advance``, so a run goes as fast as the Python allows (about 50× real time: the
-protocol's pure-Python framing and checks cost far more than the robot) and is exactly
-repeatable for a given seed.
+host calls ``advance``, so a run goes as fast as the Python allows (bench/sim_bench.py: the
+real frames are COBS-coded by the ``cobs`` C extension and the per-tick messages are not
+re-validated, so the robot, emulator and camera dominate) and is exactly repeatable for a
+given seed.
 
 ``execute_open_loop`` streams a plan's duty through the link and measures the result with the
 camera, the way the paper's experiments were measured (§VI–VII).
@@ -20,6 +21,7 @@ import numpy.typing as npt
 
 from drivers.errors import CommandRejected, HandshakeError, LinkError
 from drivers.protocol import (
+    DUTY_FULL_SCALE,
     PROTOCOL_VERSION,
     SCHEMA_HASH,
     Ack,
@@ -44,6 +46,7 @@ from planner.state import Pose2D, tracking_error
 
 FloatArray = npt.NDArray[np.float64]
 
+_FULL = float(DUTY_FULL_SCALE)
 COMMAND_TIMEOUT_S = 0.2
 COMMAND_TRIES = 3
 _POLL_S = 0.001
@@ -123,8 +126,13 @@ class LockstepLink:
     def send_duty(self, duties: Sequence[float], *, enable: bool = True) -> int:
         """Send one SETPOINT with ``duties`` in [-1, 1] (clamped) per motor; returns its seq."""
         self._sp_seq = (self._sp_seq + 1) & 0xFFFF
-        # encode_setpoint: seq is ours and duty_to_counts checks and clamps every duty.
-        frame = encode_setpoint(self._sp_seq, bool(enable), tuple([duty_to_counts(d) for d in duties]))
+        total = sum(duties)
+        if total - total == 0.0:  # every duty finite: clamp and round inline, per tick
+            counts = tuple([round((-1.0 if d < -1.0 else 1.0 if d > 1.0 else d) * _FULL) for d in duties])
+        else:  # name the bad value
+            counts = tuple([duty_to_counts(d) for d in duties])
+        # encode_setpoint: seq is ours and every count is within ±DUTY_FULL_SCALE.
+        frame = encode_setpoint(self._sp_seq, bool(enable), counts)
         self.emulator.receive(frame, self._now)
         self.setpoints_sent += 1
         return self._sp_seq

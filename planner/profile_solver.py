@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -75,6 +76,15 @@ class ProfileArrays:
         return np.abs(0.5 * self.a3 * self.t3 * self.t3)
 
 
+_A = TypeVar("_A", bound="np.ndarray[Any, Any]")
+
+
+def _broadcast(a: _A, shape: tuple[int, ...]) -> _A:
+    """``np.broadcast_to`` without its cost (a few µs, the fixed cost of a short plan) when
+    ``a`` already has ``shape``; callers only read the result."""
+    return a if a.shape == shape else cast(_A, np.broadcast_to(a, shape))
+
+
 def solve_min_time(
     distance: FloatArray,
     v0: FloatArray,
@@ -85,8 +95,8 @@ def solve_min_time(
 ) -> ProfileArrays:
     """Minimum-time profiles for arrays of distances and boundary speeds (all ``>= 0``)."""
     d = np.asarray(distance, dtype=np.float64)
-    v0 = np.broadcast_to(np.asarray(v0, dtype=np.float64), d.shape)
-    vf = np.broadcast_to(np.asarray(v_final, dtype=np.float64), d.shape)
+    v0 = _broadcast(np.asarray(v0, dtype=np.float64), d.shape)
+    vf = _broadcast(np.asarray(v_final, dtype=np.float64), d.shape)
     vmax, acc, dec = max_speed, accel, decel
     if not (v0.any() or vf.any()):
         return _solve_rest_to_rest(d, vmax, acc, dec)
@@ -174,7 +184,7 @@ def stretch_rest_to_rest(
     A = (a⁺ + a⁻) / (2 a⁺ a⁻) the peak solves A·v² − T·v + d = 0 (smaller root).
     Profiles already at or above ``duration`` and profiles that do not move are returned as is.
     """
-    T = np.broadcast_to(np.asarray(duration, dtype=np.float64), profiles.distance.shape)
+    T = _broadcast(np.asarray(duration, dtype=np.float64), profiles.distance.shape)
     d_all = profiles.distance
     grow = profiles.moving & (d_all > 0.0) & (profiles.duration * (1.0 + 1e-12) + EPS < T)
     idx = np.flatnonzero(grow)
@@ -242,12 +252,12 @@ def evaluate(
     shape = np.broadcast(pos, vel, acc).shape
     if pos.shape != shape or vel.shape != shape or acc.shape != shape:
         pos, vel, acc = (np.broadcast_to(a, shape).copy() for a in (pos, vel, acc))
-    after = np.broadcast_to(tau >= T, shape)
+    after = _broadcast(tau >= T, shape)
     if after.any():
         pos[after] = np.broadcast_to(distance + v_final * (tau - T), shape)[after]
         vel[after] = np.broadcast_to(v_final, shape)[after]
         acc[after] = 0.0
-    before = np.broadcast_to(tau < 0.0, shape)
+    before = _broadcast(tau < 0.0, shape)
     if before.any():
         pos[before] = 0.0
         vel[before] = 0.0

@@ -140,6 +140,9 @@ _DERIVED = ("frames_rx_ok", "frames_rx_bad", "rx_bytes_dropped", "tx_frames_over
             "telemetry_superseded", "injected")  # fmt: skip
 
 
+_I32, _U32 = 1 << 31, (1 << 32) - 1
+
+
 def _wrap_i32(x: int) -> int:
     return ((x + (1 << 31)) % (1 << 32)) - (1 << 31)
 
@@ -371,10 +374,12 @@ class FirmwareEmulator(FaultCommands):
         """This tick's TELEMETRY frame, packed straight from the state (valid by construction:
         no Telemetry message is built per tick)."""
         off = self._encoder_offset
+        counts = self._plant.encoder_counts()
         return encode_telemetry(
             self._last_seq if self._last_seq is not None else 0,
             round((self._now() - self._boot_s) * 1e6) % (1 << 32),
-            tuple([_wrap_i32(e - o) for e, o in zip(self._plant.encoder_counts(), off, strict=True)]),
+            # _wrap_i32 inlined: four calls per tick are a tenth of the frame's cost.
+            tuple([((e - o + _I32) & _U32) - _I32 for e, o in zip(counts, off, strict=True)]),
             self._duty_counts,
             self._faults,
             self._state,

@@ -140,11 +140,8 @@ _DERIVED = ("frames_rx_ok", "frames_rx_bad", "rx_bytes_dropped", "tx_frames_over
             "telemetry_superseded", "injected")  # fmt: skip
 
 
+# Encoder counts wrap to int32 on the wire: ((x + 2**31) mod 2**32) - 2**31.
 _I32, _U32 = 1 << 31, (1 << 32) - 1
-
-
-def _wrap_i32(x: int) -> int:
-    return ((x + (1 << 31)) % (1 << 32)) - (1 << 31)
 
 
 class FirmwareEmulator(FaultCommands):
@@ -378,7 +375,7 @@ class FirmwareEmulator(FaultCommands):
         return encode_telemetry(
             self._last_seq if self._last_seq is not None else 0,
             round((self._now() - self._boot_s) * 1e6) % (1 << 32),
-            # _wrap_i32 inlined: four calls per tick are a tenth of the frame's cost.
+            # Wrapped to int32 inline: a helper call per motor is a tenth of the frame's cost.
             tuple([((e - o + _I32) & _U32) - _I32 for e, o in zip(counts, off, strict=True)]),
             self._duty_counts,
             self._faults,

@@ -100,6 +100,7 @@ class ConsoleService(RunsMixin, RecordsMixin):
             with self.db.transaction():
                 self.db.add_run_metrics(rid, metrics)
                 self.db.add_event(EventKind.RUN, {"status": "interrupted"}, run_id=rid)
+            self.db.compact_samples(rid)  # its short chunks, one per commit, become full ones
         self.host.start()
         self._link_watch.start()
 

@@ -313,13 +313,17 @@ class RunsMixin:
                     )
                     if status is EndStatus.FAULTED:
                         self.db.add_event(EventKind.FAULT, {"detail": reason}, run_id=run_id)
-                return
+                break
             except StorageError as exc:
                 if not is_busy(exc) or time.monotonic() + delay > give_up:
                     raise
                 _log.warning("run %d ended %s; storing it: %s; retrying", run_id, status.value, exc)
                 time.sleep(delay)
                 delay = min(2 * delay, 1.0)
+        try:  # best effort: the samples are stored either way, only their chunking changes
+            self.db.compact_samples(run_id)
+        except StorageError as exc:
+            _log.warning("run %d: its sample chunks were not compacted: %s", run_id, exc)
 
     def _stored_metrics(self, run_id: int) -> dict[str, float]:
         """The end-of-run metrics of a run from its stored samples (an interrupted run)."""

@@ -518,3 +518,24 @@ def test_closed_database_refuses_calls(tmp_path: Path) -> None:
         open_database(":memory:")
     with pytest.raises(StorageError, match="cannot open"):
         open_database(tmp_path / "missing-dir" / "x.db")
+
+
+def test_compact_samples_recuts_short_chunks_bit_exactly(db: Database) -> None:
+    run = db.start_run("experiment", sample_columns=["t_s", "x"])
+    data = np.column_stack([np.arange(2345) * 0.01, np.random.default_rng(3).standard_normal(2345)])
+    data[5, 1] = np.nan  # a missing value survives the re-cut
+    for i in range(0, 2345, 25):  # one short chunk per commit, as a streaming run stores them
+        db.append_samples(run.id, data[i : i + 25])
+        db.flush_samples()
+    assert len(db.sample_chunks(run.id)) == 94
+    with pytest.raises(Conflict):
+        db.compact_samples(run.id)  # still running
+    db.finish_run(run.id, "completed")
+    assert db.compact_samples(run.id) == 3
+    assert [c.n for c in db.sample_chunks(run.id)] == [1000, 1000, 345]
+    assert [c.t0 for c in db.sample_chunks(run.id)] == [0.0, 10.0, 20.0]
+    assert db.load_samples(run.id).data.tobytes() == data.tobytes()
+    assert db.compact_samples(run.id) == 3  # nothing left to do
+    empty = db.start_run("jog", sample_columns=["t_s"])
+    db.finish_run(empty.id, "aborted")
+    assert db.compact_samples(empty.id) == 0

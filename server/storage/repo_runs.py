@@ -12,7 +12,7 @@ import numpy as np
 from server.storage.db import DatabaseCore
 from server.storage.errors import Conflict, InvalidRecord, NotFound
 from server.storage.records import EventKind, Run, RunKind, RunStatus, SampleChunkInfo, SampleGap, SampleTable
-from server.storage.samples import SAMPLE_DTYPE, assemble_chunks
+from server.storage.samples import SAMPLE_DTYPE, assemble_chunks, encode_chunk
 from server.storage.validate import (
     column_names,
     json_dict_text,
@@ -322,6 +322,41 @@ class RunRepo(DatabaseCore):
             if snapshot:
                 conn.execute("COMMIT")
         return SampleTable(columns=columns, data=data)
+
+    def compact_samples(self, run_id: int, chunk_rows: int = 1000) -> int:
+        """Re-cut an ended run's stored samples into chunks of ``chunk_rows`` rows, in one
+        transaction: the writer commits a short chunk per commit interval while a run streams,
+        and a finished run loads fastest from full chunks. Rows and order are unchanged.
+        Returns the number of chunks; Conflict while the run is running."""
+        run_id = require_id("run_id", run_id)
+        chunk_rows = require_limit("chunk_rows", chunk_rows)
+        with self._write() as conn:
+            row = conn.execute(
+                "SELECT status, sample_columns_json FROM runs WHERE id = ?", (run_id,)
+            ).fetchone()
+            if row is None:
+                raise NotFound("run", run_id)
+            if row[0] == RunStatus.RUNNING.value:
+                raise Conflict(f"run {run_id} is still running")
+            sizes = [int(r[0]) for r in conn.execute(
+                "SELECT n FROM samples WHERE run_id = ? ORDER BY chunk_index", (run_id,)
+            )]  # fmt: skip
+            if sum(1 for n in sizes[:-1] if n != chunk_rows) == 0:
+                return len(sizes)  # already full chunks (but the last)
+            total = sum(sizes)
+            chunks = conn.execute(
+                "SELECT n, data FROM samples WHERE run_id = ? ORDER BY chunk_index", (run_id,)
+            )
+            data = assemble_chunks(chunks, total, len(load_json(str(row[1]))))
+            conn.execute("DELETE FROM samples WHERE run_id = ?", (run_id,))
+            rows = [
+                (run_id, k, *encode_chunk(data[i : i + chunk_rows]))
+                for k, i in enumerate(range(0, total, chunk_rows))
+            ]
+            conn.executemany(
+                "INSERT INTO samples (run_id, chunk_index, t0, n, data) VALUES (?, ?, ?, ?, ?)", rows
+            )
+        return len(rows)
 
     def _sample_columns(self, run_id: int) -> tuple[str, ...]:
         """The fixed sample column names of a run; NotFound if the run does not exist."""

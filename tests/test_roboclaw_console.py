@@ -12,6 +12,8 @@ import os
 import re
 import signal
 import statistics
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -24,7 +26,7 @@ from websockets.sync.client import connect
 from websockets.sync.connection import Connection
 
 from drivers.sim.sim_process import SharedPose
-from tests.serverproc import ServerProc, start_server, wait_for
+from tests.serverproc import ROOT, ServerProc, start_server, wait_for
 
 LINE = [{"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}, {"x_m": 0.4, "y_m": 0.0, "heading_deg": 0.0}]
 SOCKET_RE = re.compile(r"robot:\s+sim on unix://(\S+)/controller\.sock")
@@ -165,3 +167,18 @@ def test_serial_timeout_stops_the_motors_when_the_host_goes_silent(srv: ServerPr
         message = str(c.get("/api/status").json()["message"])
         assert "faults LINK" in message, message
     pose.close()
+
+
+def test_a_paper_experiment_live_on_roboclaws(tmp_path: Path) -> None:
+    """``omniball experiment rotate90 --live --controller roboclaw``: the paper's 90° turn in real
+    time on emulated RoboClaws; the atom preset's heading error is within the paper's band
+    (4 ± 1.2°, three sigma). A baud RoboClaw packet serial does not use is refused for it."""
+    cmd = [sys.executable, "-m", "server.cli", "experiment", "rotate90", "--repeat", "1", "--live"]
+    cmd += ["--controller", "roboclaw", "--db", str(tmp_path / "exp.db")]
+    bad = subprocess.run([*cmd, "--baud", "9600"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "baud = 9600: RoboClaw packet serial" in bad.stderr, bad.stderr
+    out = subprocess.run([*cmd, "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert abs(result["heading_error_deg"]["mean"]) < 4 + 3 * 1.2, result
+    assert result["position_error_m"]["mean"] < 0.1, result

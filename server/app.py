@@ -22,13 +22,24 @@ from server.api_errors import ACCESS_ERRORS, install_error_handlers
 from server.calibration_api import calibration_router
 from server.security import AccessPolicy, install, load_or_create_token
 from server.service import ConsoleService
-from server.settings import Settings
+from server.settings import RobotKind, Settings
 from server.startup_errors import port_in_use, startup_error
 from server.storage import Database, open_database
 from server.viser_guard import check_pinned_viser, guarded_start
 from server.ws import ws_router
 
 STATIC = Path(__file__).resolve().parent.parent / "web" / "static"
+
+
+def _robot_line(settings: Settings) -> str:
+    """What drives the robot, as ``serve`` announces it: ``serial``, ``roboclaw``, or for the
+    simulated robot its controller (``sim``, ``sim (C firmware on simavr)``, ``sim (emulated
+    RoboClaws)``)."""
+    if settings.robot is not RobotKind.SIM:
+        return settings.robot.value
+    if settings.controller == "roboclaw":
+        return "sim (emulated RoboClaws)"
+    return "sim (C firmware on simavr)" if settings.mcu == "avr" else "sim"
 
 
 def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
@@ -71,7 +82,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 if token is not None:
                     link = viser_url if page else f"http://{host}:{settings.http_port}/docs"
                     print(f"open with token:  {link}?token={token}", flush=True)
-                print(f"robot:            {settings.robot.value} on {service.host.device}", flush=True)
+                print(f"robot:            {_robot_line(settings)} on {service.host.device}", flush=True)
                 for line in (web_scheduling, *service.host.scheduling):
                     print(line, flush=True)
         except Exception as exc:

@@ -29,7 +29,7 @@ from drivers.sim.sim_process import SharedPose
 from tests.serverproc import ROOT, ServerProc, start_server, wait_for
 
 LINE = [{"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}, {"x_m": 0.4, "y_m": 0.0, "heading_deg": 0.0}]
-SOCKET_RE = re.compile(r"robot:\s+sim on unix://(\S+)/controller\.sock")
+SOCKET_RE = re.compile(r"robot:\s+sim \(emulated RoboClaws\) on unix://(\S+)/controller\.sock")
 CONTROL_RE = re.compile(r"omniball control process \(pid (\d+)\)")
 
 

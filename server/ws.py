@@ -125,6 +125,10 @@ async def _jog_messages(ws: WebSocket, svc: ConsoleService, client: str) -> None
                 continue
             newest[:] = [(*vals, stamp)]
             ready.set()
+            # A backlog is already queued, so the next receive would not yield: hand the loop
+            # to the forwarder now, or a flood keeps the newest input from the control loop
+            # until the dead-man fires.
+            await asyncio.sleep(0)
         task.result()  # the forwarder stopped on an error (the socket went away): raise it
     finally:
         # Let a forward in flight finish before the caller releases the jog, so a late input

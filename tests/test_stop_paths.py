@@ -128,11 +128,11 @@ def _jog_and_go_quiet(srv: ServerProc, flood: bool) -> tuple[float, float, int]:
             t_a = time.monotonic()
             t_last = t_a
             if flood:
-                for _ in range(200):  # 25 messages every 10 ms
+                for burst in range(200):  # 25 messages every 10 ms
                     for _ in range(25):
                         t_last = time.monotonic()
                         ws.send(fast)
-                    time.sleep(max(0.0, t_a + 0.01 * (_ + 1) - time.monotonic()))
+                    time.sleep(max(0.0, t_a + 0.01 * (burst + 1) - time.monotonic()))
             else:
                 while time.monotonic() - t_a < 1.5:
                     t_last = time.monotonic()

@@ -79,6 +79,19 @@ class PtyFirmware(WireFirmware):
     def plugged(self) -> bool:
         return self._master is not None
 
+    def serve_until_interrupted(self) -> int:
+        """Start, print the device path for the user, serve until Ctrl-C, stop; exit code 0."""
+        try:
+            self.start()
+            print(self.device_path, flush=True)
+            while True:
+                time.sleep(0.25)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.stop()
+        return 0
+
     # --- the host end --------------------------------------------------------------------
     def _plug(self) -> None:
         master, slave = os.openpty()
@@ -175,16 +188,7 @@ def main(
     except (ValueError, InvalidFaultConfig) as e:
         print(f"omniball sim-firmware: {e}", file=sys.stderr)
         return 2
-    try:
-        link.start()
-        print(link.device_path, flush=True)
-        while True:
-            time.sleep(0.25)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        link.stop()
-    return 0
+    return link.serve_until_interrupted()
 
 
 if __name__ == "__main__":

@@ -7,7 +7,6 @@ Open it with basicmicro, Motion Studio's settings aside: ``Basicmicro(path, baud
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 from typing import Any
 
@@ -57,13 +56,4 @@ def run(args: argparse.Namespace) -> int:
     emulator.inject_garble(faults.garble_rate)
     emulator.inject_drop(faults.drop_rate)
     link = PtyFirmware(emulator, baudrate=args.baud, link_path=args.link)
-    try:
-        link.start()
-        print(link.device_path, flush=True)
-        while True:
-            time.sleep(0.25)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        link.stop()
-    return 0
+    return link.serve_until_interrupted()

@@ -4,33 +4,46 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint typecheck pytest bench fuzz clean
+.PHONY: run test relink lint typecheck pytest bench fuzz clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (Python 3.11+ is required; set PYTHON=...)" >&2; exit 2; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,camera]'
+	$(BIN)/python -m pip install --quiet "setuptools>=77,<81"
+	$(BIN)/python -m pip install --quiet -e '.[test,camera]' --config-settings editable_mode=strict
 	touch $(STAMP)
 
-run: $(STAMP)
+# The editable install is a link tree (build/__editable__.*, which mypy can follow): one link per
+# file, so a new or removed module needs a relink. The stamp's name is a checksum of the file list.
+TREE_ID := $(shell find _omniball planner drivers server web -type f \( -name '*.py' -o -path '*/static/*' \) 2>/dev/null | sort | cksum | cut -d' ' -f1)
+TREE := $(VENV)/.tree-$(TREE_ID)
+
+$(TREE): $(STAMP)
+	rm -f $(VENV)/.tree-*
+	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e . --config-settings editable_mode=strict
+	touch $@
+
+relink: $(TREE)
+
+run: $(TREE)
 	$(BIN)/omniball serve
 
-test: $(STAMP)
+test: $(TREE)
 	bash .ci/ensure-chromium
 	bash .ci/ensure-avr
 	$(MAKE) -C firmware avr host sim
-	$(BIN)/ruff check planner drivers server web tests bench
+	$(BIN)/ruff check _omniball planner drivers server web tests bench
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q
 
-bench: $(STAMP)
-	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
+bench: $(TREE)
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]' --config-settings editable_mode=strict
 	$(BIN)/python bench/plan_bench.py
 
 # The API against its OpenAPI document, longer than the suite's run (tests/test_contract.py).
-fuzz: $(STAMP)
+fuzz: $(TREE)
 	$(BIN)/python bench/fuzz_api.py --examples 200
 
 clean:
-	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache
+	rm -rf $(VENV) build .mypy_cache .pytest_cache .ruff_cache

@@ -1,6 +1,6 @@
 """Camera pose-source benchmark: pose rate on 1280×720 frames on one core, and the accuracy.
 
-Renders ``--frames`` synthetic frames per scene (``drivers.camera.synth``: the example layout,
+Renders ``--frames`` synthetic frames per scene (``omniball.drivers.camera.synth``: the example layout,
 the robot marker 0.25 m up, a tilted 1280×720 camera) with the robot driving an arc and
 turning, at three image qualities (clean; noisy: blur σ 1 px, noise σ 6, uneven light; harsh:
 blur σ 1.5 px, noise σ 12, light 0.4–1.0), then with ``cv2.setNumThreads(1)`` times
@@ -29,13 +29,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from drivers.camera.capture import CameraPoseSource, CaptureState
-from drivers.camera.detector import FrameAnalyzer
-from drivers.camera.layout import load_layout
-from drivers.camera.opencv import cv2_module
-from drivers.camera.sources import Frame
-from drivers.camera.synth import Effects, SceneRenderer
-from planner.state import Pose2D, wrap_angle
+from omniball.drivers.camera.capture import CameraPoseSource, CaptureState
+from omniball.drivers.camera.detector import FrameAnalyzer
+from omniball.drivers.camera.layout import load_layout
+from omniball.drivers.camera.opencv import cv2_module
+from omniball.drivers.camera.sources import Frame
+from omniball.drivers.camera.synth import Effects, SceneRenderer
+from omniball.planner.state import Pose2D, wrap_angle
 
 LAYOUT = Path(__file__).resolve().parent.parent / "examples" / "camera_layout.json"
 SCENES = {

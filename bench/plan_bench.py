@@ -4,7 +4,7 @@ Plans N = 1, 100 and 1000 moves (N + 1 waypoints: random steps of up to 0.3 m in
 direction and up to ±0.3 rad of heading, seeded) at dt = 10 ms and 1 ms, in stop and blend
 mode. In the same run it times
 
-* ``planner.plan.plan_path`` (numpy, the full pipeline: profiles, time sync, sampling, body
+* ``omniball.planner.plan.plan_path`` (numpy, the full pipeline: profiles, time sync, sampling, body
   rotation, mixing to duty);
 * ``reference_plan`` below, the same algorithm in plain Python with one loop iteration per
   output sample, and checks that both produce the same pose, twist and duty (max |diff|);
@@ -39,10 +39,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import itertools
 
-from planner.geometry import DriveGeometry, preset
-from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.plan import Plan, WaypointMode, plan_path
-from planner.waypoints import Waypoint
+from omniball.planner.geometry import DriveGeometry, preset
+from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
+from omniball.planner.plan import Plan, WaypointMode, plan_path
+from omniball.planner.waypoints import Waypoint
 
 TARGET_MS_1000_AT_10MS = 25.0
 TARGET_SPEEDUP_VS_PYTHON = 10.0

@@ -24,11 +24,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from drivers.roboclaw import RoboClawDriver
-from drivers.roboclaw_map import default_motor_map
-from drivers.sim.firmware import NullPlant
-from drivers.sim.pty_link import PtyFirmware
-from drivers.sim.roboclaw_emulator import RoboClawEmulator
+from omniball.drivers.roboclaw import RoboClawDriver
+from omniball.drivers.roboclaw_map import default_motor_map
+from omniball.drivers.sim.firmware import NullPlant
+from omniball.drivers.sim.pty_link import PtyFirmware
+from omniball.drivers.sim.roboclaw_emulator import RoboClawEmulator
+
 from tests.serverproc import start_server, wait_for
 
 LINE = [{"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}, {"x_m": 0.6, "y_m": 0.0, "heading_deg": 0.0}]

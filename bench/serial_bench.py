@@ -25,8 +25,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from drivers.protocol import ControllerState, Fault, Setpoint, Telemetry, encode
-from drivers.serial_driver import SerialMotorDriver
+from omniball.drivers.protocol import ControllerState, Fault, Setpoint, Telemetry, encode
+from omniball.drivers.serial_driver import SerialMotorDriver
 
 MOTORS = 4
 BITS_PER_BYTE = 10  # 8N1
@@ -85,8 +85,8 @@ def stream(driver: SerialMotorDriver, rate_hz: float, seconds: float) -> list[tu
 
 
 def run(rate_hz: float, seconds: float, baudrate: int) -> RunResult:
-    from drivers.sim.firmware import FirmwareEmulator, NullPlant
-    from drivers.sim.pty_link import PtyFirmware
+    from omniball.drivers.sim.firmware import FirmwareEmulator, NullPlant
+    from omniball.drivers.sim.pty_link import PtyFirmware
 
     emulator = FirmwareEmulator(NullPlant(MOTORS), telemetry_period_s=1 / TELEMETRY_HZ)
     with PtyFirmware(emulator, baudrate=baudrate) as link:

@@ -22,11 +22,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import uvicorn
+from omniball.server.app import create_app
+from omniball.server.settings import Settings
+from omniball.server.storage import RunKind, open_database
 from websockets.sync.client import connect
-
-from server.app import create_app
-from server.settings import Settings
-from server.storage import RunKind, open_database
 
 
 def free_port() -> int:

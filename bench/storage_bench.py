@@ -22,8 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-
-from server.storage import Database, SampleWriter, open_database
+from omniball.server.storage import Database, SampleWriter, open_database
 
 
 def _columns(ncols: int) -> list[str]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # imported for annotations only: protocol.py imports this module
-    from drivers.protocol import CommandCode, NakReason
+    from omniball.drivers.protocol import CommandCode, NakReason
 
 
 class InvalidField(ValueError):

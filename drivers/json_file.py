@@ -3,7 +3,7 @@ at most :data:`MAX_JSON_BYTES` bytes (``/dev/zero`` or a huge file is refused, n
 whole), at most :data:`MAX_JSON_DEPTH` levels of nesting, UTF-8, no NaN/Infinity. Every
 error is an :class:`InputFileError` naming the input (``what``), the path and the rule.
 
-Here rather than in ``server/`` so ``drivers.camera`` reads its layout the same way."""
+Here rather than in ``server/`` so ``omniball.drivers.camera`` reads its layout the same way."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from planner.errors import InvalidParameter
+from omniball.planner.errors import InvalidParameter
 
 #: The largest JSON input file read (bytes): far above any path, limits or layout file.
 MAX_JSON_BYTES = 16 * 1024 * 1024

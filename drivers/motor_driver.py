@@ -9,7 +9,7 @@ from enum import Enum
 from types import TracebackType
 from typing import Protocol, Self
 
-from drivers.protocol import ControllerState, Fault, Telemetry, seq_newer
+from omniball.drivers.protocol import ControllerState, Fault, Telemetry, seq_newer
 
 
 class LinkState(Enum):

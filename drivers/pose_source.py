@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-from planner.state import Pose2D
+from omniball.planner.state import Pose2D
 
 
 @dataclass(frozen=True, slots=True)

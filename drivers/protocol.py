@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import Final
 
-from drivers.cobs import CobsDecodeError, cobs_decode, cobs_encode, crc16_xmodem
-from drivers.errors import ForeignVersionError, FrameError, InvalidField
+from omniball.drivers.cobs import CobsDecodeError, cobs_decode, cobs_encode, crc16_xmodem
+from omniball.drivers.errors import ForeignVersionError, FrameError, InvalidField
 
 PROTOCOL_VERSION: Final[int] = 1
 MAX_MOTORS: Final[int] = 8

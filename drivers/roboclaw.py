@@ -1,7 +1,7 @@
 """RoboClawDriver: a MotorDriver on Basicmicro RoboClaw controllers, through ``basicmicro``.
 
 Several 2-channel RoboClaws share one packet-serial bus (addresses 0x80-0x87); a motor map
-(:mod:`drivers.roboclaw_map`) says which channel drives which ball. Every duty setpoint
+(:mod:`omniball.drivers.roboclaw_map`) says which channel drives which ball. Every duty setpoint
 becomes one ``DutyM1M2`` (cmd 34, ±32767) per address, or in speed mode one ``SpeedM1M2``
 (cmd 37, encoder counts/s = duty x the ball's counts/s at full duty). After the writes come
 reads, round robin: ``GetEncoders`` (78) of one address every cycle, and ``ReadError`` (90)
@@ -32,13 +32,19 @@ from typing import Any, Self
 
 import serial
 from basicmicro.exceptions import BasicmicroError
-
-from drivers.errors import CommandRejected, DriverError, HandshakeError, InvalidField, LinkError
-from drivers.motor_driver import DriverStatus, LinkState, LinkStats
-from drivers.protocol import CommandCode, ControllerState, Fault, NakReason, Telemetry, duty_to_counts
-from drivers.roboclaw_bus import Bus, map_errors, timeout_steps
-from drivers.roboclaw_map import MotorChannel, addresses_of
-from drivers.serial_link import BACKOFF_MAX_S, BACKOFF_MIN_S
+from omniball.drivers.errors import CommandRejected, DriverError, HandshakeError, InvalidField, LinkError
+from omniball.drivers.motor_driver import DriverStatus, LinkState, LinkStats
+from omniball.drivers.protocol import (
+    CommandCode,
+    ControllerState,
+    Fault,
+    NakReason,
+    Telemetry,
+    duty_to_counts,
+)
+from omniball.drivers.roboclaw_bus import Bus, map_errors, timeout_steps
+from omniball.drivers.roboclaw_map import MotorChannel, addresses_of
+from omniball.drivers.serial_link import BACKOFF_MAX_S, BACKOFF_MIN_S
 
 __all__ = ["RoboClawDriver", "map_errors", "timeout_steps"]
 logging.getLogger("basicmicro").setLevel(logging.CRITICAL)  # failures are reported by status()

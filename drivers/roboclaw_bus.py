@@ -8,10 +8,9 @@ from contextlib import suppress
 
 import serial
 from basicmicro import Basicmicro
-
-from drivers.errors import InvalidField
-from drivers.protocol import Fault
-from drivers.urlhandler import register as register_url_handlers
+from omniball.drivers.errors import InvalidField
+from omniball.drivers.protocol import Fault
+from omniball.drivers.urlhandler import register as register_url_handlers
 
 register_url_handlers()  # unix:// (the simulated bus's socket) beside pyserial's own URLs
 

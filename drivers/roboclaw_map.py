@@ -14,7 +14,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from drivers.errors import InvalidField
+from omniball.drivers.errors import InvalidField
 
 ADDRESSES = range(0x80, 0x88)
 _CHANNEL = re.compile(r"^\s*0x([0-9a-fA-F]{2})\s*:\s*M([12])\s*$")

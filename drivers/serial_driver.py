@@ -1,7 +1,7 @@
 """SerialMotorDriver: the omniball protocol over any pyserial URL or device path.
 
 The port lifecycle (open + handshake, reader thread, reconnect with back-off, closing) is
-``drivers.serial_link.SerialLink``; this module holds commands, setpoints and the decoded
+``omniball.drivers.serial_link.SerialLink``; this module holds commands, setpoints and the decoded
 messages. Threads: the link's reader and supervisor threads, and any number of caller threads.
 Lock order is ``_write_lock`` then ``_lock``; never the other way round. Neither is reentrant:
 holding ``_write_lock``, write with ``SerialLink.write_locked``, never ``SerialLink.write``.
@@ -19,9 +19,9 @@ from contextlib import AbstractContextManager, nullcontext, suppress
 from types import TracebackType
 from typing import Self
 
-from drivers.errors import CommandRejected, DriverError, HandshakeError, InvalidField, LinkError
-from drivers.motor_driver import DriverStatus, EchoTracker, LinkState, LinkStats
-from drivers.protocol import (
+from omniball.drivers.errors import CommandRejected, DriverError, HandshakeError, InvalidField, LinkError
+from omniball.drivers.motor_driver import DriverStatus, EchoTracker, LinkState, LinkStats
+from omniball.drivers.protocol import (
     MAX_MOTORS,
     PROTOCOL_VERSION,
     SCHEMA_HASH,
@@ -37,7 +37,7 @@ from drivers.protocol import (
     duty_to_counts,
     encode,
 )
-from drivers.serial_link import BACKOFF_MAX_S, BACKOFF_MIN_S, POLL_S, LinkHooks, SerialLink
+from omniball.drivers.serial_link import BACKOFF_MAX_S, BACKOFF_MIN_S, POLL_S, LinkHooks, SerialLink
 
 # The back-off and poll constants were defined here before the link moved out: still importable.
 __all__ = ["BACKOFF_MAX_S", "BACKOFF_MIN_S", "POLL_S", "STALE_PERIODS", "SerialMotorDriver"]

@@ -23,11 +23,10 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import serial
-
-from drivers.errors import DriverError, LinkError
-from drivers.motor_driver import LinkState
-from drivers.protocol import FrameReader, Message
-from drivers.urlhandler import register as register_url_handlers
+from omniball.drivers.errors import DriverError, LinkError
+from omniball.drivers.motor_driver import LinkState
+from omniball.drivers.protocol import FrameReader, Message
+from omniball.drivers.urlhandler import register as register_url_handlers
 
 register_url_handlers()  # unix:// (the simulated controller's socket) beside pyserial's own URLs
 

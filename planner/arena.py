@@ -24,15 +24,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.errors import InvalidParameter
-from planner.geometry import DriveGeometry
-from planner.params import require_positive_finite
-from planner.state import Pose2D, Twist2D
-from planner.waypoints import Waypoint
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import DriveGeometry
+from omniball.planner.params import require_positive_finite
+from omniball.planner.state import Pose2D, Twist2D
+from omniball.planner.waypoints import Waypoint
 
 if TYPE_CHECKING:
-    from planner.plan import Plan
+    from omniball.planner.plan import Plan
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -195,7 +194,7 @@ def bound_twist(
     at the boundary, see :func:`_room_speed`); then back to the body frame. Motion away from
     or along a wall, and the yaw rate, are untouched; the speed never grows. With ``dt_s`` > 0
     the world frame is taken at the heading of mid-period (the twist is held for ``dt_s``, as
-    :func:`planner.state.propagate` integrates it), which makes the bound exact per period.
+    :func:`omniball.planner.state.propagate` integrates it), which makes the bound exact per period.
     ``reaction_s``: how long a command may stay in force before a slower one takes effect."""
     th = pose.heading_rad + 0.5 * twist.wz_rad_s * max(dt_s, 0.0)
     c, s = math.cos(th), math.sin(th)

@@ -31,10 +31,9 @@ from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.calibrate_fit import Dof, RunLog, Track, autocorr_time, lm, project, simulate
-from planner.errors import InvalidParameter, PlannerError
-from planner.geometry import DriveGeometry, MixTable
+from omniball.planner.calibrate_fit import Dof, RunLog, Track, autocorr_time, lm, project, simulate
+from omniball.planner.errors import InvalidParameter, PlannerError
+from omniball.planner.geometry import DriveGeometry, MixTable
 
 FloatArray = npt.NDArray[np.float64]
 __all__ = [

@@ -6,7 +6,7 @@ gain ratios c (true surface speed per commanded one), a commanded yaw rate ω gi
 twist ``pinv(M)·diag(c)·M·(0, 0, ω)``, whose translation ``ρ·ω`` (ρ in m/rad, body frame:
 x forward, y left) is zero only when the balls that add translation cancel. A turn in place
 then traces a circle of radius |ρ|. ρ is two linear conditions on c besides the per-DOF gains
-(``planner.calibrate_update.corrected_geometry``); for ``diamond-4`` it separates the front
+(``omniball.planner.calibrate_update.corrected_geometry``); for ``diamond-4`` it separates the front
 ball from the rear (ρ_y = r·(c_front − c_rear)/2) and the left from the right, which the
 forward and yaw gains alone cannot.
 
@@ -36,10 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.calibrate import Estimate, NotIdentifiable
-from planner.calibrate_fit import RunLog, autocorr_time
-from planner.geometry import DriveGeometry, unmix
+from omniball.planner.calibrate import Estimate, NotIdentifiable
+from omniball.planner.calibrate_fit import RunLog, autocorr_time
+from omniball.planner.geometry import DriveGeometry, unmix
 
 FloatArray = npt.NDArray[np.float64]
 MIN_TURN_RAD = 2.0 * math.pi

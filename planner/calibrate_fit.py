@@ -1,4 +1,4 @@
-"""The model and the numerics behind ``planner.calibrate``: a logged run projected on one DOF,
+"""The model and the numerics behind ``omniball.planner.calibrate``: a logged run projected on one DOF,
 the rate-limited speed model, its Savitzky–Golay-filtered response, Levenberg–Marquardt.
 
 Pure: numpy only."""
@@ -12,9 +12,8 @@ from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.errors import InvalidParameter
-from planner.geometry import DriveGeometry, unmix
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import DriveGeometry, unmix
 
 FloatArray = npt.NDArray[np.float64]
 

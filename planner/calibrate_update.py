@@ -10,12 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.calibrate import Dof, DofEstimate, Estimate, Refusal, edge_name
-from planner.calibrate_drift import HeadingDrift, SpinDrift, drift_rows, heading_row
-from planner.errors import InvalidParameter
-from planner.geometry import Ball, DriveGeometry, MixTable, mix
-from planner.params import DofLimits, MotionParams
+from omniball.planner.calibrate import Dof, DofEstimate, Estimate, Refusal, edge_name
+from omniball.planner.calibrate_drift import HeadingDrift, SpinDrift, drift_rows, heading_row
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import Ball, DriveGeometry, MixTable, mix
+from omniball.planner.params import DofLimits, MotionParams
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -176,7 +175,7 @@ def corrected_geometry(
     """``base`` with each ball's gain and deadband corrected so that the planner's model
     reproduces the measured per-DOF gain and deadband. Each DOF gives one linear condition on
     the per-ball gain ratios c (twist = pinv(M)·diag(c)·M·command) and one on the deadband
-    offsets; the spin drift and the heading drift (``planner.calibrate_drift``), if given,
+    offsets; the spin drift and the heading drift (``omniball.planner.calibrate_drift``), if given,
     three more on c. Each condition is weighted by its 1-σ; the smallest change from ``base``
     meeting them (weighted least squares where they are more than c has entries) is taken."""
     m = base.kinematic_matrix()

@@ -15,9 +15,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.errors import InvalidParameter
-from planner.params import require_finite, require_positive_finite
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.params import require_finite, require_positive_finite
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import math
 
-from planner.params import DofLimits, MotionParams
-from planner.state import Twist2D
+from omniball.planner.params import DofLimits, MotionParams
+from omniball.planner.state import Twist2D
 
 
 def _step_speed_vector(

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from planner.errors import InvalidParameter
+from omniball.planner.errors import InvalidParameter
 
 
 def _as_float(field: str, value: object, rule: str) -> float:

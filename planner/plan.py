@@ -18,19 +18,18 @@ from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.errors import InvalidParameter
-from planner.geometry import DriveGeometry, MixTable
-from planner.params import MotionParams
-from planner.profile import (
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import DriveGeometry, MixTable
+from omniball.planner.params import MotionParams
+from omniball.planner.profile import (
     ProfileArrays,
     ProfileCase,
     solve_min_time,
     stretch_rest_to_rest,
     time_grid,
 )
-from planner.sampler import PathSegments, breakpoints, sample, state_at
-from planner.waypoints import Waypoint
+from omniball.planner.sampler import PathSegments, breakpoints, sample, state_at
+from omniball.planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

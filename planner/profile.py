@@ -12,7 +12,7 @@ A profile moves a non-negative distance ``d`` in the direction of travel, starti
 Case I is the trapezoid (``t2 > 0``, eq. 4 with a cruise); case II the triangle (``t2 = 0``, the
 peak stays below ``max_speed``); ``brake`` when v0 is too high to reach ``v_final`` within ``d``
 (it then brakes all the way and arrives faster, reported and never hidden). This module is the
-scalar API; the vectorised solver the planner uses is :mod:`planner.profile_solver` (its names
+scalar API; the vectorised solver the planner uses is :mod:`omniball.planner.profile_solver` (its names
 are re-exported here). ``docs/planner.md`` derives the formulas. Units are SI (m or rad).
 """
 
@@ -22,10 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.errors import InfeasibleProfile, InvalidParameter
-from planner.params import DofLimits, require_finite
-from planner.profile_solver import (
+from omniball.planner.errors import InfeasibleProfile, InvalidParameter
+from omniball.planner.params import DofLimits, require_finite
+from omniball.planner.profile_solver import (
     EPS,
     ProfileArrays,
     ProfileCase,

@@ -6,7 +6,7 @@ in one pass. A profile moves a non-negative distance ``d`` in the direction of t
 from ``v0`` to the peak at ``a1``, ``t2`` cruising at the peak, ``t3`` changing to ``v_final``
 at ``a3`` (``-decel`` unless a stretched profile must speed up at the end). Units are whatever
 the limits use (m or rad), always SI. ``docs/planner.md`` derives the formulas; the scalar API
-is :mod:`planner.profile`.
+is :mod:`omniball.planner.profile`.
 """
 
 from __future__ import annotations

@@ -17,10 +17,9 @@ from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.fastmath import sincos
-from planner.geometry import MixTable, mix_into
-from planner.profile import ProfileArrays, evaluate
+from omniball.planner.fastmath import sincos
+from omniball.planner.geometry import MixTable, mix_into
+from omniball.planner.profile import ProfileArrays, evaluate
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -201,7 +200,7 @@ def breakpoints(path: PathSegments) -> FloatArray:
 
 @dataclass(frozen=True, slots=True)
 class Samples:
-    """Per-sample arrays of a plan (see :class:`planner.plan.Plan` for the meaning)."""
+    """Per-sample arrays of a plan (see :class:`omniball.planner.plan.Plan` for the meaning)."""
 
     x: FloatArray
     y: FloatArray

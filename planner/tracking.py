@@ -11,7 +11,7 @@ Each control step (the caller owns the clock and passes ``now_s``):
    (so a heading error does not bend the path) and its yaw rate. Feedback:
    ``R(−θ̂)·(kp·e + ki·∫e dt)`` and ``kp_ang·eθ + ki_ang·∫eθ dt``; the integral is kept in the
    world frame, so it does not smear while the robot turns.
-4. **Limits.** The sum goes through ``planner.limiter.limit_twist`` (accel while speeding up,
+4. **Limits.** The sum goes through ``omniball.planner.limiter.limit_twist`` (accel while speeding up,
    decel while slowing down, max speeds) and ``geometry.mix`` (common desaturation).
 5. **Anti-windup.** When the limiter or the mixer changed the command, an integral component
    integrates only if that shrinks it (conditional integration); each integral's contribution
@@ -27,13 +27,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-
-from planner.errors import InvalidParameter
-from planner.geometry import DriveGeometry, mix
-from planner.limiter import limit_twist
-from planner.params import MotionParams, require_finite
-from planner.plan import Plan
-from planner.state import Pose2D, Twist2D, propagate, wrap_angle
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import DriveGeometry, mix
+from omniball.planner.limiter import limit_twist
+from omniball.planner.params import MotionParams, require_finite
+from omniball.planner.plan import Plan
+from omniball.planner.state import Pose2D, Twist2D, propagate, wrap_angle
 
 MAX_INTEGRAL_M_S = 0.25
 """Largest speed (m/s) the linear integral may add."""

@@ -6,8 +6,8 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from planner.errors import InvalidParameter
-from planner.params import require_finite
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.params import require_finite
 
 #: Refuse coordinates beyond this (m): a console path is metres, not light years.
 MAX_ABS_COORD_M = 1.0e4

@@ -14,19 +14,18 @@ from pathlib import Path
 
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import HTMLResponse
-
-from drivers.realtime import raise_nice
-from server.api import router
-from server.api_docs import install_docs
-from server.api_errors import ACCESS_ERRORS, install_error_handlers
-from server.calibration_api import calibration_router
-from server.security import AccessPolicy, install, load_or_create_token
-from server.service import ConsoleService
-from server.settings import RobotKind, Settings
-from server.startup_errors import port_in_use, startup_error
-from server.storage import Database, open_database
-from server.viser_guard import check_pinned_viser, guarded_start
-from server.ws import ws_router
+from omniball.drivers.realtime import raise_nice
+from omniball.server.console.service import ConsoleService
+from omniball.server.http.calibration_routes import calibration_router
+from omniball.server.http.docs import install_docs
+from omniball.server.http.errors import ACCESS_ERRORS, install_error_handlers
+from omniball.server.http.routes import router
+from omniball.server.http.security import AccessPolicy, install, load_or_create_token
+from omniball.server.http.viser_guard import check_pinned_viser, guarded_start
+from omniball.server.http.ws import ws_router
+from omniball.server.settings import RobotKind, Settings
+from omniball.server.startup_errors import port_in_use, startup_error
+from omniball.server.storage import Database, open_database
 
 STATIC = Path(__file__).resolve().parent.parent / "web" / "static"
 
@@ -66,10 +65,10 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
             service.start()
             app.state.service = service
             if settings.viser:
-                from web.page import ConsolePage
+                from omniball.web.page import ConsolePage
 
                 page = ConsolePage(service, host=settings.host, port=settings.viser_port)
-                # The page's port answers only through the access policy (server/viser_guard.py).
+                # The page's port answers only through the access policy (server/http/viser_guard.py).
                 guarded_start(page.start, policy.decide)
                 app.state.page = page
                 if settings.viser_port and page.port != settings.viser_port:  # viser moved up
@@ -97,7 +96,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
         finally:
             _shutdown(page, service, db)
 
-    # docs_url/redoc_url None: server.api_docs serves both pages from local assets.
+    # docs_url/redoc_url None: server.http.docs serves both pages from local assets.
     app = FastAPI(
         title="omniball console API", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None
     )

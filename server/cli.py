@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import NoReturn
 
-from server.errors import (
+from omniball.server.errors import (
     EXIT_INTERNAL_ERROR,
     EXIT_USER_ERROR,
     UsageError,
@@ -31,7 +31,7 @@ Handler = Callable[[argparse.Namespace], int]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from server.commands import registry
+    from omniball.server.commands import registry
 
     parser = _Parser(prog="omniball", description="Operator console for ball-drive robots.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)

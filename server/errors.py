@@ -1,7 +1,7 @@
 """Errors a user can cause at the command line or at start-up, and the one place that turns
 any exception into the one line the CLI prints.
 
-Kept apart from ``server.cli`` so ``python -m server.cli`` and the installed ``omniball``
+Kept apart from ``omniball.server.cli`` so ``python -m server.cli`` and the installed ``omniball``
 script share one class (running a module as ``__main__`` would otherwise create a second
 ``UsageError``)."""
 
@@ -40,9 +40,9 @@ def one_line(text: str, limit: int = 400) -> str:
 def user_error_line(exc: BaseException) -> str | None:
     """The one line of a user error, or None when ``exc`` is not one (a bug).
 
-    User errors are :class:`UserError` (which :class:`server.settings.SettingsError` is) and
+    User errors are :class:`UserError` (which :class:`omniball.server.settings.SettingsError` is) and
     the planner's errors (every one names its field, value and rule)."""
-    from planner.errors import PlannerError
+    from omniball.planner.errors import PlannerError
 
     if isinstance(exc, UserError | PlannerError):
         return one_line(str(exc))

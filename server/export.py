@@ -11,8 +11,7 @@ from typing import Any
 
 import numpy as np
 from mcap.writer import Writer
-
-from server.storage import Database, Run, SampleTable
+from omniball.server.storage import Database, Run, SampleTable
 
 
 def run_csv(table: SampleTable) -> str:

@@ -1,11 +1,11 @@
 """Reading user files (JSON) with one-line errors that name the file and the problem: the
-strict, size- and depth-capped reader of ``drivers.json_file``."""
+strict, size- and depth-capped reader of ``omniball.drivers.json_file``."""
 
 from __future__ import annotations
 
 import math
 
-from drivers.json_file import MAX_JSON_BYTES, MAX_JSON_DEPTH, InputFileError, load_json_file
+from omniball.drivers.json_file import MAX_JSON_BYTES, MAX_JSON_DEPTH, InputFileError, load_json_file
 
 __all__ = ["MAX_JSON_BYTES", "MAX_JSON_DEPTH", "InputFileError", "finite_float", "load_json_file"]
 

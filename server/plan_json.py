@@ -8,7 +8,7 @@ import io
 import math
 from typing import Any
 
-from planner.plan import DofSegment, Plan
+from omniball.planner.plan import DofSegment, Plan
 
 
 def _linear(d: DofSegment) -> dict[str, Any]:

@@ -12,11 +12,11 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from drivers.errors import InvalidField
-from drivers.roboclaw_map import MotorChannel, default_motor_map, parse_motor_map
-from drivers.sim.truth import TRUTH_PRESETS
-from planner.geometry import PRESETS
-from server.errors import UserError
+from omniball.drivers.errors import InvalidField
+from omniball.drivers.roboclaw_map import MotorChannel, default_motor_map, parse_motor_map
+from omniball.drivers.sim.truth import TRUTH_PRESETS
+from omniball.planner.geometry import PRESETS
+from omniball.server.errors import UserError
 
 #: The largest TOML settings file read (bytes); settings files are a few hundred bytes.
 MAX_CONFIG_BYTES = 1024 * 1024

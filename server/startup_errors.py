@@ -4,12 +4,12 @@ and by the control process, whose failure crosses the pipe as text."""
 
 from __future__ import annotations
 
-from drivers.camera.errors import CameraError
-from drivers.errors import DriverError
-from server.errors import StartupError, one_line, setting_error, user_error_line
-from server.settings import RobotKind, Settings
-from server.storage import StorageError
-from server.viser_guard import ViserGuardError
+from omniball.drivers.camera.errors import CameraError
+from omniball.drivers.errors import DriverError
+from omniball.server.errors import StartupError, one_line, setting_error, user_error_line
+from omniball.server.http.viser_guard import ViserGuardError
+from omniball.server.settings import RobotKind, Settings
+from omniball.server.storage import StorageError
 
 
 def startup_error(exc: BaseException, settings: Settings) -> BaseException:

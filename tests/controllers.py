@@ -10,10 +10,11 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from drivers.protocol import Fault
-from drivers.sim.avr_link import AvrFirmware, duty_on_pins, pin_step_counts
-from drivers.sim.firmware import FirmwareEmulator, NullPlant
-from drivers.sim.pty_link import PtyFirmware
+from omniball.drivers.protocol import Fault
+from omniball.drivers.sim.avr_link import AvrFirmware, duty_on_pins, pin_step_counts
+from omniball.drivers.sim.firmware import FirmwareEmulator, NullPlant
+from omniball.drivers.sim.pty_link import PtyFirmware
+
 from tests.firmware_build import build
 
 IMPLEMENTATIONS = ("python", "avr")

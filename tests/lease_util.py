@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import weakref
 
-from server.service import ConsoleService
-from web.service import ClientInfo, ClientKind
+from omniball.server.console.service import ConsoleService
+from omniball.web.service import ClientInfo, ClientKind
 
 _OPS: weakref.WeakKeyDictionary[ConsoleService, str] = weakref.WeakKeyDictionary()
 

@@ -108,7 +108,7 @@ def start_server(
     args = [
         sys.executable,
         "-m",
-        "server.cli",
+        "omniball.server.cli",
         "serve",
         "--db",
         str(db),

@@ -1,5 +1,5 @@
 """Access control through the real ``omniball serve``: the API port and the 3D page's (viser)
-port answer only through one policy (``server/access_policy.py``). Each test replays an attack
+port answer only through one policy (``server/http/access_policy.py``). Each test replays an attack
 that worked on a287ffb: cross-site websocket hijacking of the viser port, cross-site
 ``text/plain`` POSTs, a forged ``Host`` (DNS rebinding), and, off loopback, unauthenticated
 reads and page loads."""
@@ -14,12 +14,12 @@ from pathlib import Path
 
 import httpx
 import pytest
+from omniball.planner.params import ATOM_GEN2
+from omniball.server.http.access_policy import AccessConfig, Allow, Decision, Incoming, Reply, decide
+from omniball.server.http.viser_guard import ViserGuardError, guarded_start
+from omniball.server.storage import Provenance, open_database
 from websockets.sync.client import connect
 
-from planner.params import ATOM_GEN2
-from server.access_policy import AccessConfig, Allow, Decision, Incoming, Reply, decide
-from server.storage import Provenance, open_database
-from server.viser_guard import ViserGuardError, guarded_start
 from tests.serverproc import ServerProc, start_server, tls
 
 VISER_PROTOCOL = "viser-v1.1.1"
@@ -552,7 +552,7 @@ def test_browser_opens_the_token_link_and_the_page_connects(wide: ServerProc) ->
 
 
 def test_allowed_hosts_setting_from_toml_env_and_flags(tmp_path: Path) -> None:
-    from server.settings import SettingsError, load_settings
+    from omniball.server.settings import SettingsError, load_settings
 
     toml = tmp_path / "c.toml"
     toml.write_text('allowed_hosts = ["Console.Example.", "[fe80::1]"]\n')

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import httpx
 import pytest
+from omniball.server.storage import open_database
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from server.storage import open_database
 from tests.serverproc import LEASE, ServerProc, start_server, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent

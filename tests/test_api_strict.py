@@ -11,12 +11,12 @@ from typing import Any
 
 import httpx
 import pytest
+from omniball.planner.geometry import PRESETS
+from omniball.server.http.models import Experiment, GeometryPreset
+from omniball.server.lab.experiments import EXPERIMENTS
+from omniball.web.editing import EditRefused, normalize_heading_deg, parse_number, validate_waypoint
 
-from planner.geometry import PRESETS
-from server.api_models import Experiment, GeometryPreset
-from server.experiments import EXPERIMENTS
 from tests.serverproc import ServerProc, start_server
-from web.editing import EditRefused, normalize_heading_deg, parse_number, validate_waypoint
 
 BIG = 2**63
 #: (entered, stored) headings in degrees.

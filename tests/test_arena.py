@@ -1,4 +1,4 @@
-"""planner.arena: the path checks and the velocity bound law at the walls (Hypothesis)."""
+"""omniball.planner.arena: the path checks and the velocity bound law at the walls (Hypothesis)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.arena import Arena, OutsideArena, bound_twist, robot_radius_m
-from planner.geometry import preset
-from planner.params import ATOM_GEN2
-from planner.plan import WaypointMode, plan_path
-from planner.state import Pose2D, Twist2D, propagate
-from planner.waypoints import Waypoint
+from omniball.planner.arena import Arena, OutsideArena, bound_twist, robot_radius_m
+from omniball.planner.geometry import preset
+from omniball.planner.params import ATOM_GEN2
+from omniball.planner.plan import WaypointMode, plan_path
+from omniball.planner.state import Pose2D, Twist2D, propagate
+from omniball.planner.waypoints import Waypoint
 
 ARENA = Arena(10.0)
 R = 0.25
@@ -177,7 +176,7 @@ def test_plan_caps_refuse_from_the_closed_form_duration_before_sampling() -> Non
     import dataclasses
     import tracemalloc
 
-    from planner.errors import InvalidParameter
+    from omniball.planner.errors import InvalidParameter
 
     tiny = dataclasses.replace(ATOM_GEN2, linear=dataclasses.replace(ATOM_GEN2.linear, accel=1e-9))
     line = [Waypoint(0, 0, 0), Waypoint(3, 0, 0)]

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-OMNIBALL = [sys.executable, "-m", "server.cli"]
+OMNIBALL = [sys.executable, "-m", "omniball.server.cli"]
 WHERE = "is outside the arena (±10 m less the robot's 0.25 m radius)"
 
 

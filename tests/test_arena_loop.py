@@ -9,16 +9,16 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from omniball.planner.plan import WaypointMode
+from omniball.planner.state import Pose2D
+from omniball.planner.waypoints import Waypoint
+from omniball.server.console.service import ConsoleService
+from omniball.server.settings import Settings
+from omniball.server.storage import RunStatus, open_database
+from omniball.web.service import Busy, Rejected
 
-from planner.plan import WaypointMode
-from planner.state import Pose2D
-from planner.waypoints import Waypoint
-from server.service import ConsoleService
-from server.settings import Settings
-from server.storage import RunStatus, open_database
 from tests.lease_util import operator
 from tests.serverproc import wait_for
-from web.service import Busy, Rejected
 
 HALF = 1.25  # the robot (0.25 m radius) starts at the origin, its edge 1 m from each wall
 RADIUS = 0.25

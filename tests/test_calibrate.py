@@ -1,5 +1,6 @@
-"""Estimation (``planner.calibrate``), the update (``planner.calibrate_update``) and the
-iterative loop (``server.calibration``) against simulated robots whose truth the planner never sees."""
+"""Estimation (``omniball.planner.calibrate``), the update (``omniball.planner.calibrate_update``) and
+the iterative loop (``omniball.server.calibration.procedure``) against simulated robots
+whose truth the planner never sees."""
 
 from __future__ import annotations
 
@@ -12,27 +13,40 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.sim.closed_loop import StreamLog, open_loop_log, stream_schedule
-from drivers.sim.lockstep import LockstepLink, execute_open_loop
-from drivers.sim.truth import PERFECT_CAMERA, TruthParams, truth_preset
-from planner.calibrate import Dof, DofEstimate, Estimate, NotIdentifiable, Phase, RunLog, estimate_dof
-from planner.calibrate_update import PooledDof, ProbeSettings, corrected_geometry, pool, probe_schedule
-from planner.errors import InvalidParameter
-from planner.geometry import DriveGeometry, mix, preset
-from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.plan import plan_path
-from planner.waypoints import Waypoint
-from server.calibration import run_calibration
-from server.calibration_config import (
+from omniball.drivers.sim.closed_loop import StreamLog, open_loop_log, stream_schedule
+from omniball.drivers.sim.lockstep import LockstepLink, execute_open_loop
+from omniball.drivers.sim.truth import PERFECT_CAMERA, TruthParams, truth_preset
+from omniball.planner.calibrate import (
+    Dof,
+    DofEstimate,
+    Estimate,
+    NotIdentifiable,
+    Phase,
+    RunLog,
+    estimate_dof,
+)
+from omniball.planner.calibrate_update import (
+    PooledDof,
+    ProbeSettings,
+    corrected_geometry,
+    pool,
+    probe_schedule,
+)
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import DriveGeometry, mix, preset
+from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
+from omniball.planner.plan import plan_path
+from omniball.planner.waypoints import Waypoint
+from omniball.server.calibration.config import (
     CalibrationConfig,
     CalibrationProgress,
     Outcome,
     Stage,
     config_from_json,
 )
-from server.experiments import EXPERIMENTS
-from server.storage import CalibrationStatus, Provenance, RunKind, open_database
+from omniball.server.calibration.procedure import run_calibration
+from omniball.server.lab.experiments import EXPERIMENTS
+from omniball.server.storage import CalibrationStatus, Provenance, RunKind, open_database
 
 GEO = preset("diamond-4")
 ATOM = truth_preset("atom")

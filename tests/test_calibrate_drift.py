@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.sim.closed_loop import StreamLog, stream_schedule
-from drivers.sim.lockstep import LockstepLink
-from drivers.sim.truth import PERFECT_CAMERA, truth_preset
-from planner.calibrate import Dof, Estimate, NotIdentifiable
-from planner.calibrate_drift import (
+from omniball.drivers.sim.closed_loop import StreamLog, stream_schedule
+from omniball.drivers.sim.lockstep import LockstepLink
+from omniball.drivers.sim.truth import PERFECT_CAMERA, truth_preset
+from omniball.planner.calibrate import Dof, Estimate, NotIdentifiable
+from omniball.planner.calibrate_drift import (
     HeadingDrift,
     SpinDrift,
     drift_rows,
@@ -24,10 +23,10 @@ from planner.calibrate_drift import (
     heading_row,
     pool_drift,
 )
-from planner.calibrate_fit import RunLog
-from planner.calibrate_update import PooledDof, corrected_geometry, probe_schedule
-from planner.geometry import DriveGeometry, MixTable, preset
-from planner.params import ATOM_GEN2
+from omniball.planner.calibrate_fit import RunLog
+from omniball.planner.calibrate_update import PooledDof, corrected_geometry, probe_schedule
+from omniball.planner.geometry import DriveGeometry, MixTable, preset
+from omniball.planner.params import ATOM_GEN2
 
 GEO = preset("diamond-4")
 ATOM = truth_preset("atom")

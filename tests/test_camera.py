@@ -1,6 +1,6 @@
 """The overhead-camera pose source (drivers/camera) on synthetic frames, and ``omniball camera``.
 
-Frames are rendered by ``drivers.camera.synth``: the example layout's ground markers and the
+Frames are rendered by ``omniball.drivers.camera.synth``: the example layout's ground markers and the
 robot marker (0.25 m above the ground) seen by a tilted 1280×720 pinhole camera, through the
 exact plane-to-image homographies, anti-aliased, then optionally blurred, noised, unevenly lit,
 occluded or lens-distorted. The layout tests and the no-OpenCV tests run without cv2; the rest
@@ -23,9 +23,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from drivers.camera.homography import apply_homography, correct_parallax, fit_homography
-from drivers.camera.layout import (
+from omniball.drivers.camera.homography import apply_homography, correct_parallax, fit_homography
+from omniball.drivers.camera.layout import (
     CameraPosition,
     MarkerLayout,
     RobotMarker,
@@ -33,8 +32,8 @@ from drivers.camera.layout import (
     load_layout,
     marker_corners,
 )
-from planner.errors import InvalidParameter
-from planner.state import Pose2D
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.state import Pose2D
 
 ROOT = Path(__file__).resolve().parent.parent
 LAYOUT_FILE = ROOT / "examples" / "camera_layout.json"
@@ -197,7 +196,7 @@ def layout() -> MarkerLayout:
 
 @pytest.fixture(scope="module")
 def renderer(cv2: Any, layout: MarkerLayout) -> Any:
-    from drivers.camera.synth import SceneCamera, SceneRenderer
+    from omniball.drivers.camera.synth import SceneCamera, SceneRenderer
 
     cam = SceneCamera()
     assert layout.camera == CameraPosition(*cam.position)  # the example layout matches the camera
@@ -205,7 +204,7 @@ def renderer(cv2: Any, layout: MarkerLayout) -> Any:
 
 
 def analyzer(layout: MarkerLayout, **kw: Any) -> Any:
-    from drivers.camera.detector import FrameAnalyzer
+    from omniball.drivers.camera.detector import FrameAnalyzer
 
     return FrameAnalyzer(layout, **kw)
 
@@ -213,7 +212,7 @@ def analyzer(layout: MarkerLayout, **kw: Any) -> Any:
 def test_clean_frames_give_the_pose_within_5_mm_and_half_a_degree(
     renderer: Any, layout: MarkerLayout
 ) -> None:
-    from drivers.camera.detector import PoseStatus
+    from omniball.drivers.camera.detector import PoseStatus
 
     an = analyzer(layout)
     worst = (0.0, 0.0)
@@ -233,7 +232,7 @@ def test_clean_frames_give_the_pose_within_5_mm_and_half_a_degree(
 
 
 def test_error_under_noise_blur_and_lighting(renderer: Any, layout: MarkerLayout) -> None:
-    from drivers.camera.synth import Effects
+    from omniball.drivers.camera.synth import Effects
 
     cases = {
         # effects, bound on the largest position error (mm) and heading error (deg)
@@ -278,7 +277,7 @@ def test_marker_height_needs_the_parallax_correction(renderer: Any, layout: Mark
 
 
 def test_lens_distortion_is_corrected_with_intrinsics(cv2: Any, layout: MarkerLayout) -> None:
-    from drivers.camera.synth import SceneCamera, SceneRenderer
+    from omniball.drivers.camera.synth import SceneCamera, SceneRenderer
 
     cam = SceneCamera(distortion=(-0.12, 0.03, 0.0, 0.0, 0.0))
     scene = SceneRenderer(layout, cam)
@@ -297,8 +296,8 @@ def test_lens_distortion_is_corrected_with_intrinsics(cv2: Any, layout: MarkerLa
 
 
 def test_occluded_or_absent_robot_gives_no_pose(renderer: Any, layout: MarkerLayout) -> None:
-    from drivers.camera.detector import PoseStatus
-    from drivers.camera.synth import Effects
+    from omniball.drivers.camera.detector import PoseStatus
+    from omniball.drivers.camera.synth import Effects
 
     an = analyzer(layout)
     true = Pose2D(1.5, 1.0, 0.7)
@@ -323,7 +322,7 @@ def _hide_ground_markers(cv2: Any, renderer: Any, image: np.ndarray, ids: set[in
 def test_ground_plane_is_held_while_ground_markers_are_covered(
     cv2: Any, renderer: Any, layout: MarkerLayout
 ) -> None:
-    from drivers.camera.detector import PoseStatus
+    from omniball.drivers.camera.detector import PoseStatus
 
     true = Pose2D(1.2, 0.9, -2.0)
     covered = _hide_ground_markers(cv2, renderer, renderer.render(true), {1, 2})
@@ -344,7 +343,7 @@ def test_ground_plane_is_held_while_ground_markers_are_covered(
 
 
 def test_robot_marker_seen_twice_is_ambiguous(renderer: Any, layout: MarkerLayout) -> None:
-    from drivers.camera.detector import PoseStatus
+    from omniball.drivers.camera.detector import PoseStatus
 
     empty = renderer.render(None)
     a = renderer.render(Pose2D(0.8, 1.0, 0.0))
@@ -356,7 +355,7 @@ def test_robot_marker_seen_twice_is_ambiguous(renderer: Any, layout: MarkerLayou
 
 
 def test_overlay_draws_on_a_copy(renderer: Any, layout: MarkerLayout) -> None:
-    from drivers.camera.detector import draw_overlay
+    from omniball.drivers.camera.detector import draw_overlay
 
     image = renderer.render(Pose2D(1.5, 1.0, 0.0))
     before = image.copy()
@@ -370,7 +369,7 @@ def test_marker_sheets_are_true_size_and_match_the_detector(
 ) -> None:
     import re
 
-    from drivers.camera.markers import write_marker_sheets
+    from omniball.drivers.camera.markers import write_marker_sheets
 
     paths = write_marker_sheets(layout, tmp_path)
     assert sorted(p.name for p in paths) == [*(f"ground-{i}.svg" for i in range(5)), "robot-10.svg"]
@@ -389,7 +388,7 @@ def test_marker_sheets_are_true_size_and_match_the_detector(
 
 
 def _session_frames(renderer: Any) -> list[tuple[Pose2D | None, Any]]:
-    from drivers.camera.synth import Effects
+    from omniball.drivers.camera.synth import Effects
 
     frames: list[tuple[Pose2D | None, Any]] = []
     for k in range(8):
@@ -410,7 +409,7 @@ def image_folder(renderer: Any, cv2: Any, tmp_path_factory: pytest.TempPathFacto
 
 
 def _replay_poses(path: Path, layout: MarkerLayout) -> list[tuple[float, Pose2D | None]]:
-    from drivers.camera.sources import open_replay
+    from omniball.drivers.camera.sources import open_replay
 
     an = analyzer(layout)
     source = open_replay(path)
@@ -423,8 +422,8 @@ def _replay_poses(path: Path, layout: MarkerLayout) -> list[tuple[float, Pose2D 
 
 
 def _record(src: Path, out: Path, layout: MarkerLayout, fmt: str) -> Any:
-    from drivers.camera.record import RecordFormat, SessionRecorder
-    from drivers.camera.sources import open_replay
+    from omniball.drivers.camera.record import RecordFormat, SessionRecorder
+    from omniball.drivers.camera.sources import open_replay
 
     an = analyzer(layout)
     source = open_replay(src)
@@ -481,7 +480,7 @@ def test_recorded_video_session_replays_within_the_noise(
 
 
 def test_recorder_refuses_a_folder_in_use(image_folder: Path, layout: MarkerLayout) -> None:
-    from drivers.camera.record import SessionRecorder
+    from omniball.drivers.camera.record import SessionRecorder
 
     with pytest.raises(InvalidParameter) as err:
         SessionRecorder(image_folder, layout, source="test")
@@ -514,10 +513,10 @@ def _until(cond: Any, timeout_s: float = 10.0) -> None:
 
 
 def test_pose_source_never_reports_a_stale_pose(renderer: Any, layout: MarkerLayout) -> None:
-    from drivers.camera.capture import CameraPoseSource, CaptureState
-    from drivers.camera.errors import CaptureError
-    from drivers.camera.sources import Frame
-    from drivers.camera.synth import Effects
+    from omniball.drivers.camera.capture import CameraPoseSource, CaptureState
+    from omniball.drivers.camera.errors import CaptureError
+    from omniball.drivers.camera.sources import Frame
+    from omniball.drivers.camera.synth import Effects
 
     true = Pose2D(1.5, 1.0, 2.0)
     seen, hidden = renderer.render(true), renderer.render(true, Effects(occlude_fraction=1.0))
@@ -553,8 +552,8 @@ def test_pose_source_never_reports_a_stale_pose(renderer: Any, layout: MarkerLay
 
 
 def test_pose_source_fails_closed_on_an_analysis_error(renderer: Any, layout: MarkerLayout) -> None:
-    from drivers.camera.capture import CameraPoseSource, CaptureState
-    from drivers.camera.sources import Frame
+    from omniball.drivers.camera.capture import CameraPoseSource, CaptureState
+    from omniball.drivers.camera.sources import Frame
 
     frames = QueueFrames()
     src = CameraPoseSource(frames, analyzer(layout)).start()
@@ -569,8 +568,8 @@ def test_pose_source_fails_closed_on_an_analysis_error(renderer: Any, layout: Ma
 
 
 def test_open_camera_pose_source(image_folder: Path, layout: MarkerLayout) -> None:
-    from drivers.camera.capture import CaptureState, open_camera_pose_source
-    from drivers.camera.errors import CaptureError
+    from omniball.drivers.camera.capture import CaptureState, open_camera_pose_source
+    from omniball.drivers.camera.errors import CaptureError
 
     src = open_camera_pose_source(layout, replay=image_folder, realtime=False)
     assert src.wait(10.0) and src.stats().state is CaptureState.ENDED and src.stats().frames == 8
@@ -582,8 +581,8 @@ def test_open_camera_pose_source(image_folder: Path, layout: MarkerLayout) -> No
 
 
 def test_pose_source_replays_a_folder_in_real_time(image_folder: Path, layout: MarkerLayout) -> None:
-    from drivers.camera.capture import CameraPoseSource, CaptureState
-    from drivers.camera.sources import open_replay
+    from omniball.drivers.camera.capture import CameraPoseSource, CaptureState
+    from omniball.drivers.camera.sources import open_replay
 
     start = time.monotonic()
     src = CameraPoseSource(open_replay(image_folder), analyzer(layout), realtime=True).start()
@@ -599,8 +598,8 @@ def test_pose_source_replays_a_folder_in_real_time(image_folder: Path, layout: M
 
 
 def test_device_source_stamps_capture_times(image_folder: Path, layout: MarkerLayout, tmp_path: Path) -> None:
-    from drivers.camera.errors import CaptureError
-    from drivers.camera.sources import DeviceFrames
+    from omniball.drivers.camera.errors import CaptureError
+    from omniball.drivers.camera.sources import DeviceFrames
 
     _record(image_folder, tmp_path / "v", layout, "video")
     before = time.monotonic()
@@ -735,10 +734,12 @@ def test_without_opencv_the_project_imports_and_the_cli_says_how_to_install(
 ) -> None:
     code = (
         "import importlib, sys\n"
-        "for m in ('drivers.camera', 'drivers.camera.layout', 'drivers.camera.homography',"
-        " 'drivers.camera.detector', 'drivers.camera.sources', 'drivers.camera.capture',"
-        " 'drivers.camera.record', 'drivers.camera.synth', 'drivers.camera.markers',"
-        " 'server.commands.camera_cmd', 'server.cli'):\n"
+        "for m in ('omniball.drivers.camera', 'omniball.drivers.camera.layout',"
+        " 'omniball.drivers.camera.homography', 'omniball.drivers.camera.detector',"
+        " 'omniball.drivers.camera.sources', 'omniball.drivers.camera.capture',"
+        " 'omniball.drivers.camera.record', 'omniball.drivers.camera.synth',"
+        " 'omniball.drivers.camera.markers',"
+        " 'omniball.server.commands.camera_cmd', 'omniball.server.cli'):\n"
         "    importlib.import_module(m)\n"
         "from drivers.camera.opencv import opencv_available\n"
         "assert 'cv2' not in sys.modules and not opencv_available()\n"

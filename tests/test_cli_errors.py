@@ -21,8 +21,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-
-from server.storage import LATEST_VERSION, StorageError, open_database
+from omniball.server.storage import LATEST_VERSION, StorageError, open_database
 
 OMNIBALL = str(Path(sys.executable).parent / "omniball")
 LAYOUT = str(Path(__file__).resolve().parent.parent / "examples" / "camera_layout.json")
@@ -292,7 +291,7 @@ def test_port_0_chooses_both_ports_and_prints_them(tmp_path: Path) -> None:
 
 
 def test_json_depth_cap_is_exact(tmp_path: Path) -> None:
-    from drivers.json_file import MAX_JSON_DEPTH, InputFileError, load_json_file
+    from omniball.drivers.json_file import MAX_JSON_DEPTH, InputFileError, load_json_file
 
     assert MAX_JSON_DEPTH == 64  # as the CLI cases expect
     ok, deep = tmp_path / "ok.json", tmp_path / "deep.json"
@@ -308,7 +307,7 @@ def test_json_depth_cap_is_exact(tmp_path: Path) -> None:
 
 def test_foreign_database_is_left_byte_for_byte(tmp_path: Path) -> None:
     """Refusing another application's SQLite file writes nothing to it (no WAL switch, no tables)."""
-    from server.storage.fileformat import BadDatabaseFile
+    from omniball.server.storage.fileformat import BadDatabaseFile
 
     path = tmp_path / "theirs.db"
     with sqlite3.connect(path) as c:
@@ -332,7 +331,7 @@ def test_good_and_empty_databases_still_open(tmp_path: Path) -> None:
 
 def test_truncation_is_left_to_sqlite_when_a_wal_is_pending(tmp_path: Path) -> None:
     """A non-empty WAL may hold the pages a crashed checkpoint had not copied yet."""
-    from server.storage.fileformat import BadDatabaseFile, check_file
+    from omniball.server.storage.fileformat import BadDatabaseFile, check_file
 
     good = tmp_path / "good.db"
     open_database(good).close()

@@ -1,4 +1,4 @@
-"""drivers.cobs (the ``cobs`` C extension behind a strict wrapper) against the pure-Python
+"""omniball.drivers.cobs (the ``cobs`` C extension behind a strict wrapper) against the pure-Python
 codec it replaced, kept here verbatim as the reference: same bytes out, same refusals."""
 
 from __future__ import annotations
@@ -6,8 +6,7 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.cobs import CobsDecodeError, cobs_decode, cobs_encode
+from omniball.drivers.cobs import CobsDecodeError, cobs_decode, cobs_encode
 
 
 def ref_encode(data: bytes) -> bytes:

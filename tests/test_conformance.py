@@ -12,9 +12,8 @@ import time
 from collections.abc import Iterator
 
 import pytest
-
-from drivers.cobs import cobs_encode, crc16_xmodem
-from drivers.protocol import (
+from omniball.drivers.cobs import cobs_encode, crc16_xmodem
+from omniball.drivers.protocol import (
     PROTOCOL_VERSION,
     SCHEMA_HASH,
     Ack,
@@ -29,6 +28,7 @@ from drivers.protocol import (
     encode,
     encode_payload,
 )
+
 from tests.controllers import IMPLEMENTATIONS, Controller, controller
 from tests.test_firmware import SerialHost
 
@@ -395,8 +395,8 @@ def test_pin_duty_matches_commanded_within_one_pwm_step(
 
 # ---------------------------------------------------------------- through the console's driver
 def test_serial_driver_end_to_end(ctl: Controller) -> None:
-    from drivers.motor_driver import LinkState
-    from drivers.serial_driver import SerialMotorDriver
+    from omniball.drivers.motor_driver import LinkState
+    from omniball.drivers.serial_driver import SerialMotorDriver
 
     duty = (0.25, -0.5, 0.75, -1.0)
     counts = tuple(round(d * 32767) for d in duty)

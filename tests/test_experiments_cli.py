@@ -12,17 +12,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from drivers.sim.truth import truth_preset
-from planner.errors import InvalidParameter
-from planner.geometry import DriveGeometry, preset
-from planner.params import ATOM_GEN2, MotionParams
-from planner.tracking import TrackingGains
-from server.cli import main
-from server.executors import log_from_samples
-from server.experiments import EXPERIMENTS, PAPER
-from server.robot_model import RobotModel, model_from_json, model_to_json
-from server.storage import Provenance, RunKind, open_database
+from omniball.drivers.sim.truth import truth_preset
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import DriveGeometry, preset
+from omniball.planner.params import ATOM_GEN2, MotionParams
+from omniball.planner.tracking import TrackingGains
+from omniball.server.cli import main
+from omniball.server.lab.executors import log_from_samples
+from omniball.server.lab.experiments import EXPERIMENTS, PAPER
+from omniball.server.lab.robot_model import RobotModel, model_from_json, model_to_json
+from omniball.server.storage import Provenance, RunKind, open_database
 
 ATOM = truth_preset("atom")
 

@@ -21,8 +21,7 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
-
-from drivers.protocol import (
+from omniball.drivers.protocol import (
     PROTOCOL_VERSION,
     SCHEMA_HASH,
     Ack,
@@ -39,9 +38,9 @@ from drivers.protocol import (
     encode,
     seq_newer,
 )
-from drivers.sim.faults import FaultConfig, InvalidFaultConfig
-from drivers.sim.firmware import MAX_SUBSTEP_S, FirmwareEmulator, NullPlant
-from drivers.sim.pty_link import PtyFirmware
+from omniball.drivers.sim.faults import FaultConfig, InvalidFaultConfig
+from omniball.drivers.sim.firmware import MAX_SUBSTEP_S, FirmwareEmulator, NullPlant
+from omniball.drivers.sim.pty_link import PtyFirmware
 
 C = CommandCode
 S = ControllerState
@@ -704,7 +703,7 @@ def test_pty_reset_mid_frame(link: PtyFirmware, host: SerialHost) -> None:
 def test_main_prints_path_and_exits_0_on_ctrl_c(tmp_path: Path) -> None:
     link_path = tmp_path / "ttySIM"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "drivers.sim.pty_link", "--link", str(link_path)],
+        [sys.executable, "-m", "omniball.drivers.sim.pty_link", "--link", str(link_path)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -748,8 +747,8 @@ def run_bounded(body: Callable[[], None], timeout_s: float) -> None:
 
 
 def test_serial_driver_reconnects_after_replug(link: PtyFirmware) -> None:
-    from drivers.motor_driver import LinkState
-    from drivers.serial_driver import SerialMotorDriver
+    from omniball.drivers.motor_driver import LinkState
+    from omniball.drivers.serial_driver import SerialMotorDriver
 
     drv = SerialMotorDriver(link.device_path, motor_count=4)
 

@@ -12,9 +12,10 @@ import sys
 import time
 from pathlib import Path
 
-from drivers.protocol import Ack, CommandCode, ControllerState
-from drivers.sim.avr_link import AvrFirmware, duty_on_pins
-from drivers.sim.firmware import NullPlant
+from omniball.drivers.protocol import Ack, CommandCode, ControllerState
+from omniball.drivers.sim.avr_link import AvrFirmware, duty_on_pins
+from omniball.drivers.sim.firmware import NullPlant
+
 from tests.firmware_build import build
 from tests.test_firmware import SerialHost
 
@@ -118,7 +119,7 @@ def test_sim_firmware_cli_prints_the_pty_and_exits_0_on_ctrl_c(tmp_path: Path) -
     build("sim")
     link = tmp_path / "ttyAVR"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "sim-firmware", "--mcu", "avr", "--link", str(link)],
+        [sys.executable, "-m", "omniball.server.cli", "sim-firmware", "--mcu", "avr", "--link", str(link)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -145,7 +146,7 @@ def test_sim_firmware_cli_prints_the_pty_and_exits_0_on_ctrl_c(tmp_path: Path) -
 
 def test_sim_firmware_cli_refuses_a_baud_the_firmware_is_not_built_for() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "server.cli", "sim-firmware", "--mcu", "avr", "--baud", "9600"],
+        [sys.executable, "-m", "omniball.server.cli", "sim-firmware", "--mcu", "avr", "--baud", "9600"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -156,7 +157,7 @@ def test_sim_firmware_cli_refuses_a_baud_the_firmware_is_not_built_for() -> None
 
 
 def test_mcu_setting_is_validated() -> None:
-    from server.settings import SettingsError, load_settings
+    from omniball.server.settings import SettingsError, load_settings
 
     assert load_settings({"mcu": "avr"}, env={}).mcu == "avr"
     assert load_settings({}, env={"OMNIBALL_MCU": "avr"}).mcu == "avr"

@@ -6,7 +6,8 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-from drivers.protocol import Command, CommandCode, Setpoint, encode, encode_payload
+from omniball.drivers.protocol import Command, CommandCode, Setpoint, encode, encode_payload
+
 from tests.firmware_build import BUILD, build
 from tests.test_protocol import DOC_VECTORS
 

@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.errors import InvalidParameter
-from planner.geometry import (
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import (
     PRESETS,
     Ball,
     DriveGeometry,

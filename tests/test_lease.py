@@ -16,12 +16,12 @@ from typing import Any
 
 import httpx
 import pytest
+from omniball.server.console.ownership import NotOwnerError, Ownership, UnknownLeaseError
+from omniball.web.service import ClientInfo, ClientKind
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from server.ownership import NotOwnerError, Ownership, UnknownLeaseError
 from tests.serverproc import LEASE, ServerProc, start_server, tls, wait_for
-from web.service import ClientInfo, ClientKind
 
 ROOT = Path(__file__).resolve().parent.parent
 LINE = json.loads((ROOT / "examples" / "line_3m.json").read_text())["waypoints"]

@@ -7,10 +7,9 @@ import math
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.limiter import limit_twist
-from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.state import Twist2D
+from omniball.planner.limiter import limit_twist
+from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
+from omniball.planner.state import Twist2D
 
 P = ATOM_GEN2
 speeds = st.floats(-2.0, 2.0, allow_nan=False)

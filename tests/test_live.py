@@ -16,22 +16,22 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from omniball.drivers.sim.truth import truth_preset
+from omniball.planner.geometry import DriveGeometry
+from omniball.planner.params import MotionParams
+from omniball.planner.plan import WaypointMode
+from omniball.planner.waypoints import Waypoint
+from omniball.server.console.service import ConsoleService
+from omniball.server.lab.executors import Cancelled, ExecutorError, RunContext
+from omniball.server.lab.experiments import EXPERIMENTS, ensure_param_set, run_experiment
+from omniball.server.lab.live_executor import LiveExecutor
+from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, model_from_json, model_to_json
+from omniball.server.settings import Settings
+from omniball.server.storage import Provenance, RunKind, RunStatus, open_database
+from omniball.web.service import Rejected
 
-from drivers.sim.truth import truth_preset
-from planner.geometry import DriveGeometry
-from planner.params import MotionParams
-from planner.plan import WaypointMode
-from planner.waypoints import Waypoint
-from server.executors import Cancelled, ExecutorError, RunContext
-from server.experiments import EXPERIMENTS, ensure_param_set, run_experiment
-from server.live_executor import LiveExecutor
-from server.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, model_from_json, model_to_json
-from server.service import ConsoleService
-from server.settings import Settings
-from server.storage import Provenance, RunKind, RunStatus, open_database
 from tests.lease_util import operator
 from tests.serverproc import ROOT, wait_for
-from web.service import Rejected
 
 ATOM = truth_preset("atom")
 LINE = (Waypoint(0.0, 0.0, 0.0), Waypoint(3.0, 0.0, 0.0))
@@ -193,7 +193,7 @@ def test_estop_during_an_experiment_ends_it_with_the_reason(console: ConsoleServ
 
 def _omniball(tmp_path: Path, *argv: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "server.cli", *argv, "--db", str(tmp_path / "cli.db")],
+        [sys.executable, "-m", "omniball.server.cli", *argv, "--db", str(tmp_path / "cli.db")],
         cwd=ROOT, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
 

@@ -214,7 +214,7 @@ def test_transaction_is_all_or_nothing(tmp_path: Path) -> None:
     """``Database.transaction()``: several repository calls commit together or not at all; a
     call that fails inside it is rolled back alone (a savepoint); reads on the same thread see
     the transaction's rows, other connections do not until it commits."""
-    from server.storage import Conflict, open_database
+    from omniball.server.storage import Conflict, open_database
 
     with open_database(tmp_path / "tx.db") as db:
         before = dump(db.path)

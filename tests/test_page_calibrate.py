@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from planner.errors import InvalidParameter
-from server.service_records import RecordsMixin
-from server.settings import RobotKind, Settings
-from web.calibration_view import (
+from omniball.planner.errors import InvalidParameter
+from omniball.server.console.records import RecordsMixin
+from omniball.server.settings import RobotKind, Settings
+from omniball.web.calibration_view import (
     EXECUTOR_BY_LABEL,
     EXECUTOR_LABELS,
     LIMITS,

@@ -202,9 +202,8 @@ class InProcessConsole:
 
     def __init__(self, tmp: Path) -> None:
         import uvicorn
-
-        from server.app import create_app
-        from server.settings import Settings
+        from omniball.server.app import create_app
+        from omniball.server.settings import Settings
 
         self.http_port, self.viser_port = free_port(), free_port()
         settings = Settings(

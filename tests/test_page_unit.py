@@ -13,16 +13,15 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from planner.errors import InvalidParameter
-from planner.geometry import PRESETS as GEOMETRIES
-from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.plan import Plan, WaypointMode, plan_path
-from planner.profile import ProfileCase
-from planner.state import Pose2D
-from planner.waypoints import Waypoint
-from web.charts import preview_data
-from web.editing import (
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import PRESETS as GEOMETRIES
+from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
+from omniball.planner.plan import Plan, WaypointMode, plan_path
+from omniball.planner.profile import ProfileCase
+from omniball.planner.state import Pose2D
+from omniball.planner.waypoints import Waypoint
+from omniball.web.charts import preview_data
+from omniball.web.editing import (
     PRESETS,
     EditRefused,
     WaypointList,
@@ -32,7 +31,7 @@ from web.editing import (
     wxyz_from_yaw,
     yaw_from_wxyz,
 )
-from web.formatting import (
+from omniball.web.formatting import (
     export_links_md,
     metric_label,
     metrics_compare_md,
@@ -44,11 +43,19 @@ from web.formatting import (
     segment_table_md,
     status_md,
 )
-from web.panels_params import params_from_inputs
-from web.replay import frame_at, measured_xy, trace_duration_s
-from web.service import ClientInfo, ClientKind, ConsoleStatus, ParamSetInfo, RunSummary, RunTrace, Takeover
-from web.shared_path import NO_PLAN, REPLAN_MIN_INTERVAL_S, SharedPath
-from web.teleop import pad_iframe_html, teleop_source
+from omniball.web.panels_params import params_from_inputs
+from omniball.web.replay import frame_at, measured_xy, trace_duration_s
+from omniball.web.service import (
+    ClientInfo,
+    ClientKind,
+    ConsoleStatus,
+    ParamSetInfo,
+    RunSummary,
+    RunTrace,
+    Takeover,
+)
+from omniball.web.shared_path import NO_PLAN, REPLAN_MIN_INTERVAL_S, SharedPath
+from omniball.web.teleop import pad_iframe_html, teleop_source
 
 DIAMOND = GEOMETRIES["diamond-4"]
 coord = st.floats(-9.0, 9.0, allow_nan=False)
@@ -448,7 +455,7 @@ def test_pad_iframe_escapes_the_url() -> None:
 
 
 def test_lease_renewal_never_takes_control_back() -> None:
-    from server.ownership import Ownership
+    from omniball.server.console.ownership import Ownership
 
     now = [0.0]
     events: list[tuple[str | None, str | None, str]] = []

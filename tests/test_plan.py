@@ -15,15 +15,14 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.errors import InvalidParameter
-from planner.fastmath import MAX_ABS, sincos
-from planner.geometry import preset
-from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.plan import MAX_SAMPLES, Plan, WaypointMode, build_segments, plan_path
-from planner.profile import ProfileCase, solve_min_time
-from planner.sampler import breakpoints, state_at
-from planner.waypoints import Waypoint, waypoints_from_json
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.fastmath import MAX_ABS, sincos
+from omniball.planner.geometry import preset
+from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
+from omniball.planner.plan import MAX_SAMPLES, Plan, WaypointMode, build_segments, plan_path
+from omniball.planner.profile import ProfileCase, solve_min_time
+from omniball.planner.sampler import breakpoints, state_at
+from omniball.planner.waypoints import Waypoint, waypoints_from_json
 
 ROOT = Path(__file__).resolve().parent.parent
 DIAMOND = preset("diamond-4")

@@ -12,20 +12,19 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.errors import CommandRejected, LinkError
-from drivers.protocol import ControllerState
-from drivers.sim.camera import SimulatedCamera
-from drivers.sim.faults import FaultConfig
-from drivers.sim.lockstep import ExecutionResult, LockstepLink, execute_open_loop
-from drivers.sim.plant import SimulatedRobot
-from drivers.sim.truth import TruthParams, truth_preset
-from planner.errors import InvalidParameter
-from planner.geometry import preset
-from planner.params import ATOM_GEN2
-from planner.plan import Plan, plan_path
-from planner.state import Pose2D, Twist2D
-from planner.waypoints import waypoints_from_json
+from omniball.drivers.errors import CommandRejected, LinkError
+from omniball.drivers.protocol import ControllerState
+from omniball.drivers.sim.camera import SimulatedCamera
+from omniball.drivers.sim.faults import FaultConfig
+from omniball.drivers.sim.lockstep import ExecutionResult, LockstepLink, execute_open_loop
+from omniball.drivers.sim.plant import SimulatedRobot
+from omniball.drivers.sim.truth import TruthParams, truth_preset
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import preset
+from omniball.planner.params import ATOM_GEN2
+from omniball.planner.plan import Plan, plan_path
+from omniball.planner.state import Pose2D, Twist2D
+from omniball.planner.waypoints import waypoints_from_json
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 ATOM = truth_preset("atom")

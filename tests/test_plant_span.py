@@ -8,10 +8,9 @@ import math
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.sim.firmware import MAX_SUBSTEP_S, FirmwareEmulator, step_plant
-from drivers.sim.plant import SimulatedRobot
-from drivers.sim.truth import truth_preset
+from omniball.drivers.sim.firmware import MAX_SUBSTEP_S, FirmwareEmulator, step_plant
+from omniball.drivers.sim.plant import SimulatedRobot
+from omniball.drivers.sim.truth import truth_preset
 
 POSE_TOL_M = 1e-9
 HEADING_TOL_RAD = 1e-9

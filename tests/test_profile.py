@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-
-from planner.errors import InfeasibleProfile, InvalidParameter
-from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.profile import (
+from omniball.planner.errors import InfeasibleProfile, InvalidParameter
+from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
+from omniball.planner.profile import (
     EPS,
     Profile,
     ProfileCase,

@@ -16,11 +16,10 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from drivers import protocol
-from drivers.cobs import cobs_decode, cobs_encode, crc16_xmodem
-from drivers.errors import ForeignVersionError, FrameError, InvalidField
-from drivers.protocol import (
+from omniball.drivers import protocol
+from omniball.drivers.cobs import cobs_decode, cobs_encode, crc16_xmodem
+from omniball.drivers.errors import ForeignVersionError, FrameError, InvalidField
+from omniball.drivers.protocol import (
     DUTY_FULL_SCALE,
     FAULT_MASK,
     MAX_BODY_BYTES,

@@ -8,10 +8,9 @@ import struct
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.cobs import cobs_encode, crc16_xmodem
-from drivers.errors import FrameError, InvalidField
-from drivers.protocol import (
+from omniball.drivers.cobs import cobs_encode, crc16_xmodem
+from omniball.drivers.errors import FrameError, InvalidField
+from omniball.drivers.protocol import (
     DUTY_FULL_SCALE,
     MAX_MOTORS,
     ControllerState,

@@ -15,16 +15,16 @@ from pathlib import Path
 import pytest
 import serial
 from basicmicro import Basicmicro
+from omniball.drivers.cobs import crc16_xmodem
+from omniball.drivers.errors import HandshakeError
+from omniball.drivers.protocol import ControllerState, Fault
+from omniball.drivers.roboclaw import RoboClawDriver, map_errors, timeout_steps
+from omniball.drivers.roboclaw_map import default_motor_map
+from omniball.drivers.sim.firmware import NullPlant
+from omniball.drivers.sim.pty_link import PtyFirmware
+from omniball.drivers.sim.roboclaw_emulator import ERR_CURRENT_M2, ERR_ESTOP, ERR_TEMP, RoboClawEmulator
+from omniball.server.settings import SettingsError, load_settings
 
-from drivers.cobs import crc16_xmodem
-from drivers.errors import HandshakeError
-from drivers.protocol import ControllerState, Fault
-from drivers.roboclaw import RoboClawDriver, map_errors, timeout_steps
-from drivers.roboclaw_map import default_motor_map
-from drivers.sim.firmware import NullPlant
-from drivers.sim.pty_link import PtyFirmware
-from drivers.sim.roboclaw_emulator import ERR_CURRENT_M2, ERR_ESTOP, ERR_TEMP, RoboClawEmulator
-from server.settings import SettingsError, load_settings
 from tests.serverproc import ROOT, wait_for
 
 BALLS = ("front", "left", "rear", "right")
@@ -214,7 +214,8 @@ def test_version_read_names_the_address_that_does_not_answer(
 
 def test_sim_roboclaw_prints_its_pty_and_answers_basicmicro() -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "sim-roboclaw"], cwd=ROOT, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-m", "omniball.server.cli", "sim-roboclaw"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
     )
     try:
         assert proc.stdout is not None
@@ -259,7 +260,8 @@ def test_bad_motor_map_is_one_line_exit_2(tmp_path: Path) -> None:
     cfg = tmp_path / "rc.toml"
     cfg.write_text(_HEAD + _MAP + 'right = "0x80:M1"\n')
     out = subprocess.run(
-        [sys.executable, "-m", "server.cli", "serve", "--config", str(cfg), "--db", str(tmp_path / "c.db")],
+        [sys.executable, "-m", "omniball.server.cli", "serve", "--config", str(cfg),
+         "--db", str(tmp_path / "c.db")],
         cwd=ROOT, capture_output=True, text=True, timeout=60, env=dict(os.environ),
     )  # fmt: skip
     assert out.returncode == 2, out.stderr

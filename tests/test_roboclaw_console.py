@@ -21,11 +21,11 @@ from pathlib import Path
 
 import httpx
 import pytest
+from omniball.drivers.sim.sim_process import SharedPose
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 from websockets.sync.connection import Connection
 
-from drivers.sim.sim_process import SharedPose
 from tests.serverproc import ROOT, ServerProc, start_server, wait_for
 
 LINE = [{"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}, {"x_m": 0.4, "y_m": 0.0, "heading_deg": 0.0}]
@@ -173,7 +173,7 @@ def test_a_paper_experiment_live_on_roboclaws(tmp_path: Path) -> None:
     """``omniball experiment rotate90 --live --controller roboclaw``: the paper's 90° turn in real
     time on emulated RoboClaws; the atom preset's heading error is within the paper's band
     (4 ± 1.2°, three sigma). A baud RoboClaw packet serial does not use is refused for it."""
-    cmd = [sys.executable, "-m", "server.cli", "experiment", "rotate90", "--repeat", "1", "--live"]
+    cmd = [sys.executable, "-m", "omniball.server.cli", "experiment", "rotate90", "--repeat", "1", "--live"]
     cmd += ["--controller", "roboclaw", "--db", str(tmp_path / "exp.db")]
     bad = subprocess.run([*cmd, "--baud", "9600"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "baud = 9600: RoboClaw packet serial" in bad.stderr, bad.stderr

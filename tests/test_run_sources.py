@@ -1,4 +1,4 @@
-"""What the control loop streams per run (server.run_sources) and the pose algebra and log
+"""What the control loop streams per run (server.control.sources) and the pose algebra and log
 analysis of the live executor: pure, no hardware."""
 
 from __future__ import annotations
@@ -9,20 +9,17 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from drivers.pose_source import PoseSample
-from drivers.sim.closed_loop import StreamLog
-from planner.calibrate import Dof
-from planner.calibrate_update import probe_schedule
-from planner.geometry import preset
-from planner.params import ATOM_GEN2
-from planner.plan import WaypointMode, plan_path
-from planner.state import Pose2D, Twist2D, wrap_angle
-from planner.tracking import TrackingGains
-from planner.waypoints import Waypoint
-from server.executors import ExecutorError
-from server.live_executor import compose, final_pose, inverse
-from server.run_sources import (
+from omniball.drivers.pose_source import PoseSample
+from omniball.drivers.sim.closed_loop import StreamLog
+from omniball.planner.calibrate import Dof
+from omniball.planner.calibrate_update import probe_schedule
+from omniball.planner.geometry import preset
+from omniball.planner.params import ATOM_GEN2
+from omniball.planner.plan import WaypointMode, plan_path
+from omniball.planner.state import Pose2D, Twist2D, wrap_angle
+from omniball.planner.tracking import TrackingGains
+from omniball.planner.waypoints import Waypoint
+from omniball.server.control.sources import (
     CLOSED_LOOP_HOLD_S,
     OPEN_LOOP_HOLD_S,
     PlanRun,
@@ -31,6 +28,8 @@ from server.run_sources import (
     Tracking,
     make_source,
 )
+from omniball.server.lab.executors import ExecutorError
+from omniball.server.lab.live_executor import compose, final_pose, inverse
 
 GEO = preset("diamond-4")
 LINE = plan_path((Waypoint(0.0, 0.0, 0.0), Waypoint(1.0, 0.0, 0.0)), ATOM_GEN2, GEO, 0.01, WaypointMode.STOP)

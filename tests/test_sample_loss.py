@@ -13,10 +13,10 @@ from typing import Any
 
 import httpx
 import numpy as np
+from omniball.web.formatting import metrics_md, runs_table_md
+from omniball.web.service import RunSummary
 
 from tests.serverproc import ServerProc, start_server, wait_for
-from web.formatting import metrics_md, runs_table_md
-from web.service import RunSummary
 
 LINE = {
     "waypoints": [{"x_m": 0.0, "y_m": 0.0, "heading_deg": 0.0}, {"x_m": 3.0, "y_m": 0.0, "heading_deg": 0.0}]

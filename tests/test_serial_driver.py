@@ -21,11 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-
-from drivers.cobs import cobs_encode, crc16_xmodem
-from drivers.errors import CommandRejected, HandshakeError, InvalidField, LinkError
-from drivers.motor_driver import EchoTracker, LinkState, MotorDriver
-from drivers.protocol import (
+from omniball.drivers.cobs import cobs_encode, crc16_xmodem
+from omniball.drivers.errors import CommandRejected, HandshakeError, InvalidField, LinkError
+from omniball.drivers.motor_driver import EchoTracker, LinkState, MotorDriver
+from omniball.drivers.protocol import (
     PROTOCOL_VERSION,
     SCHEMA_HASH,
     Ack,
@@ -44,7 +43,7 @@ from drivers.protocol import (
     encode_payload,
     seq_newer,
 )
-from drivers.serial_driver import SerialMotorDriver
+from omniball.drivers.serial_driver import SerialMotorDriver
 
 MOTORS = 4
 

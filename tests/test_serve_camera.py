@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from omniball.planner.state import Pose2D
 
-from planner.state import Pose2D
 from tests.serverproc import start_server, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -20,8 +20,8 @@ LAYOUT = ROOT / "examples" / "camera_layout.json"
 
 def test_serve_uses_the_camera_pose(tmp_path: Path) -> None:
     cv2: Any = pytest.importorskip("cv2")
-    from drivers.camera.layout import load_layout
-    from drivers.camera.synth import SceneCamera, SceneRenderer
+    from omniball.drivers.camera.layout import load_layout
+    from omniball.drivers.camera.synth import SceneCamera, SceneRenderer
 
     renderer = SceneRenderer(load_layout(LAYOUT), SceneCamera())
     truth = Pose2D(1.2, 0.9, math.radians(30.0))
@@ -49,7 +49,7 @@ def test_serve_camera_needs_a_layout(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "server.cli",
+            "omniball.server.cli",
             "serve",
             "--pose",
             "camera",

@@ -9,15 +9,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from omniball.drivers.protocol import ControllerState
+from omniball.planner.plan import WaypointMode
+from omniball.planner.waypoints import waypoints_from_json
+from omniball.server.console.service import ConsoleService
+from omniball.server.control.hardware import Hardware
+from omniball.server.control.hosts import ThreadHost
+from omniball.server.settings import Settings
+from omniball.server.storage import open_database
 
-from drivers.protocol import ControllerState
-from planner.plan import WaypointMode
-from planner.waypoints import waypoints_from_json
-from server.control_host import ThreadHost
-from server.hardware import Hardware
-from server.service import ConsoleService
-from server.settings import Settings
-from server.storage import open_database
 from tests.lease_util import operator
 from tests.serverproc import wait_for
 

@@ -11,16 +11,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from omniball.drivers.protocol import ControllerState, Fault
+from omniball.server.console.events import event_text, fault_flags
+from omniball.server.console.service import ConsoleService
+from omniball.server.control.hardware import Hardware
+from omniball.server.control.hosts import ThreadHost
+from omniball.server.settings import Settings
+from omniball.server.storage import Event, EventKind, open_database
+from omniball.web.service import Busy, NotOwner, Rejected
 
-from drivers.protocol import ControllerState, Fault
-from server.control_host import ThreadHost
-from server.hardware import Hardware
-from server.service import ConsoleService
-from server.service_events import event_text, fault_flags
-from server.settings import Settings
-from server.storage import Event, EventKind, open_database
 from tests.serverproc import wait_for
-from web.service import Busy, NotOwner, Rejected
 
 
 def _session(svc: ConsoleService, name: str) -> str:
@@ -29,7 +29,7 @@ def _session(svc: ConsoleService, name: str) -> str:
     open_session = getattr(svc, "open_session", None)
     if open_session is None:
         return name
-    from web.service import ClientInfo, ClientKind  # type: ignore[attr-defined,unused-ignore]
+    from omniball.web.service import ClientInfo, ClientKind  # type: ignore[attr-defined,unused-ignore]
 
     key: str = open_session(ClientInfo(name, ClientKind.API))
     return key
@@ -188,8 +188,8 @@ def test_event_text_and_fault_flags() -> None:
 
 
 def test_page_fault_and_events_text() -> None:
-    from web.panels_events import age_text, events_md, fault_md
-    from web.service import EventInfo, FaultInfo
+    from omniball.web.panels_events import age_text, events_md, fault_md
+    from omniball.web.service import EventInfo, FaultInfo
 
     now = time.mktime((2026, 12, 17, 12, 0, 30, 0, 0, -1))
     info = FaultInfo(("LINK",), "connected", "FAULT", False, now - 95.0, "controller FAULT", True)

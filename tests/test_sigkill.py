@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from omniball.server.storage.writer import FLUSH_INTERVAL_S
 
-from server.storage.writer import FLUSH_INTERVAL_S
 from tests.serverproc import start_server, wait_for
 
 LONG = {

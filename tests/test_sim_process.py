@@ -15,10 +15,10 @@ from pathlib import Path
 
 import httpx
 import pytest
+from omniball.drivers.realtime import WEB_NICE
+from omniball.drivers.sim.sim_process import SharedPose
+from omniball.planner.state import Pose2D
 
-from drivers.realtime import WEB_NICE
-from drivers.sim.sim_process import SharedPose
-from planner.state import Pose2D
 from tests.serverproc import ROOT, ServerProc, start_server, wait_for
 
 LINE = {

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import pytest
 import serial
-
-from drivers.protocol import (
+from omniball.drivers.protocol import (
     Ack,
     Command,
     CommandCode,
@@ -23,8 +22,8 @@ from drivers.protocol import (
     Telemetry,
     encode,
 )
-from drivers.sim.truth import truth_preset
-from server.cli import main
+from omniball.drivers.sim.truth import truth_preset
+from omniball.server.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 LINE = str(ROOT / "examples" / "line_3m.json")
@@ -35,7 +34,7 @@ KEYS = {
     "rms_position_error_m",
     "max_position_error_m",
 }
-OMNIBALL = [sys.executable, "-m", "server.cli"]
+OMNIBALL = [sys.executable, "-m", "omniball.server.cli"]
 
 
 def run_json(capsys: pytest.CaptureFixture[str], *argv: str) -> dict[str, float]:

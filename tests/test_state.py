@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.state import (
+from omniball.planner.state import (
     Pose2D,
     Twist2D,
     body_to_world,

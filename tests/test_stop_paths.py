@@ -27,15 +27,15 @@ from typing import Any
 
 import httpx
 import pytest
+from omniball.server.console.service import ConsoleService
+from omniball.server.control.hosts import ThreadHost
+from omniball.server.control.loop import JOG_DEADMAN_S, SETTLE_S
+from omniball.server.settings import Settings
+from omniball.server.storage import EventKind, open_database
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 from websockets.sync.connection import Connection
 
-from server.control_host import ThreadHost
-from server.control_loop import JOG_DEADMAN_S, SETTLE_S
-from server.service import ConsoleService
-from server.settings import Settings
-from server.storage import EventKind, open_database
 from tests.serverproc import ROOT, ServerProc, free_port, start_server, wait_for
 
 LINE = json.loads((ROOT / "examples" / "line_3m.json").read_text())["waypoints"]
@@ -218,7 +218,7 @@ def test_a_second_console_on_the_same_database_is_refused_and_touches_nothing(sh
             jogger.start()
             assert wait_for(lambda: c.get("/api/status").json()["mode"] == "jog", 10.0)
             run_id = int(c.get("/api/runs", params={"kind": "jog"}).json()[0]["id"])
-            args = [sys.executable, "-m", "server.cli", "serve", "--db", str(srv.db), "--no-viser"]
+            args = [sys.executable, "-m", "omniball.server.cli", "serve", "--db", str(srv.db), "--no-viser"]
             args += ["--http-port", str(free_port()), "--viser-port", str(free_port())]
             pipe = subprocess.PIPE
             second = subprocess.Popen(args, cwd=ROOT, stdout=pipe, stderr=pipe, text=True)

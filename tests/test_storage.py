@@ -17,8 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-
-from server.storage import (
+from omniball.server.storage import (
     LATEST_VERSION,
     MIGRATIONS,
     Conflict,
@@ -34,8 +33,8 @@ from server.storage import (
     migrate,
     open_database,
 )
-from server.storage import schema as schema_module
-from server.storage.writer import FLUSH_INTERVAL_S
+from omniball.server.storage import schema as schema_module
+from omniball.server.storage.writer import FLUSH_INTERVAL_S
 
 TABLES = ("param_sets", "geometries", "paths", "path_versions", "runs", "samples",
           "calibration_sessions", "events")
@@ -406,7 +405,7 @@ def test_concurrent_readers_during_ingest(db: Database) -> None:
 CHILD = """
 import sys, time
 import numpy as np
-from server.storage import SampleWriter, open_database
+from omniball.server.storage import SampleWriter, open_database
 db = open_database(sys.argv[1])
 run = db.start_run("experiment", sample_columns=["t_s", "seq", "x"])
 writer = SampleWriter(db)

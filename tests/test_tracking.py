@@ -1,5 +1,5 @@
-"""Closed-loop tracking: the PI law with feedforward (``planner.tracking``) and its execution on
-the simulated robot (``drivers.sim.closed_loop``)."""
+"""Closed-loop tracking: the PI law with feedforward (``omniball.planner.tracking``) and its execution on
+the simulated robot (``omniball.drivers.sim.closed_loop``)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,15 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.sim.closed_loop import ClosedLoopResult, execute_closed_loop
-from drivers.sim.lockstep import LockstepLink
-from drivers.sim.truth import CameraSpec, TruthParams, truth_preset
-from planner.errors import InvalidParameter
-from planner.geometry import preset
-from planner.params import ATOM_GEN2, DofLimits, MotionParams
-from planner.plan import plan_path
-from planner.state import Pose2D, Twist2D, propagate
-from planner.tracking import (
+from omniball.drivers.sim.closed_loop import ClosedLoopResult, execute_closed_loop
+from omniball.drivers.sim.lockstep import LockstepLink
+from omniball.drivers.sim.truth import CameraSpec, TruthParams, truth_preset
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import preset
+from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
+from omniball.planner.plan import plan_path
+from omniball.planner.state import Pose2D, Twist2D, propagate
+from omniball.planner.tracking import (
     MAX_INTEGRAL_M_S,
     Reference,
     TrackerState,
@@ -29,8 +28,8 @@ from planner.tracking import (
     reference_at,
     track_step,
 )
-from server.experiments import EXPERIMENTS
-from server.robot_model import CLOSED_LOOP_HEADROOM, derated
+from omniball.server.lab.experiments import EXPERIMENTS
+from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, derated
 
 GEO = preset("diamond-4")
 REST = Reference(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

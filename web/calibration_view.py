@@ -1,5 +1,5 @@
 """What the Calibrate tab shows of a calibration job, as pure functions of the job JSON of
-:meth:`web.service.RobotService.calibration` (unit-tested without a browser).
+:meth:`omniball.web.service.RobotService.calibration` (unit-tested without a browser).
 
 Residuals arrive in m and deg and are shown in cm and deg; limits arrive in edge units
 (m/s, m/s², deg/s, deg/s²) and the chart shows each relative to the first iteration, in %.
@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.errors import InvalidParameter
+from omniball.planner.errors import InvalidParameter
 
 FloatArray = npt.NDArray[np.float64]
 

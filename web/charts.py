@@ -17,8 +17,7 @@ import numpy as np
 import numpy.typing as npt
 import viser
 import viser.uplot as uplot
-
-from planner.plan import Plan
+from omniball.planner.plan import Plan
 
 FloatArray = npt.NDArray[np.float64]
 

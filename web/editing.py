@@ -11,7 +11,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from planner.waypoints import Waypoint
+from omniball.planner.waypoints import Waypoint
 
 #: A click within this distance (m) of a waypoint selects it instead of adding a new one.
 PICK_RADIUS_M = 0.15

@@ -10,10 +10,10 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 
-from planner.params import MotionParams
-from planner.plan import DofSegment, Plan
-from planner.profile import ProfileCase
-from web.service import ConsoleStatus, OwnerInfo, ParamSetInfo, RunSummary, Takeover
+from omniball.planner.params import MotionParams
+from omniball.planner.plan import DofSegment, Plan
+from omniball.planner.profile import ProfileCase
+from omniball.web.service import ConsoleStatus, OwnerInfo, ParamSetInfo, RunSummary, Takeover
 
 _CASE_TEXT = {
     ProfileCase.TRAPEZOID: "I",

@@ -19,12 +19,18 @@ from collections.abc import Callable
 
 import numpy as np
 import viser
-
-from planner.plan import WaypointMode
-from web.editing import PRESETS, EditRefused, WaypointList, ground_hit, nearest_waypoint, yaw_from_wxyz
-from web.panels_events import SafetyFeed
-from web.scene import SceneView
-from web.service import (
+from omniball.planner.plan import WaypointMode
+from omniball.web.editing import (
+    PRESETS,
+    EditRefused,
+    WaypointList,
+    ground_hit,
+    nearest_waypoint,
+    yaw_from_wxyz,
+)
+from omniball.web.panels_events import SafetyFeed
+from omniball.web.scene import SceneView
+from omniball.web.service import (
     ClientInfo,
     ClientKind,
     ConsoleStatus,
@@ -33,9 +39,9 @@ from web.service import (
     RunSummary,
     ServiceError,
 )
-from web.session import ClientSession
-from web.shared_path import KEEP, Keep, PathSnapshot, PlanResult, SharedPath
-from web.urls import host_from_header
+from omniball.web.session import ClientSession
+from omniball.web.shared_path import KEEP, Keep, PathSnapshot, PlanResult, SharedPath
+from omniball.web.urls import host_from_header
 
 log = logging.getLogger(__name__)
 

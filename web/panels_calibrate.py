@@ -12,8 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 import viser.uplot as uplot
-
-from web.calibration_view import (
+from omniball.web.calibration_view import (
     EXECUTOR_BY_LABEL,
     EXECUTOR_LABELS,
     EXPERIMENTS,
@@ -28,11 +27,11 @@ from web.calibration_view import (
     progress_value,
     result_md,
 )
-from web.editing import EditRefused
-from web.gui_util import set_value
+from omniball.web.editing import EditRefused
+from omniball.web.gui_util import set_value
 
 if TYPE_CHECKING:
-    from web.session import ClientSession
+    from omniball.web.session import ClientSession
 
 LIMIT_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9b59b6", "#16a085", "#d35400")
 

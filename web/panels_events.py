@@ -15,10 +15,10 @@ import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from web.service import EventInfo, FaultInfo, RobotService, ServiceError
+from omniball.web.service import EventInfo, FaultInfo, RobotService, ServiceError
 
 if TYPE_CHECKING:
-    from web.session import ClientSession
+    from omniball.web.session import ClientSession
 
 #: What each controller fault flag means (docs/protocol.md), for the operator.
 FLAG_MEANING = {

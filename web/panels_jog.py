@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from web.formatting import jog_limits_md
-from web.teleop import pad_iframe_html, run_js, set_enabled_source, set_scale_source, teleop_source
+from omniball.web.formatting import jog_limits_md
+from omniball.web.teleop import pad_iframe_html, run_js, set_enabled_source, set_scale_source, teleop_source
 
 if TYPE_CHECKING:
-    from web.session import ClientSession
+    from omniball.web.session import ClientSession
 
 DEFAULT_SCALE = 0.5
 

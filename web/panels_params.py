@@ -8,15 +8,14 @@ import math
 from typing import TYPE_CHECKING
 
 import viser
-
-from planner.params import MotionParams
-from web.editing import EditRefused
-from web.formatting import param_history_md, params_diff_md
-from web.gui_util import set_value
-from web.service import ParamSetInfo
+from omniball.planner.params import MotionParams
+from omniball.web.editing import EditRefused
+from omniball.web.formatting import param_history_md, params_diff_md
+from omniball.web.gui_util import set_value
+from omniball.web.service import ParamSetInfo
 
 if TYPE_CHECKING:
-    from web.session import ClientSession
+    from omniball.web.session import ClientSession
 
 NONE = "–"
 #: (label, edge field) of the six number inputs.

@@ -9,14 +9,13 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import viser
-
-from web.editing import PRESETS, EditRefused, WaypointList, parse_number
-from web.formatting import waypoint_table_md
-from web.gui_util import set_value
+from omniball.web.editing import PRESETS, EditRefused, WaypointList, parse_number
+from omniball.web.formatting import waypoint_table_md
+from omniball.web.gui_util import set_value
 
 if TYPE_CHECKING:
-    from web.session import ClientSession
-    from web.shared_path import PathSnapshot
+    from omniball.web.session import ClientSession
+    from omniball.web.shared_path import PathSnapshot
 
 NONE_SELECTED = "–"
 #: Number-input changes to the same waypoint within this time share one undo step (s).

@@ -7,16 +7,15 @@ from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any
 
 import viser
-
-from planner.plan import WaypointMode
-from web.charts import PreviewCharts, empty_preview, preview_data
-from web.formatting import metrics_summary_md, segment_table_md
-from web.gui_util import set_value
-from web.service import RunSummary
+from omniball.planner.plan import WaypointMode
+from omniball.web.charts import PreviewCharts, empty_preview, preview_data
+from omniball.web.formatting import metrics_summary_md, segment_table_md
+from omniball.web.gui_util import set_value
+from omniball.web.service import RunSummary
 
 if TYPE_CHECKING:
-    from web.session import ClientSession
-    from web.shared_path import PathSnapshot, PlanResult
+    from omniball.web.session import ClientSession
+    from omniball.web.shared_path import PathSnapshot, PlanResult
 
 MODE_LABELS = {WaypointMode.STOP: "stop at waypoints", WaypointMode.BLEND: "blend (waypoint radius)"}
 MODE_BY_LABEL = {v: k for k, v in MODE_LABELS.items()}

@@ -8,12 +8,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
-
-from web.editing import EditRefused
-from web.formatting import export_links_md, metrics_compare_md, metrics_md, run_option, runs_table_md
-from web.gui_util import set_value
-from web.replay import FloatArray, frame_at, measured_xy, planned_xy, trace_duration_s
-from web.scene import (
+from omniball.web.editing import EditRefused
+from omniball.web.formatting import export_links_md, metrics_compare_md, metrics_md, run_option, runs_table_md
+from omniball.web.gui_util import set_value
+from omniball.web.replay import FloatArray, frame_at, measured_xy, planned_xy, trace_duration_s
+from omniball.web.scene import (
     GHOST_COLOUR,
     MEASURED_COLOUR,
     OVERLAY_COLOUR,
@@ -24,10 +23,10 @@ from web.scene import (
     set_pose,
     thin,
 )
-from web.service import RunSummary, RunTrace
+from omniball.web.service import RunSummary, RunTrace
 
 if TYPE_CHECKING:
-    from web.session import ClientSession
+    from omniball.web.session import ClientSession
 
 NONE = "–"
 EXPORT_FORMATS = ("csv", "mcap")

@@ -6,9 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.state import Pose2D
-from web.service import RunTrace
+from omniball.planner.state import Pose2D
+from omniball.web.service import RunTrace
 
 FloatArray = npt.NDArray[np.float64]
 

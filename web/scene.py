@@ -16,12 +16,11 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import numpy.typing as npt
 import viser
-
-from planner.arena import robot_radius_m
-from planner.geometry import DriveGeometry
-from planner.state import Pose2D
-from planner.waypoints import Waypoint
-from web.editing import wxyz_from_yaw
+from omniball.planner.arena import robot_radius_m
+from omniball.planner.geometry import DriveGeometry
+from omniball.planner.state import Pose2D
+from omniball.planner.waypoints import Waypoint
+from omniball.web.editing import wxyz_from_yaw
 
 FloatArray = npt.NDArray[np.float64]
 Rgb = tuple[int, int, int]

@@ -17,12 +17,11 @@ from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
-
-from planner.geometry import DriveGeometry
-from planner.params import MotionParams
-from planner.plan import Plan, WaypointMode
-from planner.state import Pose2D
-from planner.waypoints import Waypoint
+from omniball.planner.geometry import DriveGeometry
+from omniball.planner.params import MotionParams
+from omniball.planner.plan import Plan, WaypointMode
+from omniball.planner.state import Pose2D
+from omniball.planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -169,7 +168,10 @@ class PathInfo:
 
 
 class RobotService(Protocol):
-    """What the page needs from the console. Implemented by ``server.service.ConsoleService``."""
+    """What the page needs from the console.
+
+    Implemented by ``omniball.server.console.service.ConsoleService``.
+    """
 
     def status(self) -> ConsoleStatus: ...
     def geometry(self) -> DriveGeometry: ...
@@ -269,7 +271,7 @@ class RobotService(Protocol):
         """The newest camera frame with detections (RGB, small), or None without a camera."""
         ...
 
-    # -- faults and the event log (helper D; implemented in server/service_events.py) -------
+    # -- faults and the event log (helper D; implemented in server/console/events.py) -------
     def fault(self) -> FaultInfo | None:
         """Why the robot cannot move now (controller FAULT or ESTOP, e-stop latched, link not
         connected), or None when nothing is wrong."""

@@ -14,26 +14,25 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import viser
-
-from planner.errors import PlannerError
-from web.editing import EditRefused
-from web.formatting import holder_text, progress_text, status_md, taken_text
-from web.gui_util import set_value
-from web.service import ConsoleStatus, OwnerInfo, RunSummary, ServiceError, Takeover
-from web.teleop import estop_source, run_js
-from web.urls import as_seen_by
+from omniball.planner.errors import PlannerError
+from omniball.web.editing import EditRefused
+from omniball.web.formatting import holder_text, progress_text, status_md, taken_text
+from omniball.web.gui_util import set_value
+from omniball.web.service import ConsoleStatus, OwnerInfo, RunSummary, ServiceError, Takeover
+from omniball.web.teleop import estop_source, run_js
+from omniball.web.urls import as_seen_by
 
 if TYPE_CHECKING:
-    from web.page import ConsolePage
-    from web.panels_calibrate import CalibratePanel
-    from web.panels_events import EventsPanel, FaultPanel
-    from web.panels_jog import JogPanel
-    from web.panels_params import ParamsPanel
-    from web.panels_path import PathPanel
-    from web.panels_run import PreviewPanel, RunPanel
-    from web.panels_runs import RunsPanel
-    from web.service import EventInfo, FaultInfo
-    from web.shared_path import PathSnapshot, PlanResult
+    from omniball.web.page import ConsolePage
+    from omniball.web.panels_calibrate import CalibratePanel
+    from omniball.web.panels_events import EventsPanel, FaultPanel
+    from omniball.web.panels_jog import JogPanel
+    from omniball.web.panels_params import ParamsPanel
+    from omniball.web.panels_path import PathPanel
+    from omniball.web.panels_run import PreviewPanel, RunPanel
+    from omniball.web.panels_runs import RunsPanel
+    from omniball.web.service import EventInfo, FaultInfo
+    from omniball.web.shared_path import PathSnapshot, PlanResult
 
 
 class _Disableable(Protocol):
@@ -108,13 +107,13 @@ class ClientSession:
 
     # ----- build
     def build(self, snap: PathSnapshot, plan: PlanResult) -> None:
-        from web.panels_calibrate import CalibratePanel
-        from web.panels_events import EventsPanel, FaultPanel
-        from web.panels_jog import JogPanel
-        from web.panels_params import ParamsPanel
-        from web.panels_path import PathPanel
-        from web.panels_run import PreviewPanel, RunPanel
-        from web.panels_runs import RunsPanel
+        from omniball.web.panels_calibrate import CalibratePanel
+        from omniball.web.panels_events import EventsPanel, FaultPanel
+        from omniball.web.panels_jog import JogPanel
+        from omniball.web.panels_params import ParamsPanel
+        from omniball.web.panels_path import PathPanel
+        from omniball.web.panels_run import PreviewPanel, RunPanel
+        from omniball.web.panels_runs import RunsPanel
 
         self.is_owner = self.service.is_owner(self.key)
         gui = self.gui

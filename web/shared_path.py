@@ -8,11 +8,11 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from planner.errors import PlannerError
-from planner.plan import Plan, WaypointMode
-from planner.waypoints import Waypoint
-from web.editing import WaypointList
-from web.service import PathInfo, ServiceError
+from omniball.planner.errors import PlannerError
+from omniball.planner.plan import Plan, WaypointMode
+from omniball.planner.waypoints import Waypoint
+from omniball.web.editing import WaypointList
+from omniball.web.service import PathInfo, ServiceError
 
 #: Minimum time between two preview replans while a waypoint is dragged (s).
 REPLAN_MIN_INTERVAL_S = 0.12

@@ -1,5 +1,5 @@
 """The threaded :class:`CameraPoseSource`: a capture thread over a frame source
-(``sources.py``) and a :class:`FrameAnalyzer`, implementing :class:`drivers.pose_source.PoseSource`.
+(``sources.py``) and a :class:`FrameAnalyzer`, implementing :class:`omniball.drivers.pose_source.PoseSource`.
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
-from drivers.camera.detector import FrameAnalyzer, FrameResult
-from drivers.camera.errors import CameraError
-from drivers.camera.layout import MarkerLayout
-from drivers.camera.sources import DeviceFrames, Frame, FrameSource, open_replay
-from drivers.pose_source import PoseSample
-from planner.errors import InvalidParameter
+from omniball.drivers.camera.detector import FrameAnalyzer, FrameResult
+from omniball.drivers.camera.errors import CameraError
+from omniball.drivers.camera.layout import MarkerLayout
+from omniball.drivers.camera.sources import DeviceFrames, Frame, FrameSource, open_replay
+from omniball.drivers.pose_source import PoseSample
+from omniball.planner.errors import InvalidParameter
 
 
 class CaptureState(Enum):

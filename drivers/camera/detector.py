@@ -25,14 +25,13 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.camera.homography import GroundHomography, correct_parallax, fit_ground
-from drivers.camera.layout import MIN_GROUND_MARKERS, MarkerLayout, RobotMarker
-from drivers.camera.opencv import cv2_module, undistort_points
-from drivers.camera.refine import refine_corners
-from drivers.pose_source import PoseSample
-from planner.errors import InvalidParameter
-from planner.state import Pose2D, wrap_angle
+from omniball.drivers.camera.homography import GroundHomography, correct_parallax, fit_ground
+from omniball.drivers.camera.layout import MIN_GROUND_MARKERS, MarkerLayout, RobotMarker
+from omniball.drivers.camera.opencv import cv2_module, undistort_points
+from omniball.drivers.camera.refine import refine_corners
+from omniball.drivers.pose_source import PoseSample
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.state import Pose2D, wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
 ImageU8 = npt.NDArray[np.uint8]

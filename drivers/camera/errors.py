@@ -1,9 +1,9 @@
 """Exceptions of the camera pose source. Input errors in a layout are
-:class:`planner.errors.InvalidParameter` (field, value, rule), like every other input file."""
+:class:`omniball.planner.errors.InvalidParameter` (field, value, rule), like every other input file."""
 
 from __future__ import annotations
 
-from drivers.errors import DriverError
+from omniball.drivers.errors import DriverError
 
 INSTALL_HINT = "pip install omniball[camera]"
 

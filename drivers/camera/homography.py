@@ -14,8 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.camera.layout import CameraPosition, MarkerLayout
+from omniball.drivers.camera.layout import CameraPosition, MarkerLayout
 
 FloatArray = npt.NDArray[np.float64]
 

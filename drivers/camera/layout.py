@@ -37,10 +37,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.json_file import load_json_file
-from planner.errors import InvalidParameter
-from planner.params import require_finite, require_positive_finite
+from omniball.drivers.json_file import load_json_file
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.params import require_finite, require_positive_finite
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.camera.layout import MarkerLayout
-from drivers.camera.opencv import cv2_module
+from omniball.drivers.camera.layout import MarkerLayout
+from omniball.drivers.camera.opencv import cv2_module
 
 QUIET_CELLS = 1  # the white margin, in cells: enough for the detector, and A4 takes a 15 cm marker
 LABEL_MM = 8.0

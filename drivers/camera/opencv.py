@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from drivers.camera.errors import OpenCVMissing
+from omniball.drivers.camera.errors import OpenCVMissing
 
 _cv2: Any = None
 

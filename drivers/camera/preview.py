@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.camera.capture import CameraPoseSource
-from drivers.camera.detector import draw_overlay
-from drivers.camera.layout import MarkerLayout
-from drivers.camera.opencv import cv2_module
+from omniball.drivers.camera.capture import CameraPoseSource
+from omniball.drivers.camera.detector import draw_overlay
+from omniball.drivers.camera.layout import MarkerLayout
+from omniball.drivers.camera.opencv import cv2_module
 
 
 def preview_rgb(

@@ -29,12 +29,12 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from drivers.camera.detector import FrameResult
-from drivers.camera.errors import CaptureError
-from drivers.camera.layout import MarkerLayout
-from drivers.camera.opencv import cv2_module
-from drivers.camera.sources import POSES_FILE, SESSION_FILE, Frame
-from planner.errors import InvalidParameter
+from omniball.drivers.camera.detector import FrameResult
+from omniball.drivers.camera.errors import CaptureError
+from omniball.drivers.camera.layout import MarkerLayout
+from omniball.drivers.camera.opencv import cv2_module
+from omniball.drivers.camera.sources import POSES_FILE, SESSION_FILE, Frame
+from omniball.planner.errors import InvalidParameter
 
 VIDEO_FILE = "video.avi"
 FRAMES_DIR = "frames"

@@ -20,10 +20,9 @@ from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.camera.errors import CaptureError
-from drivers.camera.opencv import cv2_module, open_capture
-from planner.errors import InvalidParameter
+from omniball.drivers.camera.errors import CaptureError
+from omniball.drivers.camera.opencv import cv2_module, open_capture
+from omniball.planner.errors import InvalidParameter
 
 ImageU8 = npt.NDArray[np.uint8]
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

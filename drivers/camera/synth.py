@@ -17,10 +17,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.camera.layout import Intrinsics, MarkerLayout
-from drivers.camera.opencv import cv2_module, undistort_points
-from planner.state import Pose2D
+from omniball.drivers.camera.layout import Intrinsics, MarkerLayout
+from omniball.drivers.camera.opencv import cv2_module, undistort_points
+from omniball.planner.state import Pose2D
 
 FloatArray = npt.NDArray[np.float64]
 ImageU8 = npt.NDArray[np.uint8]

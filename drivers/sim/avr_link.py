@@ -26,8 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
-from drivers.protocol import DUTY_FULL_SCALE, Fault
-from drivers.sim.firmware import Plant
+from omniball.drivers.protocol import DUTY_FULL_SCALE, Fault
+from omniball.drivers.sim.firmware import Plant
 
 ROOT = Path(__file__).resolve().parents[2]
 FIRMWARE_DIR = ROOT / "firmware"

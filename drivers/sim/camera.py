@@ -1,6 +1,6 @@
 """Simulated overhead camera (paper §VI): watches a :class:`SimulatedRobot` (or anything with
 its ``true_pose()``, such as the pose the simulator process shares) and implements
-:class:`drivers.pose_source.PoseSource`.
+:class:`omniball.drivers.pose_source.PoseSource`.
 
 Frames are captured on a fixed schedule, ``first update + k / rate_hz``, and each is delivered
 ``latency_s`` after its capture with independent Gaussian noise on x, y (``sigma_m`` per axis)
@@ -18,10 +18,10 @@ import random
 from collections import deque
 from typing import Protocol
 
-from drivers.pose_source import PoseSample
-from drivers.sim.truth import CameraSpec
-from planner.errors import InvalidParameter
-from planner.state import Pose2D, wrap_angle
+from omniball.drivers.pose_source import PoseSample
+from omniball.drivers.sim.truth import CameraSpec
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.state import Pose2D, wrap_angle
 
 _SLOT_EPS_S = 1e-9  # a call within 1 ns of a slot is at that slot (float time bases)
 

@@ -1,9 +1,9 @@
 """Closed-loop execution on the virtual clock, and the logs the calibration estimates from.
 
 ``execute_closed_loop`` runs a plan through a :class:`LockstepLink` with
-``planner.tracking.track_step`` closing the loop on the link's camera (30 Hz, delivered after
+``omniball.planner.tracking.track_step`` closing the loop on the link's camera (30 Hz, delivered after
 its latency, as a real overhead camera would). ``stream_schedule`` streams a fixed duty
-schedule open loop (the identification probes of ``planner.calibrate_update``), and
+schedule open loop (the identification probes of ``omniball.planner.calibrate_update``), and
 ``open_loop_log`` rebuilds what ``execute_open_loop`` sent. All three give a
 :class:`StreamLog`: every setpoint and every camera pose of the run.
 """
@@ -15,17 +15,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.pose_source import PoseSample, PoseSource
-from drivers.protocol import ControllerState
-from drivers.sim.lockstep import ExecutionResult, LockstepLink, measured_result
-from planner.calibrate import RunLog
-from planner.calibrate_update import CommandSchedule
-from planner.errors import InvalidParameter
-from planner.params import MotionParams
-from planner.plan import Plan
-from planner.state import Pose2D
-from planner.tracking import TrackerState, TrackingGains, reference_at, track_step
+from omniball.drivers.pose_source import PoseSample, PoseSource
+from omniball.drivers.protocol import ControllerState
+from omniball.drivers.sim.lockstep import ExecutionResult, LockstepLink, measured_result
+from omniball.planner.calibrate import RunLog
+from omniball.planner.calibrate_update import CommandSchedule
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.params import MotionParams
+from omniball.planner.plan import Plan
+from omniball.planner.state import Pose2D
+from omniball.planner.tracking import TrackerState, TrackingGains, reference_at, track_step
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -49,7 +48,7 @@ class StreamLog:
     meas_heading_rad: FloatArray
 
     def run_log(self) -> RunLog:
-        """The log in the estimator's form (``planner.calibrate.RunLog``)."""
+        """The log in the estimator's form (``omniball.planner.calibrate.RunLog``)."""
         return RunLog(
             self.t_cmd_s, self.duty, self.t_meas_s, self.meas_x_m, self.meas_y_m, self.meas_heading_rad
         )

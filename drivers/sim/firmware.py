@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Protocol
 
-from drivers.protocol import (
+from omniball.drivers.protocol import (
     MAX_MOTORS,
     PROTOCOL_VERSION,
     SCHEMA_HASH,
@@ -47,7 +47,7 @@ from drivers.protocol import (
     encode_telemetry,
     seq_newer,
 )
-from drivers.sim.faults import FaultCommands, FaultConfig, FaultCounters, FaultInjector, TxQueue
+from omniball.drivers.sim.faults import FaultCommands, FaultConfig, FaultCounters, FaultInjector, TxQueue
 
 WATCHDOG_MIN_MS = 20
 WATCHDOG_MAX_MS = 5000

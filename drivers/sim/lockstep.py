@@ -18,9 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-
-from drivers.errors import CommandRejected, HandshakeError, LinkError
-from drivers.protocol import (
+from omniball.drivers.errors import CommandRejected, HandshakeError, LinkError
+from omniball.drivers.protocol import (
     DUTY_FULL_SCALE,
     PROTOCOL_VERSION,
     SCHEMA_HASH,
@@ -35,14 +34,14 @@ from drivers.protocol import (
     encode,
     encode_setpoint,
 )
-from drivers.sim.camera import SimulatedCamera
-from drivers.sim.faults import FaultConfig
-from drivers.sim.firmware import FirmwareEmulator
-from drivers.sim.plant import SimulatedRobot
-from drivers.sim.truth import TruthParams
-from planner.errors import InvalidParameter
-from planner.plan import Plan
-from planner.state import Pose2D, tracking_error
+from omniball.drivers.sim.camera import SimulatedCamera
+from omniball.drivers.sim.faults import FaultConfig
+from omniball.drivers.sim.firmware import FirmwareEmulator
+from omniball.drivers.sim.plant import SimulatedRobot
+from omniball.drivers.sim.truth import TruthParams
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.plan import Plan
+from omniball.planner.state import Pose2D, tracking_error
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -55,7 +54,7 @@ _POLL_S = 0.001
 class LockstepLink:
     """A simulated robot behind a firmware emulator, driven byte for byte on a virtual clock.
 
-    The host side speaks ``drivers.protocol``: commands and setpoints are encoded to wire
+    The host side speaks ``omniball.drivers.protocol``: commands and setpoints are encoded to wire
     frames and fed to the emulator; its output is parsed with a ``FrameReader``. ``seed``
     (default ``truth.seed``) seeds the slip noise, the camera noise and the fault injection.
     Time starts at 0 s and is in seconds.

@@ -4,7 +4,7 @@ Model (the paper's, §V, with the truth's values instead of the planner's):
 
 1. Duty → surface speed per ball: ``|duty|`` clipped at ``duty_saturation``; nothing moves
    below the ball's deadband, above it ``s = sign · sgn(duty) · (|duty| − deadband) / gain``
-   (the exact inverse of ``planner.geometry.mix`` with the true gain, sign and deadband).
+   (the exact inverse of ``omniball.planner.geometry.mix`` with the true gain, sign and deadband).
 2. Commanded body twist = least-squares twist of those speeds (pseudo-inverse of the true
    kinematic matrix), capped at the true max speeds (|v| and |ω|).
 3. The velocity follows the command at the true rate limits of the planner's two DOFs, per
@@ -16,7 +16,7 @@ Model (the paper's, §V, with the truth's values instead of the planner's):
 4. Ground slip (``slip_sigma``): Gauss-Markov noise, updated every 10 ms, scales the speed,
    turns the direction of travel and scales the yaw rate of the body's motion.
 5. Position integrates the world velocity, heading the yaw rate (without turning this is
-   ``planner.state.propagate``). Encoders count ball surface travel of the pre-slip twist.
+   ``omniball.planner.state.propagate``). Encoders count ball surface travel of the pre-slip twist.
 
 Integration is event-driven, so that pure Python runs many hundred times faster than real
 time: ``step`` only adds up time; the work is done when the duty changes or something is
@@ -38,10 +38,9 @@ import random
 from collections.abc import Sequence
 
 import numpy as np
-
-from drivers.sim.truth import TruthParams
-from planner.errors import InvalidParameter
-from planner.state import Pose2D, Twist2D
+from omniball.drivers.sim.truth import TruthParams
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.state import Pose2D, Twist2D
 
 LOCAL_ERROR_TOL_M = 1e-10
 """Target position error per turning-and-translating piece (m); sets their length."""

@@ -1,12 +1,12 @@
 """Runs a `FirmwareEmulator` in real time behind a real pseudo-terminal.
 
 The host opens `device_path` with pyserial like a USB-serial adapter. The paced I/O thread
-is :class:`drivers.sim.wire_link.WireFirmware`; this module supplies the pty as its host end.
+is :class:`omniball.drivers.sim.wire_link.WireFirmware`; this module supplies the pty as its host end.
 
 Linux moves pty bytes (as it moves a USB-serial adapter's) through a kernel worker at normal
 priority, so on a CPU-saturated host a pty read can wait 100 ms or more whatever the
 reader's own priority. The console's simulated robot therefore talks to its emulator over a
-Unix socket (:mod:`drivers.sim.socket_link`); the pty serves `omniball sim-firmware` and the
+Unix socket (:mod:`omniball.drivers.sim.socket_link`); the pty serves `omniball sim-firmware` and the
 tests that exercise the tty path.
 
 `unplug()` closes the master (the host's fd then fails with EIO, like a USB unplug) and
@@ -25,9 +25,9 @@ import time
 import tty
 from collections.abc import Callable, Sequence
 
-from drivers.sim.faults import FaultConfig, InvalidFaultConfig
-from drivers.sim.firmware import FirmwareEmulator, NullPlant, Plant
-from drivers.sim.wire_link import BITS_PER_BYTE, LinkCounters, WireEmulator, WireFirmware
+from omniball.drivers.sim.faults import FaultConfig, InvalidFaultConfig
+from omniball.drivers.sim.firmware import FirmwareEmulator, NullPlant, Plant
+from omniball.drivers.sim.wire_link import BITS_PER_BYTE, LinkCounters, WireEmulator, WireFirmware
 
 __all__ = ["BITS_PER_BYTE", "LinkCounters", "PtyFirmware", "main"]
 

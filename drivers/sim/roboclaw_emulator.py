@@ -15,10 +15,10 @@ for it has arrived for that long. The emulator has no PID: a speed command (cmd 
 signed encoder counts/s) becomes duty = speed / ``qpps`` (the QPPS of Motion Studio's
 velocity settings). Error bits (:meth:`inject_error`) other than the warnings stop the motors
 while they are set, as the controller does. Faults on the byte streams come from
-:mod:`drivers.sim.faults` (garble, drop, delay, silence); unplug is the link's.
+:mod:`omniball.drivers.sim.faults` (garble, drop, delay, silence); unplug is the link's.
 
-Like :class:`drivers.sim.firmware.FirmwareEmulator` it never reads a clock (``now_s`` is
-passed in) and it is served in real time by :class:`drivers.sim.wire_link.WireFirmware`.
+Like :class:`omniball.drivers.sim.firmware.FirmwareEmulator` it never reads a clock (``now_s`` is
+passed in) and it is served in real time by :class:`omniball.drivers.sim.wire_link.WireFirmware`.
 """
 
 from __future__ import annotations
@@ -29,10 +29,10 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from drivers.cobs import crc16_xmodem
-from drivers.sim.faults import FaultCommands, FaultConfig, FaultInjector, TxQueue
-from drivers.sim.firmware import Plant, step_plant
-from drivers.sim.truth import TruthParams
+from omniball.drivers.cobs import crc16_xmodem
+from omniball.drivers.sim.faults import FaultCommands, FaultConfig, FaultInjector, TxQueue
+from omniball.drivers.sim.firmware import Plant, step_plant
+from omniball.drivers.sim.truth import TruthParams
 
 BUS_ADDRESSES = range(0x80, 0x88)
 INTER_BYTE_GAP_S = 0.010

@@ -7,7 +7,7 @@ drivers.sim.sim_process`` with the truth parameters on stdin, waits for the one 
 on its stdout (the port's URL and the child's pid), and then talks to it only through that
 port, like a host with a USB-serial adapter. The port is a Unix socket in a directory only
 this user can enter, opened as the pyserial URL ``unix://<path>``
-(:class:`drivers.sim.socket_link.SocketFirmware`): not a pty, whose bytes wait for a
+(:class:`omniball.drivers.sim.socket_link.SocketFirmware`): not a pty, whose bytes wait for a
 normal-priority kernel worker on a loaded host (see that module). The child serves it until
 its stdin closes, which also happens when the host dies, so it never outlives the host.
 
@@ -37,15 +37,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivers.realtime import raise_priority
-from drivers.sim.avr_link import AvrFirmware, AvrFirmwareError
-from drivers.sim.firmware import FirmwareEmulator
-from drivers.sim.plant import SimulatedRobot
-from drivers.sim.roboclaw_emulator import roboclaw_bus
-from drivers.sim.socket_link import SocketFirmware
-from drivers.sim.truth import TruthParams
-from drivers.sim.wire_link import WireEmulator
-from planner.state import Pose2D
+from omniball.drivers.realtime import raise_priority
+from omniball.drivers.sim.avr_link import AvrFirmware, AvrFirmwareError
+from omniball.drivers.sim.firmware import FirmwareEmulator
+from omniball.drivers.sim.plant import SimulatedRobot
+from omniball.drivers.sim.roboclaw_emulator import roboclaw_bus
+from omniball.drivers.sim.socket_link import SocketFirmware
+from omniball.drivers.sim.truth import TruthParams
+from omniball.drivers.sim.wire_link import WireEmulator
+from omniball.planner.state import Pose2D
 
 _LAYOUT = struct.Struct("<Qdddd")  # sequence, t_s, x_m, y_m, heading_rad
 _READ_TRIES = 1000
@@ -58,7 +58,7 @@ _BOOT = (
     "import os, runpy\n"
     "if hasattr(os, 'sched_setscheduler') and os.sched_getscheduler(0) in (os.SCHED_RR, os.SCHED_FIFO):\n"
     "    os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(1))\n"
-    "runpy.run_module('drivers.sim.sim_process', run_name='__main__', alter_sys=True)\n"
+    "runpy.run_module('omniball.drivers.sim.sim_process', run_name='__main__', alter_sys=True)\n"
 )
 
 
@@ -167,7 +167,7 @@ class SimProcess:
         self.config = config
         self._own_dir = own_dir  # removed by stop() (see start_in_private_dir)
         self.pose = SharedPose(config.pose_path, create=True)
-        root = Path(__file__).resolve().parents[2]  # run from here it imports this tree's drivers
+        root = Path(__file__).resolve().parents[2]  # the tree's root, as before the omniball.* names
         self._proc = subprocess.Popen(
             [sys.executable, "-c", _BOOT],
             stdin=subprocess.PIPE,

@@ -1,7 +1,7 @@
 """Runs a `FirmwareEmulator` in real time behind a Unix stream socket.
 
-The host opens ``unix://<path>`` with pyserial (:mod:`drivers.urlhandler.protocol_unix`),
-through the same :class:`drivers.serial_link.SerialLink` as a USB-serial device, and the
+The host opens ``unix://<path>`` with pyserial (:mod:`omniball.drivers.urlhandler.protocol_unix`),
+through the same :class:`omniball.drivers.serial_link.SerialLink` as a USB-serial device, and the
 bytes are the same frames, paced at the same baud rate (:class:`WireFirmware`).
 
 Why a socket and not a pty for the console's simulated robot: Linux hands pty bytes (like a
@@ -25,7 +25,7 @@ import socket
 from collections.abc import Callable
 from pathlib import Path
 
-from drivers.sim.wire_link import WireEmulator, WireFirmware
+from omniball.drivers.sim.wire_link import WireEmulator, WireFirmware
 
 _BACKLOG = 2
 

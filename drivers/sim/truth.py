@@ -1,7 +1,7 @@
 """Parameters of the simulated "true robot" (and its overhead camera) and their JSON form.
 
-The planner plans with *assumed* limits and drive geometry (``planner.params.ATOM_GEN2`` and
-``planner.geometry.preset("diamond-4")``); the simulator drives a robot whose *true* values
+The planner plans with *assumed* limits and drive geometry (``omniball.planner.params.ATOM_GEN2`` and
+``omniball.planner.geometry.preset("diamond-4")``); the simulator drives a robot whose *true* values
 differ. Two presets:
 
 * ``ideal``: the true robot equals the planner's defaults, no slip, a perfect camera. An
@@ -33,9 +33,15 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from planner.errors import InvalidParameter
-from planner.geometry import Ball, DriveGeometry, preset
-from planner.params import ATOM_GEN2, DofLimits, MotionParams, require_finite, require_positive_finite
+from omniball.planner.errors import InvalidParameter
+from omniball.planner.geometry import Ball, DriveGeometry, preset
+from omniball.planner.params import (
+    ATOM_GEN2,
+    DofLimits,
+    MotionParams,
+    require_finite,
+    require_positive_finite,
+)
 
 TRUTH_PRESETS = ("atom", "ideal")
 DEFAULT_TRUTH_PRESET = "atom"

@@ -8,8 +8,8 @@ One thread owns the host end: it reads host bytes, feeds them to the emulator wi
 released when its last bit would have arrived.
 
 :class:`WireFirmware` is the transport-neutral loop; a subclass says how the host end is made
-and what to select on: :class:`drivers.sim.pty_link.PtyFirmware` (a pseudo-terminal, opened
-by the host as a device path) and :class:`drivers.sim.socket_link.SocketFirmware` (a Unix
+and what to select on: :class:`omniball.drivers.sim.pty_link.PtyFirmware` (a pseudo-terminal, opened
+by the host as a device path) and :class:`omniball.drivers.sim.socket_link.SocketFirmware` (a Unix
 socket, opened by the host as a pyserial ``unix://`` URL).
 """
 
@@ -63,8 +63,8 @@ class _WirePacer:
 
 class WireEmulator(Protocol):
     """A clock-free controller emulator the loop can serve: the omniball
-    :class:`drivers.sim.firmware.FirmwareEmulator` or the RoboClaw
-    :class:`drivers.sim.roboclaw_emulator.RoboClawEmulator`. Times are seconds on the caller's
+    :class:`omniball.drivers.sim.firmware.FirmwareEmulator` or the RoboClaw
+    :class:`omniball.drivers.sim.roboclaw_emulator.RoboClawEmulator`. Times are seconds on the caller's
     monotonic clock."""
 
     def receive(self, data: bytes, now_s: float) -> None: ...

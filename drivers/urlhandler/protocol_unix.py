@@ -1,7 +1,7 @@
 """``unix:///path/to/socket``: a serial port carried by a Unix stream socket.
 
 pyserial's own ``socket://`` handler speaks TCP; this one reuses it for ``AF_UNIX``, so a
-process on the same host (the simulated controller, :mod:`drivers.sim.socket_link`) serves
+process on the same host (the simulated controller, :mod:`omniball.drivers.sim.socket_link`) serves
 the same byte stream a USB-serial device would, reachable only through the file system's
 permissions and without the tty layer's kernel worker in the path. Baud rate and the other
 line settings are accepted and ignored, as by ``socket://``; the far end paces the bytes.

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from server.errors import UsageError, setting_error
-from server.storage import Database, StorageError, open_database
+from omniball.server.errors import UsageError, setting_error
+from omniball.server.storage import Database, StorageError, open_database
 
 #: Record ids are SQLite INTEGER PRIMARY KEYs: positive and below 2**63.
 MAX_RECORD_ID = 2**63 - 1

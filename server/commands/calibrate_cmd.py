@@ -11,18 +11,18 @@ import json
 import sys
 from typing import Any
 
-from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
-from planner.geometry import PRESETS
-from server.calibration import accept_calibration, reject_calibration, run_calibration
-from server.calibration_config import CalibrationConfig, CalibrationProgress, CalibrationResult
-from server.commands.args import open_db
-from server.commands.experiment_cmd import executor_for
-from server.commands.live import add_live_flags, check_live_flags
-from server.commands.simulate_cmd import load_truth
-from server.errors import UsageError
-from server.executors import Cancelled, ExecutorError
-from server.experiments import EXPERIMENTS
-from server.storage import StorageError
+from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
+from omniball.planner.geometry import PRESETS
+from omniball.server.calibration.config import CalibrationConfig, CalibrationProgress, CalibrationResult
+from omniball.server.calibration.procedure import accept_calibration, reject_calibration, run_calibration
+from omniball.server.commands.args import open_db
+from omniball.server.commands.experiment_cmd import executor_for
+from omniball.server.commands.live import add_live_flags, check_live_flags
+from omniball.server.commands.simulate_cmd import load_truth
+from omniball.server.errors import UsageError
+from omniball.server.lab.executors import Cancelled, ExecutorError
+from omniball.server.lab.experiments import EXPERIMENTS
+from omniball.server.storage import StorageError
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:

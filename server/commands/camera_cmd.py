@@ -21,12 +21,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.camera.detector import FrameAnalyzer, FrameResult, PoseStatus
-from drivers.camera.errors import CameraError
-from drivers.camera.layout import MarkerLayout, load_layout
-from drivers.camera.opencv import cv2_module
-from drivers.camera.sources import DeviceFrames, Frame, FrameSource, open_replay
-from server.errors import UsageError
+from omniball.drivers.camera.detector import FrameAnalyzer, FrameResult, PoseStatus
+from omniball.drivers.camera.errors import CameraError
+from omniball.drivers.camera.layout import MarkerLayout, load_layout
+from omniball.drivers.camera.opencv import cv2_module
+from omniball.drivers.camera.sources import DeviceFrames, Frame, FrameSource, open_replay
+from omniball.server.errors import UsageError
 
 MAX_SECONDS = 24 * 3600.0
 
@@ -248,7 +248,7 @@ def _check(
 def _record(
     args: argparse.Namespace, layout: MarkerLayout, source: FrameSource, analyzer: FrameAnalyzer
 ) -> int:
-    from drivers.camera.record import RecordFormat, SessionRecorder
+    from omniball.drivers.camera.record import RecordFormat, SessionRecorder
 
     recorder = SessionRecorder(
         args.out, layout, source=source.name, fmt=RecordFormat(args.format), fps=args.fps or 30.0
@@ -277,7 +277,7 @@ def _record(
 
 
 def _markers(args: argparse.Namespace) -> int:
-    from drivers.camera.markers import write_marker_sheets
+    from omniball.drivers.camera.markers import write_marker_sheets
 
     layout = load_layout(args.layout)
     try:

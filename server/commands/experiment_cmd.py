@@ -14,18 +14,24 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
-from planner.geometry import PRESETS, preset
-from planner.waypoints import Waypoint, waypoints_from_json
-from server.commands.args import open_db, record_id
-from server.commands.live import add_live_flags, check_live_flags, live_session, settings_arena
-from server.commands.simulate_cmd import geometry_for, load_truth
-from server.errors import UsageError
-from server.executors import Cancelled, Executor, ExecutorError, LockstepExecutor
-from server.experiments import EXPERIMENTS, ExperimentRun, ensure_param_set, format_table, run_experiment
-from server.inputs import load_json_file
-from server.robot_model import model_from_json
-from server.storage import Database, NotFound, StorageError
+from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
+from omniball.planner.geometry import PRESETS, preset
+from omniball.planner.waypoints import Waypoint, waypoints_from_json
+from omniball.server.commands.args import open_db, record_id
+from omniball.server.commands.live import add_live_flags, check_live_flags, live_session, settings_arena
+from omniball.server.commands.simulate_cmd import geometry_for, load_truth
+from omniball.server.errors import UsageError
+from omniball.server.inputs import load_json_file
+from omniball.server.lab.executors import Cancelled, Executor, ExecutorError, LockstepExecutor
+from omniball.server.lab.experiments import (
+    EXPERIMENTS,
+    ExperimentRun,
+    ensure_param_set,
+    format_table,
+    run_experiment,
+)
+from omniball.server.lab.robot_model import model_from_json
+from omniball.server.storage import Database, NotFound, StorageError
 
 MAX_REPEAT = 1000
 

@@ -13,15 +13,15 @@ import contextlib
 from collections.abc import Iterator
 from typing import Any
 
-from planner.arena import Arena
-from server.errors import UsageError
-from server.executors import ExecutorError
-from server.live_executor import LiveExecutor
-from server.service import ConsoleService
-from server.settings import load_settings
-from server.startup_errors import startup_error
-from server.storage import Database
-from web.service import ClientInfo, ClientKind
+from omniball.planner.arena import Arena
+from omniball.server.console.service import ConsoleService
+from omniball.server.errors import UsageError
+from omniball.server.lab.executors import ExecutorError
+from omniball.server.lab.live_executor import LiveExecutor
+from omniball.server.settings import load_settings
+from omniball.server.startup_errors import startup_error
+from omniball.server.storage import Database
+from omniball.web.service import ClientInfo, ClientKind
 
 #: How the event log and run records name the command line as control client.
 CLI_CLIENT = ClientInfo("omniball CLI", ClientKind.CLI, "local")

@@ -8,13 +8,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from planner.geometry import PRESETS, preset
-from planner.params import ATOM_GEN2, MotionParams
-from planner.plan import WaypointMode, plan_path
-from planner.waypoints import waypoints_from_json
-from server.errors import UsageError
-from server.inputs import load_json_file
-from server.plan_json import format_table, plan_csv, plan_summary
+from omniball.planner.geometry import PRESETS, preset
+from omniball.planner.params import ATOM_GEN2, MotionParams
+from omniball.planner.plan import WaypointMode, plan_path
+from omniball.planner.waypoints import waypoints_from_json
+from omniball.server.errors import UsageError
+from omniball.server.inputs import load_json_file
+from omniball.server.plan_json import format_table, plan_csv, plan_summary
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:

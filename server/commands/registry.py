@@ -6,7 +6,7 @@ import argparse
 from collections.abc import Callable
 from typing import Any
 
-from server.commands import (
+from omniball.server.commands import (
     calibrate_cmd,
     camera_cmd,
     experiment_cmd,

@@ -9,10 +9,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.commands.args import open_db, record_id
-from server.errors import UsageError, setting_error
-from server.export import run_csv, run_mcap
-from server.storage import Database, NotFound, Run, StorageError
+from omniball.server.commands.args import open_db, record_id
+from omniball.server.errors import UsageError, setting_error
+from omniball.server.export import run_csv, run_mcap
+from omniball.server.storage import Database, NotFound, Run, StorageError
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:

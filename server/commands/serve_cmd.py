@@ -9,11 +9,11 @@ import socket
 from dataclasses import replace
 from typing import Any
 
-from server.errors import StartupError, setting_error
-from server.settings import Settings, load_settings
-from server.startup_errors import port_in_use
-from server.storage import StorageError
-from server.storage.lock import acquire
+from omniball.server.errors import StartupError, setting_error
+from omniball.server.settings import Settings, load_settings
+from omniball.server.startup_errors import port_in_use
+from omniball.server.storage import StorageError
+from omniball.server.storage.lock import acquire
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:
@@ -134,8 +134,7 @@ def _serve(settings: Settings) -> int:
     if settings.viser and settings.viser_port:
         _bind("viser_port", settings.host, settings.viser_port).close()
     import uvicorn
-
-    from server.app import create_app
+    from omniball.server.app import create_app
 
     with http:
         app = create_app(settings)

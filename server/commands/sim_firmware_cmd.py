@@ -9,12 +9,12 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from drivers.sim import avr_link, pty_link
-from drivers.sim.avr_link import AVR_BAUDS, AVR_MOTORS
-from drivers.sim.plant import SimulatedRobot
-from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
-from server.errors import UsageError
-from server.inputs import load_json_file
+from omniball.drivers.sim import avr_link, pty_link
+from omniball.drivers.sim.avr_link import AVR_BAUDS, AVR_MOTORS
+from omniball.drivers.sim.plant import SimulatedRobot
+from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
+from omniball.server.errors import UsageError
+from omniball.server.inputs import load_json_file
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:

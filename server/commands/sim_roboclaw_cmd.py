@@ -10,14 +10,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from drivers.sim.faults import FaultConfig, InvalidFaultConfig
-from drivers.sim.plant import SimulatedRobot
-from drivers.sim.pty_link import PtyFirmware
-from drivers.sim.roboclaw_emulator import roboclaw_bus
-from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
-from server.errors import UsageError
-from server.inputs import load_json_file
-from server.settings import ROBOCLAW_BAUDS
+from omniball.drivers.sim.faults import FaultConfig, InvalidFaultConfig
+from omniball.drivers.sim.plant import SimulatedRobot
+from omniball.drivers.sim.pty_link import PtyFirmware
+from omniball.drivers.sim.roboclaw_emulator import roboclaw_bus
+from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
+from omniball.server.errors import UsageError
+from omniball.server.inputs import load_json_file
+from omniball.server.settings import ROBOCLAW_BAUDS
 
 
 def register(sub: argparse._SubParsersAction[Any]) -> None:

@@ -8,16 +8,16 @@ import json
 import sys
 from typing import Any
 
-from drivers.sim.lockstep import LockstepLink, execute_open_loop
-from drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
-from planner.arena import robot_radius_m
-from planner.geometry import PRESETS, DriveGeometry, preset
-from planner.plan import WaypointMode, plan_path
-from planner.waypoints import waypoints_from_json
-from server.commands.live import settings_arena
-from server.commands.plan_cmd import load_params
-from server.errors import UsageError
-from server.inputs import load_json_file
+from omniball.drivers.sim.lockstep import LockstepLink, execute_open_loop
+from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
+from omniball.planner.arena import robot_radius_m
+from omniball.planner.geometry import PRESETS, DriveGeometry, preset
+from omniball.planner.plan import WaypointMode, plan_path
+from omniball.planner.waypoints import waypoints_from_json
+from omniball.server.commands.live import settings_arena
+from omniball.server.commands.plan_cmd import load_params
+from omniball.server.errors import UsageError
+from omniball.server.inputs import load_json_file
 
 MAX_SEED = 2**31 - 1
 

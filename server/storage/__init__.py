@@ -6,9 +6,9 @@ dicts. Entry point: ``open_database(path)``; call ``mark_interrupted_runs()`` at
 
 from __future__ import annotations
 
-from server.storage.database import Database, open_database
-from server.storage.errors import Conflict, InvalidRecord, NotFound, StorageError
-from server.storage.records import (
+from omniball.server.storage.database import Database, open_database
+from omniball.server.storage.errors import Conflict, InvalidRecord, NotFound, StorageError
+from omniball.server.storage.records import (
     CalibrationSession,
     CalibrationStatus,
     Event,
@@ -24,8 +24,8 @@ from server.storage.records import (
     SampleGap,
     SampleTable,
 )
-from server.storage.schema import LATEST_VERSION, MIGRATIONS, Migration, migrate
-from server.storage.writer import SampleWriter, is_busy
+from omniball.server.storage.schema import LATEST_VERSION, MIGRATIONS, Migration, migrate
+from omniball.server.storage.writer import SampleWriter, is_busy
 
 __all__ = [
     "LATEST_VERSION",

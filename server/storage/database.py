@@ -9,12 +9,12 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING
 
-from server.storage.errors import Conflict
-from server.storage.repo_misc import MiscRepo
-from server.storage.repo_params import ParamSetRepo
-from server.storage.repo_paths import PathRepo
-from server.storage.repo_runs import RunRepo
-from server.storage.writer import SampleWriter
+from omniball.server.storage.errors import Conflict
+from omniball.server.storage.repo_misc import MiscRepo
+from omniball.server.storage.repo_params import ParamSetRepo
+from omniball.server.storage.repo_paths import PathRepo
+from omniball.server.storage.repo_runs import RunRepo
+from omniball.server.storage.writer import SampleWriter
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 class Database(ParamSetRepo, PathRepo, RunRepo, MiscRepo):
     """One SQLite file (WAL, synchronous=NORMAL, foreign keys, busy timeout) at the latest schema.
 
-    Safe to share between threads (see ``server.storage.db`` for the connection model).
+    Safe to share between threads (see ``omniball.server.storage.db`` for the connection model).
     Sample writes go through the single SampleWriter attached to this object.
     """
 

@@ -21,9 +21,9 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from server.storage import fileformat
-from server.storage.errors import Conflict, InvalidRecord, NotFound, StorageError
-from server.storage.schema import migrate
+from omniball.server.storage import fileformat
+from omniball.server.storage.errors import Conflict, InvalidRecord, NotFound, StorageError
+from omniball.server.storage.schema import migrate
 
 BUSY_TIMEOUT_MS = 5000
 # Read connections map the file: a 360k x 20 run loads in ~17 ms instead of ~28 ms (no pread

@@ -20,8 +20,8 @@ import sqlite3
 import stat
 from pathlib import Path
 
-from server.storage.errors import StorageError
-from server.storage.schema import LATEST_VERSION, migrate, user_version
+from omniball.server.storage.errors import StorageError
+from omniball.server.storage.schema import LATEST_VERSION, migrate, user_version
 
 _MAGIC = b"SQLite format 3\x00"
 _HEADER_BYTES = 100

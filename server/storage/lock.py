@@ -1,7 +1,7 @@
 """One console per database: an OS file lock (``flock``) on ``<db>.lock`` next to the SQLite file.
 
-``omniball serve`` (and every :class:`server.service.ConsoleService`) takes it before anything
-else touches the database, the robot or a port; a second process on the same file is refused
+``omniball serve`` (and every :class:`omniball.server.console.service.ConsoleService`) takes it
+before anything else touches the database, the robot or a port; a second process on the same file is refused
 with :class:`DatabaseInUse` and changes nothing. The kernel drops the lock when its process
 exits, however it exits (SIGKILL included), so a crashed console never blocks the next one.
 
@@ -16,7 +16,7 @@ import os
 import threading
 from pathlib import Path
 
-from server.storage.errors import StorageError
+from omniball.server.storage.errors import StorageError
 
 
 class DatabaseInUse(StorageError):

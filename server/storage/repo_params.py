@@ -5,10 +5,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from server.storage.db import DatabaseCore
-from server.storage.errors import Conflict, InvalidRecord, NotFound
-from server.storage.records import ParamSet, Provenance
-from server.storage.validate import (
+from omniball.server.storage.db import DatabaseCore
+from omniball.server.storage.errors import Conflict, InvalidRecord, NotFound
+from omniball.server.storage.records import ParamSet, Provenance
+from omniball.server.storage.validate import (
     json_dict_text,
     load_json,
     optional_id,

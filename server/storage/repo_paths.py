@@ -6,10 +6,10 @@ import sqlite3
 from collections.abc import Sequence
 from typing import Any
 
-from server.storage.db import DatabaseCore
-from server.storage.errors import Conflict, InvalidRecord, NotFound
-from server.storage.records import PathVersion
-from server.storage.validate import json_list_text, load_json, require_id, require_name
+from omniball.server.storage.db import DatabaseCore
+from omniball.server.storage.errors import Conflict, InvalidRecord, NotFound
+from omniball.server.storage.records import PathVersion
+from omniball.server.storage.validate import json_list_text, load_json, require_id, require_name
 
 _SELECT = (
     "SELECT v.path_id, v.version, v.name, v.waypoints_json, v.created_at, p.deleted"

@@ -8,12 +8,19 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-
-from server.storage.db import DatabaseCore
-from server.storage.errors import Conflict, InvalidRecord, NotFound
-from server.storage.records import EventKind, Run, RunKind, RunStatus, SampleChunkInfo, SampleGap, SampleTable
-from server.storage.samples import SAMPLE_DTYPE, assemble_chunks, encode_chunk
-from server.storage.validate import (
+from omniball.server.storage.db import DatabaseCore
+from omniball.server.storage.errors import Conflict, InvalidRecord, NotFound
+from omniball.server.storage.records import (
+    EventKind,
+    Run,
+    RunKind,
+    RunStatus,
+    SampleChunkInfo,
+    SampleGap,
+    SampleTable,
+)
+from omniball.server.storage.samples import SAMPLE_DTYPE, assemble_chunks, encode_chunk
+from omniball.server.storage.validate import (
     column_names,
     json_dict_text,
     load_json,

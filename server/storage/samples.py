@@ -14,8 +14,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-
-from server.storage.errors import InvalidRecord, StorageError
+from omniball.server.storage.errors import InvalidRecord, StorageError
 
 SAMPLE_DTYPE = np.dtype("<f8")
 Block = npt.NDArray[np.float64]

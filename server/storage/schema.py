@@ -10,7 +10,7 @@ from __future__ import annotations
 import sqlite3
 from dataclasses import dataclass
 
-from server.storage.errors import StorageError
+from omniball.server.storage.errors import StorageError
 
 
 @dataclass(frozen=True, slots=True)

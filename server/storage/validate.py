@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 from enum import StrEnum
 from typing import Any, TypeVar
 
-from server.storage.errors import InvalidRecord
+from omniball.server.storage.errors import InvalidRecord
 
 MAX_NAME_CHARS = 200
 MAX_JSON_DEPTH = 64

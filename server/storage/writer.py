@@ -24,10 +24,10 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from server.storage.errors import InvalidRecord, StorageError
-from server.storage.records import SampleGap
-from server.storage.repo_runs import ChunkRow
-from server.storage.samples import (
+from omniball.server.storage.errors import InvalidRecord, StorageError
+from omniball.server.storage.records import SampleGap
+from omniball.server.storage.repo_runs import ChunkRow
+from omniball.server.storage.samples import (
     Block,
     Row,
     as_sample_block,
@@ -36,12 +36,11 @@ from server.storage.samples import (
     encode_chunk,
     rows_to_block,
 )
-from server.storage.validate import require_id
+from omniball.server.storage.validate import require_id
 
 if TYPE_CHECKING:
     import numpy.typing as npt
-
-    from server.storage.database import Database
+    from omniball.server.storage.database import Database
 
 _log = logging.getLogger(__name__)
 

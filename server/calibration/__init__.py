@@ -1,0 +1,1 @@
+"""Calibration: the procedure (Table I), its configuration and background jobs."""

@@ -1,0 +1,146 @@
+"""Calibration jobs: at most one Table I loop at a time, in a thread, with its progress kept
+for the API and the page (both reach it through ``ConsoleService.calibrations``).
+
+A job runs on the simulated robot's virtual clock (``executor: "virtual"``, the default with
+``--robot sim``: minutes of runs in seconds) or on the console's robot in real time
+(``"live"``, the default with ``--robot serial``; needs a measured pose)."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from collections.abc import Callable
+from dataclasses import asdict
+from typing import Any
+
+from omniball.planner.arena import Arena
+from omniball.planner.errors import InvalidParameter
+from omniball.server.calibration.config import CalibrationProgress, CalibrationResult, config_from_json
+from omniball.server.calibration.procedure import run_calibration
+from omniball.server.control.hardware import load_truth
+from omniball.server.control.hosts import ControlHost
+from omniball.server.lab.executors import Executor, LockstepExecutor
+from omniball.server.settings import RobotKind, Settings
+from omniball.server.storage import Database
+
+
+class CalibrationRefused(Exception):
+    """A job cannot start: ``status`` is the HTTP status, ``detail`` the reason."""
+
+    def __init__(self, status: int, detail: object) -> None:
+        super().__init__(str(detail))
+        self.status = status
+        self.detail = detail
+
+
+def _field(name: str, msg: str) -> list[dict[str, Any]]:
+    return [{"loc": ["body", name], "msg": msg, "type": "value_error"}]
+
+
+class CalibrationJob:
+    def __init__(self, job_id: int) -> None:
+        self.job_id = job_id
+        self.status = "running"
+        self.progress: CalibrationProgress | None = None
+        self.result: CalibrationResult | None = None
+        self.error: str | None = None
+        self.decision: str | None = None
+        self.cancel = threading.Event()
+        self.history: dict[int, dict[str, Any]] = {}
+
+    def to_json(self) -> dict[str, Any]:
+        prog = asdict(self.progress) if self.progress is not None else None
+        if prog is not None:
+            prog["stage"] = str(prog["stage"])
+        return {
+            "id": self.job_id,
+            "status": self.status,
+            "session_id": self.progress.session_id if self.progress else None,
+            "progress": prog,
+            "result": self.result.to_json() if self.result is not None else None,
+            "error": self.error,
+            "decision": self.decision,
+            "history": [v for _, v in sorted(self.history.items()) if "residual_m" in v],
+        }
+
+
+class CalibrationJobs:
+    """At most one calibration at a time, in a thread of its own."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._jobs: dict[int, CalibrationJob] = {}
+        self._ids = itertools.count(1)
+
+    def running(self) -> CalibrationJob | None:
+        with self._lock:
+            return next((j for j in self._jobs.values() if j.status == "running"), None)
+
+    def get(self, job_id: int) -> CalibrationJob | None:
+        with self._lock:
+            return self._jobs.get(job_id)
+
+    def latest(self) -> CalibrationJob | None:
+        with self._lock:
+            return self._jobs[max(self._jobs)] if self._jobs else None
+
+    def start(
+        self,
+        settings: Settings,
+        db: Database,
+        host: ControlHost,
+        body: dict[str, Any],
+        live: Callable[[Callable[[], bool]], Executor],
+    ) -> CalibrationJob:
+        """Start a job; CalibrationRefused (with an HTTP status) if it cannot start now.
+        ``live(cancelled)`` makes the executor for ``"executor": "live"``."""
+        body = dict(body)
+        sim = settings.robot is RobotKind.SIM
+        target = body.pop("executor", "virtual" if sim else "live")
+        if target not in ("virtual", "live"):
+            msg = f"executor = {target!r}: must be 'virtual' or 'live'"
+            raise CalibrationRefused(422, _field("executor", msg))
+        if target == "virtual" and not sim:
+            raise CalibrationRefused(
+                422,
+                _field("executor", "executor = 'virtual': the virtual clock needs --robot sim; use 'live'"),
+            )
+        if target == "live" and host.snapshot().measured_pose is None:
+            raise CalibrationRefused(
+                409, f"executor = 'live': no measured pose (--pose {settings.pose}); calibration needs one"
+            )
+        try:
+            config = config_from_json(body, load_truth(settings) if target == "virtual" else None)
+        except InvalidParameter as exc:
+            raise CalibrationRefused(422, _field(exc.field, str(exc))) from None
+        with self._lock:
+            if any(j.status == "running" for j in self._jobs.values()):
+                raise CalibrationRefused(409, "a calibration is already running")
+            if host.snapshot().run_id is not None:
+                raise CalibrationRefused(409, "a run is in progress; calibrate when the robot is idle")
+            job = CalibrationJob(next(self._ids))
+            self._jobs[job.job_id] = job
+
+        def progress(p: CalibrationProgress) -> None:
+            job.progress = p
+            # One point per iteration for the convergence chart: the limits the iteration
+            # ran with (its first report; its last one already carries the updated set) and
+            # its newest residual.
+            point = job.history.setdefault(p.iteration, {"iteration": p.iteration, "params": p.params})
+            if p.residual_m is not None:
+                point["residual_m"], point["residual_deg"] = p.residual_m, p.residual_deg
+
+        def work() -> None:
+            try:
+                truth = config.truth
+                arena = Arena(settings.arena_half_size_m)
+                executor = LockstepExecutor(truth, arena) if truth is not None else live(job.cancel.is_set)
+                job.result = run_calibration(
+                    db, config, progress, cancelled=job.cancel.is_set, executor=executor
+                )
+                job.status = job.result.outcome.value
+            except Exception as exc:
+                job.status, job.error = "failed", f"{type(exc).__name__}: {exc}"
+
+        threading.Thread(target=work, name=f"omniball-calibration-{job.job_id}", daemon=True).start()
+        return job

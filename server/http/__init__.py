@@ -1,0 +1,1 @@
+"""The HTTP surface: routes, request/response models, OpenAPI docs, websockets, security."""

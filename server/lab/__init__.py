@@ -1,0 +1,1 @@
+"""Experiments: executors on the virtual clock and live, the robot model, run metrics."""

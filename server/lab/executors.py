@@ -1,0 +1,286 @@
+"""Where experiments and calibration probes run.
+
+An :class:`Executor` runs one plan (open or closed loop) or one duty schedule, stores it as a
+run and returns what the analysis needs. Two exist:
+
+* :class:`LockstepExecutor`: the simulated robot on the lockstep virtual clock (fast and
+  deterministic: one seed per run; the true robot is hidden from the planner);
+* ``omniball.server.lab.live_executor.LiveExecutor``: the console's configured robot (the simulator behind
+  the pty, or hardware) in real time through the control loop, with the measured pose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+from omniball.drivers.sim.closed_loop import StreamLog, execute_closed_loop, open_loop_log, stream_schedule
+from omniball.drivers.sim.lockstep import LockstepLink, execute_open_loop
+from omniball.drivers.sim.truth import TruthParams
+from omniball.planner.arena import Arena, OutsideArena, robot_radius_m
+from omniball.planner.calibrate_update import CommandSchedule
+from omniball.planner.geometry import DriveGeometry
+from omniball.planner.plan import Plan, WaypointMode, plan_path
+from omniball.planner.state import Pose2D
+from omniball.planner.waypoints import Waypoint
+from omniball.server.lab.metrics import sample_columns
+from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
+from omniball.server.storage import Database, RunKind, RunStatus, SampleTable
+
+FloatArray = npt.NDArray[np.float64]
+SIM_TELEMETRY_PERIOD_S = 0.1
+"""Virtual runs use little telemetry: the simulated controller sends it at 10 Hz (its protocol
+work is half the cost of a simulated run at 100 Hz)."""
+
+
+class ExecutorError(Exception):
+    """A run could not be carried out (no pose, e-stop, fault, lost control)."""
+
+
+class Cancelled(Exception):
+    """The caller asked to stop (the current run, if any, was aborted)."""
+
+
+@dataclass(frozen=True, slots=True)
+class RunContext:
+    """How to store a run: its kind, parameter set, calibration session, extra metadata, and
+    the noise seed (virtual runs only)."""
+
+    kind: RunKind
+    param_set_id: int | None
+    session_id: int | None = None
+    meta: Mapping[str, object] | None = None
+    seed: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class RunOutcome:
+    """One finished plan run: its stored id and log, the final errors (eq. 5 m, eq. 6 deg,
+    signed x and y m, in the path's own frame), the RMS tracking error (m) and, on the
+    simulator's virtual clock only, the true final errors."""
+
+    run_id: int
+    log: StreamLog
+    position_error_m: float
+    heading_error_deg: float
+    x_error_m: float
+    y_error_m: float
+    rms_position_error_m: float
+    true_position_error_m: float | None = None
+    true_heading_error_deg: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ScheduleOutcome:
+    """One finished schedule run: its stored id and log."""
+
+    run_id: int
+    log: StreamLog
+
+
+class Executor(Protocol):
+    """Runs plans and schedules on some robot and stores them (see module doc)."""
+
+    label: str
+    """What runs them, for tables and session names (``virtual atom``, ``robot /dev/ttyUSB0``)."""
+
+    def run_plan(
+        self,
+        db: Database,
+        waypoints: Sequence[Waypoint],
+        model: RobotModel,
+        *,
+        closed_loop: bool,
+        relative: bool,
+        ctx: RunContext,
+    ) -> RunOutcome:
+        """Plan ``waypoints`` with ``model`` and run it. ``relative``: the waypoints are in the
+        experiment's own frame, its origin where the session started (the paper's experiments);
+        otherwise they are world coordinates (a stored path)."""
+        ...
+
+    def run_schedule(
+        self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
+    ) -> ScheduleOutcome:
+        """Stream ``schedule`` open loop from rest at the session's start pose; its log."""
+        ...
+
+
+def plan_for(
+    waypoints: Sequence[Waypoint], model: RobotModel, *, closed_loop: bool, dt_s: float = 0.01
+) -> Plan:
+    """The experiment's plan: stop mode at the model's limits (85 % of them closed loop)."""
+    limits = derated(model.limits, CLOSED_LOOP_HEADROOM) if closed_loop else model.limits
+    return plan_path(waypoints, limits, model.geometry, dt_s, WaypointMode.STOP)
+
+
+def probe_offset(schedule: CommandSchedule) -> Pose2D:
+    """Where a probe starts relative to the session's start: a straight probe is centred on it
+    (half of it behind, half ahead), so it needs half the room ahead; a turn starts there."""
+    return Pose2D(-0.5 * float(schedule.x_m[-1]), -0.5 * float(schedule.y_m[-1]), 0.0)
+
+
+def ensure_geometry(db: Database, geometry: DriveGeometry) -> int:
+    for g in db.list_geometries():
+        if g.geometry == geometry.to_json():
+            return g.id
+    return db.create_geometry(geometry.name, geometry.to_json()).id
+
+
+PoseRef = Callable[[FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
+
+
+def store_run(
+    db: Database,
+    kind: RunKind,
+    log: StreamLog,
+    pose_ref: PoseRef,
+    *,
+    meta: Mapping[str, object],
+    metrics: Mapping[str, object],
+    param_set_id: int | None,
+    geometry_id: int | None,
+    session_id: int | None = None,
+) -> int:
+    """Store one finished virtual run and its samples; ``pose_ref(t)`` gives the planned pose."""
+    n = log.duty.shape[1]
+    cols = sample_columns(n)
+    rows = np.full((log.t_cmd_s.shape[0], len(cols)), np.nan)
+    rows[:, 0] = log.t_cmd_s
+    rows[:, 1], rows[:, 2], rows[:, 3] = pose_ref(log.t_cmd_s)
+    rows[:, 4], rows[:, 5], rows[:, 6] = log.cmd_vx_m_s, log.cmd_vy_m_s, log.cmd_wz_rad_s
+    rows[:, 7 : 7 + n] = log.duty
+    slot = np.searchsorted(log.t_cmd_s, log.t_meas_s, side="right") - 1
+    ok = slot >= 0
+    # At 30 Hz against 100 Hz setpoints a slot holds at most one frame; the newest wins.
+    j = 7 + n
+    rows[slot[ok], j : j + 4] = np.column_stack(
+        [log.meas_x_m, log.meas_y_m, log.meas_heading_rad, log.t_meas_s]
+    )[ok]
+    rows[:, cols.index("link_code")] = 2.0
+    run = db.start_run(
+        kind, sample_columns=cols, param_set_id=param_set_id, geometry_id=geometry_id,
+        calibration_session_id=session_id, meta=dict(meta),
+    )  # fmt: skip
+    db.append_samples(run.id, rows)
+    db.finish_run(run.id, RunStatus.COMPLETED, dict(metrics))
+    return run.id
+
+
+class LockstepExecutor:
+    """The simulated robot ``truth`` on the virtual clock; each run starts at rest on the
+    plan's first waypoint, with noise seed ``ctx.seed``. With ``arena``, a plan that leaves it
+    is refused (ExecutorError) as on the robot, and so is a probe that would not fit centred
+    on the start (``probe_offset``), as the live executor places it."""
+
+    def __init__(self, truth: TruthParams, arena: Arena | None = None) -> None:
+        self.truth = truth
+        self.arena = arena
+        self.label = f"virtual {truth.name}"
+
+    def _link(self, seed: int) -> LockstepLink:
+        return LockstepLink(self.truth, seed=seed, telemetry_period_s=SIM_TELEMETRY_PERIOD_S)
+
+    def run_plan(
+        self,
+        db: Database,
+        waypoints: Sequence[Waypoint],
+        model: RobotModel,
+        *,
+        closed_loop: bool,
+        relative: bool,
+        ctx: RunContext,
+    ) -> RunOutcome:
+        plan = plan_for(waypoints, model, closed_loop=closed_loop)
+        name = str((ctx.meta or {}).get("experiment", ""))
+        try:
+            if self.arena is not None:
+                self.arena.check_plan(plan, what=name)
+        except OutsideArena as exc:
+            raise ExecutorError(str(exc)) from None
+        link = self._link(ctx.seed)
+        if closed_loop:
+            res = execute_closed_loop(
+                plan, link, gains=model.tracking, limits=model.limits, latency_s=model.latency_s
+            )
+            ex, log = res.execution, res.log
+        else:
+            ex = execute_open_loop(plan, link)
+            log = open_loop_log(plan, ex)
+        goal = waypoints[-1]
+        xe, ye = ex.final_pose.x_m - goal.x_m, ex.final_pose.y_m - goal.y_m
+        metrics = {**ex.summary(), "x_error_m": xe, "y_error_m": ye,
+                   "true_final_position_error_m": ex.true_final_position_error_m}  # fmt: skip
+        meta = {"seed": ctx.seed, "truth": self.truth.name, "closed_loop": closed_loop,
+                "executor": self.label, **(ctx.meta or {})}  # fmt: skip
+
+        def ref(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            return (
+                np.interp(t, plan.t, plan.x),
+                np.interp(t, plan.t, plan.y),
+                np.interp(t, plan.t, plan.theta),
+            )
+
+        run_id = store_run(
+            db, ctx.kind, log, ref, meta=meta, metrics=metrics, param_set_id=ctx.param_set_id,
+            geometry_id=ensure_geometry(db, model.geometry), session_id=ctx.session_id,
+        )  # fmt: skip
+        return RunOutcome(
+            run_id, log, ex.final_position_error_m, ex.final_heading_error_deg, xe, ye,
+            ex.rms_position_error_m, ex.true_final_position_error_m, ex.true_final_heading_error_deg,
+        )  # fmt: skip
+
+    def run_schedule(
+        self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
+    ) -> ScheduleOutcome:
+        if self.arena is not None:
+            o = probe_offset(schedule)
+            what = f"the {(ctx.meta or {}).get('dof', '')} probe"
+            try:
+                self.arena.check_samples(
+                    schedule.t_s, o.x_m + schedule.x_m, o.y_m + schedule.y_m,
+                    robot_radius_m(model.geometry), what,
+                )  # fmt: skip
+            except OutsideArena as exc:
+                raise ExecutorError(str(exc)) from None
+        log = stream_schedule(schedule, self._link(ctx.seed))
+
+        def ref(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            s = schedule
+            return (
+                np.interp(t, s.t_s, s.x_m),
+                np.interp(t, s.t_s, s.y_m),
+                np.interp(t, s.t_s, s.heading_rad),
+            )
+
+        meta = {"seed": ctx.seed, "truth": self.truth.name, "executor": self.label, **(ctx.meta or {})}
+        run_id = store_run(
+            db, ctx.kind, log, ref, meta=meta, metrics={}, param_set_id=ctx.param_set_id,
+            geometry_id=ensure_geometry(db, model.geometry), session_id=ctx.session_id,
+        )  # fmt: skip
+        return ScheduleOutcome(run_id, log)
+
+
+def log_from_samples(table: SampleTable) -> StreamLog:
+    """The run's log from its stored samples: every control tick (its duty held until the
+    next) and every camera frame once, at capture time."""
+    n = sum(1 for c in table.columns if c.startswith("duty_"))
+    duty = np.column_stack([table.column(f"duty_{i}") for i in range(n)])
+    mt = table.column("meas_t_s")
+    _, first = np.unique(np.where(np.isfinite(mt), mt, np.inf), return_index=True)
+    keep = np.sort(first[np.isfinite(mt[first])])
+    return StreamLog(
+        table.column("t_s"), duty, table.column("cmd_vx_m_s"), table.column("cmd_vy_m_s"),
+        table.column("cmd_wz_rad_s"), np.abs(duty).max(axis=1) >= 1.0 - 1e-9, mt[keep],
+        table.column("meas_x_m")[keep], table.column("meas_y_m")[keep],
+        table.column("meas_heading_rad")[keep],
+    )  # fmt: skip
+
+
+def circular_mean(angles: FloatArray) -> float:
+    """Mean direction of ``angles`` (rad), in (-π, π]."""
+    return math.atan2(float(np.sin(angles).mean()), float(np.cos(angles).mean()))

@@ -21,8 +21,9 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from omniball.server.storage.errors import InvalidRecord, StorageError
 from omniball.server.storage.records import SampleGap
@@ -40,9 +41,20 @@ from omniball.server.storage.validate import require_id
 
 if TYPE_CHECKING:
     import numpy.typing as npt
-    from omniball.server.storage.database import Database
 
 _log = logging.getLogger(__name__)
+
+
+class ChunkStore(Protocol):
+    """What a :class:`SampleWriter` needs of its database (``Database`` is one).
+
+    Named here, not imported, so the writer does not depend on the database that owns it.
+    """
+
+    def _attach_writer(self, writer: SampleWriter) -> None: ...
+    def _row_width(self, run_id: int) -> int: ...
+    def _next_chunk_index(self, run_id: int) -> int: ...
+    def _insert_sample_chunks(self, rows: Sequence[ChunkRow], gaps: Sequence[SampleGap] = ()) -> None: ...
 
 #: Rows held while the database cannot be written (s of a 100 Hz run of 23 columns: ~6 h).
 DEFAULT_BUFFER_BYTES = 64 * 1024 * 1024
@@ -119,7 +131,7 @@ class SampleWriter:
 
     def __init__(
         self,
-        db: Database,
+        db: ChunkStore,
         flush_interval_s: float = FLUSH_INTERVAL_S,
         chunk_rows: int = 1000,
         max_pending_chunks: int = 64,

@@ -66,14 +66,14 @@ class Profile:
     v_final: float
     a1: float
     a3: float
-    t1: float
-    t2: float
-    t3: float
+    t1_s: float
+    t2_s: float
+    t3_s: float
     final_speed_reached: bool
 
     @property
-    def duration(self) -> float:
-        return self.t1 + self.t2 + self.t3
+    def duration_s(self) -> float:
+        return self.t1_s + self.t2_s + self.t3_s
 
     @property
     def braked(self) -> bool:
@@ -83,14 +83,14 @@ class Profile:
     @property
     def waypoint_radius(self) -> float:
         """Eq. 7: WR = |0.5 · a⁻ · t3²|."""
-        return abs(0.5 * self.a3 * self.t3 * self.t3)
+        return abs(0.5 * self.a3 * self.t3_s * self.t3_s)
 
 
 @dataclass(frozen=True, slots=True)
 class ProfileSamples:
     """Samples of a profile: time (s), position, speed and acceleration (SI)."""
 
-    t: FloatArray
+    t_s: FloatArray
     position: FloatArray
     velocity: FloatArray
     acceleration: FloatArray
@@ -138,9 +138,9 @@ def plan_profile(
         v_final=float(pa.v_final[0]),
         a1=float(pa.a1[0]),
         a3=float(pa.a3[0]),
-        t1=float(pa.t1[0]),
-        t2=float(pa.t2[0]),
-        t3=float(pa.t3[0]),
+        t1_s=float(pa.t1[0]),
+        t2_s=float(pa.t2[0]),
+        t3_s=float(pa.t3[0]),
         final_speed_reached=bool(pa.final_speed_reached[0]),
     )
 
@@ -238,7 +238,7 @@ def sample_profile(profile: Profile, dt: float) -> ProfileSamples:
     step = _non_negative("dt", dt)
     if step <= 0.0:
         raise InvalidParameter("dt", dt, "must be > 0")
-    T = profile.duration
+    T = profile.duration_s
     if not np.isfinite(T) or T / step > MAX_PROFILE_SAMPLES:
         raise InvalidParameter(
             "dt", dt, f"the profile lasts {T:.6g} s: more than {MAX_PROFILE_SAMPLES} samples"
@@ -253,13 +253,13 @@ def sample_profile(profile: Profile, dt: float) -> ProfileSamples:
             profile.v_final,
             profile.a1,
             profile.a3,
-            profile.t1,
-            profile.t2,
-            profile.t3,
+            profile.t1_s,
+            profile.t2_s,
+            profile.t3_s,
         )
     ]
     pos, vel, acc = evaluate(t, *c)  # type: ignore[arg-type]
-    return ProfileSamples(t=t, position=pos, velocity=vel, acceleration=acc)
+    return ProfileSamples(t_s=t, position=pos, velocity=vel, acceleration=acc)
 
 
 def _non_negative(field: str, value: float) -> float:

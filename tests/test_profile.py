@@ -56,7 +56,7 @@ def check_motion(s: ProfileSamples, distance: float, lim: DofLimits, v_cap: floa
     assert np.all(acc[speeding] <= lim.accel + TOL)
     assert np.all(-acc[slowing] <= lim.decel + TOL)
     # The sampled motion itself: speed changes and distances between samples.
-    dt = np.diff(s.t)
+    dt = np.diff(s.t_s)
     dv = np.diff(vel)
     assert np.all(dv <= lim.accel * dt + 1e-12)
     assert np.all(dv >= -lim.decel * dt - 1e-12)
@@ -66,8 +66,8 @@ def check_motion(s: ProfileSamples, distance: float, lim: DofLimits, v_cap: floa
 def integrate_velocity(p: Profile) -> float:
     """Trapezoid rule over samples that include every phase boundary (exact for piecewise
     linear speed), so it must reproduce the distance to rounding."""
-    t = np.unique(np.concatenate([np.linspace(0.0, p.duration, 57), [p.t1, p.t1 + p.t2]]))
-    c = [np.float64(v) for v in (p.distance, p.v0, p.v_peak, p.v_final, p.a1, p.a3, p.t1, p.t2, p.t3)]
+    t = np.unique(np.concatenate([np.linspace(0.0, p.duration_s, 57), [p.t1_s, p.t1_s + p.t2_s]]))
+    c = [np.float64(v) for v in (p.distance, p.v0, p.v_peak, p.v_final, p.a1, p.a3, p.t1_s, p.t2_s, p.t3_s)]
     _, vel, _ = evaluate(t, *c)  # type: ignore[arg-type]
     return float(np.sum(0.5 * (vel[1:] + vel[:-1]) * np.diff(t)))
 
@@ -83,7 +83,7 @@ def test_rest_to_rest_profile_respects_limits_and_lands_on_target(
     p = plan_profile(d, lim)
     s = sample_profile(p, dt)
     check_motion(s, d, lim)
-    assert s.t[-1] == pytest.approx(p.duration, abs=1e-12)
+    assert s.t_s[-1] == pytest.approx(p.duration_s, abs=1e-12)
     assert abs(s.position[-1] - d) <= TOL
     assert s.velocity[-1] == 0.0
     assert abs(integrate_velocity(p) - d) <= TOL
@@ -98,19 +98,19 @@ def test_case_one_exactly_when_ramps_at_vmax_fit(d: float, lim: DofLimits) -> No
     assert (p.case is ProfileCase.TRAPEZOID) == fits
     assert p.case in (ProfileCase.TRAPEZOID, ProfileCase.TRIANGLE)
     if fits:
-        assert p.v_peak == vmax and p.t2 > 0.0
+        assert p.v_peak == vmax and p.t2_s > 0.0
     else:
-        assert p.v_peak <= vmax + TOL and p.t2 == 0.0
+        assert p.v_peak <= vmax + TOL and p.t2_s == 0.0
 
 
 def test_case_boundary_is_strict() -> None:
     vmax, a, b = LIN.max_speed, LIN.accel, LIN.decel
     d_fit = vmax * vmax / (2.0 * a) + vmax * vmax / (2.0 * b)
     at = plan_profile(d_fit, LIN)
-    assert at.case is ProfileCase.TRIANGLE and at.t2 == 0.0
+    assert at.case is ProfileCase.TRIANGLE and at.t2_s == 0.0
     assert at.v_peak == pytest.approx(vmax, rel=1e-12)
     above = plan_profile(math.nextafter(d_fit, math.inf), LIN)
-    assert above.case is ProfileCase.TRAPEZOID and above.t2 > 0.0
+    assert above.case is ProfileCase.TRAPEZOID and above.t2_s > 0.0
 
 
 # --- properties: general boundary speeds --------------------------------------------------------
@@ -129,7 +129,7 @@ def test_general_boundary_speeds(d: float, lim: DofLimits, f0: float, ff: float,
     p = plan_profile(d, lim, v0=v0, v_final=vf)
     s = sample_profile(p, dt)
     check_motion(s, d, lim)
-    assert s.velocity[0] == pytest.approx(v0, abs=1e-12) or p.duration == 0.0
+    assert s.velocity[0] == pytest.approx(v0, abs=1e-12) or p.duration_s == 0.0
     assert abs(s.position[-1] - p.distance) <= TOL
     if p.distance > 0.0:
         assert abs(integrate_velocity(p) - p.distance) <= TOL
@@ -168,9 +168,9 @@ def test_stretched_rest_to_rest_ends_at_duration_below_min_time_peak(
     d: float, lim: DofLimits, k: float, dt: float
 ) -> None:
     fast = plan_profile(d, lim)
-    T = fast.duration * (1.0 + k)
+    T = fast.duration_s * (1.0 + k)
     slow = plan_profile(d, lim, duration=T)
-    assert slow.duration == pytest.approx(T, rel=1e-9, abs=1e-12)
+    assert slow.duration_s == pytest.approx(T, rel=1e-9, abs=1e-12)
     assert slow.v_peak <= fast.v_peak + 1e-12
     check_motion(sample_profile(slow, dt), d, lim, v_cap=fast.v_peak)
     assert abs(sample_profile(slow, dt).position[-1] - d) <= TOL
@@ -197,14 +197,14 @@ def test_stretched_general_profile_is_exact_or_refused(
 ) -> None:
     v0, vf = f0 * lim.max_speed, ff * lim.max_speed
     fast = plan_profile(d, lim, v0=v0, v_final=vf)
-    T = fast.duration * (1.0 + k) + 1e-3 * k
+    T = fast.duration_s * (1.0 + k) + 1e-3 * k
     try:
         slow = plan_profile(d, lim, v0=v0, v_final=vf, duration=T)
     except InfeasibleProfile:
         # Refused only when it cannot be done without reversing or overshooting.
         assume(False)
         return
-    assert slow.duration == pytest.approx(T, rel=1e-9, abs=1e-12)
+    assert slow.duration_s == pytest.approx(T, rel=1e-9, abs=1e-12)
     s = sample_profile(slow, 0.005)
     check_motion(s, d, lim, v_cap=max(lim.max_speed, v0))
     assert abs(s.position[-1] - slow.distance) <= 1e-9
@@ -218,19 +218,19 @@ def test_stretch_refused_when_it_would_need_reversing() -> None:
     with pytest.raises(InfeasibleProfile):
         plan_profile(0.3, LIN, v0=1.0, v_final=0.0, duration=10.0)
     waited = plan_profile(0.6, LIN, v0=1.0, v_final=0.0, duration=10.0)
-    assert waited.duration == pytest.approx(10.0)
+    assert waited.duration_s == pytest.approx(10.0)
     assert abs(sample_profile(waited, 0.01).position[-1] - 0.6) <= TOL
 
 
 def test_duration_below_minimum_is_infeasible() -> None:
     p = plan_profile(3.0, LIN)
     with pytest.raises(InfeasibleProfile):
-        plan_profile(3.0, LIN, duration=p.duration * 0.99)
+        plan_profile(3.0, LIN, duration=p.duration_s * 0.99)
 
 
 def test_zero_distance_with_duration_waits_at_rest() -> None:
     p = plan_profile(0.0, LIN, duration=2.0)
-    assert p.case is ProfileCase.NONE and p.duration == 2.0
+    assert p.case is ProfileCase.NONE and p.duration_s == 2.0
     s = sample_profile(p, 0.1)
     assert np.all(s.position == 0.0) and np.all(s.velocity == 0.0)
 
@@ -246,16 +246,16 @@ def test_3m_line_is_case_one() -> None:
     # WR (eq. 7) = 0.5·0.95·t3² = 0.5·0.95·1.44759 = 0.68760 m (= the decel distance).
     p = plan_profile(3.0, LIN)
     assert p.case is ProfileCase.TRAPEZOID
-    assert p.t1 == pytest.approx(1.143 / 0.65, rel=1e-12)
-    assert p.t3 == pytest.approx(1.143 / 0.95, rel=1e-12)
-    assert p.t2 == pytest.approx((3 - 1.143**2 / 1.3 - 1.143**2 / 1.9) / 1.143, rel=1e-12)
-    assert p.duration == pytest.approx(4.1055, abs=1e-4)
+    assert p.t1_s == pytest.approx(1.143 / 0.65, rel=1e-12)
+    assert p.t3_s == pytest.approx(1.143 / 0.95, rel=1e-12)
+    assert p.t2_s == pytest.approx((3 - 1.143**2 / 1.3 - 1.143**2 / 1.9) / 1.143, rel=1e-12)
+    assert p.duration_s == pytest.approx(4.1055, abs=1e-4)
     assert p.v_peak == 1.143
     assert p.waypoint_radius == pytest.approx(0.5 * 0.95 * (1.143 / 0.95) ** 2, rel=1e-12)
     assert p.waypoint_radius == pytest.approx(0.6876, abs=1e-4)
     s = sample_profile(p, 0.01)
     # 0, 0.01, …, 4.10 (411 samples) plus the exact end 4.10548 s.
-    assert s.t.shape == (412,)
+    assert s.t_s.shape == (412,)
     assert s.position[-1] == 3.0
 
 
@@ -266,13 +266,13 @@ def test_90_degree_rotation_is_case_two() -> None:
     # = 73.126 °/s. t1 = 73.126/43.82 = 1.66879 s, t3 = 73.126/92.25 = 0.79270 s, total 2.46149 s.
     # WR = 0.5·92.25·0.79270² = 28.98°.
     p = plan_profile(math.radians(90.0), ANG)
-    assert p.case is ProfileCase.TRIANGLE and p.t2 == 0.0
+    assert p.case is ProfileCase.TRIANGLE and p.t2_s == 0.0
     peak = math.sqrt(2 * 43.82 * 92.25 * 90 / (43.82 + 92.25))
     assert math.degrees(p.v_peak) == pytest.approx(peak, rel=1e-12)
     assert math.degrees(p.v_peak) == pytest.approx(73.13, abs=5e-3)
-    assert p.t1 == pytest.approx(peak / 43.82, rel=1e-12)
-    assert p.t3 == pytest.approx(peak / 92.25, rel=1e-12)
-    assert p.duration == pytest.approx(2.4615, abs=1e-4)
+    assert p.t1_s == pytest.approx(peak / 43.82, rel=1e-12)
+    assert p.t3_s == pytest.approx(peak / 92.25, rel=1e-12)
+    assert p.duration_s == pytest.approx(2.4615, abs=1e-4)
     assert math.degrees(p.waypoint_radius) == pytest.approx(28.98, abs=5e-3)
 
 
@@ -282,17 +282,17 @@ def test_tiny_move() -> None:
     p = plan_profile(0.001, LIN)
     assert p.case is ProfileCase.TRIANGLE
     assert p.v_peak == pytest.approx(math.sqrt(2 * 0.65 * 0.95 * 0.001 / 1.6), rel=1e-12)
-    assert p.duration == pytest.approx(0.071987, abs=1e-6)
+    assert p.duration_s == pytest.approx(0.071987, abs=1e-6)
     s = sample_profile(p, 0.01)
-    assert s.t.shape == (9,)
+    assert s.t_s.shape == (9,)
     assert s.position[-1] == pytest.approx(0.001, abs=1e-15)
 
 
 def test_zero_distance() -> None:
     p = plan_profile(0.0, LIN)
-    assert p.case is ProfileCase.NONE and p.duration == 0.0 and p.v_peak == 0.0
+    assert p.case is ProfileCase.NONE and p.duration_s == 0.0 and p.v_peak == 0.0
     s = sample_profile(p, 0.01)
-    assert s.t.tolist() == [0.0] and s.position.tolist() == [0.0]
+    assert s.t_s.tolist() == [0.0] and s.position.tolist() == [0.0]
 
 
 def test_braking_case_is_reported() -> None:
@@ -303,7 +303,7 @@ def test_braking_case_is_reported() -> None:
     assert p.case is ProfileCase.BRAKE and p.braked and not p.final_speed_reached
     assert p.v_final == pytest.approx(math.sqrt(1 - 2 * 0.95 * 0.2), rel=1e-12)
     assert p.v_final == pytest.approx(0.7874, abs=1e-4)
-    assert p.duration == pytest.approx(0.22379, abs=1e-5)
+    assert p.duration_s == pytest.approx(0.22379, abs=1e-5)
     s = sample_profile(p, 0.01)
     assert s.position[-1] == pytest.approx(0.2, abs=1e-15)
     assert np.all(s.acceleration[:-1] == -0.95)

@@ -25,8 +25,8 @@ from omniball.planner.geometry import DriveGeometry
 from omniball.planner.params import MotionParams
 from omniball.server.control.hardware import Hardware, build_hardware, camera_layout
 from omniball.server.control.loop import ControlLoop, EndStatus, LoopSnapshot
+from omniball.server.control.recorder import RunRecorder
 from omniball.server.control.sources import PlanRun, RunSpec
-from omniball.server.lab.metrics import RunRecorder
 from omniball.server.settings import Settings
 
 _log = logging.getLogger("omniball.control")

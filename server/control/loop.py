@@ -32,8 +32,8 @@ from omniball.planner.geometry import DriveGeometry, mix
 from omniball.planner.limiter import limit_twist
 from omniball.planner.params import DofLimits, MotionParams
 from omniball.planner.state import Pose2D, Twist2D, propagate
+from omniball.server.control.recorder import RunRecorder
 from omniball.server.control.sources import RunSource, RunSpec, make_source
-from omniball.server.lab.metrics import RunRecorder
 
 
 class LoopMode(StrEnum):

@@ -209,8 +209,11 @@ def max_difference(plan: Plan, ref: dict[str, list[float] | list[list[float]]]) 
     if len(ref["x"]) != plan.sample_count:
         return math.inf
     err = 0.0
-    for key in ("x", "y", "theta", "vx", "vy", "wz", "duty"):
-        err = max(err, float(np.abs(np.asarray(ref[key]) - getattr(plan, key)).max()))
+    smp = plan.samples
+    mine = {"x": smp.x_m, "y": smp.y_m, "theta": smp.heading_rad, "vx": smp.vx_m_s, "vy": smp.vy_m_s}
+    mine |= {"wz": smp.wz_rad_s, "duty": smp.duty}
+    for key, value in mine.items():
+        err = max(err, float(np.abs(np.asarray(ref[key]) - value).max()))
     return err
 
 

@@ -54,7 +54,7 @@ def load_plan(name: str) -> Plan:
 
 def plant_speed(truth: TruthParams, plans: list[Plan], rounds: int) -> float:
     """Simulated seconds per wall second of the bare plant, emulator-style stepping."""
-    programs = [[tuple(row) for row in p.duty.tolist()] for p in plans]
+    programs = [[tuple(row) for row in p.samples.duty.tolist()] for p in plans]
     results = []
     for _ in range(rounds):
         sim_s = 0.0

@@ -156,7 +156,7 @@ class Arena:
             if what:
                 exc.args = (f"{what}: {exc.args[0]}",)
             raise
-        self.check_samples(plan.t, plan.x, plan.y, r, what)
+        self.check_samples(plan.samples.t_s, plan.samples.x_m, plan.samples.y_m, r, what)
 
 
 def _room_speed(room_m: float, decel_m_s2: float, dt_s: float, reaction_s: float) -> float:

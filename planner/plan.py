@@ -28,7 +28,7 @@ from omniball.planner.profile import (
     stretch_rest_to_rest,
     time_grid,
 )
-from omniball.planner.sampler import PathSegments, breakpoints, sample, state_at
+from omniball.planner.sampler import PathSegments, Samples, breakpoints, sample, state_at
 from omniball.planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
@@ -86,13 +86,8 @@ class SegmentTable:
 
 @dataclass(frozen=True, slots=True)
 class Plan:
-    """A sampled plan. Arrays have one element per sample (read-only).
-
-    ``x, y`` (m) and ``theta`` (rad, unwrapped) are world pose; ``vx, vy`` (m/s) and ``wz``
-    (rad/s) the body twist; ``vx_world, vy_world`` (m/s) and ``ax_world, ay_world`` (m/s²),
-    ``alpha`` (rad/s²) world-frame rates; ``distance_m`` and ``angle_rad`` the linear and
-    angular displacement travelled so far; ``duty`` (N, n) the motor duty in [-1, 1].
-    """
+    """A sampled plan: what was planned (waypoints, limits, geometry, segment table) and its
+    ``samples`` (read-only arrays, one element per sample; see :class:`Samples`)."""
 
     dt_s: float
     mode: WaypointMode
@@ -101,23 +96,7 @@ class Plan:
     params: MotionParams
     geometry: DriveGeometry
     table: SegmentTable
-    t: FloatArray
-    x: FloatArray
-    y: FloatArray
-    theta: FloatArray
-    vx: FloatArray
-    vy: FloatArray
-    wz: FloatArray
-    vx_world: FloatArray
-    vy_world: FloatArray
-    ax_world: FloatArray
-    ay_world: FloatArray
-    alpha: FloatArray
-    distance_m: FloatArray
-    angle_rad: FloatArray
-    duty: FloatArray
-    saturated: BoolArray
-    segment_index: IntArray
+    samples: Samples
 
     @property
     def segments(self) -> tuple[Segment, ...]:
@@ -130,11 +109,12 @@ class Plan:
 
     @property
     def sample_count(self) -> int:
-        return int(self.t.shape[0])
+        return int(self.samples.t_s.shape[0])
 
     @property
     def max_abs_duty(self) -> float:
-        return float(np.abs(self.duty).max()) if self.duty.size else 0.0
+        duty = self.samples.duty
+        return float(np.abs(duty).max()) if duty.size else 0.0
 
 
 def _wrap(a: FloatArray) -> FloatArray:
@@ -279,7 +259,6 @@ def plan_path(
     )
     for f in fields(smp):
         getattr(smp, f.name).setflags(write=False)
-    t.setflags(write=False)
     return Plan(
         dt_s=dt,
         mode=mode,
@@ -288,23 +267,7 @@ def plan_path(
         params=params,
         geometry=geometry,
         table=table,
-        t=t,
-        x=smp.x,
-        y=smp.y,
-        theta=smp.theta,
-        vx=smp.vx,
-        vy=smp.vy,
-        wz=smp.wz,
-        vx_world=smp.vx_world,
-        vy_world=smp.vy_world,
-        ax_world=smp.ax_world,
-        ay_world=smp.ay_world,
-        alpha=smp.alpha,
-        distance_m=smp.distance_m,
-        angle_rad=smp.angle_rad,
-        duty=smp.duty,
-        saturated=smp.saturated,
-        segment_index=smp.segment_index,
+        samples=smp,
     )
 
 

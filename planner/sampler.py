@@ -20,6 +20,7 @@ import numpy.typing as npt
 from omniball.planner.fastmath import sincos
 from omniball.planner.geometry import MixTable, mix_into
 from omniball.planner.profile import ProfileArrays, evaluate
+from omniball.planner.state import Pose2D
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -200,24 +201,37 @@ def breakpoints(path: PathSegments) -> FloatArray:
 
 @dataclass(frozen=True, slots=True)
 class Samples:
-    """Per-sample arrays of a plan (see :class:`omniball.planner.plan.Plan` for the meaning)."""
+    """Per-sample arrays of a plan, one element per sample (SI, unit in every name).
 
-    x: FloatArray
-    y: FloatArray
-    theta: FloatArray
-    vx: FloatArray
-    vy: FloatArray
-    wz: FloatArray
-    vx_world: FloatArray
-    vy_world: FloatArray
-    ax_world: FloatArray
-    ay_world: FloatArray
-    alpha: FloatArray
+    ``t_s`` is the sample time (s); ``x_m, y_m`` and ``heading_rad`` (unwrapped) the world
+    pose; ``vx_m_s, vy_m_s`` and ``wz_rad_s`` the body twist; ``vx_world_m_s, vy_world_m_s``
+    and ``ax_world_m_s2, ay_world_m_s2``, ``alpha_rad_s2`` world-frame rates; ``distance_m``
+    and ``angle_rad`` the linear and angular displacement travelled so far; ``duty`` (N, n)
+    the motor duty in [-1, 1], ``saturated`` where it was scaled down to fit, and
+    ``segment_index`` the segment each sample belongs to.
+    """
+
+    t_s: FloatArray
+    x_m: FloatArray
+    y_m: FloatArray
+    heading_rad: FloatArray
+    vx_m_s: FloatArray
+    vy_m_s: FloatArray
+    wz_rad_s: FloatArray
+    vx_world_m_s: FloatArray
+    vy_world_m_s: FloatArray
+    ax_world_m_s2: FloatArray
+    ay_world_m_s2: FloatArray
+    alpha_rad_s2: FloatArray
     distance_m: FloatArray
     angle_rad: FloatArray
     duty: FloatArray
     saturated: BoolArray
     segment_index: IntArray
+
+    def pose(self, k: int) -> Pose2D:
+        """The planned world pose at sample ``k`` (negative counts from the end)."""
+        return Pose2D(float(self.x_m[k]), float(self.y_m[k]), float(self.heading_rad[k]))
 
 
 def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
@@ -307,8 +321,21 @@ def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
         vyb -= h
         mix_into(table, vxb, vyb, out["wz"][i0:i1], duty[i0:i1], saturated[i0:i1], scale_b[:m])
     return Samples(
+        t_s=t,
+        x_m=out["x"],
+        y_m=out["y"],
+        heading_rad=out["theta"],
+        vx_m_s=out["vx"],
+        vy_m_s=out["vy"],
+        wz_rad_s=out["wz"],
+        vx_world_m_s=out["vx_world"],
+        vy_world_m_s=out["vy_world"],
+        ax_world_m_s2=out["ax_world"],
+        ay_world_m_s2=out["ay_world"],
+        alpha_rad_s2=out["alpha"],
+        distance_m=out["distance_m"],
+        angle_rad=out["angle_rad"],
         duty=duty,
         saturated=saturated,
         segment_index=np.repeat(seg_of_piece.astype(np.int64), counts),
-        **out,
     )

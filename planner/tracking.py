@@ -91,18 +91,19 @@ class Reference:
 def reference_at(plan: Plan, t_s: float) -> Reference:
     """The plan at ``t_s`` (linear interpolation between samples); after its end, the last
     waypoint at rest; before its start, the first."""
+    smp = plan.samples
     if t_s >= plan.duration_s:
-        return Reference(float(plan.x[-1]), float(plan.y[-1]), float(plan.theta[-1]), 0.0, 0.0, 0.0)
+        return Reference(float(smp.x_m[-1]), float(smp.y_m[-1]), float(smp.heading_rad[-1]), 0.0, 0.0, 0.0)
     t = max(float(t_s), 0.0)
-    i = min(int(np.searchsorted(plan.t, t, side="right")) - 1, plan.t.shape[0] - 2)
-    f = (t - float(plan.t[i])) / float(plan.t[i + 1] - plan.t[i])
+    ts = smp.t_s
+    i = min(int(np.searchsorted(ts, t, side="right")) - 1, ts.shape[0] - 2)
+    f = (t - float(ts[i])) / float(ts[i + 1] - ts[i])
 
     def at(a: np.ndarray) -> float:  # type: ignore[type-arg]
         return float(a[i] + f * (a[i + 1] - a[i]))
 
-    return Reference(
-        at(plan.x), at(plan.y), at(plan.theta), at(plan.vx_world), at(plan.vy_world), at(plan.wz)
-    )
+    pose = (at(smp.x_m), at(smp.y_m), at(smp.heading_rad))
+    return Reference(*pose, at(smp.vx_world_m_s), at(smp.vy_world_m_s), at(smp.wz_rad_s))
 
 
 @dataclass(frozen=True, slots=True)

@@ -41,7 +41,7 @@ def plan_summary(plan: Plan) -> dict[str, Any]:
         "duration_s": plan.duration_s,
         "samples": plan.sample_count,
         "max_abs_pwm": plan.max_abs_duty,
-        "saturated_samples": int(plan.saturated.sum()),
+        "saturated_samples": int(plan.samples.saturated.sum()),
         "mode": plan.mode.value,
         "dt_s": plan.dt_s,
         "segments": [
@@ -84,19 +84,19 @@ def plan_csv(plan: Plan) -> str:
     deg = 180.0 / math.pi
     for i in range(plan.sample_count):
         row: list[object] = [
-            f"{plan.t[i]:.6f}",
-            f"{plan.x[i]:.9f}",
-            f"{plan.y[i]:.9f}",
-            f"{plan.theta[i] * deg:.6f}",
-            f"{plan.vx[i]:.9f}",
-            f"{plan.vy[i]:.9f}",
-            f"{plan.wz[i] * deg:.6f}",
-            f"{plan.distance_m[i]:.9f}",
-            f"{plan.angle_rad[i] * deg:.6f}",
-            int(plan.segment_index[i]),
-            int(plan.saturated[i]),
+            f"{plan.samples.t_s[i]:.6f}",
+            f"{plan.samples.x_m[i]:.9f}",
+            f"{plan.samples.y_m[i]:.9f}",
+            f"{plan.samples.heading_rad[i] * deg:.6f}",
+            f"{plan.samples.vx_m_s[i]:.9f}",
+            f"{plan.samples.vy_m_s[i]:.9f}",
+            f"{plan.samples.wz_rad_s[i] * deg:.6f}",
+            f"{plan.samples.distance_m[i]:.9f}",
+            f"{plan.samples.angle_rad[i] * deg:.6f}",
+            int(plan.samples.segment_index[i]),
+            int(plan.samples.saturated[i]),
         ]
-        row += [f"{d:.6f}" for d in plan.duty[i]]
+        row += [f"{d:.6f}" for d in plan.samples.duty[i]]
         w.writerow(row)
     return buf.getvalue()
 
@@ -107,7 +107,9 @@ def format_table(plan: Plan) -> str:
         f"plan: {len(plan.waypoints)} waypoints, {len(plan.table.start_s)} segments, "
         f"{plan.duration_s:.3f} s, {plan.sample_count} samples at {plan.dt_s * 1000:g} ms, "
         f"mode {plan.mode.value}, max |duty| {plan.max_abs_duty:.3f}"
-        + (f", {int(plan.saturated.sum())} saturated samples" if plan.saturated.any() else ""),
+        + (
+            f", {int(plan.samples.saturated.sum())} saturated samples" if plan.samples.saturated.any() else ""
+        ),
         "",
         f"{'seg':>5} {'start s':>8} {'dur s':>7} | {'lin':>4} {'dist m':>7} {'peak m/s':>8} "
         f"{'t1':>6} {'t2':>6} {'t3':>6} {'WR m':>6} | {'ang':>4} {'deg':>7} {'peak °/s':>8} "

@@ -64,12 +64,12 @@ def test_a_plan_is_checked_sample_by_sample_and_names_the_lead_in_pose() -> None
         Arena(0.2).check_plan(plan, lead_in=True)
     # Samples alone: the first one past 4.75 m is named with its time.
     with pytest.raises(OutsideArena) as info:
-        small.check_samples(plan.t, plan.x, plan.y, R, "the run")
+        small.check_samples(plan.samples.t_s, plan.samples.x_m, plan.samples.y_m, R, "the run")
     value = info.value.value
     assert isinstance(value, tuple)
     t, x = float(value[0]), float(value[1])
-    k = int(np.argmax(plan.x > 4.75 + 1e-9))
-    assert (t, x) == (plan.t[k], plan.x[k])
+    k = int(np.argmax(plan.samples.x_m > 4.75 + 1e-9))
+    assert (t, x) == (plan.samples.t_s[k], plan.samples.x_m[k])
     assert str(info.value).startswith(f"the run: sample at t = {t:.2f} s ({x:.2f}, 0.00) m is outside")
 
 
@@ -77,7 +77,7 @@ def test_a_blended_corner_is_checked_on_its_samples() -> None:
     g = preset("diamond-4")
     wps = [Waypoint(0, 0, 0), Waypoint(9.0, 0, 0), Waypoint(9.0, 3.0, 0)]
     plan = plan_path(wps, ATOM_GEN2, g, DT, WaypointMode.BLEND)
-    lim = max(float(np.abs(plan.x).max()), float(np.abs(plan.y).max()))
+    lim = max(float(np.abs(plan.samples.x_m).max()), float(np.abs(plan.samples.y_m).max()))
     Arena(lim + R).check_plan(plan)
     with pytest.raises(OutsideArena):
         Arena(lim + R - 1e-3).check_plan(plan)

@@ -237,7 +237,7 @@ def test_shared_path_replans_edits_at_once_and_drags_throttled() -> None:
     clock.t += REPLAN_MIN_INTERVAL_S
     dragged = path.replan(planner)
     assert dragged is not None and dragged.plan is not None
-    assert dragged.plan.x[-1] == pytest.approx(2.0)
+    assert dragged.plan.samples.x_m[-1] == pytest.approx(2.0)
     assert path.snapshot().selected == 1
 
     clock.t += 0.01
@@ -401,21 +401,22 @@ def test_params_from_inputs_converts_degrees_and_names_bad_fields() -> None:
 def test_preview_data_is_strided_and_keeps_every_saturated_window() -> None:
     fast = MotionParams(DofLimits(4.0, 4.0, 4.0), DofLimits(6.0, 8.0, 8.0))
     plan = _plan(PRESETS["3×3 m L path"], fast)
-    assert plan.saturated.any() and not plan.saturated.all()
+    assert plan.samples.saturated.any() and not plan.samples.saturated.all()
     data = preview_data(plan, max_points=100)
     n = data.t.shape[0]
-    assert n <= 102 and data.t[0] == 0.0 and data.t[-1] == plan.t[-1]
+    assert n <= 102 and data.t[0] == 0.0 and data.t[-1] == plan.samples.t_s[-1]
     assert all(a.shape == (n,) for a in (data.vx_m_s, data.wz_deg_s, data.angle_deg, *data.duty))
     assert len(data.duty) == DIAMOND.motor_count and data.motor_names == tuple(b.name for b in DIAMOND.balls)
     marked = np.isfinite(data.saturated_duty)
     # A kept sample is marked exactly when its stride window holds a saturated sample.
-    idx = np.searchsorted(plan.t, data.t)
+    idx = np.searchsorted(plan.samples.t_s, data.t)
     bounds = np.append(idx, plan.sample_count)
-    windows = [bool(plan.saturated[bounds[k] : max(bounds[k + 1], bounds[k] + 1)].any()) for k in range(n)]
+    sat = plan.samples.saturated
+    windows = [bool(sat[bounds[k] : max(bounds[k + 1], bounds[k] + 1)].any()) for k in range(n)]
     assert marked.tolist() == windows
     peak = np.abs(np.stack(data.duty, 1)[marked]).max(axis=1)
     assert np.allclose(np.abs(data.saturated_duty[marked]), peak)
-    assert data.wz_deg_s.max() == pytest.approx(math.degrees(plan.wz.max()), rel=0.05)
+    assert data.wz_deg_s.max() == pytest.approx(math.degrees(plan.samples.wz_rad_s.max()), rel=0.05)
 
 
 def test_unsaturated_plan_marks_nothing() -> None:

@@ -64,12 +64,18 @@ def make_waypoints(moves: list[tuple[float, float, float]], heading0: float = 0.
 
 def check_ends_on_target(plan: Plan, wps: list[Waypoint] | tuple[Waypoint, ...]) -> None:
     last = wps[-1]
-    assert abs(plan.x[-1] - last.x_m) <= TOL
-    assert abs(plan.y[-1] - last.y_m) <= TOL
-    assert abs(wrap_pi(float(plan.theta[-1]) - last.heading_rad)) <= TOL
-    for rate in (plan.vx, plan.vy, plan.wz, plan.vx_world, plan.vy_world):
+    assert abs(plan.samples.x_m[-1] - last.x_m) <= TOL
+    assert abs(plan.samples.y_m[-1] - last.y_m) <= TOL
+    assert abs(wrap_pi(float(plan.samples.heading_rad[-1]) - last.heading_rad)) <= TOL
+    for rate in (
+        plan.samples.vx_m_s,
+        plan.samples.vy_m_s,
+        plan.samples.wz_rad_s,
+        plan.samples.vx_world_m_s,
+        plan.samples.vy_world_m_s,
+    ):
         assert rate[-1] == 0.0
-    assert plan.t[-1] == plan.duration_s
+    assert plan.samples.t_s[-1] == plan.duration_s
 
 
 def check_stop_plan_per_dof(plan: Plan, wps: list[Waypoint], params: MotionParams) -> None:
@@ -84,24 +90,28 @@ def check_stop_plan_per_dof(plan: Plan, wps: list[Waypoint], params: MotionParam
     d = np.diff(xy, axis=0)
     length = np.hypot(d[:, 0], d[:, 1])
     u = np.divide(d, length[:, None], out=np.zeros_like(d), where=length[:, None] > 0)
-    k = plan.segment_index
-    rx, ry = plan.x - xy[k, 0], plan.y - xy[k, 1]
+    k = plan.samples.segment_index
+    rx, ry = plan.samples.x_m - xy[k, 0], plan.samples.y_m - xy[k, 1]
     ux, uy = u[k, 0], u[k, 1]
     along = rx * ux + ry * uy
     across = rx * uy - ry * ux
-    v_along = plan.vx_world * ux + plan.vy_world * uy
-    a_along = plan.ax_world * ux + plan.ay_world * uy
+    v_along = plan.samples.vx_world_m_s * ux + plan.samples.vy_world_m_s * uy
+    a_along = plan.samples.ax_world_m_s2 * ux + plan.samples.ay_world_m_s2 * uy
     moving = length[k] > 0
     assert np.all(np.abs(across[moving]) <= TOL)
     assert np.all(np.hypot(rx, ry)[~moving] <= TOL)
     # World velocity is along the line, and the body twist is that velocity rotated.
-    assert np.all(np.abs(plan.vx_world * uy - plan.vy_world * ux)[moving] <= TOL)
-    assert np.allclose(np.hypot(plan.vx, plan.vy), np.hypot(plan.vx_world, plan.vy_world), atol=1e-12)
+    assert np.all(np.abs(plan.samples.vx_world_m_s * uy - plan.samples.vy_world_m_s * ux)[moving] <= TOL)
+    assert np.allclose(
+        np.hypot(plan.samples.vx_m_s, plan.samples.vy_m_s),
+        np.hypot(plan.samples.vx_world_m_s, plan.samples.vy_world_m_s),
+        atol=1e-12,
+    )
 
     sg = np.sign(np.array(dth))[k]
-    rot = sg * (plan.theta - np.array(heading)[k])
-    w_along = sg * plan.wz
-    al_along = sg * plan.alpha
+    rot = sg * (plan.samples.heading_rad - np.array(heading)[k])
+    w_along = sg * plan.samples.wz_rad_s
+    al_along = sg * plan.samples.alpha_rad_s2
     for pos, vel, acc, total, lim in (
         (along, v_along, a_along, length[k], params.linear),
         (rot, w_along, al_along, np.abs(np.array(dth))[k], params.angular),
@@ -115,7 +125,7 @@ def check_stop_plan_per_dof(plan: Plan, wps: list[Waypoint], params: MotionParam
         assert np.all(acc[speeding] <= lim.accel + TOL)
         assert np.all(-acc[slowing] <= lim.decel + TOL)
         same = k[1:] == k[:-1]
-        dt = np.diff(plan.t)[same]
+        dt = np.diff(plan.samples.t_s)[same]
         dpos, dv = np.diff(pos)[same], np.diff(vel)[same]
         assert np.all(dpos >= -1e-12)
         assert np.all(dv <= lim.accel * dt + 1e-12)
@@ -129,11 +139,11 @@ def check_stop_plan_per_dof(plan: Plan, wps: list[Waypoint], params: MotionParam
 def check_samples_integrate(plan: Plan, params: MotionParams) -> None:
     """Every step of the pose is the trapezoid of the sampled rates, up to the kink error: the
     plan never jumps, whatever overlaps (blend) or phase boundaries fall between two samples."""
-    dt = np.diff(plan.t)
+    dt = np.diff(plan.samples.t_s)
     for pos, rate, lim in (
-        (plan.x, plan.vx_world, params.linear),
-        (plan.y, plan.vy_world, params.linear),
-        (plan.theta, plan.wz, params.angular),
+        (plan.samples.x_m, plan.samples.vx_world_m_s, params.linear),
+        (plan.samples.y_m, plan.samples.vy_world_m_s, params.linear),
+        (plan.samples.heading_rad, plan.samples.wz_rad_s, params.angular),
     ):
         # Up to a few overlapping segments, each contributing kinks of at most a⁺ + a⁻.
         bound = 4.0 * (lim.accel + lim.decel) * dt * dt + 1e-12
@@ -165,7 +175,7 @@ def test_stop_plan_limits_no_overshoot_and_on_target(
     check_stop_plan_per_dof(plan, wps, params)
     check_time_sync(plan, params)
     check_ends_on_target(plan, wps)
-    assert np.all(np.abs(plan.duty) <= 1.0)
+    assert np.all(np.abs(plan.samples.duty) <= 1.0)
     # Stop mode: every segment follows the previous one's end, at rest.
     assert np.allclose(plan.table.start_s[1:], (plan.table.start_s + plan.table.duration_s)[:-1])
 
@@ -181,9 +191,9 @@ def test_blend_plan_ends_on_target_at_rest_and_is_not_longer(
     check_ends_on_target(blend, wps)
     check_samples_integrate(blend, params)
     assert blend.duration_s <= stop.duration_s + 1e-12
-    assert blend.distance_m[-1] == pytest.approx(stop.distance_m[-1], abs=TOL)
-    assert blend.angle_rad[-1] == pytest.approx(stop.angle_rad[-1], abs=TOL)
-    assert np.all(np.abs(blend.duty) <= 1.0)
+    assert blend.samples.distance_m[-1] == pytest.approx(stop.samples.distance_m[-1], abs=TOL)
+    assert blend.samples.angle_rad[-1] == pytest.approx(stop.samples.angle_rad[-1], abs=TOL)
+    assert np.all(np.abs(blend.samples.duty) <= 1.0)
 
 
 @settings(deadline=None)
@@ -198,27 +208,31 @@ def test_sampled_plan_equals_exact_evaluation(
     # Blend mode stops at corners that would break a limit; rebuild with the same choice.
     stop_at = None if mode is WaypointMode.STOP else ~plan.table.blended
     path = build_segments(np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps]), ATOM_GEN2, mode, stop_at)
-    exact = state_at(path, np.asarray(plan.t))
+    exact = state_at(path, np.asarray(plan.samples.t_s))
     for mine, theirs in (
-        (plan.x, exact.get("x")),
-        (plan.y, exact.get("y")),
-        (plan.theta, exact.get("th")),
-        (plan.vx_world, exact.get("vx")),
-        (plan.vy_world, exact.get("vy")),
-        (plan.wz, exact.get("w")),
-        (plan.distance_m, exact.get("dist")),
-        (plan.angle_rad, exact.get("ang")),
+        (plan.samples.x_m, exact.get("x")),
+        (plan.samples.y_m, exact.get("y")),
+        (plan.samples.heading_rad, exact.get("th")),
+        (plan.samples.vx_world_m_s, exact.get("vx")),
+        (plan.samples.vy_world_m_s, exact.get("vy")),
+        (plan.samples.wz_rad_s, exact.get("w")),
+        (plan.samples.distance_m, exact.get("dist")),
+        (plan.samples.angle_rad, exact.get("ang")),
     ):
         assert np.allclose(mine, theirs, rtol=0.0, atol=1e-10)
     # Accelerations jump at phase boundaries: compare away from them (a sample exactly on one
     # may fall either side by an ulp of τ).
     b = breakpoints(path)
-    near = np.abs(np.asarray(plan.t)[:, None] - b[None, :]).min(axis=1) < 1e-9
-    for mine, name in ((plan.ax_world, "ax"), (plan.ay_world, "ay"), (plan.alpha, "al")):
+    near = np.abs(np.asarray(plan.samples.t_s)[:, None] - b[None, :]).min(axis=1) < 1e-9
+    for mine, name in (
+        (plan.samples.ax_world_m_s2, "ax"),
+        (plan.samples.ay_world_m_s2, "ay"),
+        (plan.samples.alpha_rad_s2, "al"),
+    ):
         assert np.allclose(mine[~near], exact.get(name)[~near], rtol=0.0, atol=1e-12)
     c, s = np.cos(exact.get("th")), np.sin(exact.get("th"))
-    assert np.allclose(plan.vx, c * exact.get("vx") + s * exact.get("vy"), atol=1e-10)
-    assert np.allclose(plan.vy, c * exact.get("vy") - s * exact.get("vx"), atol=1e-10)
+    assert np.allclose(plan.samples.vx_m_s, c * exact.get("vx") + s * exact.get("vy"), atol=1e-10)
+    assert np.allclose(plan.samples.vy_m_s, c * exact.get("vy") - s * exact.get("vx"), atol=1e-10)
 
 
 @settings(deadline=None)
@@ -249,10 +263,10 @@ def test_3m_line() -> None:
     assert seg.linear.t1_s == pytest.approx(1.143 / 0.65)
     assert seg.linear.waypoint_radius == pytest.approx(0.6876, abs=1e-4)
     assert plan.max_abs_duty == pytest.approx(1.143 * 0.625, rel=1e-12)
-    assert not plan.saturated.any()
+    assert not plan.samples.saturated.any()
     # Pure forward motion: the side balls (left, right) turn, front and rear do not.
-    assert np.all(plan.duty[:, [0, 2]] == 0.0)
-    assert plan.x[-1] == 3.0 and plan.y[-1] == 0.0
+    assert np.all(plan.samples.duty[:, [0, 2]] == 0.0)
+    assert plan.samples.x_m[-1] == 3.0 and plan.samples.y_m[-1] == 0.0
 
 
 def test_rotate_90() -> None:
@@ -262,11 +276,13 @@ def test_rotate_90() -> None:
     assert seg.angular.case is ProfileCase.TRIANGLE and seg.linear.case is ProfileCase.NONE
     assert math.degrees(seg.angular.peak) == pytest.approx(73.13, abs=5e-3)
     assert plan.duration_s == pytest.approx(2.4615, abs=1e-4)
-    assert float(plan.theta[-1]) == pytest.approx(math.pi / 2, abs=1e-12)
-    assert np.all(plan.x == 0.0) and np.all(plan.y == 0.0)
+    assert float(plan.samples.heading_rad[-1]) == pytest.approx(math.pi / 2, abs=1e-12)
+    assert np.all(plan.samples.x_m == 0.0) and np.all(plan.samples.y_m == 0.0)
     # A pure yaw drives all four balls by the same duty: ω·r·gain (r = 0.25 m, 0.625 per m/s).
     for i in range(4):
-        assert np.allclose(plan.duty[:, i], plan.wz * 0.25 * 0.625, rtol=0.0, atol=1e-15)
+        assert np.allclose(
+            plan.samples.duty[:, i], plan.samples.wz_rad_s * 0.25 * 0.625, rtol=0.0, atol=1e-15
+        )
     assert plan.max_abs_duty <= seg.angular.peak * 0.25 * 0.625
 
 
@@ -288,18 +304,18 @@ def test_l_path_stop_and_blend() -> None:
     assert stop.segments[1].angular.case is ProfileCase.TRIANGLE
     for plan in (stop, blend):
         check_ends_on_target(plan, wps)
-        assert (plan.x[-1], plan.y[-1]) == pytest.approx((3.0, 3.0), abs=1e-12)
-        assert float(plan.theta[-1]) == pytest.approx(math.pi / 2, abs=1e-12)
+        assert (plan.samples.x_m[-1], plan.samples.y_m[-1]) == pytest.approx((3.0, 3.0), abs=1e-12)
+        assert float(plan.samples.heading_rad[-1]) == pytest.approx(math.pi / 2, abs=1e-12)
     check_stop_plan_per_dof(stop, list(wps), ATOM_GEN2)
 
 
 def test_tiny_move_and_zero_move() -> None:
     tiny = plan_path([Waypoint(0, 0, 0), Waypoint(0.001, 0, 0)], ATOM_GEN2, DIAMOND, 0.01)
     assert tiny.duration_s == pytest.approx(0.071987, abs=1e-6)
-    assert tiny.sample_count == 9 and tiny.x[-1] == 0.001
+    assert tiny.sample_count == 9 and tiny.samples.x_m[-1] == 0.001
     same = plan_path([Waypoint(1, 2, 0.5), Waypoint(1, 2, 0.5)], ATOM_GEN2, DIAMOND, 0.01)
     assert same.duration_s == 0.0 and same.sample_count == 1
-    assert (same.x[0], same.y[0], same.theta[0]) == (1.0, 2.0, 0.5)
+    assert (same.samples.x_m[0], same.samples.y_m[0], same.samples.heading_rad[0]) == (1.0, 2.0, 0.5)
     assert same.segments[0].linear.case is ProfileCase.NONE
 
 
@@ -311,8 +327,8 @@ def test_blend_short_segment_inside_a_longer_deceleration() -> None:
     plan = plan_path(wps, ATOM_GEN2, DIAMOND, 0.01, WaypointMode.BLEND)
     check_ends_on_target(plan, wps)
     check_samples_integrate(plan, ATOM_GEN2)
-    assert np.all(np.diff(plan.theta) >= -1e-12)
-    assert np.all(np.abs(plan.wz) <= ATOM_GEN2.angular.max_speed + 1e-9)
+    assert np.all(np.diff(plan.samples.heading_rad) >= -1e-12)
+    assert np.all(np.abs(plan.samples.wz_rad_s) <= ATOM_GEN2.angular.max_speed + 1e-9)
     # The exact evaluator at times none of which falls inside the short segment: the first
     # turn's remaining motion is still there (it used to stop looking at the short segment).
     path = build_segments(
@@ -335,15 +351,17 @@ def test_duplicate_waypoint_inside_path() -> None:
 
 def test_half_turn_goes_counter_clockwise() -> None:
     plan = plan_path([Waypoint(0, 0, 0), Waypoint(0, 0, math.pi)], ATOM_GEN2, DIAMOND, 0.01)
-    assert np.all(plan.wz >= 0.0) and float(plan.theta[-1]) == pytest.approx(math.pi)
+    assert np.all(plan.samples.wz_rad_s >= 0.0) and float(plan.samples.heading_rad[-1]) == pytest.approx(
+        math.pi
+    )
 
 
 def test_plan_arrays_are_read_only() -> None:
     plan = plan_path(load_example("line_3m.json"), ATOM_GEN2, DIAMOND, 0.01)
     with pytest.raises(ValueError):
-        plan.x[0] = 1.0
+        plan.samples.x_m[0] = 1.0
     with pytest.raises(ValueError):
-        plan.duty[0, 0] = 1.0
+        plan.samples.duty[0, 0] = 1.0
 
 
 # --- validation ---------------------------------------------------------------------------------
@@ -428,12 +446,17 @@ def test_blend_plan_stays_within_every_limit(
     wps = make_waypoints(moves)
     plan = plan_path(wps, params, DIAMOND, 0.005, WaypointMode.BLEND)
     lin, ang = params.linear, params.angular
-    assert np.all(np.hypot(plan.vx_world, plan.vy_world) <= lin.max_speed * (1 + 1e-9) + 1e-9)
-    assert np.all(np.abs(plan.wz) <= ang.max_speed * (1 + 1e-9) + 1e-9)
-    assert np.all(np.hypot(plan.ax_world, plan.ay_world) <= max(lin.accel, lin.decel) * (1 + 1e-9) + 1e-9)
-    assert np.all(np.abs(plan.alpha) <= max(ang.accel, ang.decel) * (1 + 1e-9) + 1e-9)
-    dt = np.diff(plan.t)
-    dv = np.hypot(np.diff(plan.vx_world), np.diff(plan.vy_world))
+    assert np.all(
+        np.hypot(plan.samples.vx_world_m_s, plan.samples.vy_world_m_s) <= lin.max_speed * (1 + 1e-9) + 1e-9
+    )
+    assert np.all(np.abs(plan.samples.wz_rad_s) <= ang.max_speed * (1 + 1e-9) + 1e-9)
+    assert np.all(
+        np.hypot(plan.samples.ax_world_m_s2, plan.samples.ay_world_m_s2)
+        <= max(lin.accel, lin.decel) * (1 + 1e-9) + 1e-9
+    )
+    assert np.all(np.abs(plan.samples.alpha_rad_s2) <= max(ang.accel, ang.decel) * (1 + 1e-9) + 1e-9)
+    dt = np.diff(plan.samples.t_s)
+    dv = np.hypot(np.diff(plan.samples.vx_world_m_s), np.diff(plan.samples.vy_world_m_s))
     assert np.all(dv <= max(lin.accel, lin.decel) * dt * (1 + 1e-9) + 1e-9)
     check_ends_on_target(plan, wps)
 

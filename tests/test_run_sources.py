@@ -42,9 +42,9 @@ def test_open_loop_source_commands_the_plan_at_the_end_of_each_period() -> None:
     for k in (0, 7, 50, 120):
         step = src.step(k * DT, DT, None, 0.0)
         j = k + 1  # the plan sample at the end of the period (plan dt = loop dt)
-        assert step.duty == pytest.approx(tuple(LINE.duty[j]))
-        assert step.command.vx_m_s == pytest.approx(float(LINE.vx[j]))
-        assert step.planned == Pose2D(float(LINE.x[k]), float(LINE.y[k]), float(LINE.theta[k]))
+        assert step.duty == pytest.approx(tuple(LINE.samples.duty[j]))
+        assert step.command.vx_m_s == pytest.approx(float(LINE.samples.vx_m_s[j]))
+        assert step.planned == LINE.samples.pose(k)
     end = src.step(LINE.duration_s + 0.05, DT, None, 0.0)
     assert end.duty == (0.0,) * 4 and end.command == Twist2D(0.0, 0.0, 0.0)
 
@@ -90,7 +90,7 @@ def test_closed_loop_source_feeds_back_only_frames_of_this_run() -> None:
     # reference is told to go slower than the feedforward alone would have it.
     fed, ff = make_source(_tracked(), 4), make_source(_tracked(), 4)
     for k in range(30):
-        ahead = PoseSample(t0 + k * DT, Pose2D(float(LINE.x[k]) + 0.1, 0.0, 0.0))
+        ahead = PoseSample(t0 + k * DT, Pose2D(float(LINE.samples.x_m[k]) + 0.1, 0.0, 0.0))
         mine, blind_k = fed.step(k * DT, DT, ahead, t0), ff.step(k * DT, DT, None, t0)
     assert mine.command.vx_m_s < blind_k.command.vx_m_s - 0.05
 
@@ -106,7 +106,7 @@ def test_closed_loop_source_obeys_the_accel_limit_and_holds_after_the_plan() -> 
         prev = v
     # During the hold the feedback still acts on a pose error; after it, zero.
     t_hold = LINE.duration_s + 0.5
-    end = Pose2D(float(LINE.x[-1]) - 0.05, 0.0, 0.0)
+    end = Pose2D(float(LINE.samples.x_m[-1]) - 0.05, 0.0, 0.0)
     hold = src.step(t_hold, DT, PoseSample(t_hold - 0.01, end), 0.0)
     assert hold.command.vx_m_s > 0.0
     after = src.step(LINE.duration_s + CLOSED_LOOP_HOLD_S + 0.01, DT, None, 0.0)

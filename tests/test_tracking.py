@@ -161,7 +161,7 @@ def test_reference_after_the_end_is_the_last_waypoint_at_rest() -> None:
     end = reference_at(plan, plan.duration_s + 1.0)
     assert (end.x_m, end.y_m, end.vx_world_m_s) == (3.0, 0.0, 0.0)
     mid = reference_at(plan, 2.0)
-    assert mid.x_m == pytest.approx(float(np.interp(2.0, plan.t, plan.x)))
+    assert mid.x_m == pytest.approx(float(np.interp(2.0, plan.samples.t_s, plan.samples.x_m)))
     assert mid.vx_world_m_s == pytest.approx(ATOM_GEN2.linear.max_speed)
 
 

@@ -54,18 +54,18 @@ def preview_data(plan: Plan, max_points: int = MAX_CHART_POINTS) -> PreviewData:
     n = plan.sample_count
     idx = _stride_index(n, max(2, max_points))
     # Windows [idx[k], idx[k+1]) cover every sample, so no saturated stretch is dropped.
-    sat_any = np.logical_or.reduceat(plan.saturated, idx) if n else np.zeros(0, bool)
-    duty = plan.duty[idx]
+    sat_any = np.logical_or.reduceat(plan.samples.saturated, idx) if n else np.zeros(0, bool)
+    duty = plan.samples.duty[idx]
     peak_col = np.argmax(np.abs(duty), axis=1) if duty.size else np.zeros(len(idx), np.int64)
     peak = duty[np.arange(len(idx)), peak_col] if duty.size else np.zeros(len(idx))
     saturated = np.where(sat_any, peak, np.nan)
     return PreviewData(
-        t=np.asarray(plan.t[idx], dtype=np.float64),
-        vx_m_s=np.asarray(plan.vx[idx], dtype=np.float64),
-        vy_m_s=np.asarray(plan.vy[idx], dtype=np.float64),
-        wz_deg_s=np.degrees(plan.wz[idx]),
-        distance_m=np.asarray(plan.distance_m[idx], dtype=np.float64),
-        angle_deg=np.degrees(plan.angle_rad[idx]),
+        t=np.asarray(plan.samples.t_s[idx], dtype=np.float64),
+        vx_m_s=np.asarray(plan.samples.vx_m_s[idx], dtype=np.float64),
+        vy_m_s=np.asarray(plan.samples.vy_m_s[idx], dtype=np.float64),
+        wz_deg_s=np.degrees(plan.samples.wz_rad_s[idx]),
+        distance_m=np.asarray(plan.samples.distance_m[idx], dtype=np.float64),
+        angle_deg=np.degrees(plan.samples.angle_rad[idx]),
         duty=tuple(np.asarray(duty[:, i], dtype=np.float64) for i in range(duty.shape[1])),
         saturated_duty=np.asarray(saturated, dtype=np.float64),
         motor_names=tuple(b.name for b in plan.geometry.balls),

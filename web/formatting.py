@@ -43,7 +43,7 @@ def segment_table_md(plan: Plan) -> str:
     for s in plan.segments:
         rows.append(f"| {s.from_index}→{s.to_index} | lin m | {_dof_cells(s.linear, angular=False)} |")
         rows.append(f"| | ang ° | {_dof_cells(s.angular, angular=True)} |")
-    saturated = int(plan.saturated.sum())
+    saturated = int(plan.samples.saturated.sum())
     sat = f", **{saturated} saturated samples**" if saturated else ", no saturation"
     rows.append("")
     rows.append(

@@ -394,7 +394,7 @@ class ConsolePage:
     def _show_plan(self, result: PlanResult) -> None:
         if self._scene is not None:
             if result.plan is not None:
-                self._scene.show_planned(np.column_stack([result.plan.x, result.plan.y]))
+                self._scene.show_planned(np.column_stack([result.plan.samples.x_m, result.plan.samples.y_m]))
             else:
                 wps = self.path.snapshot().waypoints
                 self._scene.show_planned(np.array([[w.x_m, w.y_m] for w in wps]).reshape(-1, 2))

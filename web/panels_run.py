@@ -112,7 +112,7 @@ class PreviewPanel:
                 self.table.content = ""
                 return
             plan = result.plan
-            sat = int(plan.saturated.sum())
+            sat = int(plan.samples.saturated.sum())
             self.summary.content = (
                 f"**{plan.duration_s:.2f} s** · {len(plan.waypoints)} waypoints · {plan.mode.value} · "
                 + (f"**{sat} saturated samples (red points)**" if sat else "no saturation")

@@ -124,11 +124,17 @@ def open_loop_log(
     lead = np.minimum((np.arange(steps) + 1.0) * dt, plan.duration_s)
     n = plan.geometry.motor_count
     duty = np.zeros((steps + rest, n))
-    duty[:steps] = np.column_stack([np.interp(lead, plan.t, plan.duty[:, i]) for i in range(n)])
+    t_s = plan.samples.t_s
+    duty[:steps] = np.column_stack([np.interp(lead, t_s, plan.samples.duty[:, i]) for i in range(n)])
     tw = np.zeros((steps + rest, 3))
-    tw[:steps] = np.column_stack([np.interp(lead, plan.t, a) for a in (plan.vx, plan.vy, plan.wz)])
+    tw[:steps] = np.column_stack(
+        [
+            np.interp(lead, plan.samples.t_s, a)
+            for a in (plan.samples.vx_m_s, plan.samples.vy_m_s, plan.samples.wz_rad_s)
+        ]
+    )
     sat = np.zeros(steps + rest, dtype=np.bool_)
-    sat[:steps] = np.interp(lead, plan.t, plan.saturated.astype(np.float64)) > 0.0
+    sat[:steps] = np.interp(lead, plan.samples.t_s, plan.samples.saturated.astype(np.float64)) > 0.0
     t = np.arange(steps + rest, dtype=np.float64) * dt
     return StreamLog(
         t, duty, tw[:, 0], tw[:, 1], tw[:, 2], sat,
@@ -168,7 +174,7 @@ def execute_closed_loop(
     g = gains or TrackingGains()
     source = link.camera if pose_source is None else pose_source
     lim = limits or plan.params
-    t0 = _start(link, Pose2D(float(plan.x[0]), float(plan.y[0]), float(plan.theta[0])))
+    t0 = _start(link, plan.samples.pose(0))
     sent0 = link.setpoints_sent
     steps = max(1, math.ceil(plan.duration_s / dt - 1e-9)) + max(1, math.ceil(rest_s / dt - 1e-9))
     state = TrackerState()

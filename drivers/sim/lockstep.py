@@ -252,7 +252,7 @@ def execute_open_loop(
     rest_s: float = 1.0,
     settle_window_s: float = 0.5,
 ) -> ExecutionResult:
-    """Stream ``plan.duty`` open loop through ``link`` and measure the run with its camera.
+    """Stream ``plan.samples.duty`` open loop through ``link`` and measure the run with its camera.
 
     HELLO, ARM (unless already armed), put the robot at the plan's start pose, then every
     ``dt_s`` (default ``plan.dt_s``) send one setpoint and advance ``dt_s``. The setpoint sent
@@ -274,13 +274,13 @@ def execute_open_loop(
             raise InvalidParameter(name, value, "must be > 0 and finite")
     if link.hello().state is not ControllerState.ARMED:
         link.arm()
-    link.robot.reset(Pose2D(float(plan.x[0]), float(plan.y[0]), float(plan.theta[0])))
+    link.robot.reset(plan.samples.pose(0))
     link.camera.drain()
     t0 = link.now_s
     sent0 = link.setpoints_sent
     steps = max(1, math.ceil(plan.duration_s / dt - 1e-9))
     lead = np.minimum((np.arange(steps) + 1.0) * dt, plan.duration_s)
-    duty = np.column_stack([np.interp(lead, plan.t, plan.duty[:, i]) for i in range(n)])
+    duty = np.column_stack([np.interp(lead, plan.samples.t_s, plan.samples.duty[:, i]) for i in range(n)])
     samples = []
     for row in duty.tolist():
         link.send_duty(row)
@@ -321,11 +321,12 @@ def measured_result(
     """Metrics of a run from its camera samples (time since start (s), x, y (m), heading
     (rad)) against the plan: eq. 5 and 6 on the mean pose of the last ``settle_window_s``,
     and RMS/max position error at the capture times. Shared by open and closed loop."""
-    px, py = np.interp(t, plan.t, plan.x), np.interp(t, plan.t, plan.y)
-    pth = np.interp(t, plan.t, plan.theta)
+    px = np.interp(t, plan.samples.t_s, plan.samples.x_m)
+    py = np.interp(t, plan.samples.t_s, plan.samples.y_m)
+    pth = np.interp(t, plan.samples.t_s, plan.samples.heading_rad)
     pos_err = np.hypot(mx - px, my - py)
     head_err = _wrap(mth - pth)
-    goal = Pose2D(float(plan.x[-1]), float(plan.y[-1]), float(plan.theta[-1]))
+    goal = plan.samples.pose(-1)
     last = t >= t_end - settle_window_s
     if not last.any():
         last = t >= t[-1]

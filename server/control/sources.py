@@ -119,7 +119,7 @@ def make_source(spec: RunSpec, motor_count: int, arena: Arena | None = None) -> 
 
 
 def _last_pose(plan: Plan) -> Pose2D:
-    return Pose2D(float(plan.x[-1]), float(plan.y[-1]), float(plan.theta[-1]))
+    return plan.samples.pose(-1)
 
 
 class _OpenLoopPlan:
@@ -134,23 +134,24 @@ class _OpenLoopPlan:
         plan = self._p
         n = plan.sample_count
         k = min(int(elapsed_s / plan.dt_s + 1e-9), n - 1)
-        planned = Pose2D(float(plan.x[k]), float(plan.y[k]), float(plan.theta[k]))
+        planned = plan.samples.pose(k)
         if elapsed_s >= plan.duration_s:
             return SourceStep(_ZERO, (0.0,) * plan.geometry.motor_count, planned)
         # The drive ramps toward a commanded speed at its acceleration limit, so it is told
         # the plan's state at the END of this period (as drivers.sim.lockstep does too).
         lead = min(elapsed_s + dt_s, plan.duration_s)
         j = min(int(lead / plan.dt_s), n - 2) if n > 1 else 0
-        span = plan.t[j + 1] - plan.t[j] if n > 1 else 0.0
-        f = float(min(max((lead - plan.t[j]) / span, 0.0), 1.0)) if span > 0 else 0.0
+        span = plan.samples.t_s[j + 1] - plan.samples.t_s[j] if n > 1 else 0.0
+        f = float(min(max((lead - plan.samples.t_s[j]) / span, 0.0), 1.0)) if span > 0 else 0.0
         j1 = min(j + 1, n - 1)
 
         def at(a: npt.NDArray[np.float64]) -> float:
             return float(a[j] + (a[j1] - a[j]) * f)
 
-        d0, d1 = plan.duty[j], plan.duty[j1]
+        d0, d1 = plan.samples.duty[j], plan.samples.duty[j1]
         duty = tuple(float(d0[i] + (d1[i] - d0[i]) * f) for i in range(len(d0)))
-        return SourceStep(Twist2D(at(plan.vx), at(plan.vy), at(plan.wz)), duty, planned)
+        smp = plan.samples
+        return SourceStep(Twist2D(at(smp.vx_m_s), at(smp.vy_m_s), at(smp.wz_rad_s)), duty, planned)
 
 
 class _TrackedPlan:

@@ -132,15 +132,15 @@ def post_plan(body: PlanRequest, request: Request) -> Response:
     out: dict[str, Any] = plan_summary(plan)
     if body.samples:
         out["arrays"] = {
-            "t_s": plan.t,
-            "x_m": plan.x,
-            "y_m": plan.y,
-            "heading_deg": plan.theta * (180.0 / math.pi),
-            "vx_m_s": plan.vx,
-            "vy_m_s": plan.vy,
-            "wz_deg_s": plan.wz * (180.0 / math.pi),
-            "duty": plan.duty,
-            "saturated": plan.saturated,
+            "t_s": plan.samples.t_s,
+            "x_m": plan.samples.x_m,
+            "y_m": plan.samples.y_m,
+            "heading_deg": plan.samples.heading_rad * (180.0 / math.pi),
+            "vx_m_s": plan.samples.vx_m_s,
+            "vy_m_s": plan.samples.vy_m_s,
+            "wz_deg_s": plan.samples.wz_rad_s * (180.0 / math.pi),
+            "duty": plan.samples.duty,
+            "saturated": plan.samples.saturated,
         }
     return Response(orjson.dumps(out, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
 

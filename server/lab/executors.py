@@ -220,9 +220,9 @@ class LockstepExecutor:
 
         def ref(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
             return (
-                np.interp(t, plan.t, plan.x),
-                np.interp(t, plan.t, plan.y),
-                np.interp(t, plan.t, plan.theta),
+                np.interp(t, plan.samples.t_s, plan.samples.x_m),
+                np.interp(t, plan.samples.t_s, plan.samples.y_m),
+                np.interp(t, plan.samples.t_s, plan.samples.heading_rad),
             )
 
         run_id = store_run(

@@ -1,4 +1,4 @@
-"""Waypoint editing without a browser: ground picking, validation, the edit list with undo, presets.
+"""Waypoint editing without a browser: ground picking, validation, the edit list with undo/redo, presets.
 
 Everything here is pure Python (no viser), so the page logic is unit-tested directly. Units:
 x, y in m (world frame, REP-103), headings in degrees at the operator edge and radians inside
@@ -12,11 +12,12 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from omniball.planner.waypoints import Waypoint
+from omniball.web.history import MAX_UNDO, History
 
 #: A click within this distance (m) of a waypoint selects it instead of adding a new one.
 PICK_RADIUS_M = 0.15
-#: Undo depth; older edits are forgotten.
-MAX_UNDO = 200
+#: Hit targets (a waypoint's click area, its gizmo) are at least this wide on screen (px).
+HIT_TARGET_PX = 40.0
 #: The editor refuses paths longer than this (the console is for hand-made paths).
 MAX_EDIT_WAYPOINTS = 200
 
@@ -106,6 +107,22 @@ def validate_waypoint(
     return Waypoint(float(x_m), float(y_m), math.radians(normalize_heading_deg(float(heading_deg))))
 
 
+def metres_per_pixel(distance_m: float, fov_rad: float, image_height_px: float) -> float:
+    """Ground size (m) of one screen pixel at ``distance_m`` from a perspective camera of
+    vertical field of view ``fov_rad`` drawing ``image_height_px`` rows; NaN if not computable."""
+    if not (distance_m > 0.0 and 0.0 < fov_rad < math.pi and image_height_px > 0.0):
+        return math.nan
+    return 2.0 * distance_m * math.tan(fov_rad / 2.0) / image_height_px
+
+
+def pick_radius_m(distance_m: float, fov_rad: float, image_height_px: float) -> float:
+    """The select radius (m) around a waypoint for a click seen from ``distance_m``: half of
+    :data:`HIT_TARGET_PX` on screen, never below :data:`PICK_RADIUS_M` (so the target is at
+    least 40 px wide at any zoom, and grows with the camera distance)."""
+    m = metres_per_pixel(distance_m, fov_rad, image_height_px)
+    return PICK_RADIUS_M if not math.isfinite(m) else max(PICK_RADIUS_M, 0.5 * HIT_TARGET_PX * m)
+
+
 def nearest_waypoint(
     waypoints: Sequence[Waypoint], x_m: float, y_m: float, radius_m: float = PICK_RADIUS_M
 ) -> int | None:
@@ -120,9 +137,11 @@ def nearest_waypoint(
 
 
 class WaypointList:
-    """The path being edited, with an undo stack. Not thread-safe: the page holds a lock.
+    """The path being edited, with undo and redo. Not thread-safe: the page holds a lock.
 
-    Every mutating method validates first and leaves the list unchanged if it refuses.
+    Every mutating method validates first and leaves the list unchanged if it refuses. Every
+    recorded edit has a label saying what it did; :attr:`last_line` is the line the page shows
+    for the newest edit, undo or redo.
     """
 
     def __init__(self, half_size_m: float, waypoints: Sequence[Waypoint] = ()) -> None:
@@ -130,7 +149,8 @@ class WaypointList:
             raise EditRefused(f"half_size_m = {half_size_m!r}: must be > 0 and finite")
         self._half = float(half_size_m)
         self._items: list[Waypoint] = list(waypoints)
-        self._undo: list[tuple[Waypoint, ...]] = []
+        self._history: History[tuple[Waypoint, ...]] = History(MAX_UNDO)
+        self.last_line: str | None = None
 
     @property
     def waypoints(self) -> tuple[Waypoint, ...]:
@@ -145,19 +165,71 @@ class WaypointList:
 
     @property
     def can_undo(self) -> bool:
-        return bool(self._undo)
+        return self._history.can_undo
 
-    def checkpoint(self) -> None:
+    @property
+    def can_redo(self) -> bool:
+        return self._history.can_redo
+
+    @property
+    def undo_label(self) -> str | None:
+        return self._history.undo_label
+
+    @property
+    def redo_label(self) -> str | None:
+        return self._history.redo_label
+
+    def checkpoint(self, label: str = "edited the path") -> None:
         """Record the current list for :meth:`undo` (a drag records once, at its start)."""
-        self._undo.append(tuple(self._items))
-        del self._undo[:-MAX_UNDO]
+        self._history.record(tuple(self._items), label)
+        self.last_line = label
 
-    def undo(self) -> bool:
-        """Restore the list before the last edit; False if there is nothing to undo."""
-        if not self._undo:
-            return False
-        self._items = list(self._undo.pop())
-        return True
+    def relabel(self, label: str) -> None:
+        """Name the newest step (a drag knows what it did when it ends)."""
+        self._history.relabel(label)
+        self.last_line = label
+
+    def drop_checkpoint(self) -> None:
+        """Forget the newest step (a drag that changed nothing)."""
+        self._history.drop_last()
+        self.last_line = self._history.undo_label
+
+    def start_drag(self, index: int) -> None:
+        """Record one undo step for a drag of waypoint ``index`` (named when it ends)."""
+        self._index(index)
+        self.checkpoint(f"moving waypoint {index}")
+
+    def end_drag(self, index: int) -> str | None:
+        """Name the drag's step by what it changed (``moved waypoint 3: heading 90.0° → 86.7°``),
+        or forget it if it changed nothing; the label or None."""
+        before = self._history.last_before
+        i = self._index(index)
+        if before is None or i >= len(before) or len(before) != len(self._items):
+            return None
+        if before[i] == self._items[i]:
+            self.drop_checkpoint()
+            return None
+        label = describe_move(i, before[i], self._items[i]) or f"moved waypoint {i} by < 1 cm and < 0.1°"
+        self.relabel(label)
+        return label
+
+    def undo(self) -> str | None:
+        """Restore the list before the last edit; its label, or None if there is nothing to undo."""
+        step = self._history.undo(tuple(self._items))
+        if step is None:
+            return None
+        self._items = list(step[0])
+        self.last_line = f"undid: {step[1]}"
+        return step[1]
+
+    def redo(self) -> str | None:
+        """Redo the newest undone edit; its label, or None if there is nothing to redo."""
+        step = self._history.redo(tuple(self._items))
+        if step is None:
+            return None
+        self._items = list(step[0])
+        self.last_line = f"redid: {step[1]}"
+        return step[1]
 
     def _index(self, index: int, *, allow_end: bool = False) -> int:
         n = len(self._items) + (1 if allow_end else 0)
@@ -174,10 +246,11 @@ class WaypointList:
         self._check_room()
         if heading_deg is None:
             heading_deg = math.degrees(self._items[-1].heading_rad) if self._items else 0.0
-        wp = validate_waypoint(x_m, y_m, heading_deg, self._half, where=f"waypoints[{len(self._items)}]")
-        self.checkpoint()
+        i = len(self._items)
+        wp = validate_waypoint(x_m, y_m, heading_deg, self._half, where=f"waypoints[{i}]")
+        self.checkpoint(f"added waypoint {i} at ({wp.x_m:.2f}, {wp.y_m:.2f}) m")
         self._items.append(wp)
-        return len(self._items) - 1
+        return i
 
     def insert_after(self, index: int) -> int:
         """Insert a waypoint halfway between ``index`` and the next (or 0.5 m beyond the last)."""
@@ -193,13 +266,14 @@ class WaypointList:
             x = min(max(x, -self._half), self._half)
             y = min(max(y, -self._half), self._half)
         wp = validate_waypoint(x, y, math.degrees(a.heading_rad), self._half, where=f"waypoints[{i + 1}]")
-        self.checkpoint()
+        self.checkpoint(f"inserted waypoint {i + 1} at ({wp.x_m:.2f}, {wp.y_m:.2f}) m")
         self._items.insert(i + 1, wp)
         return i + 1
 
     def delete(self, index: int) -> None:
         i = self._index(index)
-        self.checkpoint()
+        w = self._items[i]
+        self.checkpoint(f"deleted waypoint {i} at ({w.x_m:.2f}, {w.y_m:.2f}) m")
         del self._items[i]
 
     def set(self, index: int, x_m: float, y_m: float, heading_deg: float, *, record: bool = True) -> None:
@@ -207,7 +281,7 @@ class WaypointList:
         i = self._index(index)
         wp = validate_waypoint(x_m, y_m, heading_deg, self._half, where=f"waypoints[{i}]")
         if record:
-            self.checkpoint()
+            self.checkpoint(describe_move(i, self._items[i], wp) or f"set waypoint {i} (unchanged)")
         self._items[i] = wp
 
     def move(self, index: int, offset: int) -> int:
@@ -216,25 +290,48 @@ class WaypointList:
         j = i + offset
         if offset not in (-1, 1) or not 0 <= j < len(self._items):
             raise EditRefused(f"waypoints[{i}] cannot move {'up' if offset < 0 else 'down'}")
-        self.checkpoint()
+        self.checkpoint(f"moved waypoint {i} {'up' if offset < 0 else 'down'} (now {j})")
         self._items[i], self._items[j] = self._items[j], self._items[i]
         return j
 
-    def replace_all(self, waypoints: Sequence[Waypoint]) -> None:
-        """Load a whole path (preset or saved); refused if any point is outside the arena."""
+    def replace_all(self, waypoints: Sequence[Waypoint], source: str = "a loaded path") -> None:
+        """Load a whole path (preset, saved or file: ``source`` names it in the undo line);
+        refused if any point is outside the arena."""
         if len(waypoints) > MAX_EDIT_WAYPOINTS:
             raise EditRefused(f"waypoints = {len(waypoints)}: at most {MAX_EDIT_WAYPOINTS}")
         checked = [
             validate_waypoint(w.x_m, w.y_m, math.degrees(w.heading_rad), self._half, where=f"waypoints[{k}]")
             for k, w in enumerate(waypoints)
         ]
-        self.checkpoint()
+        self.checkpoint(describe_replace(len(self._items), len(checked), source))
         self._items = checked
 
     def clear(self) -> None:
         if self._items:
-            self.checkpoint()
+            self.checkpoint(f"cleared {_count(len(self._items))}")
             self._items = []
+
+
+def describe_move(index: int, before: Waypoint, after: Waypoint) -> str | None:
+    """``moved waypoint 3: heading 90.0° → 86.7°`` or ``… (1.50, 1.00) → (2.10, 1.00) m`` (both
+    parts when both changed); None if neither changed at the shown precision (1 cm, 0.1°)."""
+    parts = []
+    if (round(before.x_m, 2), round(before.y_m, 2)) != (round(after.x_m, 2), round(after.y_m, 2)):
+        parts.append(f"({before.x_m:.2f}, {before.y_m:.2f}) → ({after.x_m:.2f}, {after.y_m:.2f}) m")
+    hb = normalize_heading_deg(math.degrees(before.heading_rad))
+    ha = normalize_heading_deg(math.degrees(after.heading_rad))
+    if f"{hb:.1f}" != f"{ha:.1f}":
+        parts.append(f"heading {hb:.1f}° → {ha:.1f}°")
+    return f"moved waypoint {index}: " + ", ".join(parts) if parts else None
+
+
+def describe_replace(old_count: int, new_count: int, source: str) -> str:
+    """``replaced 3 waypoints with preset “3 m line” (2 waypoints)``."""
+    return f"replaced {_count(old_count)} with {source} ({_count(new_count)})"
+
+
+def _count(n: int) -> str:
+    return f"{n} waypoint" if n == 1 else f"{n} waypoints"
 
 
 def _wp(x_m: float, y_m: float, heading_deg: float) -> Waypoint:

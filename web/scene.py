@@ -2,7 +2,9 @@
 
 World frame REP-103 (x forward, y left, z up), metres. Node names (the browser test reads them
 through ``window.__viserSceneTree``): ``/ground``, ``/world_axes``, ``/robot``, ``/ghost``,
-``/path/planned``, ``/path/measured``, ``/arena`` (the wall at ±arena_half_size_m) with
+``/path/planned``, ``/path/footprints`` (the robot's outline along the plan),
+``/path/measured``, ``/ground/tick_x<k>`` / ``/ground/tick_y<k>`` (axis labels every metre),
+``/arena`` (the wall at ±arena_half_size_m) with
 ``/arena/inner`` (the wall less the robot's radius: where its centre must stop) and
 ``/arena/label``, ``/wp/<i>`` (gizmo) with ``/wp/<i>/ball`` and
 ``/wp/<i>/label``. Replays use ``/replay/...`` in a client's own scene.
@@ -20,7 +22,8 @@ from omniball.planner.arena import robot_radius_m
 from omniball.planner.geometry import DriveGeometry
 from omniball.planner.state import Pose2D
 from omniball.planner.waypoints import Waypoint
-from omniball.web.editing import wxyz_from_yaw
+from omniball.web.editing import wxyz_from_yaw, yaw_from_wxyz
+from omniball.web.footprint import footprint_segments
 
 FloatArray = npt.NDArray[np.float64]
 Rgb = tuple[int, int, int]
@@ -35,6 +38,10 @@ SELECTED_COLOUR: Rgb = (230, 40, 40)
 BALL_COLOUR: Rgb = (200, 200, 210)
 ARENA_COLOUR: Rgb = (215, 38, 61)
 ARENA_INNER_COLOUR: Rgb = (235, 140, 150)
+FOOTPRINT_COLOUR: Rgb = (120, 150, 200)
+#: Waypoint gizmos are this big on screen at any zoom (drei PivotControls ``fixed``: px).
+GIZMO_PX = 110.0
+GIZMO_LINE_WIDTH = 5.0
 #: Lines keep at most this many points (older trace points are thinned).
 MAX_LINE_POINTS = 2000
 
@@ -120,6 +127,9 @@ def _bind_click(
 #: Pose changes below these are not sent (each send makes every browser render a frame).
 POSE_EPS_M = 5e-4
 POSE_EPS_RAD = math.radians(0.05)
+#: The nudge that makes viser send a handle pose it believes unchanged (see move_waypoint).
+POSE_NUDGE_M = 1e-3
+POSE_NUDGE_RAD = 1e-3
 
 
 def moved(before: Pose2D | None, after: Pose2D) -> bool:
@@ -154,10 +164,7 @@ class SceneView:
             plane_color=(235, 238, 242), plane_opacity=0.6, section_color=(120, 120, 130),
         )
         scene.add_frame("/world_axes", axes_length=0.6, axes_radius=0.015)
-        for k in range(int(half_size_m) + 1):
-            if k == 0:
-                continue
-            scene.add_label(f"/ground/tick_x{k}", f"{k} m", position=(float(k), -0.15, 0.0))
+        self._axis_labels(half_size_m)
         self._add_boundary(half_size_m)
         self.geometry = geometry
         self._show_inner_boundary(geometry)
@@ -168,6 +175,11 @@ class SceneView:
             "/path/planned", np.zeros((1, 2, 3)), PLANNED_COLOUR, thickness=3.0, thickness_units="screen"
         )
         self.planned.visible = False
+        self.footprints = scene.add_line_segments(
+            "/path/footprints", np.zeros((1, 2, 3)), FOOTPRINT_COLOUR, thickness=1.5,
+            thickness_units="screen",
+        )
+        self.footprints.visible = False
         self.measured = scene.add_line_segments(
             "/path/measured", np.zeros((1, 2, 3)), MEASURED_COLOUR, thickness=3.0, thickness_units="screen"
         )
@@ -177,6 +189,15 @@ class SceneView:
         self.handles: list[viser.TransformControlsHandle] = []
         self._balls: list[viser.IcosphereHandle] = []
         self._selected: int | None = None
+
+    def _axis_labels(self, half_size_m: float) -> None:
+        """Both axes labelled every metre (``x 1 m`` … along +x/-x, ``y 1 m`` … along y)."""
+        n = math.floor(half_size_m + 1e-9)
+        for k in range(-n, n + 1):
+            if k == 0:
+                continue
+            self._scene.add_label(f"/ground/tick_x{k}", f"x {k} m", position=(float(k), -0.15, 0.0))
+            self._scene.add_label(f"/ground/tick_y{k}", f"y {k} m", position=(-0.15, float(k), 0.0))
 
     def _add_boundary(self, half_size_m: float) -> None:
         """The arena wall: a red square at ±half_size_m, labelled at one corner."""
@@ -239,6 +260,16 @@ class SceneView:
         """The planned path (N, 2) in m, or None to hide it."""
         self._set_line(self.planned, xy, 0.01)
 
+    def show_footprints(self, poses: FloatArray | None) -> None:
+        """The robot's footprint at each (x m, y m, heading rad) row of ``poses``, or None to hide."""
+        segs = None if poses is None else footprint_segments(poses, robot_radius_m(self.geometry))
+        if segs is None or segs.shape[0] == 0:
+            if self.footprints.visible:
+                self.footprints.visible = False
+            return
+        self.footprints.points = segs.astype(np.float32)
+        self.footprints.visible = True
+
     def show_measured(self, xy: FloatArray | None) -> None:
         """The executed trace (N, 2) in m, or None to hide it."""
         self._set_line(self.measured, xy, 0.015)
@@ -250,36 +281,51 @@ class SceneView:
         on_gizmo: GizmoCallback,
         on_ball_click: BallClickCallback,
     ) -> None:
-        """Replace every waypoint node (gizmo, ball, index label, heading arrow)."""
-        for h in self.handles:
+        """Make the handles match ``waypoints`` exactly: drop the extra ones, add missing ones,
+        and send every handle's pose even when the server thinks it is unchanged (a browser
+        keeps a dragged gizmo's own pose, so only an explicit message puts it back)."""
+        n = len(waypoints)
+        for h in self.handles[n:]:
             h.remove()
-        self.handles, self._balls = [], []
+        del self.handles[n:], self._balls[n:]
         for i, w in enumerate(waypoints):
-            tc = self._scene.add_transform_controls(
-                f"/wp/{i}", scale=0.45, active_axes=(True, True, False), depth_test=False,
-                disable_sliders=False, position=(w.x_m, w.y_m, 0.0), wxyz=wxyz_from_yaw(w.heading_rad),
-                translation_limits=((-self._half, self._half), (-self._half, self._half), (0.0, 0.0)),
-            )
-            colour = SELECTED_COLOUR if i == selected else WAYPOINT_COLOUR
-            ball = self._scene.add_icosphere(
-                f"/wp/{i}/ball", radius=0.06, color=colour, position=(0.0, 0.0, 0.06)
-            )
-            self._scene.add_label(f"/wp/{i}/label", f"{i}", position=(0.0, 0.0, 0.22), anchor="bottom-center")
-            self._scene.add_arrows(
-                f"/wp/{i}/heading", np.array([[[0.0, 0.0, 0.02], [0.25, 0.0, 0.02]]]), colour,
-                shaft_radius=0.01, head_radius=0.03, head_length=0.06,
-            )
-            tc.on_update(_bind_gizmo(on_gizmo, i))
-            ball.on_click(_bind_click(on_ball_click, i))
-            self.handles.append(tc)
-            self._balls.append(ball)
-        self._selected = selected
+            if i >= len(self.handles):
+                self._add_handle(i, on_gizmo, on_ball_click)
+            self.move_waypoint(i, w)
+        self._selected = None
+        self.select(selected)
+
+    def _add_handle(self, i: int, on_gizmo: GizmoCallback, on_ball_click: BallClickCallback) -> None:
+        tc = self._scene.add_transform_controls(
+            f"/wp/{i}", scale=GIZMO_PX, fixed=True, line_width=GIZMO_LINE_WIDTH,
+            active_axes=(True, True, False), depth_test=False, disable_sliders=False,
+            translation_limits=((-self._half, self._half), (-self._half, self._half), (0.0, 0.0)),
+        )
+        ball = self._scene.add_icosphere(
+            f"/wp/{i}/ball", radius=0.06, color=WAYPOINT_COLOUR, position=(0.0, 0.0, 0.06)
+        )
+        self._scene.add_label(f"/wp/{i}/label", f"{i}", position=(0.0, 0.0, 0.22), anchor="bottom-center")
+        self._scene.add_arrows(
+            f"/wp/{i}/heading", np.array([[[0.0, 0.0, 0.02], [0.25, 0.0, 0.02]]]), WAYPOINT_COLOUR,
+            shaft_radius=0.01, head_radius=0.03, head_length=0.06,
+        )
+        tc.on_update(_bind_gizmo(on_gizmo, i))
+        ball.on_click(_bind_click(on_ball_click, i))
+        self.handles.append(tc)
+        self._balls.append(ball)
 
     def move_waypoint(self, index: int, waypoint: Waypoint) -> None:
-        """Move one handle (after a number-input edit or a refused drag)."""
+        """Put one handle at ``waypoint``, always sending its pose: viser skips a pose equal to
+        what the server last saw, but the browser may hold another (its own drag, a refused
+        drag, a node re-created under the same name), so a nudged value goes first and the
+        true one replaces it in the same send window (same node, same message slot)."""
         if 0 <= index < len(self.handles):
-            self.handles[index].position = (waypoint.x_m, waypoint.y_m, 0.0)
-            self.handles[index].wxyz = wxyz_from_yaw(waypoint.heading_rad)
+            h = self.handles[index]
+            x, y, yaw = waypoint.x_m, waypoint.y_m, waypoint.heading_rad
+            h.position = (x, y, POSE_NUDGE_M)
+            h.position = (x, y, 0.0)
+            h.wxyz = wxyz_from_yaw(yaw + POSE_NUDGE_RAD)
+            h.wxyz = wxyz_from_yaw(yaw)
 
     def select(self, index: int | None) -> None:
         """Colour the selected waypoint's ball."""
@@ -288,3 +334,7 @@ class SceneView:
             if tuple(ball.color) != want:
                 ball.color = want
         self._selected = index
+
+    def handle_poses(self) -> list[tuple[float, float, float]]:
+        """(x m, y m, heading rad) of every handle as the server last set or saw it."""
+        return [(float(h.position[0]), float(h.position[1]), yaw_from_wxyz(h.wxyz)) for h in self.handles]

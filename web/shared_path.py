@@ -30,6 +30,12 @@ class PathSnapshot:
     mode: WaypointMode
     can_undo: bool
     path: PathInfo | None
+    can_redo: bool = False
+    #: What Undo / Redo would undo / redo ("moved waypoint 3: heading 90.0° → 86.7°").
+    undo_label: str | None = None
+    redo_label: str | None = None
+    #: The newest edit, undo or redo, as the Path tab shows it.
+    last_line: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,8 +73,10 @@ class SharedPath:
 
     def snapshot(self) -> PathSnapshot:
         with self._lock:
+            ed = self._editor
             return PathSnapshot(
-                self._editor.waypoints, self._selected, self._mode, self._editor.can_undo, self._path
+                ed.waypoints, self._selected, self._mode, ed.can_undo, self._path,
+                ed.can_redo, ed.undo_label, ed.redo_label, ed.last_line,
             )
 
     def plan_result(self) -> PlanResult:

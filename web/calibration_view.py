@@ -214,3 +214,54 @@ def result_md(job: Mapping[str, Any] | None) -> str:
     head = f"**Outcome:** {result.get('outcome')} after {len(result.get('iterations') or [])} iteration(s)"
     head += f" · new parameter set #{new_id}" if new_id is not None else " · no new parameter set"
     return head + "\n\n" + diff_table_md(result.get("diff") or [])
+
+
+#: The relative limit change below which the loop counts the parameters as settled (the
+#: server's ``CalibrationConfig.param_tolerance``, 2 %).
+PARAM_TOLERANCE_PCT = 2.0
+
+
+def _residual_vs_threshold(res_cm: float, res_deg: float, threshold_cm: float, threshold_deg: float) -> str:
+    """``residual 4.9 cm is above your 2 cm threshold`` (and/or the heading part)."""
+    parts = []
+    for value, limit, unit in ((res_cm, threshold_cm, " cm"), (res_deg, threshold_deg, "°")):
+        if not math.isfinite(value):
+            continue
+        side = "within" if value <= limit else "above"
+        parts.append(f"residual {value:.2g}{unit} is {side} your {limit:g}{unit} threshold")
+    return "; ".join(parts) if parts else "no residual was measured"
+
+
+def outcome_words(job: Mapping[str, Any] | None, threshold_cm: float, threshold_deg: float) -> str:
+    """What the finished job's outcome means, in words, against the thresholds it ran with
+    (cm, °): why it stopped, the last residual against each threshold, and for ``stable`` and
+    ``max_iterations`` how much the limits still changed in the last iteration. '' while the
+    job runs or without a result."""
+    result = (job or {}).get("result")
+    if not result:
+        return ""
+    iterations: Sequence[Mapping[str, Any]] = result.get("iterations") or []
+    n = len(iterations)
+    last = iterations[-1] if iterations else {}
+    res_cm, res_deg = _num(last.get("residual_m"), 100.0), _num(last.get("residual_deg"))
+    vs = _residual_vs_threshold(res_cm, res_deg, threshold_cm, threshold_deg)
+    changes = [_num(i.get("max_change"), 100.0) for i in iterations if "max_change" in i]
+    change = changes[-1] if changes else math.nan
+    changed = f"{change:.1f} %" if math.isfinite(change) else NONE
+    it = f"{n} iteration{'s' if n != 1 else ''}"
+    outcome = result.get("outcome")
+    if outcome == "converged":
+        return f"**Converged** after {it}: {vs}."
+    if outcome == "stable":
+        return (
+            f"**Stable** after {it}: the parameters changed < {PARAM_TOLERANCE_PCT:g} % between "
+            f"iterations (largest change {changed}), so another iteration would not help; {vs}."
+        )
+    if outcome == "max_iterations":
+        return (
+            f"**Stopped at the iteration limit** ({it}): {vs}; the limits still changed by "
+            f"{changed} in the last one."
+        )
+    if outcome == "aborted":
+        return f"**Cancelled** after {it}: no new parameter set."
+    return f"**{outcome}** after {it}: {vs}."

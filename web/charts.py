@@ -18,11 +18,14 @@ import numpy.typing as npt
 import viser
 import viser.uplot as uplot
 from omniball.planner.plan import Plan
+from omniball.web.chart_export import ChartTable
 
 FloatArray = npt.NDArray[np.float64]
 
 #: Points sent per series; the plan is strided down to this (saturation kept per window).
 MAX_CHART_POINTS = 600
+#: uPlot titles of the preview charts (the PNG export finds them by title).
+PREVIEW_TITLES = ("Body twist", "Displacement", "Duty per motor")
 MOTOR_COLOURS = ("#9b59b6", "#16a085", "#d35400", "#2c3e50", "#c0392b", "#7f8c8d")
 
 
@@ -40,8 +43,22 @@ class PreviewData:
     saturated_duty: FloatArray
     motor_names: tuple[str, ...]
 
+    def table(self) -> ChartTable:
+        """Every chart column with its unit in the header (the CSV export)."""
+        cols: list[tuple[str, FloatArray]] = [
+            ("t_s", self.t),
+            ("vx_m_s", self.vx_m_s),
+            ("vy_m_s", self.vy_m_s),
+            ("wz_deg_s", self.wz_deg_s),
+            ("distance_m", self.distance_m),
+            ("angle_deg", self.angle_deg),
+        ]
+        cols += [(f"duty_{name}", d) for name, d in zip(self.motor_names, self.duty, strict=True)]
+        cols.append(("saturated", np.isfinite(self.saturated_duty).astype(np.float64)))
+        return ChartTable(tuple(cols))
 
-def _stride_index(n: int, max_points: int) -> npt.NDArray[np.int64]:
+
+def stride_index(n: int, max_points: int) -> npt.NDArray[np.int64]:
     stride = max(1, math.ceil(n / max_points))
     idx = np.arange(0, n, stride, dtype=np.int64)
     if idx[-1] != n - 1:
@@ -52,7 +69,7 @@ def _stride_index(n: int, max_points: int) -> npt.NDArray[np.int64]:
 def preview_data(plan: Plan, max_points: int = MAX_CHART_POINTS) -> PreviewData:
     """Downsample ``plan`` for the charts; a kept sample is saturated if any in its window was."""
     n = plan.sample_count
-    idx = _stride_index(n, max(2, max_points))
+    idx = stride_index(n, max(2, max_points))
     # Windows [idx[k], idx[k+1]) cover every sample, so no saturated stretch is dropped.
     sat_any = np.logical_or.reduceat(plan.samples.saturated, idx) if n else np.zeros(0, bool)
     duty = plan.samples.duty[idx]
@@ -81,7 +98,7 @@ def empty_preview(motor_names: tuple[str, ...]) -> PreviewData:
     )
 
 
-def _x_scale() -> dict[str, uplot.Scale]:
+def x_scale() -> dict[str, uplot.Scale]:
     # Without time=False uPlot formats the x axis as UNIX time.
     return {"x": uplot.Scale(time=False, auto=True)}
 
@@ -105,7 +122,7 @@ class PreviewCharts:
         self._gui = gui
         self._container = container
         data = empty_preview(motor_names)
-        scales_twist = {**_x_scale(), "y": uplot.Scale(auto=True), "right": uplot.Scale(auto=True)}
+        scales_twist = {**x_scale(), "y": uplot.Scale(auto=True), "right": uplot.Scale(auto=True)}
         self.twist = gui.add_uplot(
             data=(data.t, data.vx_m_s, data.vy_m_s, data.wz_deg_s),
             series=(
@@ -114,7 +131,7 @@ class PreviewCharts:
                 uplot.Series(label="vy m/s", stroke="#ff7f0e", width=2),
                 uplot.Series(label="ω °/s", stroke="#2ca02c", width=2, scale="right"),
             ),
-            title="Body twist",
+            title=PREVIEW_TITLES[0],
             scales=scales_twist,
             axes=_axes("m/s", "°/s"),
             aspect=1.9,
@@ -126,8 +143,8 @@ class PreviewCharts:
                 uplot.Series(label="linear m", stroke="#1f77b4", width=2),
                 uplot.Series(label="angular °", stroke="#2ca02c", width=2, scale="right"),
             ),
-            title="Displacement",
-            scales={**_x_scale(), "y": uplot.Scale(auto=True), "right": uplot.Scale(auto=True)},
+            title=PREVIEW_TITLES[1],
+            scales={**x_scale(), "y": uplot.Scale(auto=True), "right": uplot.Scale(auto=True)},
             axes=_axes("m", "°"),
             aspect=1.9,
         )
@@ -153,8 +170,8 @@ class PreviewCharts:
             return self._gui.add_uplot(
                 data=(data.t, *data.duty, data.saturated_duty),
                 series=tuple(series),
-                title="Duty per motor",
-                scales={**_x_scale(), "y": uplot.Scale(auto=False, range=(-1.05, 1.05))},
+                title=PREVIEW_TITLES[2],
+                scales={**x_scale(), "y": uplot.Scale(auto=False, range=(-1.05, 1.05))},
                 axes=_axes("duty"),
                 aspect=1.9,
                 order=order,

@@ -37,7 +37,7 @@ def segment_table_md(plan: Plan) -> str:
     """One row per segment and DOF: case (I trapezoid, II triangle), t1/t2/t3 (s), peak speed
     (m/s or deg/s) and waypoint radius (m or deg), then the total time."""
     rows = [
-        "| seg | DOF | case | t1 s | t2 s | t3 s | peak | WR |",
+        "| seg | DOF | case | t1 s | t2 s | t3 s | peak m/s or °/s | WR m or ° |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for s in plan.segments:
@@ -155,15 +155,20 @@ def _metric_value(key: str, value: float) -> str:
     return f"{value:.4g} {unit}".rstrip()
 
 
+def is_jog(run: RunSummary) -> bool:
+    """A jog session: driven by hand, so it has no plan and no error against one."""
+    return run.kind == "jog"
+
+
 def _summary_rows(run: RunSummary) -> list[tuple[str, str]]:
-    rows = [
-        ("status", run.status),
-        ("duration", _fmt_opt(run.duration_s, ".2f", "s")),
-        ("planned", _fmt_opt(run.planned_s, ".2f", "s")),
-    ]
-    if run.duration_s is not None and run.planned_s:
-        rows.append(("duration − plan", f"{run.duration_s - run.planned_s:+.2f} s"))
+    rows = [("status", run.status), ("duration", _fmt_opt(run.duration_s, ".2f", "s"))]
+    if not is_jog(run):
+        rows.append(("planned", _fmt_opt(run.planned_s, ".2f", "s")))
+        if run.duration_s is not None and run.planned_s:
+            rows.append(("duration − plan", f"{run.duration_s - run.planned_s:+.2f} s"))
     for key in sorted(set(run.metrics) - _SHOWN_AS_DURATION):
+        if is_jog(run) and "error" in key:  # measured against the jog's own pose: meaningless
+            continue
         rows.append((metric_label(key)[0], _metric_value(key, run.metrics[key])))
     return rows
 
@@ -195,11 +200,13 @@ def metrics_summary_md(run: RunSummary) -> str:
     return head + ("  \n" + " · ".join(parts) if parts else "")
 
 
-def metrics_compare_md(a: RunSummary, b: RunSummary) -> str:
-    """Two runs' metrics side by side (rows present in either run)."""
+def metrics_compare_md(a: RunSummary, b: RunSummary, colours: tuple[str, str] | None = None) -> str:
+    """Two runs' metrics side by side (rows present in either run); ``colours`` (CSS colours
+    of each run's line on the canvas) put the legend's swatch in the column headers."""
     ra, rb = dict(_summary_rows(a)), dict(_summary_rows(b))
     keys = list(ra) + [k for k in rb if k not in ra]
-    rows = [f"| | run #{a.run_id} | run #{b.run_id} |", "|---|---|---|"]
+    sw = [f'<span style="color:{c}">■</span> ' for c in colours] if colours else ["", ""]
+    rows = [f"| | {sw[0]}run #{a.run_id} | {sw[1]}run #{b.run_id} |", "|---|---|---|"]
     rows += [f"| {k} | {ra.get(k, '–')} | {rb.get(k, '–')} |" for k in keys]
     return "\n".join(rows)
 
@@ -214,21 +221,36 @@ def run_option(run: RunSummary) -> str:
 
 
 def runs_table_md(runs: Sequence[RunSummary], limit: int = 12) -> str:
-    """The run list: id, kind, date, path, param set, duration and error metrics."""
+    """The run list: plan runs (id, kind, date, path, param set, duration, final error,
+    status), then jog sessions apart (id, date, duration, status: no plan, so no error)."""
     if not runs:
         return "_No runs yet._"
-    rows = ["| # | kind | date | path | params | s | final err | status |", "|---" * 8 + "|"]
-    for r in list(runs)[:limit]:
-        err = r.metrics.get("final_position_error_m")
-        err_txt = "–" if err is None else f"{err * 1000.0:.0f} mm"
-        lost = r.metrics.get("lost_samples")  # rows the database could not store
-        status = r.status if not lost else f"**{r.status}** ({lost:.0f} samples lost)"
-        rows.append(
-            f"| {r.run_id} | {r.kind} | {_when(r.started_at)} | {r.path_name or '–'} | "
-            f"{r.param_set_id if r.param_set_id is not None else '–'} | "
-            f"{_fmt_opt(r.duration_s, '.1f', '')} | {err_txt} | {status} |"
-        )
-    return "\n".join(rows)
+    plans = [r for r in runs if not is_jog(r)][:limit]
+    jogs = [r for r in runs if is_jog(r)][:limit]
+    out: list[str] = []
+    if plans:
+        out += ["| # | kind | date | path | params | s | final err | status |", "|---" * 8 + "|"]
+        for r in plans:
+            err = r.metrics.get("final_position_error_m")
+            err_txt = "–" if err is None else f"{err * 1000.0:.0f} mm"
+            out.append(
+                f"| {r.run_id} | {r.kind} | {_when(r.started_at)} | {r.path_name or '–'} | "
+                f"{r.param_set_id if r.param_set_id is not None else '–'} | "
+                f"{_fmt_opt(r.duration_s, '.1f', '')} | {err_txt} | {_status_cell(r)} |"
+            )
+    else:
+        out.append("_No plan runs yet._")
+    if jogs:
+        out += ["", "**Jog sessions**", "", "| # | date | s | status |", "|---" * 4 + "|"]
+        for r in jogs:
+            duration = _fmt_opt(r.duration_s, ".1f", "")
+            out.append(f"| {r.run_id} | {_when(r.started_at)} | {duration} | {_status_cell(r)} |")
+    return "\n".join(out)
+
+
+def _status_cell(r: RunSummary) -> str:
+    lost = r.metrics.get("lost_samples")  # rows the database could not store
+    return r.status if not lost else f"**{r.status}** ({lost:.0f} samples lost)"
 
 
 def export_links_md(run_id: int, urls: Mapping[str, str]) -> str:

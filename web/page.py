@@ -15,19 +15,25 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import viser
 from omniball.planner.plan import WaypointMode
+from omniball.planner.state import Pose2D
+from omniball.planner.waypoints import Waypoint
+from omniball.web.chart_export import ChartTable
 from omniball.web.editing import (
     PRESETS,
     EditRefused,
     WaypointList,
     ground_hit,
     nearest_waypoint,
+    pick_radius_m,
     yaw_from_wxyz,
 )
+from omniball.web.footprint import footprint_poses
+from omniball.web.live_run import PUSH_PERIOD_S, LiveRunBuffer
 from omniball.web.panels_events import SafetyFeed
 from omniball.web.scene import SceneView
 from omniball.web.service import (
@@ -107,6 +113,11 @@ class ConsolePage:
         self._camera_image: viser.GuiImageHandle | None = None
         #: The fault and the event log, polled once for every session.
         self.safety = SafetyFeed(service)
+        self._robot_pose: Pose2D | None = None
+        #: The live run view's samples (one per status read while a plan run drives).
+        self.live = LiveRunBuffer(())
+        self._live_sent: tuple[int, bool] = (-1, False)
+        self._live_push = 0.0
 
     # ----- lifecycle
     @property
@@ -131,11 +142,13 @@ class ConsolePage:
         server.initial_camera.look_at = (1.4, 1.0, 0.0)
         geometry = self.service.geometry()
         self._geometry_name = geometry.name
+        self.live = LiveRunBuffer(tuple(b.name for b in geometry.balls))
         self._scene = SceneView(server.scene, geometry, self.path.half_size_m)
         status = self._status()
         self._last_run_id = status.last_run_id if status else None
         self._owner = (status.owner, status.owner_since_s) if status else (None, None)
         server.scene.on_click()(self._on_ground_click)
+        server.scene.on_click(modifier="shift")(self._on_ground_click)  # Shift+click adds
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
         self._thread = threading.Thread(target=self._loop, name="omniball-page", daemon=True)
@@ -214,23 +227,27 @@ class ConsolePage:
     def load_preset(self, key: str, name: str) -> None:
         if name not in PRESETS:
             raise EditRefused(f"preset = {name!r}: must be one of {sorted(PRESETS)}")
-        preset = PRESETS[name]
-
-        def load(ed: WaypointList) -> int | None:
-            ed.replace_all(preset)
-            return None
-
-        self.edit(key, load, loaded=None)
+        self.replace_path(key, PRESETS[name], f"preset “{name}”")
 
     def load_saved(self, key: str, path_id: int) -> None:
         self.require_owner(key)
         info = self.service.load_path(path_id)
+        self.replace_path(key, info.waypoints, f"saved path “{info.name}” v{info.version}", loaded=info)
+
+    def replace_path(
+        self, key: str, waypoints: Sequence[Waypoint], source: str, *, loaded: PathInfo | None = None
+    ) -> None:
+        """Replace the whole path (one undo step whose line names ``source``)."""
 
         def load(ed: WaypointList) -> int | None:
-            ed.replace_all(info.waypoints)
+            ed.replace_all(waypoints, source)
             return None
 
-        self.edit(key, load, loaded=info)
+        self.edit(key, load, loaded=loaded)
+
+    def robot_pose(self) -> Pose2D | None:
+        """The robot's pose as the page last read it."""
+        return self._robot_pose
 
     def save_path(self, key: str, name: str) -> PathInfo:
         self.require_owner(key)
@@ -266,15 +283,21 @@ class ConsolePage:
             return self._sessions.get(client_id) if client_id is not None else None
 
     def _on_ground_click(self, ev: viser.SceneClickEvent) -> None:
+        """A click near a waypoint (40 px at the camera's distance) selects it; elsewhere it
+        adds one only in add mode or with Shift (else it just gave the view the keys)."""
         session = self._session(ev.client_id)
         hit = ground_hit(ev.ray_origin, ev.ray_direction)
         if session is None or hit is None:
             return
-        near = nearest_waypoint(self.path.snapshot().waypoints, hit.x_m, hit.y_m)
+        cam = ev.client.camera
+        distance = math.dist(ev.ray_origin, (hit.x_m, hit.y_m, 0.0))
+        radius = pick_radius_m(distance, float(cam.fov), float(cam.image_height))
+        near = nearest_waypoint(self.path.snapshot().waypoints, hit.x_m, hit.y_m, radius)
         if near is not None:
             self.select(near)
             return
-        session.guard(lambda: self.edit(session.key, lambda ed: ed.add(hit.x_m, hit.y_m)), "Waypoint refused")
+        if ev.modifier == "shift" or session.path.adding:
+            session.guard(lambda: self.edit(session.key, lambda ed: ed.add(hit.x_m, hit.y_m)), "Waypoint refused")
 
     def _on_ball_click(self, index: int, ev: viser.SceneNodePointerEvent[viser.IcosphereHandle]) -> None:
         self.select(index)
@@ -298,8 +321,10 @@ class ConsolePage:
 
         def change(ed: WaypointList) -> int:
             if ev.phase == "start":
-                ed.checkpoint()  # one undo step per drag
+                ed.start_drag(index)  # one undo step per drag, named when it ends
             ed.set(index, float(pos[0]), float(pos[1]), heading_deg, record=False)
+            if ev.phase == "end":
+                ed.end_drag(index)  # "moved waypoint 3: heading 90.0° → 86.7°"
             return index
 
         try:
@@ -339,17 +364,21 @@ class ConsolePage:
         status = self._status()
         scene = self._scene
         if status is not None and scene is not None:
+            self._robot_pose = status.pose
             with self.server.atomic():
                 scene.show_robot(status.pose)
                 # A jog session is a run too, but its "planned" pose is the measured one.
                 run = status.run
                 scene.show_ghost(run.planned_pose if run is not None and run.kind != "jog" else None)
                 self._follow_trace(status, scene)
+        if status is not None:
+            self._feed_live(status)
         result = self.path.replan(self.service.plan)
         if result is not None:
             self._show_plan(result)
         for s in self.sessions():
             s.tick_replay(dt)
+            s.path.follow_robot(self._robot_pose)
         if tick % CAMERA_EVERY_TICKS == 0:
             self._show_camera()
         if tick % CALIBRATION_EVERY_TICKS == 0:
@@ -370,6 +399,24 @@ class ConsolePage:
         for s in self.sessions():
             s.show_status(status)
         self.safety.tick(self.sessions())
+
+    def _feed_live(self, status: ConsoleStatus) -> None:
+        """Record the status sample and resend the live charts every PUSH_PERIOD_S (>= 10 Hz)
+        while a plan run drives, and once more when it ends."""
+        self.live.feed(status)
+        driving = status.run is not None and status.run.kind != "jog"
+        state = (self.live.version, driving)
+        now = time.monotonic()
+        if state == self._live_sent or (driving and now - self._live_push < PUSH_PERIOD_S):
+            return
+        self._live_sent, self._live_push = state, now
+        data = self.live.data()
+        for s in self.sessions():
+            s.run.show_live(data, driving)
+
+    def live_table(self) -> ChartTable:
+        """Every sample of the current (or last) plan run, for the CSV export."""
+        return self.live.data(max_points=None).table()
 
     def _show_camera(self) -> None:
         """The newest overhead-camera frame with detections (only when a camera is in use)."""
@@ -393,11 +440,14 @@ class ConsolePage:
 
     def _show_plan(self, result: PlanResult) -> None:
         if self._scene is not None:
+            wps = self.path.snapshot().waypoints
             if result.plan is not None:
-                self._scene.show_planned(np.column_stack([result.plan.samples.x_m, result.plan.samples.y_m]))
+                p = result.plan.samples
+                self._scene.show_planned(np.column_stack([p.x_m, p.y_m]))
+                self._scene.show_footprints(footprint_poses(p.t_s, p.x_m, p.y_m, p.heading_rad, wps))
             else:
-                wps = self.path.snapshot().waypoints
                 self._scene.show_planned(np.array([[w.x_m, w.y_m] for w in wps]).reshape(-1, 2))
+                self._scene.show_footprints(footprint_poses(*(np.zeros(0),) * 4, wps) if wps else None)
         for s in self.sessions():
             s.show_plan(result)
 

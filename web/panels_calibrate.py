@@ -24,6 +24,7 @@ from omniball.web.calibration_view import (
     executor_note_md,
     job_phase,
     job_status_md,
+    outcome_words,
     progress_value,
     result_md,
 )
@@ -55,6 +56,8 @@ class CalibratePanel:
         gui = session.gui
         self._job_id: int | None = None
         self._shown: tuple[Any, ...] | None = None
+        #: The thresholds (cm, °) the job of ``_job_id`` was started with from this tab.
+        self._thresholds: tuple[float, float] | None = None
         executors = tuple(session.service.calibration_executors())
         self.executor = session.owned(
             gui.add_dropdown("Run on", tuple(EXECUTOR_LABELS[e] for e in executors))
@@ -106,6 +109,7 @@ class CalibratePanel:
             axes=(uplot.Axis(label="iteration"), uplot.Axis(label="%")),
             aspect=1.9,
         )
+        self.outcome = gui.add_markdown("")
         self.result = gui.add_markdown("")
         self.accept = session.owned(
             gui.add_button("Accept (activate)", color="green", icon=viser.Icon.CHECK, visible=False)
@@ -126,6 +130,7 @@ class CalibratePanel:
             self._executor(),
         )
         self._job_id = self.s.service.start_calibration(config, self.s.key)
+        self._thresholds = (config["threshold_cm"], config["threshold_deg"])
         self.refresh()
 
     def _executor(self) -> str:
@@ -173,7 +178,11 @@ class CalibratePanel:
         if key == self._shown:
             return
         self._shown = key
-        self._job_id = None if job is None else int(job["id"])
+        job_id = None if job is None else int(job["id"])
+        if job_id != self._job_id:
+            self._thresholds = None  # a job started elsewhere: judged against this tab's inputs
+        self._job_id = job_id
+        cm, deg = self._thresholds or (float(self.threshold_cm.value), float(self.threshold_deg.value))
         phase = job_phase(job)
         residual, limits = _chart_data(convergence_series(job))
         with self.s.client.atomic():
@@ -184,5 +193,6 @@ class CalibratePanel:
             self.cancel.visible = phase is JobPhase.RUNNING
             self.residual_chart.data = residual
             self.limits_chart.data = limits
+            self.outcome.content = outcome_words(job, cm, deg)
             self.result.content = result_md(job)
             self.accept.visible = self.reject.visible = phase is JobPhase.AWAITING_DECISION

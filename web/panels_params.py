@@ -39,6 +39,13 @@ def params_from_inputs(values: dict[str, float]) -> MotionParams:
     )
 
 
+def activate_label(chosen: ParamSetInfo | None) -> str:
+    """The Activate button's label, from the version picked in "Version" (never a placeholder)."""
+    if chosen is None:
+        return "Activate: pick a version above"
+    return f"Activate #{chosen.param_set_id} “{chosen.name}”" + (" (active now)" if chosen.active else "")
+
+
 def _label(p: ParamSetInfo) -> str:
     return f"#{p.param_set_id} {p.name}" + (" (active)" if p.active else "")
 
@@ -64,7 +71,7 @@ class ParamsPanel:
             for h in (self.version_a, self.version_b):
                 session.on_user_update(h, self._diff)
             self.diff = gui.add_markdown("")
-            self.activate = session.owned(gui.add_button("Activate “Version”"))
+            self.activate = session.owned(gui.add_button(activate_label(None)))
             session.on_click(self.activate, self._activate, "Activate refused")
         with gui.add_folder("Drive geometry"):
             presets = tuple(session.service.geometry_presets()) or (NONE,)
@@ -100,6 +107,7 @@ class ParamsPanel:
 
     def _diff(self) -> None:
         a, b = self._sets.get(self.version_a.value), self._sets.get(self.version_b.value)
+        self.activate.label = activate_label(a)
         self.diff.content = params_diff_md(a, b) if a and b else "_pick two versions to compare_"
 
     def refresh(self) -> None:
@@ -130,6 +138,7 @@ class ParamsPanel:
         options = (NONE, *self._sets)
         self.version_a.options = options
         self.version_b.options = options
+        self.activate.label = activate_label(self._sets.get(self.version_a.value))
         if geometry in self.geometry.options:
             set_value(self.geometry, geometry)
 

@@ -1,17 +1,24 @@
-"""The Run tab (mode, Run, Abort, progress, finished-run metrics) and the Preview tab (uPlot
-profile charts and the segment table of the plan being edited)."""
+"""The Run tab (mode, Run, Abort, progress, the live run view, finished-run metrics) and the
+profile preview (uPlot profile charts and the segment table of the plan being edited, on the Run
+and the Path tab). Every chart group exports as PNG (drawn in the browser) and CSV (units in
+the headers)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any
 
 import viser
 from omniball.planner.plan import WaypointMode
-from omniball.web.charts import PreviewCharts, empty_preview, preview_data
+from omniball.web.chart_export import ChartTable, export_png_source
+from omniball.web.charts import PREVIEW_TITLES, PreviewCharts, empty_preview, preview_data
+from omniball.web.editing import EditRefused
 from omniball.web.formatting import metrics_summary_md, segment_table_md
 from omniball.web.gui_util import set_value
+from omniball.web.live_run import LIVE_TITLES, LiveData, LiveRunCharts, live_caption
 from omniball.web.service import RunSummary
+from omniball.web.teleop import run_js
 
 if TYPE_CHECKING:
     from omniball.web.session import ClientSession
@@ -51,6 +58,11 @@ class RunPanel:
         self.caption = gui.add_markdown("_idle_")
         self.metrics = gui.add_markdown("_No finished run yet._")
         self._caption = ""
+        self._live_data: LiveData | None = None
+        with gui.add_folder("Live run: planned against measured"):
+            names = tuple(b.name for b in session.service.geometry().balls)
+            self.live = LiveRunCharts(gui, names)
+            ChartExport(session, "live", LIVE_TITLES, self._live_table, "Live run")
 
     def _on_mode(self) -> None:
         self.s.page.set_mode(self.s.key, MODE_BY_LABEL[self.mode.value])
@@ -92,6 +104,47 @@ class RunPanel:
     def show_metrics(self, run: RunSummary) -> None:
         self.metrics.content = metrics_summary_md(run)
 
+    def show_live(self, data: LiveData, driving: bool) -> None:
+        """The live charts (the page calls this at >= 10 Hz while a plan run drives)."""
+        self._live_data = data
+        with self.s.client.atomic():
+            self.live.show(data, live_caption(data, driving))
+
+    def _live_table(self) -> tuple[str, ChartTable]:
+        data = self._live_data
+        if data is None or data.count == 0:
+            raise EditRefused("no plan run has been recorded on this page yet")
+        return f"run-{data.run_id}-live", self.s.page.live_table()
+
+
+class ChartExport:
+    """``Export <what> PNG`` and ``Export <what> CSV`` buttons under a chart group. The PNG is
+    drawn in the browser from the charts titled ``titles``; ``table`` gives the CSV's file stem
+    and columns (an :class:`EditRefused` from it is shown to the operator)."""
+
+    def __init__(
+        self,
+        session: ClientSession,
+        what: str,
+        titles: tuple[str, ...],
+        table: Callable[[], tuple[str, ChartTable]],
+        heading: str,
+    ) -> None:
+        self.s, self._titles, self._table, self._heading = session, titles, table, heading
+        gui = session.gui
+        self.png = gui.add_button(f"Export {what} PNG", color="gray", icon=viser.Icon.PHOTO)
+        session.on_click(self.png, self._png, "Export failed")
+        self.csv = gui.add_button(f"Export {what} CSV", color="gray", icon=viser.Icon.FILE_SPREADSHEET)
+        session.on_click(self.csv, self._csv, "Export failed")
+
+    def _png(self) -> None:
+        stem, _ = self._table()
+        run_js(self.s.client, export_png_source(self._titles, f"{stem}.png", self._heading))
+
+    def _csv(self) -> None:
+        stem, table = self._table()
+        self.s.client.send_file_download(f"{stem}.csv", table.csv().encode("utf-8"), save_immediately=True)
+
 
 class PreviewPanel:
     """Live profile preview: charts + segment table, updated on every (throttled) replan."""
@@ -102,10 +155,13 @@ class PreviewPanel:
         self.summary = gui.add_markdown("_no plan yet_")
         names = tuple(b.name for b in session.service.geometry().balls)
         self.charts = PreviewCharts(gui, container, names)
+        ChartExport(session, "preview", PREVIEW_TITLES, self._export_table, "Profile preview")
         self.table = gui.add_markdown("")
+        self._has_plan = False
 
     def show(self, result: PlanResult) -> None:
         with self.s.client.atomic():
+            self._has_plan = result.plan is not None
             if result.plan is None:
                 self.summary.content = f"_{result.error}_"
                 self.charts.show(empty_preview(self.charts.last.motor_names))
@@ -119,3 +175,8 @@ class PreviewPanel:
             )
             self.charts.show(preview_data(plan))
             self.table.content = segment_table_md(plan)
+
+    def _export_table(self) -> tuple[str, ChartTable]:
+        if not self._has_plan:
+            raise EditRefused("there is no valid plan to export: add waypoints first")
+        return "profile-preview", self.charts.last.table()

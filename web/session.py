@@ -19,6 +19,7 @@ from omniball.web.editing import EditRefused
 from omniball.web.formatting import holder_text, progress_text, status_md, taken_text
 from omniball.web.gui_util import set_value
 from omniball.web.service import ConsoleStatus, OwnerInfo, RunSummary, ServiceError, Takeover
+from omniball.web.shortcuts import OPEN_HELP_JS, help_source
 from omniball.web.teleop import estop_source, run_js
 from omniball.web.urls import as_seen_by
 
@@ -139,12 +140,19 @@ class ClientSession:
             self.on_click(self.take, self._take)
             self.release = gui.add_button("Release control", color="gray", visible=self.is_owner)
             self.on_click(self.release, self._release)
+            self.help = gui.add_button(
+                "Keyboard shortcuts (?)", color="gray", icon=viser.Icon.KEYBOARD, hint="Jog, E-STOP, camera"
+            )
+            self.help.on_click(lambda _ev: run_js(self.client, OPEN_HELP_JS))
             self.status = gui.add_markdown("_connecting…_")
             self.progress = gui.add_progress_bar(0.0, visible=False)
             self.fault: FaultPanel = FaultPanel(self)
             tabs = gui.add_tab_group()
             with tabs.add_tab("Path", viser.Icon.ROUTE):
                 self.path: PathPanel = PathPanel(self)
+                # The same preview as on the Run tab, so the plan can be judged while editing.
+                with gui.add_folder("Profile preview", expand_by_default=False) as folder:
+                    self.path_preview: PreviewPanel = PreviewPanel(self, folder)
             with tabs.add_tab("Run", viser.Icon.PLAYER_PLAY):
                 self.run: RunPanel = RunPanel(self)
                 with gui.add_folder("Profile preview") as folder:
@@ -160,6 +168,7 @@ class ClientSession:
             with tabs.add_tab("Events", viser.Icon.LIST_DETAILS):
                 self.events: EventsPanel = EventsPanel(self)
         run_js(self.client, estop_source(self.url(self.service.api_base_url())))
+        run_js(self.client, help_source())
         self.apply_ownership()
         self.show_path(snap)
         self.show_plan(plan)
@@ -281,6 +290,7 @@ class ClientSession:
 
     def show_plan(self, result: PlanResult) -> None:
         self.preview.show(result)
+        self.path_preview.show(result)
         self.run.show_plan(result)
 
     def show_runs(self, runs: list[RunSummary], latest: RunSummary | None) -> None:

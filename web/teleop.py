@@ -68,3 +68,17 @@ def pad_iframe_html(pad_url: str) -> str:
 def run_js(client: viser.ClientHandle, source: str) -> None:
     """Run ``source`` in one client's browser."""
     client._websock_connection.queue_message(viser_messages.RunJavascriptMessage(source=source))
+
+
+@cache
+def static_js(name: str) -> str:
+    """A script of ``static/`` by file name."""
+    return (STATIC_DIR / name).read_text(encoding="utf-8")
+
+
+def legend_source(entries: list[dict[str, str]]) -> str:
+    """Show the replay's colour legend over the canvas (``[{label, colour}]``; [] hides it)."""
+    call = "window.__omniballLegend.hide();"
+    if entries:
+        call = f"window.__omniballLegend.show({json.dumps(entries)});"
+    return f"{static_js('legend.js')}\n{call}"

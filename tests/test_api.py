@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from tests.foxglove_util import decoder
 from tests.serverproc import ServerProc, start_server, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -107,12 +108,18 @@ def test_l_path_run_end_to_end(server: ServerProc, tmp_path: Path) -> None:
         blob = c.get(f"/api/runs/{run_id}/export", params={"format": "mcap"}).content
     reader = make_reader(io.BytesIO(blob))
     topics: dict[str, int] = {}
-    for _schema, channel, message in reader.iter_messages():
+    for schema, channel, message in reader.iter_messages():
         topics[channel.topic] = topics.get(channel.topic, 0) + 1
         if channel.topic == "/pose/planned":
-            json.loads(message.data)
-    assert set(topics) == {"/pose/planned", "/pose/measured", "/cmd/duty", "/telemetry"}
-    assert topics["/cmd/duty"] == n
+            assert schema is not None and schema.name == "foxglove.PoseInFrame"
+            pose = decoder(channel.message_encoding, schema.name, schema.data)(message.data)
+            assert pose.frame_id == "world"
+    assert set(topics) == {
+        "/tf", "/pose/planned", "/pose/measured", "/scene",
+        "/cmd/twist", "/cmd/duty", "/telemetry", "/run/events",
+    }  # fmt: skip
+    assert topics["/cmd/duty"] == n and topics["/cmd/twist"] == n and topics["/telemetry"] == n
+    assert topics["/tf"] == topics["/pose/planned"] + topics["/pose/measured"]
     meta = {m.name: m.metadata for m in make_reader(io.BytesIO(blob)).iter_metadata()}
     assert "parameters" in meta["omniball.run"] and "waypoints" in meta["omniball.run"]
 

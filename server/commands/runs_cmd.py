@@ -12,6 +12,7 @@ from typing import Any
 from omniball.server.commands.args import open_db, record_id
 from omniball.server.errors import UsageError, setting_error
 from omniball.server.export import run_csv, run_mcap
+from omniball.server.settings import Settings, SettingsError, load_settings
 from omniball.server.storage import Database, NotFound, Run, StorageError
 
 
@@ -27,6 +28,9 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     ex = rs.add_parser("export", help="export a run's samples")
     ex.add_argument("id", type=record_id)
     ex.add_argument("--format", choices=["csv", "mcap"], default="csv")
+    ex.add_argument(
+        "--mcap", action="store_const", const="mcap", dest="format", help="same as --format mcap (Foxglove)"
+    )
     ex.add_argument(
         "-o", "--output", help="output file (default omniball-run-ID.FORMAT; '-' = stdout for csv)"
     )
@@ -114,6 +118,14 @@ def _show(db: Database, r: Run) -> int:
     return 0
 
 
+def _arena_half_size_m() -> float:
+    """The arena drawn in the export's scene: the console's setting (OMNIBALL_CONFIG, env)."""
+    try:
+        return load_settings({}).arena_half_size_m
+    except SettingsError:
+        return Settings().arena_half_size_m
+
+
 def _export(args: argparse.Namespace, db: Database, r: Run) -> int:
     table = db.load_samples(r.id)
     dest = args.output or f"omniball-run-{r.id}.{args.format}"
@@ -126,7 +138,7 @@ def _export(args: argparse.Namespace, db: Database, r: Run) -> int:
     else:
         if dest == "-":
             raise UsageError("-o - : MCAP is binary; give a file name")
-        data = run_mcap(db, r, table)
+        data = run_mcap(db, r, table, arena_half_size_m=_arena_half_size_m())
     try:
         Path(dest).write_bytes(data)
     except OSError as exc:

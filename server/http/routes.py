@@ -356,15 +356,18 @@ def abort_run(run_id: RecordId, request: Request, client: Lease) -> RunStarted:
 def export_run(
     run_id: RecordId, request: Request, format: Annotated[str, Query(pattern="^(csv|mcap)$")] = "csv"
 ) -> Response:
-    """CSV, or MCAP with JSON-schema channels and run metadata (opens in Foxglove)."""
-    db = _svc(request).db
+    """CSV, or MCAP on Foxglove's well-known schemas (``/tf``, ``/pose/*``, ``/scene``; the
+    console's own channels as JSON with schemas) and the run's records as metadata."""
+    svc = _svc(request)
+    db = svc.db
     run = db.get_run(run_id)
     table = db.load_samples(run_id)
     name = f"omniball-run-{run_id}.{format}"
     headers = {"Content-Disposition": f'attachment; filename="{name}"'}
     if format == "csv":
         return PlainTextResponse(run_csv(table), media_type="text/csv", headers=headers)
-    return Response(run_mcap(db, run, table), media_type="application/octet-stream", headers=headers)
+    blob = run_mcap(db, run, table, arena_half_size_m=svc.arena_half_size_m())
+    return Response(blob, media_type="application/octet-stream", headers=headers)
 
 
 # -- e-stop and control -------------------------------------------------------------------------

@@ -28,13 +28,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from omniball.drivers.sim.lockstep import LockstepLink, execute_open_loop
+from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.plant import SimulatedRobot
 from omniball.drivers.sim.truth import TruthParams, truth_preset
 from omniball.planner.geometry import preset
 from omniball.planner.params import ATOM_GEN2
 from omniball.planner.plan import Plan, plan_path
 from omniball.planner.waypoints import waypoints_from_json
+from omniball.server.lab.virtual_clock import execute_open_loop
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 EXPERIMENTS = ("rotate_90", "line_3m", "l_path_3x3")

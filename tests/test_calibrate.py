@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from omniball.drivers.sim.closed_loop import StreamLog, open_loop_log, stream_schedule
-from omniball.drivers.sim.lockstep import LockstepLink, execute_open_loop
+from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import PERFECT_CAMERA, TruthParams, truth_preset
 from omniball.planner.calibrate import (
     Dof,
@@ -46,6 +45,8 @@ from omniball.server.calibration.config import (
 )
 from omniball.server.calibration.procedure import run_calibration
 from omniball.server.lab.experiments import EXPERIMENTS
+from omniball.server.lab.stream_log import StreamLog
+from omniball.server.lab.virtual_clock import execute_open_loop, open_loop_log, stream_schedule
 from omniball.server.storage import CalibrationStatus, Provenance, RunKind, open_database
 
 GEO = preset("diamond-4")

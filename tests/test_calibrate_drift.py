@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from omniball.drivers.sim.closed_loop import StreamLog, stream_schedule
 from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import PERFECT_CAMERA, truth_preset
 from omniball.planner.calibrate import Dof, Estimate, NotIdentifiable
@@ -27,6 +26,8 @@ from omniball.planner.calibrate_fit import RunLog
 from omniball.planner.calibrate_update import PooledDof, corrected_geometry, probe_schedule
 from omniball.planner.geometry import DriveGeometry, MixTable, preset
 from omniball.planner.params import ATOM_GEN2
+from omniball.server.lab.stream_log import StreamLog
+from omniball.server.lab.virtual_clock import stream_schedule
 
 GEO = preset("diamond-4")
 ATOM = truth_preset("atom")

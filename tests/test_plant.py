@@ -16,7 +16,7 @@ from omniball.drivers.errors import CommandRejected, LinkError
 from omniball.drivers.protocol import ControllerState
 from omniball.drivers.sim.camera import SimulatedCamera
 from omniball.drivers.sim.faults import FaultConfig
-from omniball.drivers.sim.lockstep import ExecutionResult, LockstepLink, execute_open_loop
+from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.plant import SimulatedRobot
 from omniball.drivers.sim.truth import TruthParams, truth_preset
 from omniball.planner.errors import InvalidParameter
@@ -25,6 +25,7 @@ from omniball.planner.params import ATOM_GEN2
 from omniball.planner.plan import Plan, plan_path
 from omniball.planner.state import Pose2D, Twist2D
 from omniball.planner.waypoints import waypoints_from_json
+from omniball.server.lab.virtual_clock import ExecutionResult, execute_open_loop
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 ATOM = truth_preset("atom")

@@ -10,7 +10,6 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from omniball.drivers.pose_source import PoseSample
-from omniball.drivers.sim.closed_loop import StreamLog
 from omniball.planner.calibrate import Dof
 from omniball.planner.calibrate_update import probe_schedule
 from omniball.planner.geometry import preset
@@ -30,6 +29,7 @@ from omniball.server.control.sources import (
 )
 from omniball.server.lab.executors import ExecutorError
 from omniball.server.lab.live_executor import compose, final_pose, inverse
+from omniball.server.lab.stream_log import StreamLog
 
 GEO = preset("diamond-4")
 LINE = plan_path((Waypoint(0.0, 0.0, 0.0), Waypoint(1.0, 0.0, 0.0)), ATOM_GEN2, GEO, 0.01, WaypointMode.STOP)

@@ -1,5 +1,5 @@
 """Closed-loop tracking: the PI law with feedforward (``omniball.planner.tracking``) and its execution on
-the simulated robot (``omniball.drivers.sim.closed_loop``)."""
+the simulated robot (``omniball.server.lab.virtual_clock``)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from omniball.drivers.sim.closed_loop import ClosedLoopResult, execute_closed_loop
 from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import CameraSpec, TruthParams, truth_preset
 from omniball.planner.errors import InvalidParameter
@@ -30,6 +29,7 @@ from omniball.planner.tracking import (
 )
 from omniball.server.lab.experiments import EXPERIMENTS
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, derated
+from omniball.server.lab.virtual_clock import ClosedLoopResult, execute_closed_loop
 
 GEO = preset("diamond-4")
 REST = Reference(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -8,7 +8,7 @@ import json
 import sys
 from typing import Any
 
-from omniball.drivers.sim.lockstep import LockstepLink, execute_open_loop
+from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
 from omniball.planner.arena import robot_radius_m
 from omniball.planner.geometry import PRESETS, DriveGeometry, preset
@@ -18,6 +18,7 @@ from omniball.server.commands.live import settings_arena
 from omniball.server.commands.plan_cmd import load_params
 from omniball.server.errors import UsageError
 from omniball.server.inputs import load_json_file
+from omniball.server.lab.virtual_clock import execute_open_loop
 
 MAX_SEED = 2**31 - 1
 

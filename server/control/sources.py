@@ -41,11 +41,14 @@ _ORIGIN = Pose2D(0.0, 0.0, 0.0)
 @dataclass(frozen=True, slots=True)
 class Tracking:
     """Closed-loop settings of a run: PI gains, the limits the command obeys (accel, decel,
-    max speed) and latency of the pose source beyond its capture stamps (s)."""
+    max speed) and latency of the pose source beyond its capture stamps (s).
+    ``compensate_latency=False`` feeds the measured pose back as if it were current (for
+    comparison; ``omniball.planner.tracking.track_step``)."""
 
     gains: TrackingGains
     limits: MotionParams
     latency_s: float = 0.0
+    compensate_latency: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,11 +86,14 @@ RunSpec = PlanRun | ScheduleRun
 
 @dataclass(frozen=True, slots=True)
 class SourceStep:
-    """One period's command: body twist (m/s, m/s, rad/s), duty per motor, the planned pose."""
+    """One period's command: body twist (m/s, m/s, rad/s), duty per motor, the planned pose;
+    whether the mixer saturated and (closed loop) whether the limiter cut the command."""
 
     command: Twist2D
     duty: tuple[float, ...]
     planned: Pose2D | None
+    saturated: bool = False
+    limited: bool = False
 
 
 class RunSource(Protocol):
@@ -138,7 +144,7 @@ class _OpenLoopPlan:
         if elapsed_s >= plan.duration_s:
             return SourceStep(_ZERO, (0.0,) * plan.geometry.motor_count, planned)
         # The drive ramps toward a commanded speed at its acceleration limit, so it is told
-        # the plan's state at the END of this period (as drivers.sim.lockstep does too).
+        # the plan's state at the END of this period.
         lead = min(elapsed_s + dt_s, plan.duration_s)
         j = min(int(lead / plan.dt_s), n - 2) if n > 1 else 0
         span = plan.samples.t_s[j + 1] - plan.samples.t_s[j] if n > 1 else 0.0
@@ -151,7 +157,11 @@ class _OpenLoopPlan:
         d0, d1 = plan.samples.duty[j], plan.samples.duty[j1]
         duty = tuple(float(d0[i] + (d1[i] - d0[i]) * f) for i in range(len(d0)))
         smp = plan.samples
-        return SourceStep(Twist2D(at(smp.vx_m_s), at(smp.vy_m_s), at(smp.wz_rad_s)), duty, planned)
+        sat = smp.saturated
+        # Saturated if either neighbour is (an interpolation between them is > 0).
+        saturated = bool(sat[j] if f <= 0.0 else sat[j1] if f >= 1.0 else sat[j] or sat[j1])
+        twist = Twist2D(at(smp.vx_m_s), at(smp.vy_m_s), at(smp.wz_rad_s))
+        return SourceStep(twist, duty, planned, saturated)
 
 
 class _TrackedPlan:
@@ -193,21 +203,22 @@ class _TrackedPlan:
             limits=self._t.limits,
             geometry=self._geometry,
             latency_s=self._t.latency_s,
+            compensate_latency=self._t.compensate_latency,
         )
         if self._arena is None:
-            return SourceStep(out.twist, out.duty, planned)
+            return SourceStep(out.twist, out.duty, planned, out.saturated, out.limited)
         pose = out.predicted or planned
         r = robot_radius_m(self._geometry) + POSE_MARGIN_M
         decel = DECEL_HEADROOM * self._t.limits.linear.decel
         cmd = bound_twist(pose, out.twist, self._arena, r, decel, dt_s, REACTION_S)
         if cmd is out.twist:
-            return SourceStep(out.twist, out.duty, planned)
+            return SourceStep(out.twist, out.duty, planned, out.saturated, out.limited)
         # The tracker's next step (its limiter, its latency compensation) starts from what was sent.
         hist = self._state.history
         sent = (elapsed_s, cmd.vx_m_s, cmd.vy_m_s, cmd.wz_rad_s)
         self._state = replace(self._state, command=cmd, history=(*hist[:-1], sent))
         m = mix(self._geometry, np.array([cmd.vx_m_s]), np.array([cmd.vy_m_s]), np.array([cmd.wz_rad_s]))
-        return SourceStep(cmd, tuple(float(d) for d in m.duty[0]), planned)
+        return SourceStep(cmd, tuple(float(d) for d in m.duty[0]), planned, bool(m.saturated[0]), True)
 
 
 class _ScheduleSource:
@@ -235,4 +246,5 @@ class _ScheduleSource:
         if k >= rows:
             return SourceStep(_ZERO, (0.0,) * s.duty.shape[1], planned)
         cmd = Twist2D(float(s.vx_m_s[k]), float(s.vy_m_s[k]), float(s.wz_rad_s[k]))
-        return SourceStep(cmd, tuple(float(d) for d in s.duty[k]), planned)
+        duty = tuple(float(d) for d in s.duty[k])
+        return SourceStep(cmd, duty, planned, max(abs(d) for d in duty) >= 1.0 - 1e-12)

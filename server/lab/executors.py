@@ -11,24 +11,26 @@ run and returns what the analysis needs. Two exist:
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
-from omniball.drivers.sim.closed_loop import StreamLog, execute_closed_loop, open_loop_log, stream_schedule
-from omniball.drivers.sim.lockstep import LockstepLink, execute_open_loop
+from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import TruthParams
 from omniball.planner.arena import Arena, OutsideArena, robot_radius_m
 from omniball.planner.calibrate_update import CommandSchedule
 from omniball.planner.geometry import DriveGeometry
 from omniball.planner.plan import Plan, WaypointMode, plan_path
+from omniball.planner.run_errors import final_error
+from omniball.planner.sample_layout import layout_of
 from omniball.planner.state import Pose2D
 from omniball.planner.waypoints import Waypoint
-from omniball.server.lab.metrics import sample_columns
+from omniball.server.control.recorder import RunRecorder
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
+from omniball.server.lab.stream_log import StreamLog
+from omniball.server.lab.virtual_clock import execute_closed_loop, execute_open_loop, stream_schedule
 from omniball.server.storage import Database, RunKind, RunStatus, SampleTable
 
 FloatArray = npt.NDArray[np.float64]
@@ -131,14 +133,10 @@ def ensure_geometry(db: Database, geometry: DriveGeometry) -> int:
     return db.create_geometry(geometry.name, geometry.to_json()).id
 
 
-PoseRef = Callable[[FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
-
-
 def store_run(
     db: Database,
     kind: RunKind,
-    log: StreamLog,
-    pose_ref: PoseRef,
+    recorder: RunRecorder,
     *,
     meta: Mapping[str, object],
     metrics: Mapping[str, object],
@@ -146,27 +144,12 @@ def store_run(
     geometry_id: int | None,
     session_id: int | None = None,
 ) -> int:
-    """Store one finished virtual run and its samples; ``pose_ref(t)`` gives the planned pose."""
-    n = log.duty.shape[1]
-    cols = sample_columns(n)
-    rows = np.full((log.t_cmd_s.shape[0], len(cols)), np.nan)
-    rows[:, 0] = log.t_cmd_s
-    rows[:, 1], rows[:, 2], rows[:, 3] = pose_ref(log.t_cmd_s)
-    rows[:, 4], rows[:, 5], rows[:, 6] = log.cmd_vx_m_s, log.cmd_vy_m_s, log.cmd_wz_rad_s
-    rows[:, 7 : 7 + n] = log.duty
-    slot = np.searchsorted(log.t_cmd_s, log.t_meas_s, side="right") - 1
-    ok = slot >= 0
-    # At 30 Hz against 100 Hz setpoints a slot holds at most one frame; the newest wins.
-    j = 7 + n
-    rows[slot[ok], j : j + 4] = np.column_stack(
-        [log.meas_x_m, log.meas_y_m, log.meas_heading_rad, log.t_meas_s]
-    )[ok]
-    rows[:, cols.index("link_code")] = 2.0
+    """Store one finished virtual run: the rows ``recorder`` collected, its metrics and meta."""
     run = db.start_run(
-        kind, sample_columns=cols, param_set_id=param_set_id, geometry_id=geometry_id,
+        kind, sample_columns=recorder.columns, param_set_id=param_set_id, geometry_id=geometry_id,
         calibration_session_id=session_id, meta=dict(meta),
     )  # fmt: skip
-    db.append_samples(run.id, rows)
+    db.append_samples(run.id, recorder.rows())
     db.finish_run(run.id, RunStatus.COMPLETED, dict(metrics))
     return run.id
 
@@ -202,35 +185,31 @@ class LockstepExecutor:
                 self.arena.check_plan(plan, what=name)
         except OutsideArena as exc:
             raise ExecutorError(str(exc)) from None
+        recorder = RunRecorder(model.geometry.motor_count, _discard, plan)
         link = self._link(ctx.seed)
         if closed_loop:
-            res = execute_closed_loop(
-                plan, link, gains=model.tracking, limits=model.limits, latency_s=model.latency_s
-            )
-            ex, log = res.execution, res.log
+            ex = execute_closed_loop(
+                plan, link, gains=model.tracking, limits=model.limits, latency_s=model.latency_s,
+                recorder=recorder,
+            ).execution  # fmt: skip
         else:
-            ex = execute_open_loop(plan, link)
-            log = open_loop_log(plan, ex)
+            ex = execute_open_loop(plan, link, recorder=recorder)
         goal = waypoints[-1]
-        xe, ye = ex.final_pose.x_m - goal.x_m, ex.final_pose.y_m - goal.y_m
-        metrics = {**ex.summary(), "x_error_m": xe, "y_error_m": ye,
-                   "true_final_position_error_m": ex.true_final_position_error_m}  # fmt: skip
+        err = final_error(ex.final_pose, Pose2D(goal.x_m, goal.y_m, goal.heading_rad))
+        # The recorder's metrics, as a live run stores them, with the camera-measured errors
+        # of the virtual run (eq. 5 and 6 on the settle window) and the true final error.
+        metrics = {
+            **recorder.metrics(plan.duration_s), **ex.summary(), "x_error_m": err.x_m, "y_error_m": err.y_m,
+            "true_final_position_error_m": ex.true_final_position_error_m,
+        }  # fmt: skip
         meta = {"seed": ctx.seed, "truth": self.truth.name, "closed_loop": closed_loop,
                 "executor": self.label, **(ctx.meta or {})}  # fmt: skip
-
-        def ref(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-            return (
-                np.interp(t, plan.samples.t_s, plan.samples.x_m),
-                np.interp(t, plan.samples.t_s, plan.samples.y_m),
-                np.interp(t, plan.samples.t_s, plan.samples.heading_rad),
-            )
-
         run_id = store_run(
-            db, ctx.kind, log, ref, meta=meta, metrics=metrics, param_set_id=ctx.param_set_id,
+            db, ctx.kind, recorder, meta=meta, metrics=metrics, param_set_id=ctx.param_set_id,
             geometry_id=ensure_geometry(db, model.geometry), session_id=ctx.session_id,
         )  # fmt: skip
         return RunOutcome(
-            run_id, log, ex.final_position_error_m, ex.final_heading_error_deg, xe, ye,
+            run_id, ex.log, ex.final_position_error_m, ex.final_heading_error_deg, err.x_m, err.y_m,
             ex.rms_position_error_m, ex.true_final_position_error_m, ex.true_final_heading_error_deg,
         )  # fmt: skip
 
@@ -247,40 +226,32 @@ class LockstepExecutor:
                 )  # fmt: skip
             except OutsideArena as exc:
                 raise ExecutorError(str(exc)) from None
-        log = stream_schedule(schedule, self._link(ctx.seed))
-
-        def ref(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-            s = schedule
-            return (
-                np.interp(t, s.t_s, s.x_m),
-                np.interp(t, s.t_s, s.y_m),
-                np.interp(t, s.t_s, s.heading_rad),
-            )
-
+        recorder = RunRecorder(model.geometry.motor_count, _discard, None)
+        log = stream_schedule(schedule, self._link(ctx.seed), recorder=recorder)
         meta = {"seed": ctx.seed, "truth": self.truth.name, "executor": self.label, **(ctx.meta or {})}
         run_id = store_run(
-            db, ctx.kind, log, ref, meta=meta, metrics={}, param_set_id=ctx.param_set_id,
+            db, ctx.kind, recorder, meta=meta, metrics={}, param_set_id=ctx.param_set_id,
             geometry_id=ensure_geometry(db, model.geometry), session_id=ctx.session_id,
         )  # fmt: skip
         return ScheduleOutcome(run_id, log)
 
 
+def _discard(_row: FloatArray) -> None:
+    """A virtual run's rows are stored at its end (``store_run``), not as they come."""
+
+
 def log_from_samples(table: SampleTable) -> StreamLog:
     """The run's log from its stored samples: every control tick (its duty held until the
     next) and every camera frame once, at capture time."""
-    n = sum(1 for c in table.columns if c.startswith("duty_"))
-    duty = np.column_stack([table.column(f"duty_{i}") for i in range(n)])
-    mt = table.column("meas_t_s")
+    lay = layout_of(table.columns)
+    data = table.data
+    duty = data[:, lay.duty]
+    mt = data[:, lay.meas_t]
     _, first = np.unique(np.where(np.isfinite(mt), mt, np.inf), return_index=True)
     keep = np.sort(first[np.isfinite(mt[first])])
+    cmd = data[:, lay.cmd]
+    meas = data[keep, lay.meas]
     return StreamLog(
-        table.column("t_s"), duty, table.column("cmd_vx_m_s"), table.column("cmd_vy_m_s"),
-        table.column("cmd_wz_rad_s"), np.abs(duty).max(axis=1) >= 1.0 - 1e-9, mt[keep],
-        table.column("meas_x_m")[keep], table.column("meas_y_m")[keep],
-        table.column("meas_heading_rad")[keep],
+        data[:, lay.t], duty, cmd[:, 0], cmd[:, 1], cmd[:, 2], np.abs(duty).max(axis=1) >= 1.0 - 1e-9,
+        mt[keep], meas[:, 0], meas[:, 1], meas[:, 2],
     )  # fmt: skip
-
-
-def circular_mean(angles: FloatArray) -> float:
-    """Mean direction of ``angles`` (rad), in (-π, π]."""
-    return math.atan2(float(np.sin(angles).mean()), float(np.cos(angles).mean()))

@@ -25,10 +25,10 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
-from omniball.drivers.sim.closed_loop import StreamLog
 from omniball.planner.calibrate_update import CommandSchedule
 from omniball.planner.errors import PlannerError
 from omniball.planner.plan import Plan, WaypointMode, plan_path
+from omniball.planner.run_errors import circular_mean, final_error, settled_pose
 from omniball.planner.state import Pose2D, wrap_angle
 from omniball.planner.waypoints import Waypoint
 from omniball.server.control.sources import CLOSED_LOOP_HOLD_S, PlanRun, RunSpec, ScheduleRun, Tracking
@@ -38,13 +38,13 @@ from omniball.server.lab.executors import (
     RunContext,
     RunOutcome,
     ScheduleOutcome,
-    circular_mean,
     log_from_samples,
     plan_for,
     probe_offset,
 )
 from omniball.server.lab.metrics import FINAL_WINDOW_S
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
+from omniball.server.lab.stream_log import StreamLog
 from omniball.server.storage import Database, RunStatus
 from omniball.web.service import ServiceError
 
@@ -86,14 +86,12 @@ def final_pose(log: StreamLog, window_s: float = FINAL_WINDOW_S) -> Pose2D:
     if log.t_meas_s.shape[0] == 0:
         raise ExecutorError("no measured pose arrived during the run")
     end = float(log.t_cmd_s[-1]) if log.t_cmd_s.shape[0] else float(log.t_meas_s[-1])
-    sel = log.t_meas_s >= end - window_s
-    if not sel.any():
-        raise ExecutorError(f"no measured pose in the last {window_s} s of the run")
-    return Pose2D(
-        float(log.meas_x_m[sel].mean()),
-        float(log.meas_y_m[sel].mean()),
-        circular_mean(log.meas_heading_rad[sel]),
+    pose = settled_pose(
+        log.t_meas_s, log.meas_x_m, log.meas_y_m, log.meas_heading_rad, end_s=end, window_s=window_s
     )
+    if pose is None:
+        raise ExecutorError(f"no measured pose in the last {window_s} s of the run")
+    return pose
 
 
 class LiveExecutor:
@@ -253,16 +251,16 @@ class LiveExecutor:
         log = log_from_samples(db.load_samples(run_id))
         end = compose(inverse(anchor), final_pose(log))
         goal = waypoints[-1]
-        xe, ye = end.x_m - goal.x_m, end.y_m - goal.y_m
-        he = math.degrees(wrap_angle(end.heading_rad - goal.heading_rad))
+        err = final_error(end, _as_pose(goal))
+        xe, ye, he = err.x_m, err.y_m, err.heading_deg
         metrics = db.get_run(run_id).metrics
         rms = float(metrics.get("rms_position_error_m", math.nan))  # type: ignore[arg-type]
         db.add_run_metrics(
             run_id,
-            {"final_position_error_m": math.hypot(xe, ye), "final_heading_error_deg": he,
+            {"final_position_error_m": err.position_m, "final_heading_error_deg": he,
              "x_error_m": xe, "y_error_m": ye, "final_window_s": FINAL_WINDOW_S},
         )  # fmt: skip
-        return RunOutcome(run_id, log, math.hypot(xe, ye), he, xe, ye, rms)
+        return RunOutcome(run_id, log, err.position_m, he, xe, ye, rms)
 
     def run_schedule(
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
 
 from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from omniball.planner.geometry import PRESETS
@@ -25,10 +24,7 @@ from omniball.server.lab.experiments import EXPERIMENTS
 from omniball.server.storage import StorageError
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser(
-        "calibrate", help="iterative calibration of the limits (paper Table I), virtual or --live"
-    )
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--experiments", default=",".join(EXPERIMENTS), help="comma-separated validation experiments"
     )

@@ -47,8 +47,7 @@ def _add_source(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, help="stop after this many frames")
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("camera", help="check or record the overhead camera, print its ArUco markers")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     cs = p.add_subparsers(dest="camera_command", required=True, parser_class=type(p))
     ck = cs.add_parser("check", help="print the detections, the robot pose and the pose rate")
     _add_source(ck)

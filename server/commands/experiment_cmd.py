@@ -12,7 +12,6 @@ import re
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS
 from omniball.planner.geometry import PRESETS, preset
@@ -36,8 +35,7 @@ from omniball.server.storage import Database, NotFound, StorageError
 MAX_REPEAT = 1000
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("experiment", help="run a paper experiment (or a path) N times, every run stored")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "experiment",
         help=f"{' | '.join(EXPERIMENTS)} | all (the three) | a waypoints JSON file | path:ID (a stored path)",

@@ -6,7 +6,6 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 from omniball.planner.geometry import PRESETS, preset
 from omniball.planner.params import ATOM_GEN2, MotionParams
@@ -17,8 +16,7 @@ from omniball.server.inputs import load_json_file
 from omniball.server.plan_json import format_table, plan_csv, plan_summary
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("plan", help="plan a path and print its motion profile")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("waypoints", help='waypoints JSON file: {"waypoints": [{x_m, y_m, heading_deg}, ...]}')
     p.add_argument("--params", help="limits JSON file (default: the paper's ATOM gen-2 values)")
     p.add_argument("--geometry", default="diamond-4", choices=sorted(PRESETS))

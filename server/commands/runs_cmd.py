@@ -7,7 +7,6 @@ import datetime as dt
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 from omniball.server.commands.args import open_db, record_id
 from omniball.server.errors import UsageError, setting_error
@@ -16,8 +15,7 @@ from omniball.server.settings import Settings, SettingsError, load_settings
 from omniball.server.storage import Database, NotFound, Run, StorageError
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("runs", help="list, show and export stored runs")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--db", default="omniball.db", help="SQLite file (default omniball.db)")
     rs = p.add_subparsers(dest="runs_command", required=True, parser_class=type(p))
     ls = rs.add_parser("list", help="list runs, newest first")

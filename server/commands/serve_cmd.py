@@ -7,7 +7,6 @@ import errno
 import logging
 import socket
 from dataclasses import replace
-from typing import Any
 
 from omniball.server.errors import StartupError, setting_error
 from omniball.server.settings import Settings, load_settings
@@ -16,8 +15,7 @@ from omniball.server.storage import StorageError
 from omniball.server.storage.lock import acquire
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("serve", help="start the console (API + 3D page)")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="TOML settings file (also OMNIBALL_CONFIG)")
     p.add_argument(
         "--robot",

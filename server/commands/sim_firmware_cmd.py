@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 from omniball.drivers.sim import avr_link, pty_link
 from omniball.drivers.sim.avr_link import AVR_BAUDS, AVR_MOTORS
@@ -17,8 +16,7 @@ from omniball.server.errors import UsageError
 from omniball.server.inputs import load_json_file
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("sim-firmware", help="serve an emulated controller with a simulated robot on a pty")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     truth = p.add_mutually_exclusive_group()
     truth.add_argument("--truth", help="true-robot JSON file (TruthParams edge form)")
     truth.add_argument(

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 from omniball.drivers.sim.faults import FaultConfig, InvalidFaultConfig
 from omniball.drivers.sim.plant import SimulatedRobot
@@ -20,10 +19,7 @@ from omniball.server.inputs import load_json_file
 from omniball.server.settings import ROBOCLAW_BAUDS
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser(
-        "sim-roboclaw", help="serve emulated RoboClaws (0x80, 0x81, ...) with a simulated robot on a pty"
-    )
+def add_arguments(p: argparse.ArgumentParser) -> None:
     truth = p.add_mutually_exclusive_group()
     truth.add_argument("--truth", help="true-robot JSON file (TruthParams edge form)")
     truth.add_argument(

@@ -15,6 +15,7 @@ import io
 import json
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from omniball.planner.errors import InvalidParameter
@@ -84,14 +85,33 @@ def _csv_number(text: str) -> object:
         return text.strip()
 
 
+@dataclass(frozen=True, slots=True)
+class PathFile:
+    """A parsed path file: its waypoints and, for CSV, the file row (1-based) of each."""
+
+    name: str
+    waypoints: tuple[Waypoint, ...]
+    rows: tuple[int, ...] | None = None
+
+    def where(self, index: int) -> str:
+        """Where waypoint ``index`` came from: ``p.csv row 4 waypoints[2]`` / ``p.json waypoints[2]``."""
+        row = f" row {self.rows[index]}" if self.rows is not None else ""
+        return f"{self.name}{row} waypoints[{index}]"
+
+
 def waypoints_from_csv(data: bytes, name: str = "path.csv") -> tuple[Waypoint, ...]:
     """Parse CSV with the header ``x_m,y_m,heading_deg`` (then one waypoint per row)."""
+    return read_csv(data, name).waypoints
+
+
+def read_csv(data: bytes, name: str = "path.csv") -> PathFile:
+    """:func:`waypoints_from_csv` keeping the row of each waypoint."""
     try:
         text = _utf8(data)
     except JsonTextError as exc:
         raise PathFileError(name, "…", str(exc)) from None
-    rows = list(csv.reader(io.StringIO(text.lstrip("\ufeff"))))
-    rows = [(n, r) for n, r in enumerate(rows, start=1) if any(c.strip() for c in r)]
+    reader = csv.reader(io.StringIO(text.lstrip("\ufeff")))
+    rows = [(n, r) for n, r in enumerate(reader, start=1) if any(c.strip() for c in r)]
     if not rows:
         raise PathFileError(name, "", f"is empty: the first row must be the header {','.join(CSV_HEADER)}")
     line, header = rows[0]
@@ -110,7 +130,7 @@ def waypoints_from_csv(data: bytes, name: str = "path.csv") -> tuple[Waypoint, .
             out.append(waypoint_from_json(item, k))
         except InvalidParameter as exc:
             raise PathFileError(f"{name} row {line} {exc.field}", exc.value, exc.rule) from None
-    return tuple(out)
+    return PathFile(name, tuple(out), tuple(n for n, _ in body))
 
 
 def waypoints_from_json_bytes(data: bytes, name: str = "path.json") -> tuple[Waypoint, ...]:
@@ -127,13 +147,18 @@ def waypoints_from_json_bytes(data: bytes, name: str = "path.json") -> tuple[Way
 
 def parse_path_file(name: str, data: bytes) -> tuple[Waypoint, ...]:
     """A path file by its name's extension: ``.json`` or ``.csv``."""
+    return read_path_file(name, data).waypoints
+
+
+def read_path_file(name: str, data: bytes) -> PathFile:
+    """:func:`parse_path_file` keeping where each waypoint came from."""
     if len(data) > MAX_PATH_FILE_BYTES:
         raise PathFileError(name, f"{len(data)} bytes", f"must be at most {MAX_PATH_FILE_BYTES} bytes")
     lower = name.lower()
     if lower.endswith(".csv"):
-        return waypoints_from_csv(data, name)
+        return read_csv(data, name)
     if lower.endswith(".json"):
-        return waypoints_from_json_bytes(data, name)
+        return PathFile(name, waypoints_from_json_bytes(data, name))
     raise PathFileError("file name", name, "must end in .json or .csv")
 
 

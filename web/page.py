@@ -297,7 +297,8 @@ class ConsolePage:
             self.select(near)
             return
         if ev.modifier == "shift" or session.path.adding:
-            session.guard(lambda: self.edit(session.key, lambda ed: ed.add(hit.x_m, hit.y_m)), "Waypoint refused")
+            add = lambda ed: ed.add(hit.x_m, hit.y_m)  # noqa: E731
+            session.guard(lambda: self.edit(session.key, add), "Waypoint refused")
 
     def _on_ball_click(self, index: int, ev: viser.SceneNodePointerEvent[viser.IcosphereHandle]) -> None:
         self.select(index)

@@ -1,5 +1,7 @@
-"""The Path tab: waypoint list, exact x/y/heading of the selected waypoint, list edits, undo,
-paper presets and named saved paths."""
+"""The Path tab: how a click on the view acts (select, or add), the waypoint list, exact
+x/y/heading of the selected waypoint, list edits, undo and redo with a line saying what they
+do, paper presets (an undoable replace), path files (import/export JSON and CSV), named saved
+paths, and the view toggles (follow robot)."""
 
 from __future__ import annotations
 
@@ -8,10 +10,13 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+import numpy as np
 import viser
+from omniball.planner.state import Pose2D
 from omniball.web.editing import PRESETS, EditRefused, WaypointList, parse_number
 from omniball.web.formatting import waypoint_table_md
 from omniball.web.gui_util import set_value
+from omniball.web.path_files import ACCEPT, export_path, import_path
 
 if TYPE_CHECKING:
     from omniball.web.session import ClientSession
@@ -20,6 +25,21 @@ if TYPE_CHECKING:
 NONE_SELECTED = "–"
 #: Number-input changes to the same waypoint within this time share one undo step (s).
 COALESCE_S = 1.5
+#: The follow camera moves when the robot has moved this far (m).
+FOLLOW_STEP_M = 0.01
+SELECT_MODE_MD = (
+    "**Click mode: select.** A click on the view selects the waypoint under it, or only gives "
+    "the view the keys. **Shift+click** adds a waypoint, or tick *Add waypoints by clicking*."
+)
+ADD_MODE_MD = (
+    "**Click mode: add.** Every click on the ground adds a waypoint (a click on one selects it). "
+    "Untick *Add waypoints by clicking* to stop."
+)
+
+
+def last_edit_md(line: str | None) -> str:
+    """The Path tab's line saying what the newest edit, undo or redo did."""
+    return f"Last edit: {line}" if line else "_No edits yet._"
 
 
 class PathPanel:
@@ -30,7 +50,12 @@ class PathPanel:
         gui = session.gui
         self._last_commit: tuple[int, float] | None = None
         self._paths: dict[str, int] = {}
-        gui.add_markdown("Click the ground to add a waypoint; drag a handle to move it (ring = heading).")
+        self.mode_md = gui.add_markdown(SELECT_MODE_MD)
+        self.add_mode = gui.add_checkbox(
+            "Add waypoints by clicking", False, hint="Or hold Shift and click the ground"
+        )
+        self.add_mode.on_update(lambda _ev: self._show_mode())
+        gui.add_markdown("Drag a handle's arrows to move it, its ring to turn it.")
         self.table = gui.add_markdown(waypoint_table_md([], None))
         self.selected = gui.add_dropdown("Selected", (NONE_SELECTED,))
         session.on_user_update(self.selected, self._on_select)
@@ -41,8 +66,11 @@ class PathPanel:
         self.heading = session.owned(gui.add_text("heading (°)", "0", hint="kept in (-180°, 180°]"))
         self.set_point = session.owned(gui.add_button("Set waypoint", icon=viser.Icon.CHECK))
         session.on_click(self.set_point, self._on_number, "Waypoint refused")
+        self.last_edit = gui.add_markdown(last_edit_md(None))
         self.undo = session.owned(gui.add_button("Undo last edit", icon=viser.Icon.ARROW_BACK_UP))
         session.on_click(self.undo, lambda: self._undo_op("Undo"), "Edit refused")
+        self.redo = session.owned(gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP))
+        session.on_click(self.redo, lambda: self._undo_op("Redo"), "Edit refused")
         with gui.add_folder("Insert / delete / reorder"):
             self.ops: dict[str, viser.GuiButtonHandle] = {}
             for op, label, icon in (
@@ -57,9 +85,17 @@ class PathPanel:
         with gui.add_folder("Presets (paper experiments)"):
             self.preset = gui.add_dropdown("Preset", tuple(PRESETS))
             self.load_preset = session.owned(gui.add_button("Load preset", icon=viser.Icon.ROUTE))
-            session.on_click(
-                self.load_preset, lambda: session.page.load_preset(session.key, self.preset.value), "Preset"
+            session.on_click(self.load_preset, self._load_preset, "Preset")
+        with gui.add_folder("Path files (JSON, CSV)"):
+            gui.add_markdown("JSON as `omniball plan` reads it; CSV with the header `x_m,y_m,heading_deg`.")
+            self.import_file = session.owned(
+                gui.add_upload_button("Import path file", icon=viser.Icon.UPLOAD, mime_type=ACCEPT)
             )
+            self.import_file.on_upload(self._on_upload)
+            self.export_json = gui.add_button("Export JSON", icon=viser.Icon.DOWNLOAD)
+            session.on_click(self.export_json, lambda: self._export("json"), "Export refused")
+            self.export_csv = gui.add_button("Export CSV", icon=viser.Icon.DOWNLOAD)
+            session.on_click(self.export_csv, lambda: self._export("csv"), "Export refused")
         with gui.add_folder("Saved paths"):
             self.name = gui.add_text("Name", "")
             self.save = session.owned(gui.add_button("Save path", icon=viser.Icon.DEVICE_FLOPPY))
@@ -67,9 +103,69 @@ class PathPanel:
             self.saved = gui.add_dropdown("Saved", (NONE_SELECTED,))
             self.load = session.owned(gui.add_button("Load path"))
             session.on_click(self.load, self._load, "Load failed")
+        with gui.add_folder("View"):
+            self.follow = gui.add_checkbox(
+                "Follow robot", False, hint="The camera keeps the robot in the middle"
+            )
+            self.follow.on_update(lambda _ev: self._follow_now())
+        self._followed: tuple[float, float] | None = None
         self.refresh_saved()
 
+    # ----- click mode and camera
+    @property
+    def adding(self) -> bool:
+        """Whether a plain click on the ground adds a waypoint (add mode)."""
+        return bool(self.add_mode.value)
+
+    def _show_mode(self) -> None:
+        self.mode_md.content = ADD_MODE_MD if self.adding else SELECT_MODE_MD
+
+    def _follow_now(self) -> None:
+        self._followed = None
+        if self.follow.value:
+            self.follow_robot(self.s.page.robot_pose())
+
+    def follow_robot(self, pose: Pose2D | None) -> None:
+        """With *Follow robot* on, look at the robot keeping the camera's offset and zoom."""
+        if not self.follow.value or pose is None:
+            return
+        here = (pose.x_m, pose.y_m)
+        if self._followed is not None and math.dist(here, self._followed) < FOLLOW_STEP_M:
+            return
+        self._followed = here
+        cam = self.s.client.camera
+        offset = np.asarray(cam.position) - np.asarray(cam.look_at)
+        target = np.array([pose.x_m, pose.y_m, 0.0])
+        with self.s.client.atomic():
+            cam.look_at = target
+            cam.position = target + offset
+
     # ----- callbacks
+    def _load_preset(self) -> None:
+        name = self.preset.value
+        before = len(self.s.page.path.snapshot().waypoints)
+        self.s.page.load_preset(self.s.key, name)
+        if before:
+            self._say_replaced("Path replaced")
+
+    def _on_upload(self, ev: viser.GuiEvent[viser.GuiUploadButtonHandle]) -> None:
+        self.s.guard(lambda: self._import(ev), "Import refused")
+
+    def _import(self, ev: viser.GuiEvent[viser.GuiUploadButtonHandle]) -> None:
+        upload = ev.target.value
+        waypoints = import_path(upload.name, upload.content, self.s.page.path.half_size_m)
+        self.s.page.replace_path(self.s.key, waypoints, f"file “{upload.name}”")
+        self._say_replaced("Path imported")
+
+    def _say_replaced(self, title: str) -> None:
+        line = self.s.page.path.snapshot().last_line
+        self.s.notify(title, f"{line}. Undo restores it.", error=False)
+
+    def _export(self, kind: str) -> None:
+        snap = self.s.page.path.snapshot()
+        name, content = export_path(snap.waypoints, snap.path.name if snap.path else None, kind)
+        self.s.client.send_file_download(name, content, save_immediately=True)
+
     def _op_action(self, op: str) -> Callable[[], None]:
         def action() -> None:
             if op == "Clear":
@@ -136,6 +232,13 @@ class PathPanel:
                     raise EditRefused("nothing to undo")
 
             page.edit(key, undo)
+        elif op == "Redo":
+
+            def redo(ed: WaypointList) -> None:
+                if not ed.redo():
+                    raise EditRefused("nothing to redo")
+
+            page.edit(key, redo)
         elif op == "Clear":
             page.edit(key, lambda ed: ed.clear())
 
@@ -181,3 +284,8 @@ class PathPanel:
             set_value(self.heading, str(round(h, 2)))
         if snap.path is not None and not self.name.value:
             set_value(self.name, snap.path.name)
+        self.last_edit.content = last_edit_md(snap.last_line)
+        hints = (f"Undo: {snap.undo_label}" if snap.undo_label else "Nothing to undo",
+                 f"Redo: {snap.redo_label}" if snap.redo_label else "Nothing to redo")
+        if (self.undo.hint, self.redo.hint) != hints:
+            self.undo.hint, self.redo.hint = hints

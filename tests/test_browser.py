@@ -228,6 +228,7 @@ def _node_xy(page: Any, name: str) -> tuple[float, float] | None:
 def test_click_adds_waypoints_path_and_preview(console: Any) -> None:
     page = console
     _tab(page, "Path")
+    page.get_by_label("Add waypoints by clicking").check()  # a plain click only selects
     pixels = page.evaluate(PROJECT_JS, [list(p) for p in CLICKS_M])
     for i, (px, py) in enumerate(pixels):
         page.mouse.click(px, py)

@@ -54,6 +54,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
         db: Database | None = None
         page = None
         service = None
+        bridge = None
         try:
             # Before the control process starts, which then raises itself to real time.
             web_scheduling = f"omniball web server (pid {os.getpid()}): {raise_nice()}"
@@ -74,6 +75,15 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 if settings.viser_port and page.port != settings.viser_port:  # viser moved up
                     raise port_in_use("viser_port", settings.host, settings.viser_port)
                 policy.set_page_port(page.port)
+            if settings.foxglove:
+                from omniball.server.foxglove.live import FoxgloveBridge
+
+                # Loopback unless --host says otherwise; handshakes through the access policy.
+                bridge = FoxgloveBridge(
+                    service, host=settings.host, port=settings.foxglove_port, policy=policy.decide
+                )
+                bridge.start()
+                app.state.foxglove = bridge
             if announce:
                 viser_url = f"http://{host}:{page.port}/" if page else "(viser disabled)"
                 print(f"omniball console: {viser_url}", flush=True)
@@ -81,11 +91,14 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
                 if token is not None:
                     link = viser_url if page else f"http://{host}:{settings.http_port}/docs"
                     print(f"open with token:  {link}?token={token}", flush=True)
+                if bridge is not None:
+                    query = f"?token={token}" if token is not None else ""
+                    print(f"Foxglove:         {bridge.url(host)}{query}", flush=True)
                 print(f"robot:            {_robot_line(settings)} on {service.host.device}", flush=True)
                 for line in (web_scheduling, *service.host.scheduling):
                     print(line, flush=True)
         except Exception as exc:
-            _shutdown(page, service, db)
+            _shutdown(page, service, db, bridge)
             # `omniball serve` prints it (one line, exit 2) once uvicorn has returned.
             app.state.startup_error = error = startup_error(exc, settings)
             if error is exc:
@@ -94,7 +107,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
         try:
             yield
         finally:
-            _shutdown(page, service, db)
+            _shutdown(page, service, db, bridge)
 
     # docs_url/redoc_url None: server.http.docs serves both pages from local assets.
     app = FastAPI(
@@ -122,9 +135,10 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
     return app
 
 
-def _shutdown(page: object, service: ConsoleService | None, db: object) -> None:
+def _shutdown(page: object, service: ConsoleService | None, db: object, bridge: object = None) -> None:
     """Stop in reverse order of start; each step runs even if an earlier one fails."""
     steps = [
+        getattr(bridge, "stop", None),
         getattr(page, "stop", None),
         getattr(service, "close", None),
         getattr(db, "close", None),

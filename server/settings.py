@@ -62,6 +62,9 @@ class Settings:
     host: str = "127.0.0.1"
     http_port: int = 8000
     viser_port: int = 8080
+    #: The live Foxglove bridge (server/foxglove/live.py) on ``foxglove_port``; off by default.
+    foxglove: bool = False
+    foxglove_port: int = 8765
     loop_hz: float = 100.0
     token_file: str | None = None
     arena_half_size_m: float = 10.0
@@ -94,6 +97,11 @@ class Settings:
         _port("viser_port", s.viser_port)
         if s.http_port != 0 and s.http_port == s.viser_port:
             raise SettingsError(f"viser_port = {s.viser_port}: must differ from http_port")
+        _port("foxglove_port", s.foxglove_port)
+        if s.foxglove and s.foxglove_port != 0:
+            for other in ("http_port", "viser_port"):
+                if s.foxglove_port == getattr(s, other) and (other != "viser_port" or s.viser):
+                    raise SettingsError(f"foxglove_port = {s.foxglove_port}: must differ from {other}")
         if s.baud not in (
             9600,
             19200,

@@ -41,6 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--viser-port", type=int, help="3D page port (default 8080)")
     p.add_argument("--no-viser", action="store_true", help="API only, no 3D page")
     p.add_argument(
+        "--foxglove-port",
+        type=int,
+        metavar="PORT",
+        help="also serve the live Foxglove bridge on PORT (e.g. 8765; default off; same host and access)",
+    )
+    p.add_argument(
         "--allow-host",
         action="append",
         metavar="NAME",
@@ -108,6 +114,9 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.no_viser:
         flags["viser"] = False
+    if args.foxglove_port is not None:
+        flags["foxglove"] = True
+        flags["foxglove_port"] = args.foxglove_port
     if args.allow_host:
         flags["allowed_hosts"] = list(args.allow_host)
     settings = load_settings(flags, config=args.config)  # a SettingsError is one line, exit 2

@@ -142,7 +142,7 @@ def _write(db: Database, run: Run, table: SampleTable, ch: RunChannels, arena_m:
             _log_event(ch, events[ei], max(int(events[ei].t * 1e9), t0_ns))
             ei += 1
         if ts >= next_scene_s:
-            ch.scene.log(scene_update(ns, spec), log_time=ns)
+            ch.scene.log(scene_update(ns, spec, planned=len(plan_xy) > 0), log_time=ns)
             next_scene_s = ts + SCENE_EVERY_S
         if math.isfinite(px[i]) and math.isfinite(py[i]) and math.isfinite(ph[i]):
             ch.log_pose(ns, PLANNED, PoseXY(px[i], py[i], ph[i]))

@@ -22,6 +22,8 @@ from foxglove.messages import (
     Pose,
     Quaternion,
     SceneEntity,
+    SceneEntityDeletion,
+    SceneEntityDeletionType,
     SceneUpdate,
     SpherePrimitive,
     TextPrimitive,
@@ -150,8 +152,9 @@ def _waypoints(wps: Sequence[PoseXY]) -> tuple[list[ArrowPrimitive], list[TextPr
     return arrows, texts
 
 
-def scene_update(ns: int, spec: SceneSpec) -> SceneUpdate:
-    """The whole scene at log time ``ns`` (UNIX ns); each update replaces the entities by id."""
+def scene_update(ns: int, spec: SceneSpec, *, planned: bool = True) -> SceneUpdate:
+    """The whole scene at log time ``ns`` (UNIX ns); each update replaces the entities by id.
+    ``planned`` False (no plan now): the ghost footprint is deleted instead."""
     ts = timestamp(ns)
     h = spec.arena_half_size_m
     corners = [(-h, -h), (h, -h), (h, h), (-h, h)]
@@ -176,7 +179,10 @@ def scene_update(ns: int, spec: SceneSpec) -> SceneUpdate:
             else [],
         ),
     ]
-    return SceneUpdate(entities=entities)
+    if planned:
+        return SceneUpdate(entities=entities)
+    ghost = SceneEntityDeletion(timestamp=ts, type=SceneEntityDeletionType.MatchingId, id="planned_robot")
+    return SceneUpdate(deletions=[ghost], entities=[e for i, e in enumerate(entities) if i != 1])
 
 
 def balls_of(geometry_json: object) -> tuple[tuple[float, float], ...]:

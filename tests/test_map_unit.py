@@ -29,10 +29,10 @@ from omniball.web.editing import (
     HIT_TARGET_PX,
     PICK_RADIUS_M,
     PRESETS,
+    CameraView,
     WaypointList,
     describe_move,
-    metres_per_pixel,
-    pick_radius_m,
+    nearest_on_screen,
 )
 from omniball.web.footprint import MAX_FOOTPRINTS, footprint_poses, footprint_segments
 from omniball.web.history import History
@@ -172,20 +172,37 @@ def test_describe_move_names_position_and_heading() -> None:
 
 
 # ----- hit targets
-@given(st.floats(0.1, 200.0), st.floats(0.2, 2.5), st.integers(200, 4000))
-def test_pick_radius_is_at_least_half_the_hit_target_on_screen(d: float, fov: float, rows: int) -> None:
-    r = pick_radius_m(d, fov, rows)
-    px = 2.0 * r / metres_per_pixel(d, fov, rows)
-    assert px >= HIT_TARGET_PX - 1e-6 and r >= PICK_RADIUS_M
-    # Farther away, the radius in metres grows (or stays at the floor).
-    assert pick_radius_m(2.0 * d, fov, rows) >= r
+#: Looking straight down from 5 m (OpenCV axes: x right = world +x, y down = world -y).
+DOWN = CameraView((0.0, 0.0, 5.0), (0.0, 1.0, 0.0, 0.0), math.radians(60.0), 800.0, 600.0)
 
 
-def test_pick_radius_falls_back_when_the_camera_is_unknown() -> None:
-    assert pick_radius_m(5.0, 0.9, 0) == PICK_RADIUS_M
-    assert pick_radius_m(math.nan, 0.9, 600) == PICK_RADIUS_M
-    # 10 m away, 60° fov, 600 rows: 1 px = 19.2 mm, 40 px = 0.77 m wide.
-    assert pick_radius_m(10.0, math.radians(60.0), 600) == pytest.approx(0.3849, abs=1e-4)
+def test_projection_of_a_known_camera() -> None:
+    f = 300.0 / math.tan(math.radians(30.0))
+    assert DOWN.project(0.0, 0.0) == pytest.approx((400.0, 300.0))
+    assert DOWN.project(1.0, 0.0) == pytest.approx((400.0 + f / 5.0, 300.0))
+    assert DOWN.project(0.0, 1.0) == pytest.approx((400.0, 300.0 - f / 5.0))  # +y is up the image
+    assert DOWN.project(0.0, 0.0, 6.0) is None  # behind the camera
+
+
+@given(st.floats(1.0, 200.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0))
+def test_a_waypoint_is_picked_within_20_px_at_any_zoom(height_m: float, x: float, y: float) -> None:
+    cam = CameraView((x, y - 0.5 * height_m, height_m), DOWN.wxyz, DOWN.fov_rad, 800.0, 600.0)
+    wps = (Waypoint(x, y, 0.0),)
+    c = cam.project(x, y)
+    assert c is not None
+    for dx, dy, hit in ((19.0, 0.0, True), (0.0, -19.0, True), (14.0, 14.0, True), (21.0, 0.0, False)):
+        pos = ((c[0] + dx) / 800.0, (c[1] + dy) / 600.0)
+        assert (nearest_on_screen(wps, cam, pos) == 0) is hit, (dx, dy)
+    assert HIT_TARGET_PX <= 2 * 20.0  # the target is 40 px wide
+
+
+def test_the_nearest_of_two_close_waypoints_is_picked() -> None:
+    wps = (Waypoint(0.0, 0.0, 0.0), Waypoint(0.05, 0.0, 0.0))
+    c = DOWN.project(0.04, 0.0)
+    assert c is not None
+    assert nearest_on_screen(wps, DOWN, (c[0] / 800.0, c[1] / 600.0)) == 1
+    assert nearest_on_screen((), DOWN, (0.5, 0.5)) is None
+    assert PICK_RADIUS_M > 0  # the ground fallback for a far camera
 
 
 # ----- footprints

@@ -107,20 +107,60 @@ def validate_waypoint(
     return Waypoint(float(x_m), float(y_m), math.radians(normalize_heading_deg(float(heading_deg))))
 
 
-def metres_per_pixel(distance_m: float, fov_rad: float, image_height_px: float) -> float:
-    """Ground size (m) of one screen pixel at ``distance_m`` from a perspective camera of
-    vertical field of view ``fov_rad`` drawing ``image_height_px`` rows; NaN if not computable."""
-    if not (distance_m > 0.0 and 0.0 < fov_rad < math.pi and image_height_px > 0.0):
-        return math.nan
-    return 2.0 * distance_m * math.tan(fov_rad / 2.0) / image_height_px
+@dataclass(frozen=True, slots=True)
+class CameraView:
+    """A browser's camera as viser reports it: ``position`` (m, world), ``wxyz`` (R_world_camera,
+    OpenCV axes: x right, y down, z forward), vertical ``fov_rad`` and the image size (px)."""
+
+    position: tuple[float, float, float]
+    wxyz: tuple[float, float, float, float]
+    fov_rad: float
+    width_px: float
+    height_px: float
+
+    @classmethod
+    def of(
+        cls, position: Sequence[float], wxyz: Sequence[float], fov_rad: float, width_px: float,
+        height_px: float,
+    ) -> CameraView:
+        """From viser's arrays (``client.camera.position``, ``.wxyz``, ``.fov``, image size)."""
+        p, q = [float(v) for v in position], [float(v) for v in wxyz]
+        size = (float(width_px), float(height_px))
+        return cls((p[0], p[1], p[2]), (q[0], q[1], q[2], q[3]), float(fov_rad), *size)
+
+    def project(self, x_m: float, y_m: float, z_m: float = 0.0) -> tuple[float, float] | None:
+        """The pixel (u right, v down) of a world point; None behind the camera or if unknown."""
+        w, qx, qy, qz = self.wxyz
+        # Columns of R_world_camera; the point in camera axes is R^T (p - c).
+        r = (
+            (1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy + w * qz), 2 * (qx * qz - w * qy)),
+            (2 * (qx * qy - w * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz + w * qx)),
+            (2 * (qx * qz + w * qy), 2 * (qy * qz - w * qx), 1 - 2 * (qx * qx + qy * qy)),
+        )
+        d = (x_m - self.position[0], y_m - self.position[1], z_m - self.position[2])
+        cx, cy, cz = (sum(col[k] * d[k] for k in range(3)) for col in r)
+        if not (cz > 1e-6 and 0.0 < self.fov_rad < math.pi and self.height_px > 0 and self.width_px > 0):
+            return None
+        f = 0.5 * self.height_px / math.tan(0.5 * self.fov_rad)
+        return 0.5 * self.width_px + f * cx / cz, 0.5 * self.height_px + f * cy / cz
 
 
-def pick_radius_m(distance_m: float, fov_rad: float, image_height_px: float) -> float:
-    """The select radius (m) around a waypoint for a click seen from ``distance_m``: half of
-    :data:`HIT_TARGET_PX` on screen, never below :data:`PICK_RADIUS_M` (so the target is at
-    least 40 px wide at any zoom, and grows with the camera distance)."""
-    m = metres_per_pixel(distance_m, fov_rad, image_height_px)
-    return PICK_RADIUS_M if not math.isfinite(m) else max(PICK_RADIUS_M, 0.5 * HIT_TARGET_PX * m)
+def nearest_on_screen(
+    waypoints: Sequence[Waypoint],
+    camera: CameraView,
+    screen_pos: tuple[float, float],
+    radius_px: float = 0.5 * HIT_TARGET_PX,
+) -> int | None:
+    """The waypoint drawn nearest the click at ``screen_pos`` (0..1 of the image, OpenCV) if
+    it is within ``radius_px`` on screen: a target :data:`HIT_TARGET_PX` wide at any zoom."""
+    u, v = screen_pos[0] * camera.width_px, screen_pos[1] * camera.height_px
+    best: int | None = None
+    best_d = radius_px
+    for i, w in enumerate(waypoints):
+        p = camera.project(w.x_m, w.y_m)
+        if p is not None and (d := math.hypot(p[0] - u, p[1] - v)) <= best_d:
+            best, best_d = i, d
+    return best
 
 
 def nearest_waypoint(

@@ -25,11 +25,12 @@ from omniball.planner.waypoints import Waypoint
 from omniball.web.chart_export import ChartTable
 from omniball.web.editing import (
     PRESETS,
+    CameraView,
     EditRefused,
     WaypointList,
     ground_hit,
+    nearest_on_screen,
     nearest_waypoint,
-    pick_radius_m,
     yaw_from_wxyz,
 )
 from omniball.web.footprint import footprint_poses
@@ -283,16 +284,19 @@ class ConsolePage:
             return self._sessions.get(client_id) if client_id is not None else None
 
     def _on_ground_click(self, ev: viser.SceneClickEvent) -> None:
-        """A click near a waypoint (40 px at the camera's distance) selects it; elsewhere it
-        adds one only in add mode or with Shift (else it just gave the view the keys)."""
+        """A click on a waypoint (within 20 px of where it is drawn, or PICK_RADIUS_M) selects
+        it; elsewhere it adds one only in add mode or with Shift (else it just gave the view
+        the keys)."""
         session = self._session(ev.client_id)
         hit = ground_hit(ev.ray_origin, ev.ray_direction)
         if session is None or hit is None:
             return
+        wps = self.path.snapshot().waypoints
         cam = ev.client.camera
-        distance = math.dist(ev.ray_origin, (hit.x_m, hit.y_m, 0.0))
-        radius = pick_radius_m(distance, float(cam.fov), float(cam.image_height))
-        near = nearest_waypoint(self.path.snapshot().waypoints, hit.x_m, hit.y_m, radius)
+        view = CameraView.of(cam.position, cam.wxyz, cam.fov, cam.image_width, cam.image_height)
+        near = nearest_on_screen(wps, view, ev.screen_pos)
+        if near is None:  # a far camera: never less than PICK_RADIUS_M on the ground
+            near = nearest_waypoint(wps, hit.x_m, hit.y_m)
         if near is not None:
             self.select(near)
             return

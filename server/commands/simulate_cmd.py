@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
 
 from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import DEFAULT_TRUTH_PRESET, TRUTH_PRESETS, TruthParams, truth_preset
@@ -23,8 +22,7 @@ from omniball.server.lab.virtual_clock import execute_open_loop
 MAX_SEED = 2**31 - 1
 
 
-def register(sub: argparse._SubParsersAction[Any]) -> None:
-    p = sub.add_parser("simulate", help="run a planned path open loop on the simulated robot")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("waypoints", help='waypoints JSON file: {"waypoints": [{x_m, y_m, heading_deg}, ...]}')
     p.add_argument("--params", help="planner limits JSON file (default: the paper's ATOM gen-2 values)")
     truth = p.add_mutually_exclusive_group()

@@ -86,3 +86,64 @@ def decoder(encoding: str, schema_name: str, schema_data: bytes) -> Callable[[by
     if encoding == "json":
         return lambda data: json.loads(data)
     raise AssertionError(f"unexpected message encoding {encoding!r}")
+
+
+class LiveClient:
+    """A headless Foxglove client of the live bridge (subprotocol ``foxglove.sdk.v1``): reads
+    ``serverInfo`` and ``advertise``, subscribes, and yields decoded binary message frames
+    (opcode 0x01, ``<IQ`` subscription id and log time ns, then the payload)."""
+
+    def __init__(self, url: str, *, timeout_s: float = 10.0, **kw: Any) -> None:
+        from websockets.sync.client import connect
+
+        self.ws = connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None, open_timeout=timeout_s, **kw)
+        self.server_info: dict[str, Any] = {}
+        self.channels: dict[int, dict[str, Any]] = {}
+        self._subs: dict[int, tuple[str, Callable[[bytes], Any]]] = {}
+
+    def __enter__(self) -> LiveClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.ws.close()
+
+    def read_advertised(self, topics: int, timeout_s: float = 10.0) -> dict[str, dict[str, Any]]:
+        """Read text frames until ``topics`` channels are advertised; topic → channel."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while len(self.channels) < topics:
+            msg = self.ws.recv(timeout=max(0.01, deadline - time.monotonic()))
+            if isinstance(msg, str):
+                j = json.loads(msg)
+                if j["op"] == "serverInfo":
+                    self.server_info = j
+                elif j["op"] == "advertise":
+                    self.channels.update({int(c["id"]): c for c in j["channels"]})
+        return {c["topic"]: c for c in self.channels.values()}
+
+    def subscribe(self, topics: set[str] | None = None) -> None:
+        import base64
+
+        subs = []
+        for cid, c in self.channels.items():
+            if topics is not None and c["topic"] not in topics:
+                continue
+            sid = len(self._subs) + 1
+            data = base64.b64decode(c["schema"]) if c["encoding"] == "protobuf" else b""
+            self._subs[sid] = (c["topic"], decoder(c["encoding"], c["schemaName"], data))
+            subs.append({"id": sid, "channelId": cid})
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    def message(self, timeout_s: float = 5.0) -> tuple[str, int, Any, int]:
+        """The next message frame: (topic, log time ns, decoded message, receive time ns)."""
+        import struct
+        import time
+
+        while True:
+            msg = self.ws.recv(timeout=timeout_s)
+            if isinstance(msg, bytes) and msg[:1] == b"\x01":
+                received = time.time_ns()
+                sid, log_ns = struct.unpack_from("<IQ", msg, 1)
+                topic, decode = self._subs[sid]
+                return topic, log_ns, decode(msg[13:]), received

@@ -120,7 +120,7 @@ class CameraView:
 
     @classmethod
     def of(
-        cls, position: Sequence[float], wxyz: Sequence[float], fov_rad: float, width_px: float,
+        cls, position: Iterable[float], wxyz: Iterable[float], fov_rad: float, width_px: float,
         height_px: float,
     ) -> CameraView:
         """From viser's arrays (``client.camera.position``, ``.wxyz``, ``.fov``, image size)."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
@@ -28,7 +28,7 @@ from omniball.planner.profile import (
     stretch_rest_to_rest,
     time_grid,
 )
-from omniball.planner.sampler import PathSegments, Samples, breakpoints, sample, state_at
+from omniball.planner.sampler import PathSegments, Samples, piece_table, sample
 from omniball.planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
@@ -257,8 +257,6 @@ def plan_path(
     table = SegmentTable(
         start_s=path.starts, duration_s=path.durations, linear=path.lin, angular=path.ang, blended=blended
     )
-    for f in fields(smp):
-        getattr(smp, f.name).setflags(write=False)
     return Plan(
         dt_s=dt,
         mode=mode,
@@ -298,9 +296,7 @@ def _safe_blend(wp: FloatArray, params: MotionParams, path: PathSegments) -> tup
 
 def _corner_violations(path: PathSegments, params: MotionParams) -> BoolArray:
     """Per segment k: does the overlap of k with k + 1 contain a sample beyond a limit?"""
-    bp = breakpoints(path)
-    ends = state_at(path, bp)
-    mids = state_at(path, 0.5 * (bp[:-1] + bp[1:]))
+    bp, st = piece_table(path)
     tol = 1e-9
     lin, ang = params.linear, params.angular
 
@@ -315,11 +311,12 @@ def _corner_violations(path: PathSegments, params: MotionParams) -> BoolArray:
         bad: BoolArray = a_mid > limit * (1.0 + tol) + tol
         return bad
 
-    ax, ay = mids.get("ax"), mids.get("ay")
-    vx, vy = ends.get("vx"), ends.get("vy")
+    # Row p of the second rates is piece p's constant value; rates at both ends of piece p
+    # are columns p and p + 1.
+    ax, ay, al = st[2, :-1], st[5, :-1], st[8, :-1]
+    vx, vy, w = st[1], st[4], st[7]
     pw = ax[None, :] * np.stack([vx[:-1], vx[1:]]) + ay[None, :] * np.stack([vy[:-1], vy[1:]])
     bad_piece = over_accel(np.hypot(ax, ay), pw[0], pw[1], lin.accel, lin.decel)
-    al, w = mids.get("al"), ends.get("w")
     bad_piece |= over_accel(np.abs(al), al * w[:-1], al * w[1:], ang.accel, ang.decel)
     speed = np.hypot(vx, vy) > lin.max_speed * (1.0 + tol) + tol
     speed |= np.abs(w) > ang.max_speed * (1.0 + tol) + tol

@@ -119,31 +119,6 @@ def _live_earlier(path: PathSegments, ts: FloatArray, idx: IntArray) -> Iterator
         back += 1
 
 
-def accel_at(path: PathSegments, ts: FloatArray) -> FloatArray:
-    """Second rates at times ``ts``: rows ax, ay, α (world) and the unsigned linear and angular
-    accelerations, summed over the live segments like :func:`state_at` (a fraction of its work)."""
-    k_max = path.starts.shape[0] - 1
-    idx = np.clip(np.searchsorted(path.starts, ts, side="right") - 1, 0, k_max)
-    out = _segment_accel(path, ts, idx)
-    for sel, prev in _live_earlier(path, ts, idx):
-        out[:, sel] += _segment_accel(path, ts[sel], prev)
-    return out
-
-
-def _segment_accel(path: PathSegments, t: FloatArray, k: IntArray) -> FloatArray:
-    tau = t - path.starts[k]
-    rows = []
-    for p in (path.lin, path.ang):
-        t1 = p.t1[k]
-        t12 = t1 + p.t2[k]
-        # evaluate()'s rule: a1 in phase 1, a3 from t1 + t2 on, 0 before the start and after the end.
-        a = (tau < t1) * p.a1[k] + ((tau >= t12) & (tau < t12 + p.t3[k])) * p.a3[k]
-        a *= tau >= 0.0
-        rows.append(a)
-    a_lin, a_ang = rows
-    return np.stack([path.u[k, 0] * a_lin, path.u[k, 1] * a_lin, path.turn[k] * a_ang, a_lin, a_ang])
-
-
 def _add_segment(out: State, path: PathSegments, t: FloatArray, k: IntArray, *, remaining: bool) -> None:
     """Add segment ``k[i]``'s motion at time ``t[i]``. With ``remaining`` add only the part
     still to come (negative), for segments the base waypoint already counts as finished."""
@@ -234,108 +209,151 @@ class Samples:
         return Pose2D(float(self.x_m[k]), float(self.y_m[k]), float(self.heading_rad[k]))
 
 
+#: Rows of a piece table: the value, rate and second rate of x, y, θ, distance and angle
+#: (the order of :attr:`State.NAMES`).
+_SIGNS = np.array([1.0, -1.0])
+
+
+def piece_table(path: PathSegments) -> tuple[FloatArray, FloatArray]:
+    """The plan as pieces of constant second rate: their start times (s, the last one the end
+    of the plan, where every rate is 0) and the state (15, P) there (rows as :attr:`State.NAMES`;
+    the second-rate rows hold each piece's constant value).
+
+    Each DOF of each segment changes its acceleration at four times (its start, ``t1``,
+    ``t1 + t2`` and its end), by ``+a1, −a1, +a3, −a3``. Every world quantity is a sum of such
+    profiles, so its second rate on a piece is the running sum of these changes sorted by time,
+    and its rate and value at the piece starts follow by exact integration of the constant
+    pieces. The cost is a fixed number of numpy calls whatever the segment count.
+    """
+    k = path.starts.shape[0]
+    lp, ap = path.lin, path.ang
+    rel = np.empty((8, k))
+    rel[0] = 0.0
+    rel[1] = lp.t1
+    np.add(lp.t1, lp.t2, out=rel[2])
+    np.add(rel[2], lp.t3, out=rel[3])
+    rel[4] = 0.0
+    rel[5] = ap.t1
+    np.add(ap.t1, ap.t2, out=rel[6])
+    np.add(rel[6], ap.t3, out=rel[7])
+    total = path.total
+    # A DOF stretched to the segment time ends within an ulp of it: snap such times onto the
+    # segment end (= the next start in stop mode), so that the pieces between them vanish.
+    tol = 8.0 * np.finfo(np.float64).eps * max(1.0, total)
+    np.copyto(rel, path.durations, where=np.abs(rel - path.durations) <= tol)
+    rel += path.starts
+    np.clip(rel, 0.0, total, out=rel)
+    # Second-rate changes per event, rows ax, ay, α, linear and angular (as State rows 2, 5, …).
+    jumps = np.zeros((5, 8, k))
+    np.multiply(_SIGNS[:, None], lp.a1, out=jumps[3, 0:2])
+    np.multiply(_SIGNS[:, None], lp.a3, out=jumps[3, 2:4])
+    np.multiply(_SIGNS[:, None], ap.a1, out=jumps[4, 4:6])
+    np.multiply(_SIGNS[:, None], ap.a3, out=jumps[4, 6:8])
+    np.multiply(jumps[3], path.u[:, 0], out=jumps[0])
+    np.multiply(jumps[3], path.u[:, 1], out=jumps[1])
+    np.multiply(jumps[4], path.turn, out=jumps[2])
+    times = rel.ravel()
+    order = np.argsort(times, kind="stable")
+    times = times[order]
+    acc = np.cumsum(jumps.reshape(5, -1)[:, order], axis=1)
+    # The last event of each group of equal times gives the second rate from then on.
+    last = np.flatnonzero(np.append(times[1:] != times[:-1], True))
+    starts = times[last]
+    n = starts.shape[0]
+    state = np.empty((15, n))
+    acc = acc[:, last]
+    acc[:, -1] = 0.0  # at rest after the end (the sums are 0 up to rounding)
+    state[2::3] = acc
+    h = np.diff(starts)
+    vel = state[1::3]
+    pos = state[0::3]
+    vel[:, 0] = 0.0
+    ah = acc[:, :-1] * h
+    np.cumsum(ah, axis=1, out=vel[:, 1:])
+    # Δvalue = (v + ½·a·h)·h over each piece.
+    ah *= 0.5
+    ah += vel[:, :-1]
+    ah *= h
+    pos[:, 0] = (path.wp[0, 0], path.wp[0, 1], path.wp[0, 2], 0.0, 0.0)
+    np.cumsum(ah, axis=1, out=pos[:, 1:])
+    pos[:, 1:] += pos[:, :1]
+    return starts, state
+
+
 def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
     """Expand the plan onto the sorted time grid ``t`` (s), ending at ``path.total``."""
-    b = breakpoints(path)
-    p_starts = b[:-1]
-    n_pieces = p_starts.shape[0]
-    # Values and rates are continuous: take them exactly at each piece start. The second rate
-    # is constant on a piece but jumps at its ends: take it in the middle.
-    st = state_at(path, p_starts)
-    acc = accel_at(path, 0.5 * (p_starts + b[1:]))
-    # Row layout: piece start, then (value, rate, second rate) of x, y, th, dist, ang.
-    coef = np.empty((16, n_pieces))
-    coef[0] = p_starts
-    coef[1:] = st.data
-    coef[3::3] = acc
-    # Every profile is rest to rest and the last sample is at or after every segment's end:
-    # it is the last waypoint at rest (the exact evaluation agrees to rounding).
-    end = dict.fromkeys(State.NAMES, 0.0)
-    end |= {"x": path.wp[-1, 0], "y": path.wp[-1, 1], "th": path.wp[-1, 2]}
-    end |= {"dist": path.cum_len[-1], "ang": path.cum_ang[-1]}
+    starts, state = piece_table(path)
+    if starts.shape[0] > 1:
+        starts, state = starts[:-1], state[:, :-1]
     n = t.shape[0]
-    bounds = np.searchsorted(t, b[1:-1], side="left")
-    counts = np.diff(bounds, prepend=0, append=n)
-    piece = np.repeat(np.arange(n_pieces, dtype=np.intp), counts)
-    seg_of_piece = np.clip(np.searchsorted(path.starts, p_starts, side="right") - 1, 0, None)
-
-    out = {name: np.empty(n) for name in ("x", "y", "theta", "vx", "vy", "wz", "vx_world", "vy_world")}
-    out |= {name: np.empty(n) for name in ("ax_world", "ay_world", "alpha", "distance_m", "angle_rad")}
+    piece = np.searchsorted(starts[1:], t, side="right")
+    seg_of_piece = np.searchsorted(path.starts, starts, side="right") - 1
+    np.maximum(seg_of_piece, 0, out=seg_of_piece)
+    # One buffer for every float output: value and rate rows of x, y, θ, distance and angle,
+    # then the second rates of x, y, θ, then the body twist. It is made read-only before the
+    # row views are taken, so the views are read-only too (one flag instead of sixteen).
+    out = np.empty((16, n))
+    pos, vel, acc, body = out[0:5], out[5:10], out[10:13], out[13:16]
+    m_max = min(BLOCK, n)
+    c_b, s_b, tmp_b, scale_b = (np.empty(m_max) for _ in range(4))
     duty = np.empty((n, table.duty_matrix.shape[0]))
     saturated = np.empty(n, dtype=np.bool_)
-    # (output value, output rate, output second rate, coef row of the value, end-state name)
-    triples = (
-        (out["x"], out["vx_world"], out["ax_world"], 1, "x"),
-        (out["y"], out["vy_world"], out["ay_world"], 4, "y"),
-        (out["theta"], out["wz"], out["alpha"], 7, "th"),
-    )
-    singles = ((out["distance_m"], 10, "dist"), (out["angle_rad"], 13, "ang"))
-    m_max = min(BLOCK, n)
-    tau_b, h_b, g_b, c_b, s_b, scale_b = (np.empty(m_max) for _ in range(6))
     for i0 in range(0, n, BLOCK):
         i1 = min(n, i0 + BLOCK)
         m = i1 - i0
         p = piece[i0:i1]
-        tau, h, g = tau_b[:m], h_b[:m], g_b[:m]
-        np.take(coef[0], p, out=tau, mode="wrap")
+        tau = tmp_b[:m]
+        np.take(starts, p, out=tau)
         np.subtract(t[i0:i1], tau, out=tau)
-        for pos_a, vel_a, acc_a, row, _ in triples:
-            pos, vel, acc = pos_a[i0:i1], vel_a[i0:i1], acc_a[i0:i1]
-            np.take(coef[row], p, out=pos, mode="wrap")
-            np.take(coef[row + 1], p, out=vel, mode="wrap")
-            np.take(coef[row + 2], p, out=acc, mode="wrap")
-            # pos += τ·(vel + ½·acc·τ); vel += acc·τ
-            np.multiply(acc, tau, out=h)
-            np.multiply(h, 0.5, out=g)
-            g += vel
-            g *= tau
-            pos += g
-            vel += h
-        for pos_a, row, _ in singles:
-            pos = pos_a[i0:i1]
-            np.take(coef[row + 2], p, out=h, mode="wrap")
-            h *= tau
-            h *= 0.5
-            np.take(coef[row + 1], p, out=g, mode="wrap")
-            h += g
-            h *= tau
-            np.take(coef[row], p, out=pos, mode="wrap")
-            pos += h
+        g = state.take(p, axis=1)
+        v0, r0, a0 = g[0::3], g[1::3], g[2::3]
+        # value = v0 + τ·(r0 + ½·a0·τ); rate = r0 + a0·τ
+        h = a0 * tau
+        np.add(r0, h, out=vel[:, i0:i1])
+        h *= 0.5
+        h += r0
+        h *= tau
+        np.add(v0, h, out=pos[:, i0:i1])
+        acc[:, i0:i1] = a0[:3]
         if i1 == n:
-            for pos_a, vel_a, acc_a, row, name in triples:
-                pos_a[-1] = end[name]
-                vel_a[-1] = end[State.NAMES[row]]
-                acc_a[-1] = end[State.NAMES[row + 1]]
-            for pos_a, _, name in singles:
-                pos_a[-1] = end[name]
+            # Every profile is rest to rest and the last sample is at or after every segment's
+            # end: it is the last waypoint at rest (the piece sums agree to rounding).
+            pos[:3, -1] = path.wp[-1]
+            pos[3, -1], pos[4, -1] = path.cum_len[-1], path.cum_ang[-1]
+            vel[:, -1] = 0.0
+            acc[:, -1] = 0.0
         # World velocity → body twist at the planned heading, then mix to duty.
-        th, vxw, vyw = out["theta"][i0:i1], out["vx_world"][i0:i1], out["vy_world"][i0:i1]
-        c, s = c_b[:m], s_b[:m]
+        th, vxw, vyw = pos[2, i0:i1], vel[0, i0:i1], vel[1, i0:i1]
+        c, s, tmp = c_b[:m], s_b[:m], tmp_b[:m]
         sincos(th, s, c)
-        vxb, vyb = out["vx"][i0:i1], out["vy"][i0:i1]
+        vxb, vyb = body[0, i0:i1], body[1, i0:i1]
         np.multiply(c, vxw, out=vxb)
-        np.multiply(s, vyw, out=h)
-        vxb += h
+        np.multiply(s, vyw, out=tmp)
+        vxb += tmp
         np.multiply(c, vyw, out=vyb)
-        np.multiply(s, vxw, out=h)
-        vyb -= h
-        mix_into(table, vxb, vyb, out["wz"][i0:i1], duty[i0:i1], saturated[i0:i1], scale_b[:m])
+        np.multiply(s, vxw, out=tmp)
+        vyb -= tmp
+        mix_into(table, vxb, vyb, vel[2, i0:i1], duty[i0:i1], saturated[i0:i1], scale_b[:m])
+    body[2] = vel[2]
+    segment_index = seg_of_piece.astype(np.int64).take(piece)
+    for a in (out, t, duty, saturated, segment_index):
+        a.setflags(write=False)
     return Samples(
         t_s=t,
-        x_m=out["x"],
-        y_m=out["y"],
-        heading_rad=out["theta"],
-        vx_m_s=out["vx"],
-        vy_m_s=out["vy"],
-        wz_rad_s=out["wz"],
-        vx_world_m_s=out["vx_world"],
-        vy_world_m_s=out["vy_world"],
-        ax_world_m_s2=out["ax_world"],
-        ay_world_m_s2=out["ay_world"],
-        alpha_rad_s2=out["alpha"],
-        distance_m=out["distance_m"],
-        angle_rad=out["angle_rad"],
+        x_m=out[0],
+        y_m=out[1],
+        heading_rad=out[2],
+        vx_m_s=out[13],
+        vy_m_s=out[14],
+        wz_rad_s=out[15],
+        vx_world_m_s=out[5],
+        vy_world_m_s=out[6],
+        ax_world_m_s2=out[10],
+        ay_world_m_s2=out[11],
+        alpha_rad_s2=out[12],
+        distance_m=out[3],
+        angle_rad=out[4],
         duty=duty,
         saturated=saturated,
-        segment_index=np.repeat(seg_of_piece.astype(np.int64), counts),
+        segment_index=segment_index,
     )

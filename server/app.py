@@ -15,7 +15,18 @@ from pathlib import Path
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import HTMLResponse
 from omniball.drivers.realtime import raise_nice
-from omniball.server.console.service import ConsoleService
+from omniball.planner.geometry import preset
+from omniball.server.console.calibrations import Calibrations
+from omniball.server.console.controls import Controls
+from omniball.server.console.event_log import EventLog, LinkWatch
+from omniball.server.console.events import FaultEvents, ownership_logger
+from omniball.server.console.ownership import Ownership
+from omniball.server.console.records import Records
+from omniball.server.console.run_ledger import RunLedger
+from omniball.server.console.runs import Runs
+from omniball.server.console.service import ConsoleParts, ConsoleService
+from omniball.server.control.hosts import ControlHost, ThreadHost
+from omniball.server.control.process import ProcessHost
 from omniball.server.http.calibration_routes import calibration_router
 from omniball.server.http.docs import install_docs
 from omniball.server.http.errors import ACCESS_ERRORS, install_error_handlers
@@ -26,6 +37,7 @@ from omniball.server.http.ws import ws_router
 from omniball.server.settings import RobotKind, Settings
 from omniball.server.startup_errors import port_in_use, startup_error
 from omniball.server.storage import Database, open_database
+from omniball.server.storage.lock import acquire as acquire_db_lock
 
 STATIC = Path(__file__).resolve().parent.parent / "web" / "static"
 
@@ -39,6 +51,43 @@ def _robot_line(settings: Settings) -> str:
     if settings.controller == "roboclaw":
         return "sim (emulated RoboClaws)"
     return "sim (C firmware on simavr)" if settings.mcu == "avr" else "sim"
+
+
+def open_console(settings: Settings, db: Database, *, api_base: str) -> ConsoleService:
+    """The console service on ``db``, built from its parts in the order they depend on each
+    other (``start()`` it, ``close()`` it). ``api_base`` is the HTTP base URL the browser can
+    reach. DatabaseInUse (a StorageError) when another process runs a console on ``db``."""
+    # One console per database, before anything here writes to it or touches the robot.
+    db_lock = acquire_db_lock(db.path)
+    events: EventLog | None = None
+    host: ControlHost | None = None
+    try:
+        db.sample_writer().max_buffer_bytes = settings.sample_buffer_bytes
+        events = EventLog(db)
+        lease = Ownership(ownership_logger(db))
+        records = Records(settings, db, lease)  # stores the factory set when there is none
+        ledger = RunLedger(db)
+        geometry = preset(settings.geometry)
+        host_cls = ProcessHost if settings.control == "process" else ThreadHost
+        host = host_cls(settings, geometry, records.jog_limits(), ledger.rows, ledger.finished)
+        runs = Runs(settings, db, host, ledger, lease, records, geometry)
+        controls = Controls(host, db, events, lease, records, runs)
+        faults = FaultEvents(host, db, events, lease.require, controls.clear_estop, lease.label)
+        link_watch = LinkWatch(host.driver_status, faults.link_changed, on_fault=faults.controller_faulted)
+        calibrations = Calibrations(settings, db, host, lease, runs)
+    except BaseException:
+        with contextlib.ExitStack() as undo:  # each runs even if one before it fails
+            undo.callback(db_lock.release)
+            if events is not None:
+                undo.callback(events.close)
+            if host is not None:
+                undo.callback(host.stop)  # a process host's child runs from its construction
+        raise
+    parts = ConsoleParts(
+        settings, db, db_lock, events, lease, records, ledger, host, runs, controls, faults, link_watch,
+        calibrations,
+    )  # fmt: skip
+    return ConsoleService(parts, api_base=api_base)
 
 
 def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
@@ -62,7 +111,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
             if settings.viser:
                 check_pinned_viser()  # before anything starts: the page must be guardable
             host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
-            service = ConsoleService(settings, db, api_base=f"http://{host}:{settings.http_port}")
+            service = open_console(settings, db, api_base=f"http://{host}:{settings.http_port}")
             service.start()
             app.state.service = service
             if settings.viser:

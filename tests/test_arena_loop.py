@@ -12,6 +12,7 @@ import pytest
 from omniball.planner.plan import WaypointMode
 from omniball.planner.state import Pose2D
 from omniball.planner.waypoints import Waypoint
+from omniball.server.app import open_console
 from omniball.server.console.service import ConsoleService
 from omniball.server.settings import Settings
 from omniball.server.storage import RunStatus, open_database
@@ -36,7 +37,7 @@ def _console(tmp_path: Path, **kw: object) -> Iterator[ConsoleService]:
         **kw,  # type: ignore[arg-type]
     ).validated()
     db = open_database(settings.db)
-    svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
+    svc = open_console(settings, db, api_base="http://127.0.0.1:1")
     svc.start()
     try:
         yield svc

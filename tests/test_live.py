@@ -21,6 +21,7 @@ from omniball.planner.geometry import DriveGeometry
 from omniball.planner.params import MotionParams
 from omniball.planner.plan import WaypointMode
 from omniball.planner.waypoints import Waypoint
+from omniball.server.app import open_console
 from omniball.server.console.service import ConsoleService
 from omniball.server.lab.executors import Cancelled, ExecutorError, RunContext
 from omniball.server.lab.experiments import EXPERIMENTS, ensure_param_set, run_experiment
@@ -40,7 +41,7 @@ LINE = (Waypoint(0.0, 0.0, 0.0), Waypoint(3.0, 0.0, 0.0))
 def _console(tmp_path: Path, **kw: object) -> Iterator[ConsoleService]:
     settings = Settings(db=str(tmp_path / "live.db"), control="thread", viser=False, **kw).validated()  # type: ignore[arg-type]
     db = open_database(settings.db)
-    svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
+    svc = open_console(settings, db, api_base="http://127.0.0.1:1")
     svc.start()
     operator(svc)
     try:

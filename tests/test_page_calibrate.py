@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from omniball.planner.errors import InvalidParameter
-from omniball.server.console.records import RecordsMixin
+from omniball.server.console.calibrations import calibration_executors
 from omniball.server.settings import RobotKind, Settings
 from omniball.web.calibration_view import (
     EXECUTOR_BY_LABEL,
@@ -123,9 +123,7 @@ def test_config_passes_either_executor_and_the_labels_map_back_to_it() -> None:
 def test_console_offers_the_virtual_clock_only_with_the_simulator(
     robot: RobotKind, offered: tuple[str, ...]
 ) -> None:
-    records = RecordsMixin()
-    records.settings = Settings(robot=robot)  # the only state calibration_executors reads
-    assert tuple(records.calibration_executors()) == offered
+    assert tuple(calibration_executors(Settings(robot=robot))) == offered
     assert all(e in EXECUTOR_LABELS for e in offered)  # the tab has a label for each
 
 

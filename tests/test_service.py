@@ -12,6 +12,7 @@ import pytest
 from omniball.drivers.protocol import ControllerState
 from omniball.planner.plan import WaypointMode
 from omniball.planner.waypoints import waypoints_from_json
+from omniball.server.app import open_console
 from omniball.server.console.service import ConsoleService
 from omniball.server.control.hardware import Hardware
 from omniball.server.control.hosts import ThreadHost
@@ -30,7 +31,7 @@ def console(tmp_path: Path) -> Iterator[tuple[ConsoleService, Hardware]]:
     # The thread host runs the same loop in-process, so the test can watch the emulator.
     settings = Settings(db=str(tmp_path / "svc.db"), control="thread").validated()
     db = open_database(settings.db)
-    svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
+    svc = open_console(settings, db, api_base="http://127.0.0.1:1")
     assert isinstance(svc.host, ThreadHost)
     svc.start()
     try:

@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 from omniball.drivers.protocol import ControllerState, Fault
+from omniball.server.app import open_console
 from omniball.server.console.events import event_text, fault_flags
 from omniball.server.console.service import ConsoleService
 from omniball.server.control.hardware import Hardware
@@ -40,7 +41,7 @@ def console(tmp_path: Path) -> Iterator[tuple[ConsoleService, Hardware]]:
     # The thread host runs the loop in-process, so the test can reach the emulator.
     settings = Settings(db=str(tmp_path / "ev.db"), control="thread").validated()
     db = open_database(settings.db)
-    svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
+    svc = open_console(settings, db, api_base="http://127.0.0.1:1")
     assert isinstance(svc.host, ThreadHost)
     svc.start()
     try:

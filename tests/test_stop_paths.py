@@ -27,6 +27,7 @@ from typing import Any
 
 import httpx
 import pytest
+from omniball.server.app import open_console
 from omniball.server.console.service import ConsoleService
 from omniball.server.control.hosts import ThreadHost
 from omniball.server.control.loop import JOG_DEADMAN_S, SETTLE_S
@@ -399,7 +400,7 @@ def test_an_estopped_run_records_the_settle_period_with_zero_duty(shared: Server
 def console(tmp_path: Path) -> Iterator[ConsoleService]:
     settings = Settings(db=str(tmp_path / "svc.db"), control="thread").validated()
     db = open_database(settings.db)
-    svc = ConsoleService(settings, db, api_base="http://127.0.0.1:1")
+    svc = open_console(settings, db, api_base="http://127.0.0.1:1")
     assert isinstance(svc.host, ThreadHost)
     svc.start()
     try:

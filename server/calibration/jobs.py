@@ -1,5 +1,5 @@
 """Calibration jobs: at most one Table I loop at a time, in a thread, with its progress kept
-for the API and the page (both reach it through ``ConsoleService.calibrations``).
+for the API and the page (both reach it through ``omniball.server.console.calibrations``).
 
 A job runs on the simulated robot's virtual clock (``executor: "virtual"``, the default with
 ``--robot sim``: minutes of runs in seconds) or on the console's robot in real time
@@ -22,19 +22,7 @@ from omniball.server.control.hosts import ControlHost
 from omniball.server.lab.executors import Executor, LockstepExecutor
 from omniball.server.settings import RobotKind, Settings
 from omniball.server.storage import Database
-
-
-class CalibrationRefused(Exception):
-    """A job cannot start: ``status`` is the HTTP status, ``detail`` the reason."""
-
-    def __init__(self, status: int, detail: object) -> None:
-        super().__init__(str(detail))
-        self.status = status
-        self.detail = detail
-
-
-def _field(name: str, msg: str) -> list[dict[str, Any]]:
-    return [{"loc": ["body", name], "msg": msg, "type": "value_error"}]
+from omniball.web.service import Busy
 
 
 class CalibrationJob:
@@ -92,32 +80,24 @@ class CalibrationJobs:
         body: dict[str, Any],
         live: Callable[[Callable[[], bool]], Executor],
     ) -> CalibrationJob:
-        """Start a job; CalibrationRefused (with an HTTP status) if it cannot start now.
-        ``live(cancelled)`` makes the executor for ``"executor": "live"``."""
+        """Start a job. InvalidParameter (naming the body's key) for a bad config or executor;
+        Busy when it cannot start now. ``live(cancelled)`` makes the executor for
+        ``"executor": "live"``."""
         body = dict(body)
         sim = settings.robot is RobotKind.SIM
         target = body.pop("executor", "virtual" if sim else "live")
         if target not in ("virtual", "live"):
-            msg = f"executor = {target!r}: must be 'virtual' or 'live'"
-            raise CalibrationRefused(422, _field("executor", msg))
+            raise InvalidParameter("executor", target, "must be 'virtual' or 'live'")
         if target == "virtual" and not sim:
-            raise CalibrationRefused(
-                422,
-                _field("executor", "executor = 'virtual': the virtual clock needs --robot sim; use 'live'"),
-            )
+            raise InvalidParameter("executor", target, "the virtual clock needs --robot sim; use 'live'")
         if target == "live" and host.snapshot().measured_pose is None:
-            raise CalibrationRefused(
-                409, f"executor = 'live': no measured pose (--pose {settings.pose}); calibration needs one"
-            )
-        try:
-            config = config_from_json(body, load_truth(settings) if target == "virtual" else None)
-        except InvalidParameter as exc:
-            raise CalibrationRefused(422, _field(exc.field, str(exc))) from None
+            raise Busy(f"executor = 'live': no measured pose (--pose {settings.pose}); calibration needs one")
+        config = config_from_json(body, load_truth(settings) if target == "virtual" else None)
         with self._lock:
             if any(j.status == "running" for j in self._jobs.values()):
-                raise CalibrationRefused(409, "a calibration is already running")
+                raise Busy("a calibration is already running")
             if host.snapshot().run_id is not None:
-                raise CalibrationRefused(409, "a run is in progress; calibrate when the robot is idle")
+                raise Busy("a run is in progress; calibrate when the robot is idle")
             job = CalibrationJob(next(self._ids))
             self._jobs[job.job_id] = job
 

@@ -135,124 +135,180 @@ def run_calibration(
         if config.truth is None:
             raise InvalidParameter("truth", None, "is needed to calibrate on the virtual clock")
         executor = LockstepExecutor(config.truth)
-    active = ensure_param_set(db)
-    base = preset(config.geometry)
-    model = model_from_json(active.params, base)
-    start = model
-    session = db.create_calibration_session(
-        {**config.to_json(), "start_param_set_id": active.id, "executor": executor.label}
-    )
-    sid = session.id
-    per_iteration = len(config.experiments) * config.repeat + 2 * config.probes
-    done = 0
-    iterations: list[dict[str, Any]] = []
-    estimates: dict[Dof, list[DofEstimate]] = {Dof.LINEAR: [], Dof.ANGULAR: []}
-    residual: tuple[float, float] | None = None
-    drifts: list[SpinDrift] = []
-    headings: list[HeadingDrift] = []
-    pooled: dict[Dof, PooledDof] = {}
-
-    def tick(it: int, stage: Stage, msg: str) -> None:
-        nonlocal done
-        done += 1
-        if cancelled is not None and cancelled():
-            raise Cancelled
-        if progress is not None:
-            res_m, res_deg = residual if residual is not None else (None, None)
-            total = per_iteration * config.max_iterations
-            progress(CalibrationProgress(sid, it, config.max_iterations, stage, done, total, msg, res_m,
-                                         res_deg, model.limits.to_json()))  # fmt: skip
-
-    outcome, final = Outcome.MAX_ITERATIONS, model
+    loop = _Session(db, config, executor, progress, cancelled)
     try:
-        if cancelled is not None and cancelled():
-            raise Cancelled
-        for it in range(1, config.max_iterations + 1):
-            seed = config.seed + 1000 * it
-            meta = {"iteration": it, "role": "validation"}
-            summaries = []
-            for name in config.experiments:
-
-                def on_run(r: ExperimentRun, it: int = it, n: str = name) -> None:
-                    tick(it, Stage.VALIDATING, f"{n} run {r.run_id}")
-
-                summaries.append(run_experiment(
-                    db, name, EXPERIMENTS[name], model, executor, repeat=config.repeat, closed_loop=False,
-                    seed=seed, param_set_id=active.id, kind=RunKind.CALIBRATION, session_id=sid, meta=meta,
-                    on_run=on_run,
-                ))  # fmt: skip
-            per_exp = {s.name: s.residuals() for s in summaries}
-            residual = (max(r[0] for r in per_exp.values()), max(r[1] for r in per_exp.values()))
-            report: dict[str, Any] = {
-                "iteration": it, "params": model_to_json(model), "residual_m": residual[0],
-                "residual_deg": residual[1], "experiments": [s.to_json() for s in summaries],
-            }  # fmt: skip
-            if residual[0] <= config.threshold_m and residual[1] <= config.threshold_deg:
-                iterations.append(report)
-                outcome, final = Outcome.CONVERGED, model
-                break
-            for dof in (Dof.LINEAR, Dof.ANGULAR):
-                for r in range(config.probes):
-                    est, drift = _probe(db, executor, config, model, dof, seed + 500 + r, sid, it, active)
-                    estimates[dof].append(est)
-                    if isinstance(drift, SpinDrift):
-                        drifts.append(drift)
-                    elif isinstance(drift, HeadingDrift):
-                        headings.append(drift)
-                    tick(it, Stage.PROBING, f"{dof.value} probe {r + 1}")
-            pooled = {dof: pool(dof, est) for dof, est in estimates.items()}
-            spin, heading = pool_drift(drifts), pool_heading(headings)
-            candidate = _candidate(model, base, pooled, spin, heading)
-            change = _max_change(model, candidate)
-            moved = _significant(model, candidate, pooled, config.param_tolerance)
-            report.update(
-                estimates={d.value: _pooled_json(p) for d, p in pooled.items()},
-                spin_drift=None if spin is None else {
-                    "rho_x_m_per_rad": _edge(spin.rho_x, 1.0), "rho_y_m_per_rad": _edge(spin.rho_y, 1.0),
-                    "frames": spin.frames,
-                },
-                heading_drift=None if heading is None else {
-                    "kappa_rad_per_m": _edge(heading.kappa, 1.0), "direction": list(heading.direction),
-                    "frames": heading.frames,
-                },
-                max_change=change,
-                moved=moved,
-            )
-            iterations.append(report)
-            db.update_calibration_session(sid, report={"iterations": iterations})
-            final = candidate
-            if it > 1 and not moved:
-                outcome = Outcome.STABLE
-                break
-            model = candidate
+        outcome, final = loop.iterate()
     except Cancelled:
-        db.flush_samples()
-        db.update_calibration_session(
-            sid, status=CalibrationStatus.ABORTED, report={"iterations": iterations}
-        )
-        return CalibrationResult(
-            sid, Outcome.ABORTED, tuple(iterations), active.id, None, active.params, None, ()
-        )
+        return loop.aborted()
     except Exception as exc:
-        db.update_calibration_session(sid, status=CalibrationStatus.FAILED, report={"error": str(exc)})
+        db.update_calibration_session(loop.sid, status=CalibrationStatus.FAILED, report={"error": str(exc)})
         raise
-    db.flush_samples()
-    name = config.name or f"calibration {sid} ({executor.label}, {outcome.value})"
-    new_json = model_to_json(final)
-    ps = db.create_param_set(name, new_json, Provenance.CALIBRATION, calibration_id=sid, parent_id=active.id)
-    diff = diff_models(start, final, _sigmas(pooled))
-    result = CalibrationResult(
-        sid, outcome, tuple(iterations), active.id, ps.id, active.params, new_json, diff
-    )
-    db.update_calibration_session(
-        sid, status=CalibrationStatus.COMPLETED, result_param_set_id=ps.id,
-        report={**result.to_json(), "decision": "pending"},
-    )  # fmt: skip
-    if progress is not None:
-        res_m, res_deg = residual if residual is not None else (None, None)
-        progress(CalibrationProgress(sid, len(iterations), config.max_iterations, Stage.DONE, done,
-                                     done, outcome.value, res_m, res_deg, new_json))  # fmt: skip
-    return result
+    return loop.completed(outcome, final)
+
+
+class _Session:
+    """One calibration session's state: the model it iterates on, the estimates pooled so far,
+    the iteration reports and the progress it reports (see :func:`run_calibration`)."""
+
+    def __init__(
+        self,
+        db: Database,
+        config: CalibrationConfig,
+        executor: Executor,
+        progress: Callable[[CalibrationProgress], None] | None,
+        cancelled: Callable[[], bool] | None,
+    ) -> None:
+        self.db, self.config, self.executor = db, config, executor
+        self._progress, self._cancelled = progress, cancelled
+        self.active = ensure_param_set(db)
+        self.base = preset(config.geometry)
+        self.start = self.model = model_from_json(self.active.params, self.base)
+        session = db.create_calibration_session(
+            {**config.to_json(), "start_param_set_id": self.active.id, "executor": executor.label}
+        )
+        self.sid = session.id
+        self.runs_max = (len(config.experiments) * config.repeat + 2 * config.probes) * config.max_iterations
+        self.done = 0
+        self.iterations: list[dict[str, Any]] = []
+        self.residual: tuple[float, float] | None = None
+        self.estimates: dict[Dof, list[DofEstimate]] = {Dof.LINEAR: [], Dof.ANGULAR: []}
+        self.drifts: list[SpinDrift] = []
+        self.headings: list[HeadingDrift] = []
+        self.pooled: dict[Dof, PooledDof] = {}
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def iterate(self) -> tuple[Outcome, RobotModel]:
+        """Validate, probe and update until converged, stable or out of iterations: the
+        outcome and the model it ends on. Cancelled once ``cancelled()`` is true."""
+        self._check_cancelled()
+        for it in range(1, self.config.max_iterations + 1):
+            report, (res_m, res_deg) = self._validate(it)
+            if res_m <= self.config.threshold_m and res_deg <= self.config.threshold_deg:
+                self.iterations.append(report)
+                return Outcome.CONVERGED, self.model
+            self._probe_all(it)
+            candidate, moved = self._update(report)
+            if it > 1 and not moved:
+                return Outcome.STABLE, candidate
+            self.model = candidate
+        return Outcome.MAX_ITERATIONS, self.model
+
+    def _validate(self, it: int) -> tuple[dict[str, Any], tuple[float, float]]:
+        """Steps 2-5: the validation experiments, N times open loop; the iteration's report and
+        its residual (m, deg)."""
+        config, seed = self.config, self.config.seed + 1000 * it
+        summaries = []
+        for name in config.experiments:
+
+            def on_run(r: ExperimentRun, n: str = name) -> None:
+                self._tick(it, Stage.VALIDATING, f"{n} run {r.run_id}")
+
+            summaries.append(run_experiment(
+                self.db, name, EXPERIMENTS[name], self.model, self.executor, repeat=config.repeat,
+                closed_loop=False, seed=seed, param_set_id=self.active.id, kind=RunKind.CALIBRATION,
+                session_id=self.sid, meta={"iteration": it, "role": "validation"}, on_run=on_run,
+            ))  # fmt: skip
+        per_exp = [s.residuals() for s in summaries]
+        residual = self.residual = (max(r[0] for r in per_exp), max(r[1] for r in per_exp))
+        report = {
+            "iteration": it, "params": model_to_json(self.model), "residual_m": residual[0],
+            "residual_deg": residual[1], "experiments": [s.to_json() for s in summaries],
+        }  # fmt: skip
+        return report, residual
+
+    def _probe_all(self, it: int) -> None:
+        """Step 6: the identification probes of both DOFs; their estimates and drifts pooled."""
+        seed = self.config.seed + 1000 * it
+        for dof in (Dof.LINEAR, Dof.ANGULAR):
+            for r in range(self.config.probes):
+                est, drift = _probe(
+                    self.db, self.executor, self.config, self.model, dof, seed + 500 + r, self.sid, it,
+                    self.active,
+                )  # fmt: skip
+                self.estimates[dof].append(est)
+                if isinstance(drift, SpinDrift):
+                    self.drifts.append(drift)
+                elif isinstance(drift, HeadingDrift):
+                    self.headings.append(drift)
+                self._tick(it, Stage.PROBING, f"{dof.value} probe {r + 1}")
+        self.pooled = {dof: pool(dof, est) for dof, est in self.estimates.items()}
+
+    def _update(self, report: dict[str, Any]) -> tuple[RobotModel, list[str]]:
+        """The updated model from everything pooled so far, and the limits it moves
+        significantly; the iteration's report completed and stored."""
+        spin, heading = pool_drift(self.drifts), pool_heading(self.headings)
+        candidate = _candidate(self.model, self.base, self.pooled, spin, heading)
+        moved = _significant(self.model, candidate, self.pooled, self.config.param_tolerance)
+        report.update(
+            estimates={d.value: _pooled_json(p) for d, p in self.pooled.items()},
+            spin_drift=None if spin is None else {
+                "rho_x_m_per_rad": _edge(spin.rho_x, 1.0), "rho_y_m_per_rad": _edge(spin.rho_y, 1.0),
+                "frames": spin.frames,
+            },
+            heading_drift=None if heading is None else {
+                "kappa_rad_per_m": _edge(heading.kappa, 1.0), "direction": list(heading.direction),
+                "frames": heading.frames,
+            },
+            max_change=_max_change(self.model, candidate),
+            moved=moved,
+        )  # fmt: skip
+        self.iterations.append(report)
+        self.db.update_calibration_session(self.sid, report={"iterations": self.iterations})
+        return candidate, moved
+
+    # -- progress ----------------------------------------------------------------------------
+
+    def _check_cancelled(self) -> None:
+        if self._cancelled is not None and self._cancelled():
+            raise Cancelled
+
+    def _tick(self, it: int, stage: Stage, msg: str) -> None:
+        """One run done: Cancelled if asked to stop, else report progress."""
+        self.done += 1
+        self._check_cancelled()
+        self._report(it, stage, self.runs_max, msg, self.model.limits.to_json())
+
+    def _report(self, it: int, stage: Stage, runs_max: int, msg: str, params: dict[str, Any]) -> None:
+        if self._progress is not None:
+            res_m, res_deg = self.residual if self.residual is not None else (None, None)
+            self._progress(CalibrationProgress(
+                self.sid, it, self.config.max_iterations, stage, self.done, runs_max, msg, res_m, res_deg,
+                params,
+            ))  # fmt: skip
+
+    # -- the end -----------------------------------------------------------------------------
+
+    def aborted(self) -> CalibrationResult:
+        """Cancelled: the session ends ``aborted`` with no new parameter set."""
+        self.db.flush_samples()
+        self.db.update_calibration_session(
+            self.sid, status=CalibrationStatus.ABORTED, report={"iterations": self.iterations}
+        )
+        active = self.active
+        return CalibrationResult(
+            self.sid, Outcome.ABORTED, tuple(self.iterations), active.id, None, active.params, None, ()
+        )
+
+    def completed(self, outcome: Outcome, final: RobotModel) -> CalibrationResult:
+        """The new parameter set (inactive) from ``final``, its diff and the session's record."""
+        db, sid, active = self.db, self.sid, self.active
+        db.flush_samples()
+        name = self.config.name or f"calibration {sid} ({self.executor.label}, {outcome.value})"
+        new_json = model_to_json(final)
+        ps = db.create_param_set(
+            name, new_json, Provenance.CALIBRATION, calibration_id=sid, parent_id=active.id
+        )
+        diff = diff_models(self.start, final, _sigmas(self.pooled))
+        result = CalibrationResult(
+            sid, outcome, tuple(self.iterations), active.id, ps.id, active.params, new_json, diff
+        )
+        db.update_calibration_session(
+            sid, status=CalibrationStatus.COMPLETED, result_param_set_id=ps.id,
+            report={**result.to_json(), "decision": "pending"},
+        )  # fmt: skip
+        self._report(len(self.iterations), Stage.DONE, self.done, outcome.value, new_json)
+        return result
 
 
 def _probe(

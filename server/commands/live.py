@@ -77,8 +77,12 @@ def live_session(args: argparse.Namespace, db: Database) -> Iterator[tuple[Conso
     flags: dict[str, Any] = {k: getattr(args, k) for k in _ROBOT_FLAGS if k != "config"}
     flags.update(db=args.db, preset=args.preset, truth=args.truth, geometry=args.geometry, viser=False)
     settings = load_settings(flags, config=args.config)
+    # The composition root; imported here, so the commands that import this module for its
+    # flags (simulate) do not load the web framework.
+    from omniball.server.app import open_console
+
     try:
-        service = ConsoleService(settings, db, api_base="http://127.0.0.1")
+        service = open_console(settings, db, api_base="http://127.0.0.1")
     except Exception as exc:
         error = startup_error(exc, settings)  # a bad device, truth or camera: one line
         if error is exc:

@@ -1,7 +1,8 @@
 """Faults the operator can see and clear, and the safety event log the page lists.
 
 :class:`FaultEvents` is the part of :class:`omniball.server.console.service.ConsoleService` behind
-``fault()``, ``clear_fault()`` and ``events()`` (``omniball.web.service.RobotService``). It reads the
+``fault()``, ``clear_fault()`` and ``events()`` (``omniball.web.service.RobotService``), and it
+logs what the link watch (``omniball.server.console.event_log.LinkWatch``) reports. It reads the
 controller state and latched fault flags from the driver status (telemetry) and the e-stop
 latch from the loop snapshot; it remembers when it first saw the current fault (UNIX s), so
 the page can say since when. Clearing goes through the control host's ``clear_estop`` (the
@@ -17,10 +18,11 @@ from typing import Any
 
 from omniball.drivers.motor_driver import DriverStatus, LinkState
 from omniball.drivers.protocol import ControllerState, Fault
+from omniball.server.console.event_log import EventLog
 from omniball.server.control.hosts import ControlHost
 from omniball.server.control.loop import LINK_LOSS_S
 from omniball.server.storage import Database, Event, EventKind, StorageError
-from omniball.web.service import Busy, EventInfo, FaultInfo, Rejected
+from omniball.web.service import Busy, ClientInfo, EventInfo, FaultInfo, Rejected
 
 #: The event kinds the page's events panel lists (run start/end events are on the Runs tab).
 SAFETY_EVENT_KINDS = (
@@ -84,10 +86,22 @@ def _ownership_text(d: Mapping[str, Any]) -> str:
     return f"control {why or 'changed'}: {old} → {new}"
 
 
+def ownership_logger(db: Database) -> Callable[[ClientInfo | None, ClientInfo | None, str], None]:
+    """The lease's ``on_change``: each change of control as an ownership event in ``db``."""
+
+    def log(old: ClientInfo | None, new: ClientInfo | None, why: str) -> None:
+        # Readable labels only: the event log is public, the secrets are credentials.
+        detail = {"from": old.label if old else None, "to": new.label if new else None, "why": why}
+        db.add_event(EventKind.OWNERSHIP, detail)
+
+    return log
+
+
 class FaultEvents:
     """Fault state, fault clearing and the safety event log. Thread-safe.
 
-    ``require_owner(client)`` raises ``NotOwner``; ``clear_estop(client)`` is the service's
+    ``events`` queues event writes (off the caller's thread); ``require_owner(client)`` raises
+    ``NotOwner``; ``clear_estop(client)`` is the service's
     e-stop clearing (used when the stop is an e-stop, so it is recorded as one); ``label(client)``
     is the session's readable name, what the log records (never the session's secret)."""
 
@@ -95,6 +109,7 @@ class FaultEvents:
         self,
         host: ControlHost,
         db: Database,
+        events: EventLog,
         require_owner: Callable[[str], None],
         clear_estop: Callable[[str], None],
         label: Callable[[str], str],
@@ -104,11 +119,28 @@ class FaultEvents:
         self._host = host
         self._label = label
         self._db = db
+        self._events = events
         self._require_owner = require_owner
         self._clear_estop = clear_estop
         self._clock = clock
         self._lock = threading.Lock()
         self._since_s: float | None = None
+
+    def link_changed(self, up: bool, link: LinkState) -> None:
+        """The link went up or down (debounced by the link watch); log it once."""
+        self._events.add(EventKind.LINK_UP if up else EventKind.LINK_DOWN, {"link": link.value})
+
+    def controller_faulted(self, faults: Fault) -> None:
+        """The controller latched FAULT. A run logs its own fault when it ends; an idle console
+        logs it here, so a fault nobody was driving through is on the record too."""
+        if self._host.snapshot().run_id is not None:
+            return
+        flags = list(fault_flags(faults))
+        what = ", ".join(flags) or "no flags"
+        self._events.add(
+            EventKind.FAULT,
+            {"detail": f"controller fault while idle ({what})", "flags": flags, "controller": "FAULT"},
+        )
 
     def fault(self) -> FaultInfo | None:
         """See ``RobotService.fault``; None when the link is connected, the controller is not in

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from omniball.web.formatting import clock_hms
-from omniball.web.service import ClientInfo, ClientKind, OwnerInfo, Takeover
+from omniball.web.service import ClientInfo, ClientKind, NotOwner, OwnerInfo, Takeover, UnknownLease
 
 #: API sessions that hold no control are forgotten after this long without use (s).
 SESSION_IDLE_S = 3600.0
@@ -28,12 +28,13 @@ MAX_SESSIONS = 1000
 OnChange = Callable[[ClientInfo | None, ClientInfo | None, str], None]
 
 
-class NotOwnerError(Exception):
-    """The session does not hold the lease (the message says who does)."""
+class NotOwnerError(NotOwner):
+    """The session does not hold the lease (the message says who does): the service's
+    ``NotOwner``, so callers of :meth:`Ownership.require` pass it on as it is."""
 
 
-class UnknownLeaseError(NotOwnerError):
-    """The secret names no open session."""
+class UnknownLeaseError(NotOwnerError, UnknownLease):
+    """The secret names no open session (the service's ``UnknownLease``)."""
 
 
 @dataclass(slots=True)
@@ -85,6 +86,12 @@ class Ownership:
         with self._lock:
             s = self._sessions.get(secret)
             return s.info if s is not None else None
+
+    def label(self, secret: str) -> str:
+        """The readable name of session ``secret``; any other string is a name the server
+        chose itself (an API e-stop without a lease) and is returned as is."""
+        info = self.info(secret)
+        return info.label if info is not None else secret
 
     def _prune(self, now: float) -> None:
         def droppable(key: str, s: _Session) -> bool:

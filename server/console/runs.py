@@ -1,45 +1,34 @@
-"""Planning and starting runs for ConsoleService: the drive model of the active parameter
-set, plans, the lead-in from the measured pose, and streaming a run spec as a stored run."""
+"""Planning and starting runs: the drive model of the active parameter set and this console's
+geometry, plans, the lead-in from the measured pose, and streaming a run spec (or a jog) as a
+stored run. :class:`Runs` is also the robot session live executors run on
+(``omniball.server.lab.live_executor.RobotSession``)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import math
 import threading
-import time
-from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping, Sequence
 
 from omniball.planner.arena import Arena, OutsideArena, robot_radius_m
 from omniball.planner.errors import InvalidParameter, PlannerError
-from omniball.planner.geometry import DriveGeometry
+from omniball.planner.geometry import DriveGeometry, preset
 from omniball.planner.params import MotionParams
 from omniball.planner.plan import Plan, WaypointMode, plan_path
-from omniball.planner.state import wrap_angle
+from omniball.planner.state import Pose2D, wrap_angle
 from omniball.planner.waypoints import Waypoint, waypoints_from_json
-from omniball.server.console.records import waypoints_json
+from omniball.server.console.ownership import Ownership
+from omniball.server.console.records import Records, waypoints_json
+from omniball.server.console.run_ledger import RunLedger
 from omniball.server.control.hosts import ControlHost
-from omniball.server.control.loop import EndStatus, LoopBusy
+from omniball.server.control.loop import LoopBusy
 from omniball.server.control.sources import PlanRun, RunSpec, Tracking
-from omniball.server.lab.metrics import metrics_from_rows, motor_count_of, sample_columns
+from omniball.server.lab.metrics import sample_columns
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated, model_from_json
 from omniball.server.settings import Settings
-from omniball.server.storage import Database, EventKind, NotFound, RunKind, RunStatus, StorageError, is_busy
-from omniball.web.service import Busy, ParamSetInfo, Rejected
-
-_log = logging.getLogger("omniball.service")
-
-#: How long (s) the end of a run is retried while another connection holds the database.
-END_RETRY_S = 60.0
-
-END_TO_STATUS = {
-    EndStatus.COMPLETED: RunStatus.COMPLETED,
-    EndStatus.ABORTED: RunStatus.ABORTED,
-    EndStatus.ESTOPPED: RunStatus.ESTOPPED,
-    EndStatus.FAULTED: RunStatus.FAULTED,
-}
+from omniball.server.storage import Database, EventKind, NotFound, RunKind, RunStatus, StorageError
+from omniball.web.service import Busy, Rejected
 
 #: A run starts with a lead-in from the measured pose when it is farther than this from the
 #: first waypoint (3 cm, 3°: well above the camera's 5 mm / 0.5° noise).
@@ -67,31 +56,66 @@ def _rejected(exc: PlannerError) -> Rejected:
     return Rejected(str(exc))
 
 
-class RunsMixin:
-    """Needs the service's settings, database, control host, locks and geometry."""
+class Runs:
+    """Plans and starts the runs of one robot. ``host`` is its control loop, ``ledger`` stores
+    and tells the runs' ends, ``lease`` is the control lease every start checks, ``records``
+    holds the parameter sets; ``geometry`` is the robot's preset (``set_geometry`` changes it)."""
 
-    settings: Settings
-    db: Database
-    host: ControlHost
-    _lock: threading.RLock
-    _ended: threading.Condition
-    _end_status: dict[int, RunStatus]
-    _end_reason: dict[int, str | None]
-    _geometry: DriveGeometry
-    _loop_geometry: DriveGeometry
+    def __init__(
+        self,
+        settings: Settings,
+        db: Database,
+        host: ControlHost,
+        ledger: RunLedger,
+        lease: Ownership,
+        records: Records,
+        geometry: DriveGeometry,
+    ) -> None:
+        self.settings = settings
+        self._db = db
+        self._host = host
+        self._ledger = ledger
+        self._lease = lease
+        self._records = records
+        self._lock = threading.RLock()
+        self._geometry = geometry
+        self._loop_geometry = geometry
+        self._geometry_id = self._ensure_geometry(geometry)
 
-    if TYPE_CHECKING:
-        # Provided by ConsoleService and RecordsMixin (stubs here would shadow them).
-        def _require_owner(self, client: str) -> None: ...
-        def geometry(self) -> DriveGeometry: ...
-        def _ensure_geometry(self, geometry: DriveGeometry) -> int: ...
-        def active_params(self) -> ParamSetInfo: ...
+    # -- geometry ----------------------------------------------------------------------------
+
+    def geometry(self) -> DriveGeometry:
+        with self._lock:
+            return self._geometry
+
+    def set_geometry(self, name: str, client: str) -> None:
+        self._lease.require(client)
+        try:
+            g = preset(name)
+        except PlannerError as exc:
+            raise Rejected(str(exc)) from None
+        if g.motor_count != self._geometry.motor_count:
+            raise Rejected(f"geometry = {name!r}: the controller drives {self._geometry.motor_count} motors")
+        try:
+            self._host.set_geometry(g)
+        except LoopBusy as exc:
+            raise Busy(str(exc)) from None
+        with self._lock:
+            self._geometry = g
+            self._loop_geometry = g
+            self._geometry_id = self._ensure_geometry(g)
+
+    def _ensure_geometry(self, geometry: DriveGeometry) -> int:
+        for g in self._db.list_geometries():
+            if g.geometry == geometry.to_json():
+                return g.id
+        return self._db.create_geometry(geometry.name, geometry.to_json()).id
 
     def drive_model(self) -> RobotModel:
         """The active parameter set as a model of this console's geometry: its limits, its
         calibrated per-ball gains and deadbands (when calibrated for this geometry), its
         tracking gains and latency."""
-        ps = self.db.active_param_set()
+        ps = self._db.active_param_set()
         if ps is None:
             raise Rejected("no active parameter set")
         geometry = self.geometry()
@@ -103,7 +127,7 @@ class RunsMixin:
 
     def closed_loop_tracking(self, model: RobotModel) -> Tracking:
         """Closed-loop settings from ``model``; Rejected without a measured pose now."""
-        if self.host.snapshot().measured_pose is None:
+        if self._host.snapshot().measured_pose is None:
             raise Rejected(
                 "closed_loop = true: needs a measured pose and the pose source has none "
                 f"(--pose {self.settings.pose}); run open loop, or start with --pose camera"
@@ -127,7 +151,7 @@ class RunsMixin:
         """Plan for this console's robot: refused (FieldRejected naming the field) beyond
         ``max_run_duration_s`` or ``max_plan_samples`` (before sampling), or when a waypoint
         or a sample is outside the arena. ``lead_in``: waypoint 0 is the measured pose."""
-        p = params if params is not None else self.active_params().params
+        p = params if params is not None else self._records.active_params().params
         s = self.settings
         try:
             plan = plan_path(
@@ -167,10 +191,10 @@ class RunsMixin:
         data = waypoints_json(waypoints)
         digest = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
         name = f"unsaved {digest}"
-        for p in self.db.list_paths():
+        for p in self._db.list_paths():
             if p.name == name:
                 return p.path_id, p.version
-        pv = self.db.create_path(name, data)
+        pv = self._db.create_path(name, data)
         return pv.path_id, pv.version
 
     def start_run(
@@ -186,14 +210,14 @@ class RunsMixin:
         the first waypoint); open loop as in the paper, or ``closed_loop`` on the measured
         pose at 85 % of the limits (the feedback gets the rest). Every check comes before
         the first write: a refusal leaves the database as it was."""
-        self._require_owner(client)
-        if self.host.snapshot().estopped:
+        self._lease.require(client)
+        if self._host.snapshot().estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
         adhoc: list[Waypoint] | None = None
         path_version: int | None = None
         if path_id is not None:
             try:
-                pv = self.db.get_path(path_id)
+                pv = self._db.get_path(path_id)
             except NotFound:
                 raise Rejected(f"path_id = {path_id}: no such path") from None
             waypoints = waypoints_from_json({"waypoints": pv.waypoints})
@@ -242,45 +266,82 @@ class RunsMixin:
         an unsaved path. Refused (:meth:`check_spec`) before anything moves. The run's records
         (its ad-hoc path, geometry, run row and start event) are one transaction with starting
         the loop: when the loop refuses, none of them is stored."""
-        self._require_owner(client)
-        if self.host.snapshot().estopped:
+        self._lease.require(client)
+        if self._host.snapshot().estopped:
             raise Busy("the robot is e-stopped; clear the e-stop first")
         self.check_spec(spec)
-        running = self.db.running_run()
+        running = self._db.running_run()
         if running is not None:
             raise Busy(f"run {running.id} is still running; finish it first")
         self._arm()
         if param_set_id is None:
-            active = self.db.active_param_set()
+            active = self._db.active_param_set()
             param_set_id = active.id if active else None
         geometry = self.drive_model().geometry
+
+        def begin() -> int:
+            nonlocal path_id, path_version
+            if adhoc_waypoints is not None:
+                path_id, path_version = self._adhoc_path(adhoc_waypoints)
+            run = self._db.start_run(
+                kind,
+                sample_columns=sample_columns(self._geometry.motor_count),
+                path_id=path_id,
+                path_version=path_version,
+                param_set_id=param_set_id,
+                geometry_id=self._ensure_geometry(geometry),
+                calibration_session_id=session_id,
+                meta=dict(meta),
+            )
+            self._db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
+            self._sync_loop_geometry(geometry)
+            self._host.start_run(spec, run.id, kind.value)
+            return run.id
+
+        return self._start_stored(begin)
+
+    def start_jog(self, client: str) -> int:
+        """Arm and open a jog run for ``client`` (the loop then takes jog input); its id.
+        Busy while e-stopped or another run is in progress."""
+        snap = self._host.snapshot()
+        if snap.estopped:
+            raise Busy("the robot is e-stopped; clear the e-stop first")
+        if snap.run_id is not None:
+            raise Busy(f"run {snap.run_id} is in progress")
+        self._arm()
+        active = self._db.active_param_set()
+
+        def begin() -> int:
+            run = self._db.start_run(
+                RunKind.JOG,
+                sample_columns=sample_columns(self._geometry.motor_count),
+                param_set_id=active.id if active else None,
+                geometry_id=self._geometry_id,
+                meta={"client": self._lease.label(client)},
+            )
+            self._sync_loop_geometry(self.drive_model().geometry)
+            self._host.start_jog(run.id, self._records.active_params().params)
+            return run.id
+
+        return self._start_stored(begin)
+
+    def _start_stored(self, begin: Callable[[], int]) -> int:
+        """``begin()`` stores a run's records and then starts the loop (the run's id), in one
+        transaction: when the loop refuses (Busy), none of the records is stored; when they do
+        not commit (Busy), the robot that has started is stopped."""
         started = False
         with self._lock:
             try:
-                with self.db.transaction():
-                    if adhoc_waypoints is not None:
-                        path_id, path_version = self._adhoc_path(adhoc_waypoints)
-                    run = self.db.start_run(
-                        kind,
-                        sample_columns=sample_columns(self._geometry.motor_count),
-                        path_id=path_id,
-                        path_version=path_version,
-                        param_set_id=param_set_id,
-                        geometry_id=self._ensure_geometry(geometry),
-                        calibration_session_id=session_id,
-                        meta=dict(meta),
-                    )
-                    self.db.add_event(EventKind.RUN, {"status": "started", "kind": kind.value}, run_id=run.id)
-                    self._sync_loop_geometry(geometry)
-                    self.host.start_run(spec, run.id, kind.value)
+                with self._db.transaction():
+                    run_id = begin()
                     started = True
             except LoopBusy as exc:
                 raise Busy(str(exc)) from None
             except StorageError as exc:
                 if started:  # the robot moves but its records did not commit: stop it
-                    self.host.abort()
+                    self._host.abort()
                 raise Busy(str(exc)) from None
-        return run.id
+        return run_id
 
     def _sync_loop_geometry(self, g: DriveGeometry) -> None:
         """Give the loop ``g`` (the active set's calibrated balls): it mixes jog and abort
@@ -288,72 +349,39 @@ class RunsMixin:
         with self._lock:
             if g == self._loop_geometry:
                 return
-        self.host.set_geometry(g)
+        self._host.set_geometry(g)
         with self._lock:
             self._loop_geometry = g
 
-    def _store_end(
-        self, run_id: int, status: EndStatus, metrics: dict[str, float], reason: str | None
-    ) -> None:
-        """The run's end and its events, one transaction, retried with back-off while another
-        connection holds the file (up to END_RETRY_S), so a lock does not leave it running.
-        Its samples are stored first (or their gaps recorded): a run that has ended has all
-        its samples, and ``completed_with_gaps`` is known when it ends."""
-        give_up, delay = time.monotonic() + END_RETRY_S, 0.05
-        try:
-            self.db.sample_writer().flush(timeout_s=END_RETRY_S)
-        except StorageError as exc:  # a failed commit (its rows are a gap) or a lock that stays
-            _log.error("run %d ended %s; its samples: %s", run_id, status.value, exc)
-        while True:
-            try:
-                with self.db.transaction():
-                    self.db.finish_run(run_id, END_TO_STATUS[status], metrics)
-                    self.db.add_event(
-                        EventKind.RUN, {"status": status.value, "reason": reason}, run_id=run_id
-                    )
-                    if status is EndStatus.FAULTED:
-                        self.db.add_event(EventKind.FAULT, {"detail": reason}, run_id=run_id)
-                break
-            except StorageError as exc:
-                if not is_busy(exc) or time.monotonic() + delay > give_up:
-                    raise
-                _log.warning("run %d ended %s; storing it: %s; retrying", run_id, status.value, exc)
-                time.sleep(delay)
-                delay = min(2 * delay, 1.0)
-        try:  # best effort: the samples are stored either way, only their chunking changes
-            self.db.compact_samples(run_id)
-        except StorageError as exc:
-            _log.warning("run %d: its sample chunks were not compacted: %s", run_id, exc)
+    # -- the robot session (omniball.server.lab.live_executor.RobotSession) -------------------
 
-    def _stored_metrics(self, run_id: int) -> dict[str, float]:
-        """The end-of-run metrics of a run from its stored samples (an interrupted run)."""
-        run, table = self.db.get_run(run_id), self.db.load_samples(run_id)
-        planned = run.meta.get("planned_duration_s")
-        planned_s = float(planned) if isinstance(planned, int | float) else None
-        metrics = metrics_from_rows(table.data, motor_count_of(table.columns), None, planned_s)
-        return {k: v for k, v in metrics.items() if math.isfinite(v)}
+    def robot_label(self) -> str:
+        return f"robot {self.settings.robot.value} {self._host.device}"
 
-    def end_reason(self, run_id: int) -> str | None:
-        """Why run ``run_id`` ended faulted or e-stopped (None otherwise, or not ended here)."""
-        with self._ended:
-            return self._end_reason.get(run_id)
+    def measured_pose(self) -> Pose2D | None:
+        return self._host.snapshot().measured_pose
 
     def wait_run(self, run_id: int, timeout_s: float) -> RunStatus | None:
         """Block until run ``run_id`` has ended and its samples are stored; its status, or
         None on timeout."""
-        with self._ended:
-            self._ended.wait_for(lambda: run_id in self._end_status, timeout=timeout_s)
-            status = self._end_status.get(run_id)
-        if status is not None:
-            self.db.flush_samples()
-        return status
+        return self._ledger.wait(run_id, timeout_s)
+
+    def end_reason(self, run_id: int) -> str | None:
+        """Why run ``run_id`` ended faulted or e-stopped (None otherwise, or not ended here)."""
+        return self._ledger.end_reason(run_id)
+
+    def renew_control(self, client: str) -> None:
+        self._lease.renew(client)
+
+    def stop_run(self) -> bool:
+        return self._host.abort()
 
     def _lead_in(self, waypoints: Sequence[Waypoint]) -> tuple[list[Waypoint], bool]:
         """Start from where the robot is: if the measured pose is away from the first waypoint
         (beyond the camera's noise), the run first drives there. Without a pose source the
         robot is assumed to stand on the first waypoint, as the operator placed it."""
         wps = list(waypoints)
-        pose = self.host.snapshot().measured_pose
+        pose = self._host.snapshot().measured_pose
         if pose is None or not wps:
             return wps, False
         first = wps[0]
@@ -365,6 +393,6 @@ class RunsMixin:
 
     def _arm(self) -> None:
         try:
-            self.host.arm()
+            self._host.arm()
         except Exception as exc:
             raise Busy(f"cannot arm the controller: {exc}") from None

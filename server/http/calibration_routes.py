@@ -10,21 +10,18 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Body, HTTPException, Path, Request
-from omniball.planner.errors import InvalidParameter
-from omniball.server.calibration.jobs import CalibrationJob, CalibrationJobs, CalibrationRefused
+from fastapi import APIRouter, Body, Path, Request
 from omniball.server.console.service import ConsoleService
 from omniball.server.http.control_routes import LEASE_RESPONSES, Lease
 from omniball.server.http.errors import BODY_RESPONSES, ErrorOut
 from omniball.server.http.models import CalibrationIn, RecordId
-from omniball.web.service import ServiceError
 
 calibration_router = APIRouter(prefix="/api/calibrations")
 
 
-def _jobs(request: Request) -> CalibrationJobs:
+def _svc(request: Request) -> ConsoleService:
     svc: ConsoleService = request.app.state.service
-    return svc.calibrations
+    return svc
 
 
 #: A calibration job's id (jobs are numbered from 1 in each server process).
@@ -37,46 +34,28 @@ REFUSED: dict[int | str, dict[str, Any]] = {
 }  # fmt: skip
 
 
-def _owner(request: Request, client: str) -> ConsoleService:
-    svc: ConsoleService = request.app.state.service
-    svc._require_owner(client)  # NotOwner: 409 (server.http.errors)
-    return svc
-
-
-def _get(request: Request, job_id: int) -> CalibrationJob:
-    job = _jobs(request).get(job_id)
-    if job is None:
-        raise HTTPException(404, detail=f"calibration job {job_id} not found")
-    return job
-
-
 @calibration_router.post("", status_code=202, responses={**LEASE_RESPONSES, **BODY_RESPONSES, **REFUSED})
 def start_calibration(
     request: Request, client: Lease, body: Annotated[CalibrationIn | None, Body()] = None
 ) -> dict[str, Any]:
     """Start the loop (202: it runs on; poll ``GET /api/calibrations/{id}``). Every key of the
     body is optional; no body: the defaults."""
-    svc = _owner(request, client)
+    svc = _svc(request)
     given = body.model_dump(exclude_none=True) if body is not None else {}
-    try:
-        job = svc.calibrations.start(svc.settings, svc.db, svc.host, given, svc.live_executor_factory(client))
-        return job.to_json()
-    except CalibrationRefused as exc:
-        raise HTTPException(exc.status, detail=exc.detail) from None
+    return svc.calibration_job(svc.start_calibration(given, client))
 
 
 @calibration_router.get("/{job_id}", responses=NO_JOB)
 def get_calibration(job_id: JobId, request: Request) -> dict[str, Any]:
     """Progress (iteration, stage, runs done, residual, limits) and, when done, the diff."""
-    return _get(request, job_id).to_json()
+    return _svc(request).calibration_job(job_id)
 
 
 @calibration_router.post("/{job_id}/cancel", responses={**LEASE_RESPONSES, **NO_JOB})
 def cancel_calibration(job_id: JobId, request: Request, client: Lease) -> dict[str, Any]:
-    _owner(request, client)
-    job = _get(request, job_id)
-    job.cancel.set()
-    return job.to_json()
+    svc = _svc(request)
+    svc.cancel_calibration(job_id, client)
+    return svc.calibration_job(job_id)
 
 
 @calibration_router.post("/{job_id}/{decision}", responses={**LEASE_RESPONSES, **NO_JOB, **REFUSED})
@@ -87,10 +66,6 @@ def decide_calibration(
     client: Lease,
 ) -> dict[str, Any]:
     """``accept`` activates the new parameter set; ``reject`` leaves it inactive."""
-    svc = _owner(request, client)
-    job = _get(request, job_id)
-    try:
-        svc.decide_calibration(job_id, decision == "accept", client)
-    except (ServiceError, InvalidParameter) as exc:
-        raise HTTPException(409, detail=str(exc)) from None
-    return job.to_json()
+    svc = _svc(request)
+    svc.decide_calibration(job_id, decision == "accept", client)
+    return svc.calibration_job(job_id)

@@ -118,7 +118,7 @@ def take_control(body: TakeControl, request: Request, lease: LeaseHeader = None)
         if body.takeover:
             svc.take_control(lease)
         else:
-            svc._require_owner(lease)
+            svc.require_owner(lease)
     except NotOwner as exc:
         if fresh:
             svc.close_session(lease)

@@ -8,15 +8,17 @@ Every error body is JSON ``{"detail": ...}``: a string, or for 422 FastAPI's lis
 from __future__ import annotations
 
 import math
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from omniball.planner.errors import InvalidParameter
+from omniball.server.console.calibrations import NoSuchJob
 from omniball.server.console.runs import FieldRejected
 from omniball.server.http.security import ACCESS_RESPONSES
-from omniball.server.storage import Conflict, NotFound, StorageError
+from omniball.server.storage import NotFound, StorageError
 from omniball.web.service import Busy, NotOwner, Rejected, ServiceError, UnknownLease
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -66,26 +68,34 @@ def field_detail(field: str, msg: str) -> list[dict[str, Any]]:
     return [{"loc": loc, "msg": msg, "type": "value_error"}]
 
 
-def error_status(exc: Exception) -> tuple[int, Any]:
-    """The HTTP status and ``detail`` of a refusal by the service, the planner or storage."""
-    if isinstance(exc, UnknownLease):
-        return 403, str(exc)
-    if isinstance(exc, NotOwner | Busy | Conflict):
-        return 409, str(exc)
-    if isinstance(exc, InvalidParameter | FieldRejected):
-        return 422, field_detail(exc.field, str(exc))
-    if isinstance(exc, Rejected):
-        return 422, field_detail("", str(exc))
-    if isinstance(exc, NotFound):
-        return 404, str(exc)
-    if isinstance(exc, StorageError):
-        return 409, str(exc)
-    return 400, str(exc)
+def _as_text(status: int) -> Callable[[Request, Exception], Awaitable[JSONResponse]]:
+    async def answer(_request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status)
+
+    return answer
 
 
-async def _refusal(_request: Request, exc: Exception) -> JSONResponse:
-    status, detail = error_status(exc)
-    return JSONResponse({"detail": detail}, status_code=status)
+async def _as_field(_request: Request, exc: Exception) -> JSONResponse:
+    """A 422 naming the refused field (none for a plain Rejected)."""
+    field = exc.field if isinstance(exc, InvalidParameter | FieldRejected) else ""
+    return JSONResponse({"detail": field_detail(field, str(exc))}, status_code=422)
+
+
+#: Every refusal of the service, the planner and storage by class, and its answer. Starlette
+#: answers an error by the handler of the nearest class in its MRO, so a subclass listed here
+#: gets its own answer (UnknownLease is a NotOwner, NoSuchJob a Rejected).
+REFUSALS: tuple[tuple[type[Exception], Callable[[Request, Exception], Awaitable[JSONResponse]]], ...] = (
+    (UnknownLease, _as_text(403)),
+    (NotOwner, _as_text(409)),
+    (Busy, _as_text(409)),
+    (NoSuchJob, _as_text(404)),
+    (FieldRejected, _as_field),
+    (Rejected, _as_field),
+    (ServiceError, _as_text(400)),
+    (InvalidParameter, _as_field),
+    (NotFound, _as_text(404)),
+    (StorageError, _as_text(409)),  # Conflict, DatabaseInUse, a failed write
+)
 
 
 async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
@@ -140,7 +150,7 @@ def printable(value: object) -> object:
 
 def install_error_handlers(app: FastAPI) -> None:
     """Answer every refusal of the service layer and every malformed request as documented."""
-    for exc_class in (ServiceError, InvalidParameter, StorageError):
-        app.add_exception_handler(exc_class, _refusal)
+    for exc_class, answer in REFUSALS:
+        app.add_exception_handler(exc_class, answer)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(405, _method_not_allowed)

@@ -9,14 +9,14 @@ import time
 from typing import Annotated, Any
 
 import orjson
-from fastapi import APIRouter, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import PlainTextResponse
 from omniball.planner.errors import InvalidParameter
 from omniball.planner.params import MotionParams
 from omniball.planner.plan import WaypointMode
 from omniball.planner.waypoints import Waypoint
 from omniball.server.console.service import ConsoleService
-from omniball.server.export import columns_dict, run_csv, run_mcap
+from omniball.server.export import columns_dict
 from omniball.server.http.control_routes import LEASE_RESPONSES, Lease, LeaseHeader, caller, control_router
 from omniball.server.http.errors import BODY_RESPONSES, NOT_FOUND, ErrorOut, FieldErrorsOut
 from omniball.server.http.models import (
@@ -42,7 +42,6 @@ from omniball.server.http.schemas import (
     StatusOut,
 )
 from omniball.server.plan_json import plan_summary
-from omniball.server.storage import NotFound
 
 router = APIRouter(prefix="/api")
 
@@ -71,9 +70,8 @@ def _pose(p: Any) -> dict[str, float] | None:
 
 def status_dict(svc: ConsoleService) -> dict[str, Any]:
     st = svc.status()
-    tel = svc.host.driver_status().telemetry
     return {
-        "applied_duty": [d / 32767.0 for d in tel.duty] if tel is not None else None,
+        "applied_duty": svc.applied_duty(),
         "link": st.link,
         "controller_state": st.controller,
         "mode": st.mode,
@@ -164,21 +162,13 @@ PATH_IN_USE: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _live_path(svc: ConsoleService, path_id: int) -> Any:
-    """The latest version of a path that is not deleted; NotFound (404) otherwise."""
-    path = svc.db.get_path(path_id)
-    if path.deleted:
-        raise NotFound("path", path_id)
-    return path
-
-
 #: The header of a 201: where the new record is.
 CREATED = {"Location": {"description": "the new record's URL", "schema": {"type": "string"}}}
 
 
 @router.get("/paths", response_model=list[PathOut])
 def list_paths(request: Request) -> list[dict[str, Any]]:
-    return [_path_out(p) for p in _svc(request).db.list_paths()]
+    return [_path_out(p) for p in _svc(request).path_records()]
 
 
 @router.post(
@@ -191,13 +181,13 @@ def create_path(body: PathIn, request: Request, response: Response, client: Leas
     svc = _svc(request)
     info = svc.save_path(body.name, _waypoints(body.waypoints), client)
     response.headers["Location"] = f"/api/paths/{info.path_id}"
-    return _path_out(svc.db.get_path(info.path_id))
+    return _path_out(svc.path_record(info.path_id))
 
 
 @router.get("/paths/{path_id}", response_model=PathOut, responses=NOT_FOUND)
 def get_path(path_id: RecordId, request: Request) -> dict[str, Any]:
     """The latest version; 404 once the path is deleted (its runs keep their copy)."""
-    return _path_out(_live_path(_svc(request), path_id))
+    return _path_out(_svc(request).path_record(path_id))
 
 
 @router.put(
@@ -205,19 +195,16 @@ def get_path(path_id: RecordId, request: Request) -> dict[str, Any]:
 )
 def put_path(path_id: RecordId, body: PathIn, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
-    _live_path(svc, path_id)
+    svc.path_record(path_id)  # 404 before the lease's 409
     info = svc.save_path(body.name, _waypoints(body.waypoints), client, path_id=path_id)
-    return _path_out(svc.db.get_path(info.path_id))
+    return _path_out(svc.path_record(info.path_id))
 
 
 @router.delete(
     "/paths/{path_id}", status_code=204, responses={**LEASE_RESPONSES, **NOT_FOUND, **PATH_IN_USE}
 )
 def delete_path(path_id: RecordId, request: Request, client: Lease) -> Response:
-    svc = _svc(request)
-    svc._require_owner(client)
-    _live_path(svc, path_id)
-    svc.db.delete_path(path_id)
+    _svc(request).delete_path(path_id, client)
     return Response(status_code=204)
 
 
@@ -239,7 +226,7 @@ def _ps_out(p: Any) -> dict[str, Any]:
 
 @router.get("/params", response_model=list[ParamSetOut])
 def list_params(request: Request) -> list[dict[str, Any]]:
-    return [_ps_out(p) for p in _svc(request).db.list_param_sets()]
+    return [_ps_out(p) for p in _svc(request).param_set_records()]
 
 
 @router.post(
@@ -252,7 +239,7 @@ def create_params(body: ParamSetIn, request: Request, client: Lease) -> dict[str
     info = svc.save_params(params, body.name, client)
     if body.activate:
         svc.activate_params(info.param_set_id, client)
-    return _ps_out(svc.db.get_param_set(info.param_set_id))
+    return _ps_out(svc.param_set_record(info.param_set_id))
 
 
 @router.post(
@@ -262,9 +249,9 @@ def create_params(body: ParamSetIn, request: Request, client: Lease) -> dict[str
 )
 def activate_params(param_set_id: RecordId, request: Request, client: Lease) -> dict[str, Any]:
     svc = _svc(request)
-    svc.db.get_param_set(param_set_id)
+    svc.param_set_record(param_set_id)  # 404 before the lease's 409
     svc.activate_params(param_set_id, client)
-    return _ps_out(svc.db.get_param_set(param_set_id))
+    return _ps_out(svc.param_set_record(param_set_id))
 
 
 # -- runs ---------------------------------------------------------------------------------------
@@ -298,7 +285,7 @@ def create_run(body: RunRequest, request: Request, response: Response, client: L
     or deleted ``path_id``."""
     svc = _svc(request)
     if body.path_id is not None:
-        _live_path(svc, body.path_id)
+        svc.path_record(body.path_id)  # 404 for an unknown or deleted path
     rid = svc.start_run(
         _waypoints(body.waypoints) if body.waypoints else [],
         WaypointMode(body.mode),
@@ -316,18 +303,18 @@ def list_runs(
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     kind: Annotated[str | None, Query(pattern="^(plan|jog|calibration|experiment)$")] = None,
 ) -> list[dict[str, Any]]:
-    return [_run_out(r) for r in _svc(request).db.list_runs(limit=limit, kind=kind)]
+    return [_run_out(r) for r in _svc(request).run_records(limit, kind)]
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, responses=NOT_FOUND)
 def get_run(run_id: RecordId, request: Request) -> dict[str, Any]:
-    return _run_out(_svc(request).db.get_run(run_id))
+    return _run_out(_svc(request).run_record(run_id))
 
 
 @router.get("/runs/{run_id}/samples", responses={200: {"model": SamplesOut}, **NOT_FOUND})
 def get_samples(run_id: RecordId, request: Request) -> Response:
     """Stored samples, column-major; NaN (no measurement) is null."""
-    table = _svc(request).db.load_samples(run_id)
+    table = _svc(request).samples(run_id)
     return Response(orjson.dumps(columns_dict(table)), media_type="application/json")
 
 
@@ -339,12 +326,7 @@ NOT_IN_PROGRESS: dict[int | str, dict[str, Any]] = {
 
 @router.post("/runs/{run_id}/abort", responses={**NOT_FOUND, **LEASE_RESPONSES, **NOT_IN_PROGRESS})
 def abort_run(run_id: RecordId, request: Request, client: Lease) -> RunStarted:
-    svc = _svc(request)
-    svc.db.get_run(run_id)
-    active = svc.host.snapshot().run_id
-    if active != run_id:
-        raise HTTPException(409, detail=f"run {run_id} is not in progress")
-    svc.abort_run(client)
+    _svc(request).abort_run(client, run_id)
     return RunStarted(id=run_id, status="aborting")
 
 
@@ -358,16 +340,12 @@ def export_run(
 ) -> Response:
     """CSV, or MCAP on Foxglove's well-known schemas (``/tf``, ``/pose/*``, ``/scene``; the
     console's own channels as JSON with schemas) and the run's records as metadata."""
-    svc = _svc(request)
-    db = svc.db
-    run = db.get_run(run_id)
-    table = db.load_samples(run_id)
+    data = _svc(request).export_run(run_id, format)
     name = f"omniball-run-{run_id}.{format}"
     headers = {"Content-Disposition": f'attachment; filename="{name}"'}
-    if format == "csv":
-        return PlainTextResponse(run_csv(table), media_type="text/csv", headers=headers)
-    blob = run_mcap(db, run, table, arena_half_size_m=svc.arena_half_size_m())
-    return Response(blob, media_type="application/octet-stream", headers=headers)
+    if isinstance(data, str):
+        return PlainTextResponse(data, media_type="text/csv", headers=headers)
+    return Response(data, media_type="application/octet-stream", headers=headers)
 
 
 # -- e-stop and control -------------------------------------------------------------------------
@@ -395,7 +373,7 @@ def estop_clear(request: Request, client: Lease) -> ClearedOut:
 def list_events(request: Request, limit: Annotated[int, Query(ge=1, le=10000)] = 200) -> list[dict[str, Any]]:
     return [
         {"id": e.id, "t": e.t, "kind": e.kind.value, "run_id": e.run_id, "detail": e.detail}
-        for e in _svc(request).db.list_events(limit=limit)
+        for e in _svc(request).event_records(limit)
     ]
 
 

@@ -1,6 +1,6 @@
 """Experiments and calibration probes on the console's configured robot, in real time.
 
-Every run goes through ``ConsoleService.start_spec``: the control loop (in its process),
+Every run goes through the console's ``RobotSession.start_spec``: the control loop (in its process),
 the serial driver and the robot the console is configured for (the simulator behind the pty
 by default, or hardware), with the measured pose of its pose source. A pose source is
 required: the final errors, the return to the start between repeats and the probes'
@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping, Sequence
+from typing import Protocol
 
 import numpy as np
 from omniball.planner.calibrate_update import CommandSchedule
@@ -45,11 +45,9 @@ from omniball.server.lab.executors import (
 from omniball.server.lab.metrics import FINAL_WINDOW_S
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
 from omniball.server.lab.stream_log import StreamLog
-from omniball.server.storage import Database, RunStatus
+from omniball.server.settings import Settings
+from omniball.server.storage import Database, RunKind, RunStatus
 from omniball.web.service import ServiceError
-
-if TYPE_CHECKING:
-    from omniball.server.console.service import ConsoleService
 
 #: The return to the start is done when within this (m, deg), after at most this many tries.
 RETURN_TOLERANCE_M = 0.01
@@ -59,6 +57,45 @@ OPEN_LOOP_HOLD_S = 1.0
 """Zero duty after an open-loop experiment before it ends: the final pose is the mean of the
 last ``FINAL_WINDOW_S`` of it (as on the virtual clock)."""
 SETTLED_WINDOW_S = 0.4
+
+
+class RobotSession(Protocol):
+    """What a live executor needs of the console: its settings, the measured pose, the one
+    run check, starting a run spec as a stored run and waiting for its end, renewing the
+    control lease, and stopping the run it streams. ``ConsoleService`` and its runs part
+    (``omniball.server.console.runs.Runs``) both are one."""
+
+    @property
+    def settings(self) -> Settings: ...
+
+    def robot_label(self) -> str:
+        """``robot sim /dev/pts/3``: the robot and its device, stored with every run."""
+        ...
+
+    def measured_pose(self) -> Pose2D | None: ...
+
+    def check_spec(self, spec: RunSpec, what: str = "") -> None: ...
+
+    def start_spec(
+        self,
+        spec: RunSpec,
+        kind: RunKind,
+        client: str,
+        *,
+        meta: Mapping[str, object],
+        session_id: int | None = None,
+        param_set_id: int | None = None,
+    ) -> int: ...
+
+    def wait_run(self, run_id: int, timeout_s: float) -> RunStatus | None: ...
+
+    def end_reason(self, run_id: int) -> str | None: ...
+
+    def renew_control(self, client: str) -> None: ...
+
+    def stop_run(self) -> bool:
+        """Abort the run in progress (no lease check: the executor streams it); False if none."""
+        ...
 
 
 def compose(a: Pose2D, b: Pose2D) -> Pose2D:
@@ -95,23 +132,23 @@ def final_pose(log: StreamLog, window_s: float = FINAL_WINDOW_S) -> Pose2D:
 
 
 class LiveExecutor:
-    """Runs on ``service``'s robot as control client ``client`` (see module doc).
+    """Runs on ``session``'s robot as control client ``client`` (see module doc).
     ``cancelled`` is polled while a run streams; once true the run is aborted and
     :class:`Cancelled` raised. Not for concurrent use: one session at a time."""
 
     def __init__(
         self,
-        service: ConsoleService,
+        session: RobotSession,
         client: str,
         *,
         cancelled: Callable[[], bool] | None = None,
         poll_s: float = 0.05,
     ) -> None:
-        self._svc = service
+        self._svc = session
         self._client = client
         self._cancelled = cancelled or (lambda: False)
         self._poll_s = poll_s
-        self.label = f"robot {service.settings.robot.value} {service.host.device}"
+        self.label = session.robot_label()
         self.home = self.settled_pose()
 
     # -- poses -------------------------------------------------------------------------------
@@ -121,7 +158,7 @@ class LiveExecutor:
         poses: list[Pose2D] = []
         end = time.monotonic() + window_s
         while True:
-            pose = self._svc.host.snapshot().measured_pose
+            pose = self._svc.measured_pose()
             if pose is not None and (not poses or pose != poses[-1]):
                 poses.append(pose)
             if time.monotonic() >= end:
@@ -143,7 +180,7 @@ class LiveExecutor:
 
     def _check_arena(self, spec: RunSpec, what: str) -> None:
         """Refuse a run whose planned (or, for a probe, ideal) path leaves the arena, or that
-        lasts too long: the console's one check (``ConsoleService.check_spec``)."""
+        lasts too long: the console's one check (``RobotSession.check_spec``)."""
         try:
             self._svc.check_spec(spec, what)
         except ServiceError as exc:
@@ -169,13 +206,13 @@ class LiveExecutor:
             status = self._svc.wait_run(run_id, self._poll_s)
             if status is not None:
                 break
-            self._svc.ownership.renew(self._client)
+            self._svc.renew_control(self._client)
             if self._cancelled():
-                self._svc.host.abort()
+                self._svc.stop_run()
                 self._svc.wait_run(run_id, 10.0)
                 raise Cancelled
             if time.monotonic() > deadline:
-                self._svc.host.abort()
+                self._svc.stop_run()
                 self._svc.wait_run(run_id, 10.0)
                 raise ExecutorError(f"run {run_id} did not end within {timeout_s:.0f} s")
         if status is not RunStatus.COMPLETED:

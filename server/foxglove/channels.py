@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import foxglove
+import orjson
 from foxglove.channels import FrameTransformChannel, PoseInFrameChannel, SceneUpdateChannel
 from foxglove.messages import FrameTransform, Pose, PoseInFrame, Quaternion, Timestamp, Vector3
 
@@ -164,25 +165,19 @@ class RunChannels:
     def log_command(
         self, ns: int, vx_m_s: float, vy_m_s: float, wz_rad_s: float, duty: Sequence[float]
     ) -> None:
-        self.twist.log(
-            {
-                "vx_m_s": finite_or_none(vx_m_s),
-                "vy_m_s": finite_or_none(vy_m_s),
-                "wz_rad_s": finite_or_none(wz_rad_s),
-                "wz_deg_s": finite_or_none(math.degrees(wz_rad_s)),
-            },
-            log_time=ns,
-        )
-        self.duty.log({"duty_frac": [finite_or_none(d) for d in duty]}, log_time=ns)
+        """``/cmd/twist`` and ``/cmd/duty``; a non-finite value is null (orjson writes NaN as null)."""
+        twist = {"vx_m_s": vx_m_s, "vy_m_s": vy_m_s, "wz_rad_s": wz_rad_s, "wz_deg_s": math.degrees(wz_rad_s)}
+        self.twist.log(_json(twist), log_time=ns)
+        self.duty.log(_json({"duty_frac": list(duty)}), log_time=ns)
 
     def log_telemetry(self, ns: int, message: Mapping[str, Any]) -> None:
-        self.telemetry.log(dict(message), log_time=ns)
+        self.telemetry.log(_json(message), log_time=ns)
 
     def log_event(
         self, ns: int, kind: str, run_id: int | None, t_unix_s: float, detail: Mapping[str, Any]
     ) -> None:
         msg = {"kind": kind, "run_id": run_id, "t_unix_s": t_unix_s, "detail": dict(detail)}
-        self.events.log(msg, log_time=ns)
+        self.events.log(_json(msg), log_time=ns)
 
     def close(self) -> None:
         for ch in (
@@ -198,5 +193,6 @@ class RunChannels:
             ch.close()
 
 
-def finite_or_none(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
+def _json(msg: Mapping[str, Any]) -> bytes:
+    # orjson: several times faster than json.dumps (the export's hot path), NaN and inf as null.
+    return orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS)

@@ -22,7 +22,7 @@ import foxglove
 import numpy as np
 from foxglove.mcap import MCAPWriteOptions
 from omniball.drivers.protocol import ControllerState
-from omniball.server.foxglove.channels import BASE_LINK, PLANNED, PoseXY, RunChannels, finite_or_none
+from omniball.server.foxglove.channels import BASE_LINK, PLANNED, PoseXY, RunChannels
 from omniball.server.foxglove.scene import SceneSpec, balls_of, scene_update, waypoints_of
 from omniball.server.storage import Database, Event, Run, SampleTable
 
@@ -152,11 +152,11 @@ def _write(db: Database, run: Run, table: SampleTable, ch: RunChannels, arena_m:
         ch.log_telemetry(
             ns,
             {
-                "applied_duty_frac": [finite_or_none(v) for v in applied[i]],
+                "applied_duty_frac": applied[i],  # NaN (not reported) is written as null
                 "link": _link(link[i]),
                 "controller": _controller(ctrl[i]),
-                "rtt_ms": finite_or_none(rtt[i]),
-                "telemetry_age_s": finite_or_none(age[i]),
+                "rtt_ms": rtt[i],
+                "telemetry_age_s": age[i],
             },
         )
     last_ns = t0_ns + round(t[-1] * 1e9) if t else t0_ns

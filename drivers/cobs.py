@@ -41,6 +41,15 @@ def cobs_encode(data: bytes) -> bytes:
     return out
 
 
+#: The C encoder itself, for data shorter than 254 bytes (every protocol frame): there it
+#: gives exactly :func:`cobs_encode`'s bytes, without the wrapper's call.
+cobs_encode_short = _cobs.encode
+#: The C decoder itself and its error, for a caller that refuses the empty body first (it
+#: alone decodes to ``b""``): :func:`omniball.drivers.protocol.decode_frame` per frame.
+cobs_decode_nonempty = _cobs.decode
+CobsCDecodeError = _cobs.DecodeError
+
+
 def cobs_decode(body: bytes) -> bytes:
     """Invert :func:`cobs_encode`; raise CobsDecodeError on a malformed body (empty included)."""
     if not body:

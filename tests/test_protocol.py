@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from omniball.drivers import protocol
+from omniball.drivers import protocol_messages
 from omniball.drivers.cobs import cobs_decode, cobs_encode, crc16_xmodem
 from omniball.drivers.errors import ForeignVersionError, FrameError, InvalidField
 from omniball.drivers.protocol import (
@@ -322,7 +322,7 @@ def test_seq_newer_wraps() -> None:
 
 def test_schema_hash_tracks_layouts(monkeypatch: pytest.MonkeyPatch) -> None:
     assert zlib.crc32(schema_text().encode()) == SCHEMA_HASH
-    monkeypatch.setattr(protocol, "SETPOINT_FMT", "<HBB{n}i")
+    monkeypatch.setattr(protocol_messages, "SETPOINT_FMT", "<HBB{n}i")  # where schema_text reads it
     assert zlib.crc32(schema_text().encode()) != SCHEMA_HASH
 
 

@@ -13,7 +13,6 @@ from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
-import numpy.typing as npt
 from omniball.drivers.pose_source import PoseSample
 from omniball.planner.arena import (
     DECEL_HEADROOM,
@@ -124,43 +123,46 @@ def make_source(spec: RunSpec, motor_count: int, arena: Arena | None = None) -> 
     return _TrackedPlan(spec, spec.tracking, spec.plan.geometry, arena)
 
 
-def _last_pose(plan: Plan) -> Pose2D:
-    return plan.samples.pose(-1)
-
-
 class _OpenLoopPlan:
+    """The plan's duty and twist at the end of each period. The samples are held as Python
+    lists: a list index is several times cheaper than a numpy scalar one, per tick."""
+
     def __init__(self, spec: PlanRun) -> None:
-        self.plan: Plan | None = spec.plan
-        self._p = spec.plan
-        self.duration_s = spec.plan.duration_s
+        plan = spec.plan
+        self.plan: Plan | None = plan
+        self.duration_s = plan.duration_s
         self.hold_s = OPEN_LOOP_HOLD_S if spec.hold_s is None else spec.hold_s
-        self.params = spec.plan.params
+        self.params = plan.params
+        smp = plan.samples
+        self._dt = plan.dt_s
+        self._t: list[float] = smp.t_s.tolist()
+        self._pose = list(zip(smp.x_m.tolist(), smp.y_m.tolist(), smp.heading_rad.tolist(), strict=True))
+        self._twist = list(zip(smp.vx_m_s.tolist(), smp.vy_m_s.tolist(), smp.wz_rad_s.tolist(), strict=True))
+        self._duty: list[list[float]] = smp.duty.tolist()
+        self._sat: list[bool] = smp.saturated.tolist()
+        self._zero = (0.0,) * plan.geometry.motor_count
+        self._motors = range(plan.geometry.motor_count)
 
     def step(self, elapsed_s: float, dt_s: float, sample: PoseSample | None, t0_s: float) -> SourceStep:
-        plan = self._p
-        n = plan.sample_count
-        k = min(int(elapsed_s / plan.dt_s + 1e-9), n - 1)
-        planned = plan.samples.pose(k)
-        if elapsed_s >= plan.duration_s:
-            return SourceStep(_ZERO, (0.0,) * plan.geometry.motor_count, planned)
+        t, n = self._t, len(self._t)
+        k = min(int(elapsed_s / self._dt + 1e-9), n - 1)
+        planned = Pose2D(*self._pose[k])
+        if elapsed_s >= self.duration_s:
+            return SourceStep(_ZERO, self._zero, planned)
         # The drive ramps toward a commanded speed at its acceleration limit, so it is told
         # the plan's state at the END of this period.
-        lead = min(elapsed_s + dt_s, plan.duration_s)
-        j = min(int(lead / plan.dt_s), n - 2) if n > 1 else 0
-        span = plan.samples.t_s[j + 1] - plan.samples.t_s[j] if n > 1 else 0.0
-        f = float(min(max((lead - plan.samples.t_s[j]) / span, 0.0), 1.0)) if span > 0 else 0.0
+        lead = min(elapsed_s + dt_s, self.duration_s)
+        j = min(int(lead / self._dt), n - 2) if n > 1 else 0
+        span = t[j + 1] - t[j] if n > 1 else 0.0
+        f = min(max((lead - t[j]) / span, 0.0), 1.0) if span > 0 else 0.0
         j1 = min(j + 1, n - 1)
-
-        def at(a: npt.NDArray[np.float64]) -> float:
-            return float(a[j] + (a[j1] - a[j]) * f)
-
-        d0, d1 = plan.samples.duty[j], plan.samples.duty[j1]
-        duty = tuple(float(d0[i] + (d1[i] - d0[i]) * f) for i in range(len(d0)))
-        smp = plan.samples
-        sat = smp.saturated
+        d0, d1 = self._duty[j], self._duty[j1]
+        duty = tuple([d0[i] + (d1[i] - d0[i]) * f for i in self._motors])
+        (vx0, vy0, wz0), (vx1, vy1, wz1) = self._twist[j], self._twist[j1]
+        twist = Twist2D(vx0 + (vx1 - vx0) * f, vy0 + (vy1 - vy0) * f, wz0 + (wz1 - wz0) * f)
+        sat = self._sat
         # Saturated if either neighbour is (an interpolation between them is > 0).
-        saturated = bool(sat[j] if f <= 0.0 else sat[j1] if f >= 1.0 else sat[j] or sat[j1])
-        twist = Twist2D(at(smp.vx_m_s), at(smp.vy_m_s), at(smp.wz_rad_s))
+        saturated = sat[j] if f <= 0.0 else sat[j1] if f >= 1.0 else sat[j] or sat[j1]
         return SourceStep(twist, duty, planned, saturated)
 
 

@@ -4,7 +4,8 @@
 3 m) or any waypoint list, each run N times open loop (as in the paper) or closed loop on an
 ``Executor``: the lockstep virtual clock or the console's robot in real time. Every run is
 stored (kind ``experiment``, or ``calibration`` inside a calibration session) with its samples
-in the console's layout (``omniball.server.lab.metrics.sample_columns``).
+in the console's layout (``omniball.planner.sample_layout``), recorded by the same
+``RunRecorder`` on either clock.
 """
 
 from __future__ import annotations

@@ -32,7 +32,14 @@ from omniball.planner.run_errors import final_error, settled_pose
 from omniball.planner.state import Pose2D
 from omniball.planner.tracking import TrackingGains
 from omniball.server.control.recorder import RunRecorder
-from omniball.server.control.sources import PlanRun, RunSpec, ScheduleRun, Tracking, make_source
+from omniball.server.control.sources import (
+    PlanRun,
+    RunSpec,
+    ScheduleRun,
+    SourceStep,
+    Tracking,
+    make_source,
+)
 from omniball.server.lab.stream_log import StreamLog
 
 FloatArray = npt.NDArray[np.float64]
@@ -95,35 +102,30 @@ def stream(
     steps = max(1, math.ceil(source.duration_s / dt_s - 1e-9)) + math.ceil(source.hold_s / dt_s - 1e-9)
     t0 = _start(link, start_pose)
     sent0 = link.setpoints_sent
-    fb = link.camera if feedback is None else feedback
+    latest = (link.camera if feedback is None else feedback).latest
+    step, send, advance, drain = source.step, link.send_duty, link.advance, link.camera.drain
     frames: list[PoseSample] = []
-    duty: list[tuple[float, ...]] = []
-    twist: list[tuple[float, float, float]] = []
-    sat: list[bool] = []
-    limited = 0
+    sent: list[SourceStep] = []
     for k in range(steps):
         t = k * dt_s
-        step = source.step(t, dt_s, fb.latest(), t0)
-        link.send_duty(step.duty)
-        link.advance(dt_s)
-        new = link.camera.drain()
+        out = step(t, dt_s, latest(), t0)
+        send(out.duty)
+        advance(dt_s)
+        new = drain()
         frames += new
-        duty.append(step.duty)
-        c = step.command
-        twist.append((c.vx_m_s, c.vy_m_s, c.wz_rad_s))
-        sat.append(step.saturated)
-        limited += step.limited
+        sent.append(out)
         if recorder is not None:
             # Only a frame captured after the start counts: one at t0 may predate the reset.
             pose = new[-1] if new and new[-1].t_s > t0 else None
-            recorder.record(t, step.planned, c, step.duty, pose, link.status(), t0)
+            recorder.record(t, out.planned, out.command, out.duty, pose, link.status(), t0)
     link.disarm()
     tm, mx, my, mth = _meas(frames, t0)
-    tw = np.array(twist)
+    tw = np.array([(o.command.vx_m_s, o.command.vy_m_s, o.command.wz_rad_s) for o in sent])
     log = StreamLog(
-        np.arange(steps, dtype=np.float64) * dt_s, np.array(duty), tw[:, 0], tw[:, 1], tw[:, 2],
-        np.array(sat, dtype=np.bool_), tm, mx, my, mth,
+        np.arange(steps, dtype=np.float64) * dt_s, np.array([o.duty for o in sent]), tw[:, 0], tw[:, 1],
+        tw[:, 2], np.array([o.saturated for o in sent], dtype=np.bool_), tm, mx, my, mth,
     )  # fmt: skip
+    limited = sum(o.limited for o in sent)
     return VirtualRun(log, link.now_s - t0, link.setpoints_sent - sent0, limited)
 
 

@@ -117,7 +117,10 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
             if settings.viser:
                 from omniball.web.page import ConsolePage
 
-                page = ConsolePage(service, host=settings.host, port=settings.viser_port)
+                page = ConsolePage(
+                    service, host=settings.host, port=settings.viser_port,
+                    floor_plan=settings.floor_plan_image(),
+                )
                 # The page's port answers only through the access policy (server/http/viser_guard.py).
                 guarded_start(page.start, policy.decide)
                 app.state.page = page

@@ -17,6 +17,7 @@ from omniball.drivers.roboclaw_map import MotorChannel, default_motor_map, parse
 from omniball.drivers.sim.truth import TRUTH_PRESETS
 from omniball.planner.geometry import PRESETS
 from omniball.server.errors import UserError
+from omniball.web.floor_plan import FloorPlan, FloorPlanError, load_floor_plan
 
 #: The largest TOML settings file read (bytes); settings files are a few hundred bytes.
 MAX_CONFIG_BYTES = 1024 * 1024
@@ -68,6 +69,12 @@ class Settings:
     loop_hz: float = 100.0
     token_file: str | None = None
     arena_half_size_m: float = 10.0
+    #: An optional floor-plan PNG drawn under the page's grid: its scale (m per pixel) and the
+    #: world position (m) of its lower-left corner (image right = +x, image up = +y).
+    floor_plan: str | None = None
+    floor_plan_m_per_px: float = 0.01
+    floor_plan_origin_x_m: float = 0.0
+    floor_plan_origin_y_m: float = 0.0
     #: The longest planned duration a run may have (s); longer plans are refused.
     max_run_duration_s: float = 300.0
     #: The most samples one plan may have (``/api/plan`` and every run); refused before sampling.
@@ -159,7 +166,18 @@ class Settings:
         if s.preset not in TRUTH_PRESETS:
             raise SettingsError(f"preset = {s.preset!r}: must be one of {list(TRUTH_PRESETS)}")
         s = replace(s, allowed_hosts=tuple(_host_name(h) for h in s.allowed_hosts))
+        s.floor_plan_image()
         return _roboclaw(s)
+
+    def floor_plan_image(self) -> FloorPlan | None:
+        """The checked floor plan (read from ``floor_plan``), or None if none is set."""
+        if self.floor_plan is None:
+            return None
+        try:
+            origin = (self.floor_plan_origin_x_m, self.floor_plan_origin_y_m)
+            return load_floor_plan(self.floor_plan, self.floor_plan_m_per_px, *origin)
+        except FloorPlanError as exc:
+            raise SettingsError(str(exc)) from None
 
     @property
     def is_loopback(self) -> bool:

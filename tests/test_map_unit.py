@@ -25,6 +25,7 @@ from omniball.planner.path_file import (
 )
 from omniball.planner.plan import WaypointMode, plan_path
 from omniball.planner.waypoints import Waypoint, waypoints_from_json
+from omniball.server.settings import SettingsError, load_settings
 from omniball.web.editing import (
     HIT_TARGET_PX,
     PICK_RADIUS_M,
@@ -34,6 +35,7 @@ from omniball.web.editing import (
     describe_move,
     nearest_on_screen,
 )
+from omniball.web.floor_plan import FloorPlanError, load_floor_plan, png_size
 from omniball.web.footprint import MAX_FOOTPRINTS, footprint_poses, footprint_segments
 from omniball.web.history import History
 
@@ -238,3 +240,55 @@ def test_footprint_outline_is_the_true_size_with_a_heading_tick() -> None:
     assert np.allclose(segs[16, :, :2], [[1.0, 2.0], [1.0, 2.0 + r]])  # the tick points along +y
     assert footprint_segments(np.zeros((0, 3)), r).shape == (0, 2, 3)
 
+
+
+# ----- floor plan
+def _png(path: Path, w: int = 40, h: int = 20) -> Path:
+    import imageio.v3 as iio
+
+    iio.imwrite(path, np.zeros((h, w, 3), np.uint8))
+    return path
+
+
+def test_floor_plan_is_read_sized_and_placed(tmp_path: Path) -> None:
+    plan = load_floor_plan(str(_png(tmp_path / "f.png")), 0.05, -1.0, 2.0)
+    assert (plan.width_px, plan.height_px) == (40, 20) and png_size(plan.png) == (40, 20)
+    assert plan.size_m == pytest.approx((2.0, 1.0)) and plan.centre_m == pytest.approx((0.0, 2.5))
+    assert plan.pixels().shape == (20, 40, 3)
+
+
+@pytest.mark.parametrize(
+    ("name", "args", "message"),
+    [
+        ("missing.png", (0.01, 0.0, 0.0), "floor_plan = '{p}': file not found"),
+        ("text.png", (0.01, 0.0, 0.0),
+         "floor_plan = '{p}': not a PNG file (no PNG signature and IHDR header)"),
+        ("f.png", (0.0, 0.0, 0.0), "floor_plan_m_per_px = 0.0: must be > 0 and <= 10 (m per pixel)"),
+        ("f.png", (math.nan, 0.0, 0.0), "floor_plan_m_per_px = nan: must be > 0 and <= 10 (m per pixel)"),
+        ("f.png", (0.01, math.inf, 0.0), "floor_plan_origin_x_m = inf: must be finite and within ±10000 m"),
+        ("f.png", (0.01, 0.0, -2e4), "floor_plan_origin_y_m = -20000.0: must be finite and within ±10000 m"),
+        ("f.png", (10.0, 9990.0, 0.0),
+         "floor_plan_m_per_px = 10.0: the image reaches 10390 m from the origin (at most 10000)"),
+    ],
+)
+def test_bad_floor_plans_are_refused_naming_the_setting(
+    tmp_path: Path, name: str, args: tuple[float, float, float], message: str
+) -> None:
+    _png(tmp_path / "f.png")
+    (tmp_path / "text.png").write_text("not an image")
+    p = str(tmp_path / name)
+    with pytest.raises(FloorPlanError) as err:
+        load_floor_plan(p, *args)
+    assert str(err.value) == message.format(p=p)
+
+
+def test_settings_check_the_floor_plan_where_they_enter(tmp_path: Path) -> None:
+    png = str(_png(tmp_path / "f.png"))
+    env = {"OMNIBALL_FLOOR_PLAN": png, "OMNIBALL_FLOOR_PLAN_M_PER_PX": "0.05"}
+    plan = load_settings({}, env=env).floor_plan_image()
+    assert plan is not None and plan.size_m == pytest.approx((2.0, 1.0))
+    assert load_settings({}, env={}).floor_plan_image() is None
+    with pytest.raises(SettingsError, match=r"^floor_plan_m_per_px = -1\.0: must be > 0"):
+        load_settings({}, env={**env, "OMNIBALL_FLOOR_PLAN_M_PER_PX": "-1"})
+    with pytest.raises(SettingsError, match=r"^floor_plan = '.*nope\.png': file not found$"):
+        load_settings({}, env={"OMNIBALL_FLOOR_PLAN": str(tmp_path / "nope.png")})

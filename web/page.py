@@ -33,6 +33,7 @@ from omniball.web.editing import (
     nearest_waypoint,
     yaw_from_wxyz,
 )
+from omniball.web.floor_plan import FloorPlan
 from omniball.web.footprint import footprint_poses
 from omniball.web.live_run import PUSH_PERIOD_S, LiveRunBuffer
 from omniball.web.panels_events import SafetyFeed
@@ -93,8 +94,12 @@ def browser_host(client: viser.ClientHandle) -> str | None:
 class ConsolePage:
     """The operator page. Thread-safe: viser callbacks run in viser's pool."""
 
-    def __init__(self, service: RobotService, *, host: str, port: int) -> None:
+    def __init__(
+        self, service: RobotService, *, host: str, port: int, floor_plan: FloorPlan | None = None
+    ) -> None:
         self.service = service
+        #: Drawn under the grid (settings ``floor_plan``, checked where the settings enter).
+        self.floor_plan = floor_plan
         self.path = SharedPath(service.arena_half_size_m())
         self._host = host
         self._requested_port = port
@@ -145,6 +150,8 @@ class ConsolePage:
         self._geometry_name = geometry.name
         self.live = LiveRunBuffer(tuple(b.name for b in geometry.balls))
         self._scene = SceneView(server.scene, geometry, self.path.half_size_m)
+        if self.floor_plan is not None:
+            self._scene.show_floor_plan(self.floor_plan)
         status = self._status()
         self._last_run_id = status.last_run_id if status else None
         self._owner = (status.owner, status.owner_since_s) if status else (None, None)

@@ -4,7 +4,7 @@ World frame REP-103 (x forward, y left, z up), metres. Node names (the browser t
 through ``window.__viserSceneTree``): ``/ground``, ``/world_axes``, ``/robot``, ``/ghost``,
 ``/path/planned``, ``/path/footprints`` (the robot's outline along the plan),
 ``/path/measured``, ``/ground/tick_x<k>`` / ``/ground/tick_y<k>`` (axis labels every metre),
-``/arena`` (the wall at ±arena_half_size_m) with
+``/floor_plan`` (an optional image under the grid), ``/arena`` (the wall at ±arena_half_size_m) with
 ``/arena/inner`` (the wall less the robot's radius: where its centre must stop) and
 ``/arena/label``, ``/wp/<i>`` (gizmo) with ``/wp/<i>/ball`` and
 ``/wp/<i>/label``. Replays use ``/replay/...`` in a client's own scene.
@@ -23,6 +23,7 @@ from omniball.planner.geometry import DriveGeometry
 from omniball.planner.state import Pose2D
 from omniball.planner.waypoints import Waypoint
 from omniball.web.editing import wxyz_from_yaw, yaw_from_wxyz
+from omniball.web.floor_plan import FloorPlan
 from omniball.web.footprint import footprint_segments
 
 FloatArray = npt.NDArray[np.float64]
@@ -159,7 +160,7 @@ class SceneView:
         scene.configure_environment_map(None)
         scene.configure_default_lights(True, cast_shadow=False)
         size = 2.0 * half_size_m
-        scene.add_grid(
+        self.grid = scene.add_grid(
             "/ground", width=size, height=size, cell_size=0.5, section_size=1.0,
             plane_color=(235, 238, 242), plane_opacity=0.6, section_color=(120, 120, 130),
         )
@@ -189,6 +190,17 @@ class SceneView:
         self.handles: list[viser.TransformControlsHandle] = []
         self._balls: list[viser.IcosphereHandle] = []
         self._selected: int | None = None
+
+    def show_floor_plan(self, plan: FloorPlan) -> None:
+        """The floor-plan image just under the grid (``/floor_plan``), the grid's plane made
+        see-through so the plan shows."""
+        w, h = plan.size_m
+        cx, cy = plan.centre_m
+        self._scene.add_image(
+            "/floor_plan", plan.pixels(), render_width=w, render_height=h, format="png",
+            cast_shadow=False, receive_shadow=False, position=(cx, cy, -0.003),
+        )
+        self.grid.plane_opacity = 0.15
 
     def _axis_labels(self, half_size_m: float) -> None:
         """Both axes labelled every metre (``x 1 m`` … along +x/-x, ``y 1 m`` … along y)."""

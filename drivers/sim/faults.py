@@ -13,6 +13,7 @@ import random
 import threading
 from collections import deque
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 
 class InvalidFaultConfig(ValueError):
@@ -58,6 +59,9 @@ class FaultConfig:
             raise InvalidFaultConfig("silent", self.silent, "must be a bool")
 
 
+_NO_FAULTS = FaultConfig()
+
+
 @dataclass(frozen=True, slots=True)
 class FaultCounters:
     """Bytes touched by fault injection since construction."""
@@ -76,13 +80,24 @@ class FaultInjector:
     """
 
     def __init__(self, config: FaultConfig | None = None, *, seed: int = 0) -> None:
-        self.config = config if config is not None else FaultConfig()
+        self.config = config if config is not None else FaultConfig()  # sets self.clean
         self._tx_rng = random.Random(seed)
         self._rx_rng = random.Random(seed ^ 0x5EED_F00D)
         self._tx_garbled = 0
         self._tx_dropped = 0
         self._tx_silenced = 0
         self._rx_garbled = 0
+
+    @property
+    def config(self) -> FaultConfig:
+        """The fault injection in force."""
+        return self._config
+
+    @config.setter
+    def config(self, config: FaultConfig) -> None:
+        self._config = config
+        #: No fault at all: frames pass untouched and undelayed (the emulator's fast path).
+        self.clean = config == _NO_FAULTS
 
     def set_garble(self, rate: float) -> None:
         """Per-byte probability of a bit flip on output."""
@@ -193,8 +208,7 @@ class FaultCommands:
         return self._injector.config
 
 
-@dataclass(frozen=True, slots=True)
-class _Queued:
+class _Queued(NamedTuple):
     release_s: float
     telemetry: bool
     frame: bytes
@@ -217,12 +231,13 @@ class TxQueue:
 
     def push(self, frame: bytes, now_s: float, *, telemetry: bool = False) -> None:
         """Queue `frame` generated at now_s; it becomes due after the reply delay."""
-        if self._injector.silence(frame):
+        injector = self._injector
+        if not injector.clean and injector.silence(frame):
             return
         if len(self._q) >= self._max_frames:
             self.overflowed += 1
             return
-        self._q.append(_Queued(now_s + self._injector.config.reply_delay_s, telemetry, frame))
+        self._q.append(_Queued(now_s + injector.config.reply_delay_s, telemetry, frame))
 
     def take(self, now_s: float, max_bytes: int | None = None) -> bytes:
         """Whole frames due by now_s, in order, after drop/garble injection.
@@ -232,6 +247,9 @@ class TxQueue:
         queues telemetry when the UART has room; then frames are returned while they fit
         (always at least one).
         """
+        q = self._q
+        if len(q) == 1 and q[0].release_s <= now_s and self._injector.clean:
+            return q.popleft().frame  # one frame per tick, no fault: as below, in short
         n_due = next((i for i, p in enumerate(self._q) if p.release_s > now_s), len(self._q))
         if max_bytes is not None and n_due > 1:
             due = [self._q.popleft() for _ in range(n_due)]

@@ -29,6 +29,7 @@ from dataclasses import dataclass, fields
 from typing import Protocol
 
 from omniball.drivers.protocol import (
+    DUTY_FULL_SCALE,
     MAX_MOTORS,
     PROTOCOL_VERSION,
     SCHEMA_HASH,
@@ -42,7 +43,6 @@ from omniball.drivers.protocol import (
     Nak,
     NakReason,
     Setpoint,
-    counts_to_duty,
     encode,
     encode_telemetry,
     seq_newer,
@@ -172,6 +172,7 @@ class FirmwareEmulator(FaultCommands):
             raise ValueError(f"watchdog_ms={watchdog_ms!r}: {rule}")
         self._lock = threading.RLock()
         self._plant = plant
+        self._whole_span = bool(getattr(plant, "steps_any_span", False))  # see step_plant
         self._n = n
         self._period_s = float(p)
         self._default_watchdog_ms = watchdog_ms
@@ -200,7 +201,8 @@ class FirmwareEmulator(FaultCommands):
     def receive(self, data: bytes, now_s: float) -> None:
         """Handle bytes from the host at now_s (time is first advanced to now_s)."""
         with self._lock:
-            self.advance(now_s)
+            if now_s != self._now_s:  # at the same time there is nothing to step or fire
+                self.advance(now_s)
             for msg in self._reader.feed(self._injector.corrupt_rx(bytes(data))):
                 self._handle(msg)
 
@@ -351,12 +353,16 @@ class FirmwareEmulator(FaultCommands):
     def _step_plant_to(self, t_s: float) -> None:
         span = t_s - self._now()
         if span > 0.0:
-            step_plant(self._plant, self._duty_float, span)
+            if self._whole_span:  # step_plant's first case, without its lookup per span
+                self._plant.step(self._duty_float, span)
+            else:
+                step_plant(self._plant, self._duty_float, span)
             self._now_s = t_s
 
     def _set_duty(self, counts: tuple[int, ...]) -> None:
         self._duty_counts = counts
-        self._duty_float = tuple(counts_to_duty(c) for c in counts)
+        # counts_to_duty inline: one call per motor per setpoint is a third of this.
+        self._duty_float = tuple([c / DUTY_FULL_SCALE for c in counts])
 
     def _zero_duty(self) -> None:
         self._set_duty((0,) * self._n)

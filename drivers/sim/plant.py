@@ -253,136 +253,165 @@ class SimulatedRobot:
             self._y += vy * h
 
     def _flush(self) -> None:
-        """Integrate the time accumulated by ``step`` (see the module docstring)."""
+        """Integrate the time accumulated by ``step`` (see the module docstring): piece by
+        piece, each cut at the slip-noise grid, at a ramp's end and while turning and
+        translating at the length that keeps its error in bound."""
         remaining = self._pending
         if remaining <= 0.0:
             return
         self._pending = 0.0
-        vx, vy, w = self._vx, self._vy, self._w  # world-frame linear velocity, yaw rate
-        cbx, cby, cw = self._cx, self._cy, self._cw  # commanded body twist
-        th = self._th
-        cos_th, sin_th = math.cos(th), math.sin(th)
-        noisy = self._sigma > 0.0
-        if (
-            not noisy
-            and w == 0.0
-            and cw == 0.0
-            and vx == cos_th * cbx - sin_th * cby
-            and vy == sin_th * cbx + cos_th * cby
-        ):
-            self._coast(remaining)
-            return
-        t = self._t
-        x, y = self._x, self._y
-        ex, ey, ew = self._ex, self._ey, self._ew
-        a_lin, d_lin, a_ang, d_ang = self._a_lin, self._d_lin, self._a_ang, self._d_ang
+        cbx, cby = self._cx, self._cy
+        if self._sigma == 0.0 and self._w == 0.0 and self._cw == 0.0:
+            c, s = math.cos(self._th), math.sin(self._th)
+            if self._vx == c * cbx - s * cby and self._vy == s * cbx + c * cby:
+                self._coast(remaining)
+                return
         c_abs = math.hypot(cbx, cby)
-        a_big = a_lin if a_lin > d_lin else d_lin
+        noisy = self._sigma > 0.0
+        t = self._t
         while remaining > 0.0:
-            h = remaining
-            if noisy:
-                # Updates are due on a fixed 10 ms grid; one that is due within 1 µs is taken
-                # now rather than cutting a sliver of a piece (callers step on the same grid).
-                if self._next_noise_s - t <= 1e-6:
-                    self._update_noise()
-                    self._noise_index += 1
-                    self._next_noise_s = self._noise_index * NOISE_INTERVAL_S
-                if self._next_noise_s - t < h:
-                    h = self._next_noise_s - t
-            ang, pw, h_ang = 0.0, cw, math.inf
-            if w != cw:
-                ang, pw = _ramp_angular(w, cw, a_ang, d_ang)
-                h_ang = abs(pw - w) / ang
-                if pw != cw and h_ang < h:
-                    h = h_ang  # braked to zero: speeding up the other way is a new piece
-            turning = c_abs > 0.0 and (w != 0.0 or cw != 0.0)
-            if turning:
-                # The target velocity turns with the heading, moving at |c|·ω in velocity
-                # space: keep the chase's error (in proportion to that) in bound.
-                w_big = abs(w) if abs(w) > abs(cw) else abs(cw)
-                k = c_abs * w_big * w_big  # chord for arc, while it keeps up with the target
-                if vx != cos_th * cbx - sin_th * cby or vy != sin_th * cbx + cos_th * cby:
-                    k += c_abs * w_big * a_big / (c_abs + _V_REF)  # still chasing it
-                h_turn = (12.0 * LOCAL_ERROR_TOL_M / k) ** (1.0 / 3.0)
-                if h_turn > MAX_TURNING_PIECE_S:
-                    h_turn = MAX_TURNING_PIECE_S
-                if h_turn < h:
-                    h = h_turn
-            if remaining - h < _SLIVER_S:
-                # Do not leave a sliver of round-off for a piece of its own: overshooting an
-                # event by < 1 ps is far below any effect, a piece costs microseconds.
-                h = remaining
-            nw, mw = _angular_piece(w, pw, ang, h_ang, h)
-            dth = (1.0 + self._nw) * mw * h
-            c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
-            # Linear DOF: chase the commanded velocity turned to the current heading. While
-            # turning, the target moves during the piece: reaching it is judged against its
-            # end-of-piece value, a chase that does not reach it heads for its mid-piece value
-            # (the mean direction, so that no velocity error of O(h²) builds up per piece).
-            tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
-            nvx, nvy, mx, my = vx, vy, vx, vy
-            if vx != tx or vy != ty:
-                if turning:
-                    # The target moves on: no braking point, straight at the end target, at
-                    # accel if that is faster than now, else decel (following a target that
-                    # turns at constant speed is the limit of both).
-                    px, py, braking = tx, ty, False
-                    dist = math.hypot(tx - vx, ty - vy)
-                    lin = a_lin if tx * tx + ty * ty > vx * vx + vy * vy else d_lin
-                else:
-                    lin, px, py, dist = _ramp_linear(vx, vy, tx, ty, a_lin, d_lin)
-                    braking = px != tx or py != ty
-                h_lin = dist / lin
-                if braking and h_lin < h:
-                    # Braking to the point closest to zero, then speeding up: two pieces.
-                    h = h_lin
-                    nw, mw = _angular_piece(w, pw, ang, h_ang, h)
-                    dth = (1.0 + self._nw) * mw * h
-                    c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
-                if h >= h_lin:
-                    # Ramp for h_lin, then hold the target, which keeps turning with the heading.
-                    nvx, nvy = px, py
-                    rx, ry = px, py
-                    if turning and not braking:
-                        a_q = th + dth * h_lin / h
-                        cq, sq = math.cos(a_q), math.sin(a_q)
-                        rx, ry = cq * cbx - sq * cby, sq * cbx + cq * cby
-                    f = 0.5 * h_lin / h
-                    mx = (vx + rx) * f + (rx + px) * (0.5 - f)
-                    my = (vy + ry) * f + (ry + py) * (0.5 - f)
-                elif not turning:
-                    f = lin * h / dist
-                    nvx, nvy = vx + (px - vx) * f, vy + (py - vy) * f
-                    mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
-                else:
-                    # Still catching up with a turning target: take the direction from the
-                    # mid-piece velocity to the mid-piece target (a midpoint step, second order).
-                    cm, sm = _bisector(cos_th, sin_th, c1, s1)
-                    qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
-                    d0 = math.hypot(qx - vx, qy - vy)
-                    f = min(1.0, 0.5 * lin * h / d0) if d0 > 0.0 else 0.0
-                    hx, hy = vx + (qx - vx) * f, vy + (qy - vy) * f
-                    d1 = math.hypot(qx - hx, qy - hy)
-                    f = lin * h / d1 if d1 > 0.0 else 0.0
-                    nvx, nvy = vx + (qx - hx) * f, vy + (qy - hy) * f
-                    mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
-            if mx != 0.0 or my != 0.0:
-                g, nr = 1.0 + self._ns, self._nr
-                x += (g * mx - nr * my) * h
-                y += (g * my + nr * mx) * h
-                cm, sm = _bisector(cos_th, sin_th, c1, s1) if dth != 0.0 else (cos_th, sin_th)
-                ex += (cm * mx + sm * my) * h
-                ey += (cm * my - sm * mx) * h
-            ew += mw * h
-            th += dth
-            cos_th, sin_th = c1, s1
-            vx, vy, w = nvx, nvy, nw
+            h = self._noise_cut(t, remaining) if noisy else remaining
+            if c_abs > 0.0 and (self._w != 0.0 or self._cw != 0.0):
+                h = self._turning_piece(h, remaining, c_abs)
+            else:
+                h = self._straight_piece(h, remaining)
             t += h
             remaining -= h
         self._t = t
-        self._x, self._y, self._th = x, y, th
-        self._ex, self._ey, self._ew = ex, ey, ew
-        self._vx, self._vy, self._w = vx, vy, w
+
+    def _noise_cut(self, t: float, h: float) -> float:
+        """Update the slip noise if it is due at ``t``; the piece's length, at most ``h``, up to
+        the next update. Updates are due on a fixed 10 ms grid; one due within 1 µs is taken
+        now rather than cutting a sliver of a piece (callers step on the same grid)."""
+        if self._next_noise_s - t <= 1e-6:
+            self._update_noise()
+            self._noise_index += 1
+            self._next_noise_s = self._noise_index * NOISE_INTERVAL_S
+        due = self._next_noise_s - t
+        return due if due < h else h
+
+    def _angular_cut(self, h: float) -> tuple[float, float, float, float]:
+        """The angular DOF's ramp: (the piece's length, at most ``h``; rate; the speed it
+        heads for; how long it takes to get there). A brake to zero ends the piece: speeding
+        up the other way is a new one."""
+        w, cw = self._w, self._cw
+        if w == cw:
+            return h, 0.0, cw, math.inf
+        ang, pw = _ramp_angular(w, cw, self._a_ang, self._d_ang)
+        h_ang = abs(pw - w) / ang
+        if pw != cw and h_ang < h:
+            h = h_ang
+        return h, ang, pw, h_ang
+
+    def _straight_piece(self, h: float, remaining: float) -> float:
+        """One piece without turning while translating (no rotation, or no linear command):
+        the linear DOF ramps straight at the command turned to the piece's end heading. Returns
+        the piece's length."""
+        h, ang, pw, h_ang = self._angular_cut(h)
+        if remaining - h < _SLIVER_S:
+            # Do not leave a sliver of round-off for a piece of its own: overshooting an
+            # event by < 1 ps is far below any effect, a piece costs microseconds.
+            h = remaining
+        w, vx, vy, th = self._w, self._vx, self._vy, self._th
+        cbx, cby = self._cx, self._cy
+        nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+        dth = (1.0 + self._nw) * mw * h
+        c1, s1 = math.cos(th + dth), math.sin(th + dth)
+        tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
+        nvx, nvy, mx, my = vx, vy, vx, vy
+        if vx != tx or vy != ty:
+            lin, px, py, dist = _ramp_linear(vx, vy, tx, ty, self._a_lin, self._d_lin)
+            h_lin = dist / lin
+            if (px != tx or py != ty) and h_lin < h:
+                # Braking to the point closest to zero, then speeding up: two pieces.
+                h = h_lin
+                nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+                dth = (1.0 + self._nw) * mw * h
+                c1, s1 = math.cos(th + dth), math.sin(th + dth)
+            if h >= h_lin:
+                f = 0.5 * h_lin / h  # ramp for h_lin, then hold the target
+                nvx, nvy = px, py
+                mx, my = (vx + px) * f + (px + px) * (0.5 - f), (vy + py) * f + (py + py) * (0.5 - f)
+            else:
+                f = lin * h / dist
+                nvx, nvy = vx + (px - vx) * f, vy + (py - vy) * f
+                mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
+        self._integrate(h, mx, my, mw, dth, c1, s1)
+        self._vx, self._vy, self._w = nvx, nvy, nw
+        return h
+
+    def _turning_piece(self, h: float, remaining: float, c_abs: float) -> float:
+        """One piece while turning and translating: the target velocity turns with the
+        heading, so the piece is cut to keep the chase's error in bound (module docstring).
+        Returns the piece's length."""
+        h, ang, pw, h_ang = self._angular_cut(h)
+        w, cw, vx, vy, th = self._w, self._cw, self._vx, self._vy, self._th
+        cbx, cby = self._cx, self._cy
+        cos_th, sin_th = math.cos(th), math.sin(th)
+        a_lin, d_lin = self._a_lin, self._d_lin
+        # The target moves at |c|·ω in velocity space: keep the chase's error (in proportion
+        # to that) in bound.
+        w_big = abs(w) if abs(w) > abs(cw) else abs(cw)
+        k = c_abs * w_big * w_big  # chord for arc, while it keeps up with the target
+        if vx != cos_th * cbx - sin_th * cby or vy != sin_th * cbx + cos_th * cby:
+            k += c_abs * w_big * (a_lin if a_lin > d_lin else d_lin) / (c_abs + _V_REF)  # still chasing
+        h_turn = (12.0 * LOCAL_ERROR_TOL_M / k) ** (1.0 / 3.0)
+        h = min(h, h_turn, MAX_TURNING_PIECE_S)
+        if remaining - h < _SLIVER_S:
+            h = remaining  # no sliver of round-off for a piece of its own (_straight_piece)
+        nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+        dth = (1.0 + self._nw) * mw * h
+        c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
+        # Reaching the target is judged against its end-of-piece value; a chase that does not
+        # reach it heads for its mid-piece value (the mean direction, so that no velocity error
+        # of O(h²) builds up per piece). No braking point: straight at the end target, at
+        # accel if that is faster than now, else decel (following a target that turns at
+        # constant speed is the limit of both).
+        tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
+        nvx, nvy, mx, my = vx, vy, vx, vy
+        if vx != tx or vy != ty:
+            dist = math.hypot(tx - vx, ty - vy)
+            lin = a_lin if tx * tx + ty * ty > vx * vx + vy * vy else d_lin
+            h_lin = dist / lin
+            if h >= h_lin:
+                # Ramp for h_lin, then hold the target, which keeps turning with the heading.
+                a_q = th + dth * h_lin / h
+                cq, sq = math.cos(a_q), math.sin(a_q)
+                rx, ry = cq * cbx - sq * cby, sq * cbx + cq * cby
+                f = 0.5 * h_lin / h
+                nvx, nvy = tx, ty
+                mx = (vx + rx) * f + (rx + tx) * (0.5 - f)
+                my = (vy + ry) * f + (ry + ty) * (0.5 - f)
+            else:
+                # Still catching up: the direction from the mid-piece velocity to the
+                # mid-piece target (a midpoint step, second order).
+                cm, sm = _bisector(cos_th, sin_th, c1, s1)
+                qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
+                d0 = math.hypot(qx - vx, qy - vy)
+                f = min(1.0, 0.5 * lin * h / d0) if d0 > 0.0 else 0.0
+                hx, hy = vx + (qx - vx) * f, vy + (qy - vy) * f
+                d1 = math.hypot(qx - hx, qy - hy)
+                f = lin * h / d1 if d1 > 0.0 else 0.0
+                nvx, nvy = vx + (qx - hx) * f, vy + (qy - hy) * f
+                mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
+        self._integrate(h, mx, my, mw, dth, c1, s1)
+        self._vx, self._vy, self._w = nvx, nvy, nw
+        return h
+
+    def _integrate(self, h: float, mx: float, my: float, mw: float, dth: float, c1: float, s1: float) -> None:
+        """Add a piece of ``h`` s at the mean world velocity (mx, my) and yaw rate ``mw`` to the
+        pose (slip applied) and to the encoder travel (pre-slip, body frame); the heading turns
+        by ``dth`` to the angle of cosine ``c1`` and sine ``s1``."""
+        if mx != 0.0 or my != 0.0:
+            g, nr = 1.0 + self._ns, self._nr
+            self._x += (g * mx - nr * my) * h
+            self._y += (g * my + nr * mx) * h
+            c0, s0 = math.cos(self._th), math.sin(self._th)
+            cm, sm = _bisector(c0, s0, c1, s1) if dth != 0.0 else (c0, s0)
+            self._ex += (cm * mx + sm * my) * h
+            self._ey += (cm * my - sm * mx) * h
+        self._ew += mw * h
+        self._th += dth
 
 
 def _angular_piece(w: float, pw: float, rate: float, h_reach: float, h: float) -> tuple[float, float]:

@@ -191,8 +191,9 @@ class _TrackedPlan:
         planned = Pose2D(ref.x_m, ref.y_m, ref.heading_rad)
         if elapsed_s >= plan.duration_s + self.hold_s:
             return SourceStep(_ZERO, (0.0,) * self._geometry.motor_count, planned)
-        # Only a frame captured during this run counts: an older one predates the start.
-        fresh = sample is not None and sample.t_s >= t0_s
+        # Only a frame captured after the start counts: an older one, or one captured at the
+        # start itself (on the virtual clock, before the robot was put at the start), predates it.
+        fresh = sample is not None and sample.t_s > t0_s
         self._state, out = track_step(
             self._state,
             now_s=elapsed_s,

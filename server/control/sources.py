@@ -136,6 +136,7 @@ class _OpenLoopPlan:
         smp = plan.samples
         self._dt = plan.dt_s
         self._t: list[float] = smp.t_s.tolist()
+        self._last = len(self._t) - 1
         self._pose = list(zip(smp.x_m.tolist(), smp.y_m.tolist(), smp.heading_rad.tolist(), strict=True))
         self._twist = list(zip(smp.vx_m_s.tolist(), smp.vy_m_s.tolist(), smp.wz_rad_s.tolist(), strict=True))
         self._duty: list[list[float]] = smp.duty.tolist()
@@ -144,18 +145,24 @@ class _OpenLoopPlan:
         self._motors = range(plan.geometry.motor_count)
 
     def step(self, elapsed_s: float, dt_s: float, sample: PoseSample | None, t0_s: float) -> SourceStep:
-        t, n = self._t, len(self._t)
-        k = min(int(elapsed_s / self._dt + 1e-9), n - 1)
-        planned = Pose2D(*self._pose[k])
-        if elapsed_s >= self.duration_s:
+        last, dt, end = self._last, self._dt, self.duration_s
+        k = int(elapsed_s / dt + 1e-9)
+        planned = Pose2D(*self._pose[k if k < last else last])
+        if elapsed_s >= end:
             return SourceStep(_ZERO, self._zero, planned)
         # The drive ramps toward a commanded speed at its acceleration limit, so it is told
-        # the plan's state at the END of this period.
-        lead = min(elapsed_s + dt_s, self.duration_s)
-        j = min(int(lead / self._dt), n - 2) if n > 1 else 0
-        span = t[j + 1] - t[j] if n > 1 else 0.0
-        f = min(max((lead - t[j]) / span, 0.0), 1.0) if span > 0 else 0.0
-        j1 = min(j + 1, n - 1)
+        # the plan's state at the END of this period: interpolated between samples j and j1.
+        lead = elapsed_s + dt_s if elapsed_s + dt_s < end else end
+        j = j1 = 0
+        f = 0.0
+        if last > 0:
+            j = int(lead / dt)
+            j = j if j < last - 1 else last - 1
+            j1, t = j + 1, self._t
+            span = t[j1] - t[j]
+            if span > 0:
+                f = (lead - t[j]) / span
+                f = 0.0 if f < 0.0 else 1.0 if f > 1.0 else f
         d0, d1 = self._duty[j], self._duty[j1]
         duty = tuple([d0[i] + (d1[i] - d0[i]) * f for i in self._motors])
         (vx0, vy0, wz0), (vx1, vy1, wz1) = self._twist[j], self._twist[j1]

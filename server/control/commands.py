@@ -1,78 +1,144 @@
-"""The control process's command handling (the child side of ``omniball.server.control.process``).
+"""The control channel: one frozen dataclass per command to the control loop, and the
+:class:`Channel` that carries them (a direct call in thread mode, the pipe to the control
+process otherwise). ``Call[R]`` types the answer: ``channel.call(Abort())`` is a ``bool``.
 
-The child's main thread only receives: every command but the e-stop goes to one worker thread
-and runs in order; the e-stop is served at once on the receiving thread, ahead of whatever
-command is in progress (an ARM retrying on a bad link, say).
+Every command is picklable (it crosses the pipe as is); the loop's side dispatches on the
+class with ``match`` (``omniball.server.control.core.LoopCore.call``).
 """
 
 from __future__ import annotations
 
-import queue
-import sys
-import threading
-from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Generic, Protocol, TypeVar
 
-from omniball.server.control.hosts import LoopCore
-from omniball.server.control.loop import LoopBusy
+from numpy import uint8
+from numpy.typing import NDArray
+from omniball.drivers.motor_driver import DriverStatus
+from omniball.planner.geometry import DriveGeometry
+from omniball.planner.params import MotionParams
+from omniball.server.control.sources import RunSpec
+from omniball.server.control.status import LoopSnapshot
 
-Command = tuple[int, str, tuple[Any, ...]]
-Send = Callable[[tuple[Any, ...]], None]
+R = TypeVar("R", covariant=True)
+T = TypeVar("T")
 
 
-class Commands:
-    """Serves the commands that reach the child: ``handle`` each one, ``close`` at the end."""
+class Call(Generic[R]):
+    """A command to the control loop whose answer is an ``R``."""
 
-    def __init__(self, core: LoopCore, send: Send) -> None:
-        self._core, self._send = core, send
-        self._queue: queue.SimpleQueue[Command | None] = queue.SimpleQueue()
-        # Held while a command runs and while the controller confirms an e-stop, so a command
-        # sent after the e-stop (a clear, say) never reaches the controller before its ESTOP.
-        self._order = threading.Lock()
-        self._worker = threading.Thread(target=self._serve, name="omniball-commands", daemon=True)
-        self._worker.start()
+    __slots__ = ()
 
-    def handle(self, call_id: int, name: str, args: tuple[Any, ...]) -> None:
-        if name == "estop":
-            self._estop_now(call_id)
-        else:
-            self._queue.put((call_id, name, args))
 
-    def close(self) -> None:
-        self._queue.put(None)
-        self._worker.join(timeout=2.0)
+@dataclass(frozen=True, slots=True)
+class GetSnapshot(Call[LoopSnapshot]):
+    """What the loop is doing now."""
 
-    def _serve(self) -> None:
-        while (command := self._queue.get()) is not None:
-            with self._order:
-                self._reply(command)
 
-    def _reply(self, command: Command) -> None:
-        call_id, name, args = command
-        send = self._send
-        try:
-            send(("ok", call_id, self._core.call(name, args)))
-        except LoopBusy as exc:
-            send(("err", call_id, "busy", str(exc)))
-        except Exception as exc:
-            send(("err", call_id, "error", f"{type(exc).__name__}: {exc}"))
+@dataclass(frozen=True, slots=True)
+class GetDriverStatus(Call[DriverStatus]):
+    """The driver's link, controller state and newest telemetry."""
 
-    def _estop_now(self, call_id: int) -> None:
-        """Latch the e-stop and zero the duty, answer, then have the controller confirm its
-        ESTOP (it may retry on a bad link) before the next command runs."""
-        loop = self._core.loop
-        try:
-            loop.latch_estop()
-        except Exception as exc:
-            self._send(("err", call_id, "error", f"{type(exc).__name__}: {exc}"))
-            return
-        self._send(("ok", call_id, None))
 
-        def confirm() -> None:
-            with self._order:
-                try:
-                    loop.estop()
-                except Exception as exc:  # the loop holds zero duty regardless
-                    print(f"e-stop: the controller did not confirm ESTOP: {exc}", file=sys.stderr, flush=True)
+@dataclass(frozen=True, slots=True)
+class GetCameraFrame(Call[NDArray[uint8] | None]):
+    """A small RGB preview of the newest camera frame, if a camera is used."""
 
-        threading.Thread(target=confirm, name="omniball-estop", daemon=True).start()
+
+@dataclass(frozen=True, slots=True)
+class GetPeriodErrors(Call[list[float]]):
+    """Absolute period errors of the recent ticks (s)."""
+
+
+@dataclass(frozen=True, slots=True)
+class GetJogWriteTimes(Call[list[float]]):
+    """Clock times (s) at which a jog from rest first wrote a non-zero setpoint."""
+
+
+@dataclass(frozen=True, slots=True)
+class Arm(Call[None]):
+    """Clear a latched fault if any and arm, unless already armed on this connection."""
+
+
+@dataclass(frozen=True, slots=True)
+class StartRun(Call[None]):
+    """Stream ``spec`` as run ``run_id`` of kind ``kind`` (``plan``, ``experiment``, ...)."""
+
+    spec: RunSpec
+    run_id: int
+    kind: str
+
+
+@dataclass(frozen=True, slots=True)
+class StartJog(Call[None]):
+    """Begin jog session ``run_id`` under ``params`` (accel and decel; max speeds are the
+    loop's jog limits)."""
+
+    run_id: int
+    params: MotionParams
+
+
+@dataclass(frozen=True, slots=True)
+class Jog(Call[bool]):
+    """The normalised jog input (each in [-1, 1]) received at ``received_s``
+    (``time.monotonic()``; None: now). Answers False when no jog session is active."""
+
+    vx: float
+    vy: float
+    wz: float
+    received_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class JogRelease(Call[None]):
+    """The jog socket closed: stop now, as the dead-man does."""
+
+
+@dataclass(frozen=True, slots=True)
+class Abort(Call[bool]):
+    """Ramp the active run or jog down; answers False when there is none."""
+
+
+@dataclass(frozen=True, slots=True)
+class Estop(Call[None]):
+    """Latch the e-stop (zero duty) and have the controller confirm its ESTOP."""
+
+
+@dataclass(frozen=True, slots=True)
+class ClearEstop(Call[None]):
+    """Clear the controller's latched fault or e-stop."""
+
+
+@dataclass(frozen=True, slots=True)
+class SetGeometry(Call[None]):
+    """Drive with ``geometry`` from now on (only while idle)."""
+
+    geometry: DriveGeometry
+
+
+Command = (
+    GetSnapshot
+    | GetDriverStatus
+    | GetCameraFrame
+    | GetPeriodErrors
+    | GetJogWriteTimes
+    | Arm
+    | StartRun
+    | StartJog
+    | Jog
+    | JogRelease
+    | Abort
+    | Estop
+    | ClearEstop
+    | SetGeometry
+)
+"""Every command the loop serves."""
+
+#: The commands that change what the loop or the controller does (a cached status is stale
+#: after one of them).
+MUTATING: tuple[type[Call[object]], ...] = (Arm, StartRun, StartJog, Abort, Estop, ClearEstop, SetGeometry)
+
+
+class Channel(Protocol):
+    """Carries a command to the control loop and brings its answer back (or raises)."""
+
+    def call(self, command: Call[T]) -> T: ...

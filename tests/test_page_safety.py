@@ -19,6 +19,7 @@ from typing import Any
 
 import httpx
 import pytest
+from omniball.drivers.protocol import ControllerState
 
 from tests.serverproc import ServerProc, free_port, start_server, tls
 from tests.test_browser import (
@@ -253,7 +254,7 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
         # stops hearing the setpoints: its watchdog trips and latches LINK; the jog ends faulted.
         emu.inject_rx_garble(1.0)
         try:
-            _wait(lambda: emu.state.name == "FAULT", 5.0, "the watchdog fault")
+            _wait(lambda: emu.state is ControllerState.FAULT, 5.0, "the watchdog fault")
         finally:
             emu.inject_rx_garble(0.0)
         block = page.locator("strong").filter(has_text=FAULT_TITLE)
@@ -278,7 +279,7 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
             other.close()
 
         clear.click()
-        _wait(lambda: emu.state.name == "DISARMED" and emu.faults == 0, 5.0, "the fault to clear")
+        _wait(lambda: emu.state is ControllerState.DISARMED and emu.faults == 0, 5.0, "the fault to clear")
         block.wait_for(state="hidden")
         assert not clear.is_visible()
         page.get_by_text("fault cleared by").first.wait_for()  # the events panel, within ~1 s

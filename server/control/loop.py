@@ -5,7 +5,7 @@ the duty to the driver, reads the measured pose and telemetry, and records one s
 the active run. E-stop is applied from the caller's thread at once (zero duty + ESTOP command)
 and then held by the loop, so it takes effect within one period whatever the loop is doing.
 The states and the snapshot are in ``status``, the jog input in ``jog``, the link-loss rule in
-``link_watch`` and the deadlines in ``ticker``.
+``link_loss`` and the deadlines in ``ticker``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from omniball.planner.limiter import limit_twist
 from omniball.planner.params import MotionParams
 from omniball.planner.state import Pose2D, Twist2D, propagate
 from omniball.server.control.jog import JOG_DEADMAN_S, JogInput, arena_bound
-from omniball.server.control.link_watch import LINK_LOSS_S, LinkWatch
+from omniball.server.control.link_loss import LINK_LOSS_S, LinkLoss
 from omniball.server.control.recorder import RunRecorder
 from omniball.server.control.sources import RunSource, RunSpec, make_source
 from omniball.server.control.status import EndStatus, LoopBusy, LoopMode, LoopSnapshot
@@ -109,7 +109,7 @@ class ControlLoop:
         self._recorder: RunRecorder | None = None
         self._tick = 0
         self._last_fault: str | None = None
-        self._link = LinkWatch()
+        self._link = LinkLoss()
         self._finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="omniball-finish")
 
     # -- lifecycle ---------------------------------------------------------------------------

@@ -10,7 +10,7 @@ LINK_LOSS_S = 0.2
 a shorter gap (3 missed periods is "stale") is tolerated on a loaded host."""
 
 
-class LinkWatch:
+class LinkLoss:
     """Tracks how long telemetry has been stale. Not locked: the loop calls it under its lock."""
 
     def __init__(self) -> None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import random
 from collections import deque
-from typing import Protocol
+from typing import NoReturn, Protocol
 
 from omniball.drivers.pose_source import PoseSample
 from omniball.drivers.sim.truth import CameraSpec
@@ -81,10 +81,14 @@ class SimulatedCamera:
 
     def update(self, now_s: float) -> None:
         """Capture any frame due by ``now_s`` and deliver those whose latency has passed."""
-        if not (isinstance(now_s, int | float) and math.isfinite(now_s)):
-            raise InvalidParameter("now_s", now_s, "must be a finite number")
-        if now_s < self._now_s:
-            raise InvalidParameter("now_s", now_s, f"must not go back (last {self._now_s!r})")
+        # One chained comparison admits the per-tick case (a finite number, not going back);
+        # _refuse names the rule broken.
+        try:
+            ok = -math.inf < now_s < math.inf and now_s >= self._now_s
+        except TypeError:
+            ok = False
+        if not ok:
+            self._refuse(now_s)
         self._now_s = float(now_s)
         if self._closed:
             return
@@ -101,6 +105,11 @@ class SimulatedCamera:
             sample = self._in_flight.popleft()[1]
             self._delivered.append(sample)
             self._latest = sample
+
+    def _refuse(self, now_s: object) -> NoReturn:
+        if not (isinstance(now_s, int | float) and math.isfinite(now_s)):
+            raise InvalidParameter("now_s", now_s, "must be a finite number")
+        raise InvalidParameter("now_s", now_s, f"must not go back (last {self._now_s!r})")
 
     def latest(self) -> PoseSample | None:
         """The newest delivered sample; None before the first delivery or after ``close``."""

@@ -220,10 +220,10 @@ class FirmwareEmulator(FaultCommands):
             while True:
                 t_tel = self._boot_s + self._tel_index * self._period_s
                 t_wd = self._watchdog_deadline_s()
-                t_evt = min(t_tel, t_wd)
+                t_evt = t_tel if t_tel < t_wd else t_wd
                 if t_evt > now_s + _TIME_EPS_S:
                     break
-                self._step_plant_to(min(t_evt, now_s))
+                self._step_plant_to(t_evt if t_evt < now_s else now_s)
                 if t_wd <= t_evt and self._state is _S.ARMED:
                     self._trip_watchdog()
                 if t_tel <= t_evt:

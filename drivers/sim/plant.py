@@ -111,6 +111,7 @@ class SimulatedRobot:
         self._rng = random.Random(truth.seed if seed is None else seed)
         start = Pose2D(0.0, 0.0, 0.0) if pose is None else pose
         self._x, self._y, self._th = start.x_m, start.y_m, start.heading_rad
+        self._cos_th, self._sin_th = math.cos(self._th), math.sin(self._th)  # kept with _th
         self._t = 0.0
         self._pending = 0.0
         self._vx = self._vy = self._w = 0.0  # pre-slip velocity: world frame, and yaw rate
@@ -184,6 +185,7 @@ class SimulatedRobot:
         self._flush()
         start = Pose2D(0.0, 0.0, 0.0) if pose is None else pose
         self._x, self._y, self._th = start.x_m, start.y_m, start.heading_rad
+        self._cos_th, self._sin_th = math.cos(self._th), math.sin(self._th)
         self._vx = self._vy = self._w = 0.0
 
     # --- internals ------------------------------------------------------------------------
@@ -246,7 +248,8 @@ class SimulatedRobot:
         vx, vy = self._vx, self._vy
         self._t += h
         if vx != 0.0 or vy != 0.0:
-            bx, by = _to_body(vx, vy, self._th)
+            c, s = self._cos_th, self._sin_th
+            bx, by = c * vx + s * vy, -s * vx + c * vy
             self._ex += bx * h
             self._ey += by * h
             self._x += vx * h
@@ -262,7 +265,7 @@ class SimulatedRobot:
         self._pending = 0.0
         cbx, cby = self._cx, self._cy
         if self._sigma == 0.0 and self._w == 0.0 and self._cw == 0.0:
-            c, s = math.cos(self._th), math.sin(self._th)
+            c, s = self._cos_th, self._sin_th
             if self._vx == c * cbx - s * cby and self._vy == s * cbx + c * cby:
                 self._coast(remaining)
                 return
@@ -307,16 +310,17 @@ class SimulatedRobot:
         """One piece without turning while translating (no rotation, or no linear command):
         the linear DOF ramps straight at the command turned to the piece's end heading. Returns
         the piece's length."""
-        h, ang, pw, h_ang = self._angular_cut(h)
+        h, ang, pw, h_ang = self._angular_cut(h) if self._w != self._cw else (h, 0.0, self._cw, math.inf)
         if remaining - h < _SLIVER_S:
             # Do not leave a sliver of round-off for a piece of its own: overshooting an
             # event by < 1 ps is far below any effect, a piece costs microseconds.
             h = remaining
         w, vx, vy, th = self._w, self._vx, self._vy, self._th
         cbx, cby = self._cx, self._cy
+        cos_th, sin_th = self._cos_th, self._sin_th
         nw, mw = _angular_piece(w, pw, ang, h_ang, h)
         dth = (1.0 + self._nw) * mw * h
-        c1, s1 = math.cos(th + dth), math.sin(th + dth)
+        c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
         tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
         nvx, nvy, mx, my = vx, vy, vx, vy
         if vx != tx or vy != ty:
@@ -327,7 +331,7 @@ class SimulatedRobot:
                 h = h_lin
                 nw, mw = _angular_piece(w, pw, ang, h_ang, h)
                 dth = (1.0 + self._nw) * mw * h
-                c1, s1 = math.cos(th + dth), math.sin(th + dth)
+                c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
             if h >= h_lin:
                 f = 0.5 * h_lin / h  # ramp for h_lin, then hold the target
                 nvx, nvy = px, py
@@ -336,7 +340,7 @@ class SimulatedRobot:
                 f = lin * h / dist
                 nvx, nvy = vx + (px - vx) * f, vy + (py - vy) * f
                 mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
-        self._integrate(h, mx, my, mw, dth, c1, s1)
+        self._integrate(h, mx, my, mw, dth, c1, s1, cos_th, sin_th)
         self._vx, self._vy, self._w = nvx, nvy, nw
         return h
 
@@ -344,10 +348,10 @@ class SimulatedRobot:
         """One piece while turning and translating: the target velocity turns with the
         heading, so the piece is cut to keep the chase's error in bound (module docstring).
         Returns the piece's length."""
-        h, ang, pw, h_ang = self._angular_cut(h)
+        h, ang, pw, h_ang = self._angular_cut(h) if self._w != self._cw else (h, 0.0, self._cw, math.inf)
         w, cw, vx, vy, th = self._w, self._cw, self._vx, self._vy, self._th
         cbx, cby = self._cx, self._cy
-        cos_th, sin_th = math.cos(th), math.sin(th)
+        cos_th, sin_th = self._cos_th, self._sin_th
         a_lin, d_lin = self._a_lin, self._d_lin
         # The target moves at |c|·ω in velocity space: keep the chase's error (in proportion
         # to that) in bound.
@@ -369,6 +373,7 @@ class SimulatedRobot:
         # constant speed is the limit of both).
         tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
         nvx, nvy, mx, my = vx, vy, vx, vy
+        mid = None  # the mid-piece direction, once computed
         if vx != tx or vy != ty:
             dist = math.hypot(tx - vx, ty - vy)
             lin = a_lin if tx * tx + ty * ty > vx * vx + vy * vy else d_lin
@@ -385,7 +390,7 @@ class SimulatedRobot:
             else:
                 # Still catching up: the direction from the mid-piece velocity to the
                 # mid-piece target (a midpoint step, second order).
-                cm, sm = _bisector(cos_th, sin_th, c1, s1)
+                cm, sm = mid = _bisector(cos_th, sin_th, c1, s1)
                 qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
                 d0 = math.hypot(qx - vx, qy - vy)
                 f = min(1.0, 0.5 * lin * h / d0) if d0 > 0.0 else 0.0
@@ -394,24 +399,31 @@ class SimulatedRobot:
                 f = lin * h / d1 if d1 > 0.0 else 0.0
                 nvx, nvy = vx + (qx - hx) * f, vy + (qy - hy) * f
                 mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
-        self._integrate(h, mx, my, mw, dth, c1, s1)
+        self._integrate(h, mx, my, mw, dth, c1, s1, cos_th, sin_th, mid)
         self._vx, self._vy, self._w = nvx, nvy, nw
         return h
 
-    def _integrate(self, h: float, mx: float, my: float, mw: float, dth: float, c1: float, s1: float) -> None:
+    def _integrate(
+        self, h: float, mx: float, my: float, mw: float, dth: float,
+        c1: float, s1: float, c0: float, s0: float, mid: tuple[float, float] | None = None,
+    ) -> None:  # fmt: skip
         """Add a piece of ``h`` s at the mean world velocity (mx, my) and yaw rate ``mw`` to the
-        pose (slip applied) and to the encoder travel (pre-slip, body frame); the heading turns
-        by ``dth`` to the angle of cosine ``c1`` and sine ``s1``."""
+        pose (slip applied) and to the encoder travel (pre-slip, body frame, at the mid-piece
+        heading ``mid``, computed here if None); the heading turns by ``dth`` from the angle of
+        cosine ``c0`` and sine ``s0`` to that of ``c1`` and ``s1``."""
         if mx != 0.0 or my != 0.0:
             g, nr = 1.0 + self._ns, self._nr
             self._x += (g * mx - nr * my) * h
             self._y += (g * my + nr * mx) * h
-            c0, s0 = math.cos(self._th), math.sin(self._th)
-            cm, sm = _bisector(c0, s0, c1, s1) if dth != 0.0 else (c0, s0)
+            if dth == 0.0:
+                cm, sm = c0, s0
+            else:
+                cm, sm = _bisector(c0, s0, c1, s1) if mid is None else mid
             self._ex += (cm * mx + sm * my) * h
             self._ey += (cm * my - sm * mx) * h
         self._ew += mw * h
         self._th += dth
+        self._cos_th, self._sin_th = c1, s1
 
 
 def _angular_piece(w: float, pw: float, rate: float, h_reach: float, h: float) -> tuple[float, float]:

@@ -3,6 +3,7 @@ message path: same bytes, same messages, and the wire checks still refuse what t
 
 from __future__ import annotations
 
+import itertools
 import struct
 
 import pytest
@@ -15,6 +16,7 @@ from omniball.drivers.protocol import (
     MAX_MOTORS,
     ControllerState,
     Fault,
+    FrameReader,
     Setpoint,
     Telemetry,
     decode_frame,
@@ -86,3 +88,39 @@ def test_decoder_refuses_unknown_fault_bits_and_state() -> None:
 def test_encode_setpoint_refuses_a_wrong_motor_count(duty: tuple[int, ...]) -> None:
     with pytest.raises(InvalidField, match=r"Setpoint\.duty"):
         encode_setpoint(1, True, duty)
+
+
+# A stream of frames for the reader: valid ones, corrupted ones, garbage past the size limit
+# without a delimiter, runs of 0x00 and a frame of another protocol version.
+_valid = st.builds(
+    lambda seq, duty: encode_setpoint(seq, True, tuple(duty)),
+    st.integers(0, 0xFFFF),
+    st.lists(_duty, min_size=1, max_size=MAX_MOTORS),
+)
+_corrupt = _valid.flatmap(
+    lambda f: st.integers(1, len(f) - 2).map(lambda i: f[:i] + bytes([f[i] ^ 0x10 or 1]) + f[i + 1 :])
+)
+_oversize = st.integers(129, 300).map(lambda n: b"\x00" + b"\x07" * n + b"\x00")
+_foreign = st.just(b"\x00" + _frame(struct.pack("<BBHB", 9, 3, 1, 1)) + b"\x00")
+_piece = st.one_of(_valid, _valid, _corrupt, _oversize, _foreign, st.just(b"\x00\x00"), st.binary(max_size=6))
+
+
+def _read(chunks: list[bytes]) -> tuple[list[object], tuple[int, int, int, int | None, int]]:
+    reader = FrameReader()
+    out: list[object] = []
+    for chunk in chunks:
+        out += reader.feed(chunk)
+    r = reader
+    return out, (r.frames_ok, r.frames_bad, r.bytes_dropped, r.foreign_version, r.buffered)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_piece, max_size=12), st.lists(st.integers(0, 2000), max_size=8))
+def test_reader_gives_the_same_for_any_chunking(pieces: list[bytes], cuts: list[int]) -> None:
+    """Whole bodies of a chunk are decoded in place (the per-tick path); a frame split over
+    chunks goes through the buffer. Both give what byte-at-a-time feeding gives."""
+    stream = b"".join(pieces)
+    bounds = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
+    chunked = [stream[a:b] for a, b in itertools.pairwise(bounds)]
+    assert _read(chunked) == _read([stream[i : i + 1] for i in range(len(stream))])
+    assert _read([stream]) == _read(chunked)

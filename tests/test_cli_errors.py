@@ -37,7 +37,7 @@ class Case:
     #: Fragments the one stderr line must contain: the input's name and the rule.
     expect: tuple[str, ...]
     env: tuple[tuple[str, str], ...] = ()
-    busy_port: str | None = None  # "http" or "viser": a listener holds the port given
+    busy_port: str | None = None  # "http", "viser" or "foxglove": a listener holds the port given
 
 
 def _serve(*extra: str) -> tuple[str, ...]:
@@ -93,6 +93,17 @@ CASES = [
         ("serve", "--db", "v.db"),
         ("viser_port = ", "already in use"),
         busy_port="viser",
+    ),
+    Case(
+        "serve-foxglove-port-busy",
+        ("serve", "--no-viser", "--http-port", "0", "--db", "f.db"),
+        ("foxglove_port = ", "already in use"),
+        busy_port="foxglove",
+    ),
+    Case(
+        "serve-foxglove-port-range",
+        _serve("--db", "fr.db", "--foxglove-port", "70000"),
+        ("foxglove_port = 70000", "TCP port"),
     ),
     # omniball plan: input caps
     Case("plan-dev-zero", ("plan", "/dev/zero"), ("waypoints = '/dev/zero'", "larger than 16 MiB")),
@@ -195,9 +206,11 @@ def _run(case: Case, d: Path) -> Result:
         holder.bind(("127.0.0.1", 0))
         holder.listen()
         port = str(holder.getsockname()[1])
-        argv += (
-            ["--http-port", port] if case.busy_port == "http" else ["--http-port", "0", "--viser-port", port]
-        )
+        argv += {
+            "http": ["--http-port", port],
+            "viser": ["--http-port", "0", "--viser-port", port],
+            "foxglove": ["--foxglove-port", port],
+        }[case.busy_port]
     try:
         proc = subprocess.Popen(
             [OMNIBALL, *argv],

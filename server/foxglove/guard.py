@@ -4,10 +4,13 @@ The SDK's server (Rust) has no hook for its HTTP handshake, so it listens on a l
 its own and :class:`GuardedPort` listens on the console's Foxglove port: every handshake goes
 through the console's access policy (Host, Origin, token off loopback: the same
 ``decide`` as the API and the 3D page, via ``viser_guard.chain``), then the connection is
-relayed to the SDK byte for byte. Foxglove's own web app (``FOXGLOVE_APP_ORIGINS``) is the one
+relayed to the SDK message for message. Foxglove's own web app (``FOXGLOVE_APP_ORIGINS``) is the one
 foreign page allowed to connect: the bridge is read-only (the SDK server advertises no client
 publish, parameters or services). A client that does not offer the subprotocol
 ``foxglove.sdk.v1`` gets HTTP 400, as from the SDK itself.
+
+The SDK's own port (a free one, on 127.0.0.1) is not guarded: it is announced nowhere, but a
+process on this machine that scans loopback ports can read the stream there.
 """
 
 from __future__ import annotations
@@ -31,6 +34,9 @@ _SUBPROTOCOL = Subprotocol(SUBPROTOCOL)
 #: Origins of Foxglove's web app, allowed beside the console's own pages.
 FOXGLOVE_APP_ORIGINS = frozenset({"https://app.foxglove.dev"})
 Policy = Callable[[Incoming], Decision]
+#: The largest message a client may send (its subscribe/unsubscribe requests are small JSON);
+#: what the SDK sends to it (a scene, a schema) is not limited.
+CLIENT_MAX_BYTES = 1 << 20
 
 
 def foxglove_policy(policy: Policy) -> Policy:
@@ -103,7 +109,7 @@ class GuardedPort:
             process_request=chain(self._policy, None),
             subprotocols=[_SUBPROTOCOL],
             compression=None,
-            max_size=None,
+            max_size=CLIENT_MAX_BYTES,
         )
         sock = next(iter(self._server.sockets))
         self.port = int(sock.getsockname()[1])

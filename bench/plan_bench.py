@@ -383,7 +383,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{row.t_plan * 1e3:.3f} ms wall {verdict} (CPU {row.cpu_plan * 1e3:.3f} ms)"
             )
         if row.moves == 1000 and row.dt == 0.01:
-            verdict = "MET" if row.t_plan * 1e3 <= TARGET_MS_1000_AT_10MS else "MISSED"
+            verdict = "MET" if row.t_plan * 1e3 <= TARGET_MS_1000_AT_10MS else "NOT MET"
             print(
                 f"target: 1000 moves @10 ms ({row.mode.value}) ≤ {TARGET_MS_1000_AT_10MS:g} ms: "
                 f"{row.t_plan * 1e3:.2f} ms wall {verdict} (CPU {row.cpu_plan * 1e3:.2f} ms)"
@@ -391,7 +391,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     timed = [r for r in rows if not math.isnan(r.t_python)]
     met = [r for r in timed if r.speedup >= TARGET_SPEEDUP_VS_PYTHON]
     print(
-        f"target: ≥ {TARGET_SPEEDUP_VS_PYTHON:g}× the Python loop: met in {len(met)}/{len(timed)} cases"
+        f"target: ≥ {TARGET_SPEEDUP_VS_PYTHON:g}× the Python loop in every row: "
+        f"{'MET' if len(met) == len(timed) else 'NOT MET'} ({len(met)}/{len(timed)} rows)"
         + "".join(
             f"\n  missed: {r.moves} moves @{r.dt * 1e3:g} ms {r.mode.value}: {r.speedup:.1f}×"
             for r in timed
@@ -403,7 +404,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if rk_rows:
         ok = [r for r in rk_rows if r.us_plan <= r.ruckig_us]
         print(
-            f"target: per sample ≤ ruckig at_time: met in {len(ok)}/{len(rk_rows)} cases"
+            f"target: per sample ≤ ruckig at_time in every row: "
+            f"{'MET' if len(ok) == len(rk_rows) else 'NOT MET'} ({len(ok)}/{len(rk_rows)} rows)"
             + "".join(
                 f"\n  missed: {r.moves} moves @{r.dt * 1e3:g} ms: {r.us_plan:.3f} vs {r.ruckig_us:.3f} µs"
                 for r in rk_rows
@@ -411,7 +413,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         )
     else:
-        print("ruckig not importable: at_time comparison skipped (pip install -e '.[bench]')")
+        print("target: per sample ≤ ruckig at_time: NOT MET (ruckig not importable: pip install '.[bench]')")
     return 0
 
 

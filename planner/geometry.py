@@ -272,7 +272,7 @@ def mix_into(
 
 
 #: Up to this many samples (a control-loop call) one matrix product beats the column loops.
-_SMALL = 32
+_SMALL = 160
 
 
 def _mix_small(

@@ -11,6 +11,7 @@ carried through the waypoint and every segment's full displacement is still deli
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -24,11 +25,12 @@ from omniball.planner.params import MotionParams
 from omniball.planner.profile import (
     ProfileArrays,
     ProfileCase,
-    solve_min_time,
+    solve_rest_to_rest,
     stretch_rest_to_rest,
     time_grid,
 )
 from omniball.planner.sampler import PathSegments, Samples, piece_table, sample
+from omniball.planner.single_move import single_move
 from omniball.planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
@@ -149,6 +151,15 @@ def _waypoint_array(waypoints: Sequence[Waypoint]) -> FloatArray:
     return wp
 
 
+@functools.lru_cache(maxsize=64)
+def _limit_columns(params: MotionParams) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Max speed, accel and decel as columns (2, 1): row 0 linear, row 1 angular."""
+    lim, ang = params.linear, params.angular
+    cols = np.array([[lim.max_speed, ang.max_speed], [lim.accel, ang.accel], [lim.decel, ang.decel]])
+    cols.setflags(write=False)
+    return cols[0][:, None], cols[1][:, None], cols[2][:, None]
+
+
 def _check_dt(dt_s: object) -> float:
     if isinstance(dt_s, bool) or not isinstance(dt_s, int | float) or not MIN_DT_S <= dt_s <= MAX_DT_S:
         raise InvalidParameter("dt_s", dt_s, f"must be a number within [{MIN_DT_S}, {MAX_DT_S}] s")
@@ -170,21 +181,27 @@ def build_segments(
     In blend mode ``stop_at[k]`` (one per segment) makes the robot stop at the end of segment
     ``k`` instead of blending into segment ``k + 1``.
     """
-    dxy = np.diff(wp[:, :2], axis=0)
-    length = np.hypot(dxy[:, 0], dxy[:, 1])
-    u = np.divide(dxy, length[:, None], out=np.zeros_like(dxy), where=length[:, None] > 0.0)
-    dth = _wrap(np.diff(wp[:, 2]))
-    angle = np.abs(dth)
-    heading = np.concatenate([[wp[0, 2]], wp[0, 2] + np.cumsum(dth)])
-    zeros = np.zeros_like(length)
+    step = wp[1:] - wp[:-1]
+    # Row 0 the linear DOF (length, m), row 1 the angular one (|Δθ|, rad): one solve for both.
+    dist = np.empty((2, step.shape[0]))
+    length = dist[0]
+    np.hypot(step[:, 0], step[:, 1], out=length)
+    u = np.zeros((step.shape[0], 2))
+    np.divide(step[:, :2], length[:, None], out=u, where=length[:, None] > 0.0)
+    dth = _wrap(step[:, 2])
+    angle = dist[1]
+    np.abs(dth, out=angle)
+    heading = np.empty(wp.shape[0])
+    heading[0] = wp[0, 2]
+    np.cumsum(dth, out=heading[1:])
+    heading[1:] += wp[0, 2]
 
-    lim, ang = params.linear, params.angular
-    lin_p = solve_min_time(length, zeros, zeros, lim.max_speed, lim.accel, lim.decel)
-    ang_p = solve_min_time(angle, zeros, zeros, ang.max_speed, ang.accel, ang.decel)
+    vmax, acc, dec = _limit_columns(params)
+    both = solve_rest_to_rest(dist, vmax, acc, dec)
     # Time sync: the slower DOF sets the segment time, the faster one is stretched to it.
-    seg_t = np.maximum(lin_p.duration, ang_p.duration)
-    lin_p = stretch_rest_to_rest(lin_p, seg_t, lim.accel, lim.decel)
-    ang_p = stretch_rest_to_rest(ang_p, seg_t, ang.accel, ang.decel)
+    seg_t = np.maximum(both.t1[0] + both.t2[0] + both.t3[0], both.t1[1] + both.t2[1] + both.t3[1])
+    both = stretch_rest_to_rest(both, seg_t, acc, dec)
+    lin_p, ang_p = both.row(0), both.row(1)
 
     if mode is WaypointMode.STOP:
         advance = seg_t
@@ -196,16 +213,21 @@ def build_segments(
         advance = np.maximum(lin_go, ang_go)
         if stop_at is not None:
             advance = np.where(stop_at, seg_t, advance)
-    starts = np.concatenate([[0.0], np.cumsum(advance)[:-1]])
-    wp_unwrapped = np.column_stack([wp[:, 0], wp[:, 1], heading])
+    starts = np.empty(advance.shape[0])
+    starts[0] = 0.0
+    np.cumsum(advance[:-1], out=starts[1:])
+    wp_unwrapped = wp.copy()
+    wp_unwrapped[:, 2] = heading
+    cum = np.zeros((2, wp.shape[0]))
+    np.cumsum(dist, axis=1, out=cum[:, 1:])
     return PathSegments(
         wp=wp_unwrapped,
         u=u,
         turn=np.sign(dth),
         length=length,
         angle=angle,
-        cum_len=np.concatenate([[0.0], np.cumsum(length)]),
-        cum_ang=np.concatenate([[0.0], np.cumsum(angle)]),
+        cum_len=cum[0],
+        cum_ang=cum[1],
         starts=starts,
         ends=starts + seg_t,
         durations=seg_t,
@@ -236,9 +258,13 @@ def plan_path(
     wp = _waypoint_array(waypoints)
     dt = _check_dt(dt_s)
     mode = _check_mode(mode)
+    pieces = None
     with np.errstate(over="ignore"):
         # Absurdly small limits overflow durations to inf: refused just below, not warned.
-        path = build_segments(wp, params, mode)
+        if wp.shape[0] == 2:
+            path, *pieces = single_move(wp, params)
+        else:
+            path = build_segments(wp, params, mode)
         blended = np.zeros(path.starts.shape[0], dtype=np.bool_)
         if mode is WaypointMode.BLEND and path.starts.shape[0] > 1 and math.isfinite(path.total):
             path, blended = _safe_blend(wp, params, path)
@@ -253,7 +279,7 @@ def plan_path(
             "dt_s", dt_s, f"the plan lasts {total:.6g} s, which needs more than {cap} samples"
         )
     t = time_grid(total, dt)
-    smp = sample(path, t, MixTable.of(geometry))
+    smp = sample(path, t, MixTable.of(geometry), None if pieces is None else (pieces[0], pieces[1]))
     table = SegmentTable(
         start_s=path.starts, duration_s=path.durations, linear=path.lin, angular=path.ang, blended=blended
     )

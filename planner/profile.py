@@ -30,6 +30,7 @@ from omniball.planner.profile_solver import (
     ProfileCase,
     evaluate,
     solve_min_time,
+    solve_rest_to_rest,
     stretch_rest_to_rest,
     time_grid,
 )
@@ -45,6 +46,7 @@ __all__ = [
     "plan_profile",
     "sample_profile",
     "solve_min_time",
+    "solve_rest_to_rest",
     "stretch_rest_to_rest",
     "time_grid",
 ]

@@ -75,6 +75,28 @@ class ProfileArrays:
         """Eq. 7: WR = |0.5 · a⁻ · t3²|, the distance covered while slowing in phase 3."""
         return np.abs(0.5 * self.a3 * self.t3 * self.t3)
 
+    def row(self, i: int) -> ProfileArrays:
+        """Row ``i`` of profiles held as 2-D arrays (views, no copy)."""
+        return ProfileArrays(
+            self.distance[i],
+            self.v0[i],
+            self.v_peak[i],
+            self.v_final[i],
+            self.a1[i],
+            self.a3[i],
+            self.t1[i],
+            self.t2[i],
+            self.t3[i],
+            self.final_speed_reached[i],
+            self.moving[i],
+            self.braked[i],
+        )
+
+
+#: A limit: one value for every profile, or a column (m, 1) with one value per row of (m, k)
+#: profiles (the planner solves its linear and angular DOF as the two rows of one array).
+Limit = float | FloatArray
+
 
 _A = TypeVar("_A", bound="np.ndarray[Any, Any]")
 
@@ -99,7 +121,7 @@ def solve_min_time(
     vf = _broadcast(np.asarray(v_final, dtype=np.float64), d.shape)
     vmax, acc, dec = max_speed, accel, decel
     if not (v0.any() or vf.any()):
-        return _solve_rest_to_rest(d, vmax, acc, dec)
+        return solve_rest_to_rest(d, vmax, acc, dec)
 
     moving = (d > EPS) | (v0 > EPS) | (vf > EPS)
     brake = (v0 > vf) & ((v0 * v0 - vf * vf) / (2.0 * dec) > d)
@@ -146,24 +168,26 @@ def solve_min_time(
     )
 
 
-def _solve_rest_to_rest(d: FloatArray, vmax: float, acc: float, dec: float) -> ProfileArrays:
-    """:func:`solve_min_time` for v0 = v_final = 0 (same formulas, a fraction of the work)."""
+def solve_rest_to_rest(d: FloatArray, vmax: Limit, acc: Limit, dec: Limit) -> ProfileArrays:
+    """:func:`solve_min_time` for v0 = v_final = 0 (same formulas, a fraction of the work).
+
+    The limits may be columns (m, 1) for distances (m, k)."""
     moving = d > EPS
-    d1 = vmax * vmax / (2.0 * acc)
-    d3 = vmax * vmax / (2.0 * dec)
-    case1 = d1 + d3 < d
+    d13 = vmax * vmax / (2.0 * acc) + vmax * vmax / (2.0 * dec)
+    case1 = d13 < d
     v_peak = np.sqrt(2.0 * acc * dec * d / (acc + dec))
-    v_peak[case1] = vmax
-    v_peak[~moving] = 0.0
+    np.copyto(v_peak, vmax, where=case1)
+    v_peak *= moving
+    # d − (d1 + d3) > 0 exactly where d1 + d3 < d, so t2 > 0 exactly in case I (+ 0.0: no −0).
+    t2 = (d - d13) / vmax
+    t2 *= case1
+    t2 += 0.0
     zeros = np.zeros_like(d)
-    t2 = zeros.copy()
-    # d − (d1 + d3) > 0 exactly where d1 + d3 < d, so t2 > 0 exactly in case I.
-    t2[case1] = (d[case1] - (d1 + d3)) / vmax
     return ProfileArrays(
         distance=d * moving,
         v0=zeros,
         v_peak=v_peak,
-        v_final=zeros.copy(),
+        v_final=zeros,
         a1=(moving * acc).astype(np.float64, copy=False),
         a3=(moving * -dec).astype(np.float64, copy=False),
         t1=v_peak / acc,
@@ -176,33 +200,39 @@ def _solve_rest_to_rest(d: FloatArray, vmax: float, acc: float, dec: float) -> P
 
 
 def stretch_rest_to_rest(
-    profiles: ProfileArrays, duration: FloatArray, accel: float, decel: float
+    profiles: ProfileArrays, duration: FloatArray, accel: Limit, decel: Limit
 ) -> ProfileArrays:
     """Slow rest-to-rest profiles to end exactly at ``duration`` by lowering the peak.
 
     Only the peak changes; accel and decel stay at their limits, so nothing overshoots. With
     A = (a⁺ + a⁻) / (2 a⁺ a⁻) the peak solves A·v² − T·v + d = 0 (smaller root).
     Profiles already at or above ``duration`` and profiles that do not move are returned as is.
+    The limits may be columns (m, 1) for profiles (m, k); ``duration`` broadcasts to them.
     """
-    T = _broadcast(np.asarray(duration, dtype=np.float64), profiles.distance.shape)
+    shape = profiles.distance.shape
+    T = _broadcast(np.asarray(duration, dtype=np.float64), shape)
     d_all = profiles.distance
     grow = profiles.moving & (d_all > 0.0) & (profiles.duration * (1.0 + 1e-12) + EPS < T)
     idx = np.flatnonzero(grow)
     if idx.shape[0] == 0:
         return profiles
-    # Work on the profiles that change only (boolean indexing, no where-chains over all).
-    d, Tg = d_all[idx], T[idx]
+    # Work on the profiles that change only (indexing the flat arrays, no where-chains).
+    d, Tg = d_all.ravel()[idx], T.ravel()[idx]
     A = (accel + decel) / (2.0 * accel * decel)
+    acc, dec = accel, decel
+    if isinstance(A, np.ndarray):
+        rows = idx // shape[-1]
+        A, acc, dec = A.ravel()[rows], np.ravel(accel)[rows], np.ravel(decel)[rows]
     disc = np.maximum(Tg * Tg - 4.0 * A * d, 0.0)
     # Rationalised form of (T - sqrt(disc)) / 2A; stable when the root is small. d > 0 → v > 0.
-    v = np.minimum(2.0 * d / (Tg + np.sqrt(disc)), profiles.v_peak[idx])
-    t1 = v / accel
-    t3 = v / decel
+    v = np.minimum(2.0 * d / (Tg + np.sqrt(disc)), profiles.v_peak.ravel()[idx])
+    t1 = v / acc
+    t3 = v / dec
     t2 = np.maximum(d / v - 0.5 * t1 - 0.5 * t3, 0.0)
 
     def put(base: FloatArray, values: FloatArray | float) -> FloatArray:
         out = base.copy()
-        out[idx] = values
+        out.ravel()[idx] = values
         return out
 
     return ProfileArrays(
@@ -210,8 +240,8 @@ def stretch_rest_to_rest(
         v0=profiles.v0,
         v_peak=put(profiles.v_peak, v),
         v_final=profiles.v_final,
-        a1=put(profiles.a1, accel),
-        a3=put(profiles.a3, -decel),
+        a1=put(profiles.a1, acc),
+        a3=put(profiles.a3, -dec),
         t1=put(profiles.t1, t1),
         t2=put(profiles.t2, t2),
         t3=put(profiles.t3, t3),

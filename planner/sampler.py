@@ -28,6 +28,9 @@ IntArray = npt.NDArray[np.int64]
 
 #: Samples per block: ~10 temporaries of this many floats stay in L2 cache.
 BLOCK = 16384
+#: Up to this many samples numpy's sin and cos (two calls) cost less than ``fastmath.sincos``
+#: (about 40 calls, cheaper per element); measured crossover about 4000 on the 2-core box.
+NUMPY_SINCOS_MAX = 4096
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,9 +218,9 @@ _SIGNS = np.array([1.0, -1.0])
 
 
 def piece_table(path: PathSegments) -> tuple[FloatArray, FloatArray]:
-    """The plan as pieces of constant second rate: their start times (s, the last one the end
-    of the plan, where every rate is 0) and the state (15, P) there (rows as :attr:`State.NAMES`;
-    the second-rate rows hold each piece's constant value).
+    """The plan as pieces of constant second rate: their start times (s) and the state (15, P)
+    there (rows as :attr:`State.NAMES`; the second-rate rows hold each piece's constant value).
+    The last piece starts at the end of the plan: the last waypoint exactly, every rate 0.
 
     Each DOF of each segment changes its acceleration at four times (its start, ``t1``,
     ``t1 + t2`` and its end), by ``+a1, −a1, +a3, −a3``. Every world quantity is a sum of such
@@ -277,35 +280,48 @@ def piece_table(path: PathSegments) -> tuple[FloatArray, FloatArray]:
     pos[:, 0] = (path.wp[0, 0], path.wp[0, 1], path.wp[0, 2], 0.0, 0.0)
     np.cumsum(ah, axis=1, out=pos[:, 1:])
     pos[:, 1:] += pos[:, :1]
+    # Every profile is rest to rest: the end is the last waypoint at rest (the sums agree to
+    # rounding; the exact values make the last sample land on the target).
+    pos[:, -1] = (path.wp[-1, 0], path.wp[-1, 1], path.wp[-1, 2], path.cum_len[-1], path.cum_ang[-1])
+    vel[:, -1] = 0.0
     return starts, state
 
 
-def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
-    """Expand the plan onto the sorted time grid ``t`` (s), ending at ``path.total``."""
-    starts, state = piece_table(path)
-    if starts.shape[0] > 1:
-        starts, state = starts[:-1], state[:, :-1]
+def sample(
+    path: PathSegments, t: FloatArray, table: MixTable, pieces: tuple[FloatArray, FloatArray] | None = None
+) -> Samples:
+    """Expand the plan onto the sorted time grid ``t`` (s), ending at ``path.total``, from its
+    ``pieces`` (:func:`piece_table`, computed here if not given). The last sample (at the end)
+    falls in the last piece: the last waypoint at rest."""
+    starts, state = piece_table(path) if pieces is None else pieces
     n = t.shape[0]
     piece = np.searchsorted(starts[1:], t, side="right")
-    seg_of_piece = np.searchsorted(path.starts, starts, side="right") - 1
-    np.maximum(seg_of_piece, 0, out=seg_of_piece)
+    if path.starts.shape[0] == 1:
+        segment_index = np.zeros(n, dtype=np.int64)
+    else:
+        seg_of_piece = np.searchsorted(path.starts, starts, side="right") - 1
+        if seg_of_piece.shape[0] > 1:
+            # The end belongs to the segment of the piece before it (the end of that segment).
+            seg_of_piece[-1] = seg_of_piece[-2]
+        np.maximum(seg_of_piece, 0, out=seg_of_piece)
+        segment_index = seg_of_piece.astype(np.int64).take(piece)
     # One buffer for every float output: value and rate rows of x, y, θ, distance and angle,
     # then the second rates of x, y, θ, then the body twist. It is made read-only before the
     # row views are taken, so the views are read-only too (one flag instead of sixteen).
     out = np.empty((16, n))
     pos, vel, acc, body = out[0:5], out[5:10], out[10:13], out[13:16]
-    m_max = min(BLOCK, n)
-    c_b, s_b, tmp_b, scale_b = (np.empty(m_max) for _ in range(4))
+    scratch = np.empty((5, min(BLOCK, n)))
+    rows = np.ascontiguousarray(state.T)
     duty = np.empty((n, table.duty_matrix.shape[0]))
     saturated = np.empty(n, dtype=np.bool_)
     for i0 in range(0, n, BLOCK):
         i1 = min(n, i0 + BLOCK)
         m = i1 - i0
         p = piece[i0:i1]
-        tau = tmp_b[:m]
+        tau, c, s, scale = scratch[0, :m], scratch[1, :m], scratch[2, :m], scratch[3, :m]
         np.take(starts, p, out=tau)
         np.subtract(t[i0:i1], tau, out=tau)
-        g = state.take(p, axis=1)
+        g = rows.take(p, axis=0).T  # gathering whole rows: 4x faster than take(axis=1)
         v0, r0, a0 = g[0::3], g[1::3], g[2::3]
         # value = v0 + τ·(r0 + ½·a0·τ); rate = r0 + a0·τ
         h = a0 * tau
@@ -315,27 +331,21 @@ def sample(path: PathSegments, t: FloatArray, table: MixTable) -> Samples:
         h *= tau
         np.add(v0, h, out=pos[:, i0:i1])
         acc[:, i0:i1] = a0[:3]
-        if i1 == n:
-            # Every profile is rest to rest and the last sample is at or after every segment's
-            # end: it is the last waypoint at rest (the piece sums agree to rounding).
-            pos[:3, -1] = path.wp[-1]
-            pos[3, -1], pos[4, -1] = path.cum_len[-1], path.cum_ang[-1]
-            vel[:, -1] = 0.0
-            acc[:, -1] = 0.0
         # World velocity → body twist at the planned heading, then mix to duty.
-        th, vxw, vyw = pos[2, i0:i1], vel[0, i0:i1], vel[1, i0:i1]
-        c, s, tmp = c_b[:m], s_b[:m], tmp_b[:m]
-        sincos(th, s, c)
-        vxb, vyb = body[0, i0:i1], body[1, i0:i1]
-        np.multiply(c, vxw, out=vxb)
-        np.multiply(s, vyw, out=tmp)
-        vxb += tmp
-        np.multiply(c, vyw, out=vyb)
-        np.multiply(s, vxw, out=tmp)
-        vyb -= tmp
-        mix_into(table, vxb, vyb, vel[2, i0:i1], duty[i0:i1], saturated[i0:i1], scale_b[:m])
+        th = pos[2, i0:i1]
+        if m <= NUMPY_SINCOS_MAX:
+            np.sin(th, out=s)
+            np.cos(th, out=c)
+        else:
+            sincos(th, s, c)
+        # (vx, vy)_body = c·(vx, vy)_world + s·(vy, −vx)_world
+        vb, vw, swap = body[0:2, i0:i1], vel[0:2, i0:i1], h[:2]
+        np.multiply(vw, c, out=vb)
+        np.multiply(vw[::-1], s, out=swap)
+        vb[0] += swap[0]
+        vb[1] -= swap[1]
+        mix_into(table, vb[0], vb[1], vel[2, i0:i1], duty[i0:i1], saturated[i0:i1], scale)
     body[2] = vel[2]
-    segment_index = seg_of_piece.astype(np.int64).take(piece)
     for a in (out, t, duty, saturated, segment_index):
         a.setflags(write=False)
     return Samples(

@@ -6,6 +6,7 @@ limits by the sign of a·v, time sync); blend-mode plans end on the last waypoin
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -20,8 +21,9 @@ from omniball.planner.fastmath import MAX_ABS, sincos
 from omniball.planner.geometry import preset
 from omniball.planner.params import ATOM_GEN2, DofLimits, MotionParams
 from omniball.planner.plan import MAX_SAMPLES, Plan, WaypointMode, build_segments, plan_path
-from omniball.planner.profile import ProfileCase, solve_min_time
-from omniball.planner.sampler import breakpoints, state_at
+from omniball.planner.profile import ProfileArrays, ProfileCase, solve_min_time
+from omniball.planner.sampler import breakpoints, piece_table, state_at
+from omniball.planner.single_move import single_move
 from omniball.planner.waypoints import Waypoint, waypoints_from_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -233,6 +235,31 @@ def test_sampled_plan_equals_exact_evaluation(
     c, s = np.cos(exact.get("th")), np.sin(exact.get("th"))
     assert np.allclose(plan.samples.vx_m_s, c * exact.get("vx") + s * exact.get("vy"), atol=1e-10)
     assert np.allclose(plan.samples.vy_m_s, c * exact.get("vy") - s * exact.get("vx"), atol=1e-10)
+
+
+@settings(deadline=None)
+@given(move=st.tuples(step, step, turn), params=params_st, heading0=st.floats(-math.pi, math.pi))
+def test_single_move_fast_path_equals_the_general_one(
+    move: tuple[float, float, float], params: MotionParams, heading0: float
+) -> None:
+    # A 2-waypoint plan is built in plain floats (no fixed numpy cost); the general path must
+    # give the same segment bit for bit and the same piece table to rounding.
+    wps = make_waypoints([move], heading0)
+    wp = np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps])
+    general = build_segments(wp, params, WaypointMode.STOP)
+    fast, starts, state = single_move(wp, params)
+    for name in ("wp", "u", "turn", "length", "angle", "cum_len", "cum_ang", "starts", "ends", "durations"):
+        mine, theirs = getattr(fast, name), getattr(general, name)
+        assert mine.shape == theirs.shape and np.array_equal(mine, theirs), name
+    for dof in ("lin", "ang"):
+        for f in dataclasses.fields(ProfileArrays):
+            mine, theirs = getattr(getattr(fast, dof), f.name), getattr(getattr(general, dof), f.name)
+            assert mine.shape == theirs.shape and np.array_equal(mine, theirs), (dof, f.name)
+    g_starts, g_state = piece_table(general)
+    assert np.array_equal(starts, g_starts)
+    scale = np.maximum(1.0, np.abs(g_state).max(axis=1, keepdims=True))
+    assert np.all(np.abs(state - g_state) <= 1e-14 * scale)
+    assert np.array_equal(state[:, -1], g_state[:, -1])  # the end is exact in both
 
 
 @settings(deadline=None)

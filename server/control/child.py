@@ -45,6 +45,9 @@ from omniball.server.startup_errors import startup_error
 _FRAME_EVERY = 25  # camera preview to the parent every 25 pumps = 2 Hz
 _ROW_FLUSH_S = 0.02  # rows and status to the parent at 50 Hz
 _PIPE_GONE = (OSError, EOFError, BrokenPipeError)
+#: Python's GIL switch interval in this process (s; default 5 ms): the loop thread, woken at
+#: its deadline, waits at most this long for a busy thread (the serial reader, the pump).
+_SWITCH_INTERVAL_S = 0.001
 
 
 class _Outbox:
@@ -164,12 +167,13 @@ def child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limit
     # Ctrl-C reaches the whole process group; the server stops this process through the pipe
     # (zero duty, disarm), so the child must not die half-way on the same signal.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.setswitchinterval(_SWITCH_INTERVAL_S)
     out = _Outbox(conn)
     # Run ahead of the web server, the page and other work when the CPU is contended, before
     # any thread starts (the loop, the serial reader and the pump inherit the policy).
     scheduling = [f"omniball control process (pid {os.getpid()}): {raise_priority()}"]
     try:
-        core = LoopCore(settings, geometry, jog_limits, out.on_rows, out.on_finish)
+        core = LoopCore(settings, geometry, jog_limits, out.on_rows, out.on_finish, own_process=True)
     except Exception as exc:
         # A bad --truth, --device or camera is the user's: its one line crosses as text.
         user = startup_error(exc, settings)

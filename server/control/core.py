@@ -83,7 +83,11 @@ class LoopCore:
         jog_limits: MotionParams,
         on_rows: RowsCallback,
         on_finish: FinishCallback,
+        *,
+        own_process: bool = False,
     ) -> None:
+        """``own_process``: this process runs nothing but the loop and its hardware (the
+        control process), so the loop may take over its garbage collector."""
         self.hardware = build_hardware(settings, geometry)
         self.camera_layout = camera_layout(settings)
         self.motor_count = geometry.motor_count
@@ -102,6 +106,7 @@ class LoopCore:
             finished,
             rate_hz=settings.loop_hz,
             arena=Arena(settings.arena_half_size_m),
+            gc_between_runs=own_process,
         )
 
     def recorder(self, run_id: int, spec: RunSpec | None) -> RunRecorder:

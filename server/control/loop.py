@@ -17,34 +17,27 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
 from omniball.drivers.motor_driver import DriverStatus, MotorDriver
 from omniball.drivers.pose_source import PoseSample, PoseSource
 from omniball.drivers.protocol import ControllerState
 from omniball.planner.arena import POSE_MARGIN_M, Arena, robot_radius_m
-from omniball.planner.geometry import DriveGeometry, mix
+from omniball.planner.geometry import DriveGeometry
 from omniball.planner.limiter import limit_twist
 from omniball.planner.params import MotionParams
 from omniball.planner.state import Pose2D, Twist2D, propagate
 from omniball.server.control.jog import JOG_DEADMAN_S, JogInput, arena_bound
 from omniball.server.control.link_loss import LINK_LOSS_S, LinkLoss
+from omniball.server.control.mixer import TwistMixer
 from omniball.server.control.recorder import RunRecorder
 from omniball.server.control.sources import RunSource, RunSpec, make_source
 from omniball.server.control.status import EndStatus, LoopBusy, LoopMode, LoopSnapshot
-from omniball.server.control.ticker import Ticker
+from omniball.server.control.ticker import IdleCollector, Ticker
 
 # The loop's vocabulary, importable from here as before the split.
 __all__ = [
-    "JOG_DEADMAN_S",
-    "LINK_LOSS_S",
-    "SETTLE_S",
-    "ControlLoop",
-    "EndStatus",
-    "FinishCallback",
-    "LoopBusy",
-    "LoopMode",
-    "LoopSnapshot",
-]
+    "JOG_DEADMAN_S", "LINK_LOSS_S", "SETTLE_S", "ControlLoop", "EndStatus", "FinishCallback",
+    "LoopBusy", "LoopMode", "LoopSnapshot",
+]  # fmt: skip
 
 FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder, str | None], None]
 """``(run_id, status, metrics, recorder, reason)``; ``reason`` says why a run ended faulted or
@@ -75,14 +68,14 @@ class ControlLoop:
         rate_hz: float = 100.0,
         clock: Callable[[], float] = time.monotonic,
         arena: Arena | None = None,
+        gc_between_runs: bool = False,
     ) -> None:
+        """``gc_between_runs``: the process is the loop's own; see ``ticker.IdleCollector``."""
         self._driver = driver
         #: Jog and closed-loop commands are bounded at its walls (None: unbounded, for tests).
         self._arena = arena
         self._pose = pose_source
-        self._geometry = geometry
-        #: The robot's radius plus the pose margin (m): kept with the geometry, not per tick.
-        self._arena_radius_m = robot_radius_m(geometry) + POSE_MARGIN_M
+        self._use_geometry(geometry)
         self._on_finish = on_finish
         self._period = 1.0 / rate_hz
         self._clock = clock
@@ -101,7 +94,8 @@ class ControlLoop:
         self._end_status = EndStatus.COMPLETED
         self._cmd = _ZERO
         self._jog = JogInput(jog_limits)
-        self._duty: tuple[float, ...] = (0.0,) * geometry.motor_count
+        self._jog_params = jog_limits  # the jog's limits under the session's accel and decel
+        self._duty = self._zero
         self._planned_pose: Pose2D | None = None
         self._integrated_at: float | None = None
         self._last_estimate: Pose2D | None = None
@@ -111,10 +105,13 @@ class ControlLoop:
         self._last_fault: str | None = None
         self._link = LinkLoss()
         self._finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="omniball-finish")
+        self._gc = IdleCollector() if gc_between_runs else None
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     def start(self) -> None:
+        if self._gc is not None:
+            self._gc.take_over()
         self._thread = threading.Thread(target=self._run_loop, name="omniball-control", daemon=True)
         self._thread.start()
 
@@ -133,9 +130,16 @@ class ControlLoop:
         with self._lock:
             if self._mode is not LoopMode.IDLE:
                 raise LoopBusy("cannot change the geometry while the robot is moving")
-            self._geometry = geometry
-            self._arena_radius_m = robot_radius_m(geometry) + POSE_MARGIN_M
-            self._duty = (0.0,) * geometry.motor_count
+            self._use_geometry(geometry)
+            self._duty = self._zero
+
+    def _use_geometry(self, geometry: DriveGeometry) -> None:
+        """What the loop keeps per geometry rather than per tick."""
+        self._geometry = geometry
+        #: The robot's radius plus the pose margin (m).
+        self._arena_radius_m = robot_radius_m(geometry) + POSE_MARGIN_M
+        self._zero: tuple[float, ...] = (0.0,) * geometry.motor_count
+        self._mixer = TwistMixer(geometry)
 
     def jog_write_times_s(self) -> list[float]:
         """Clock times (s) at which a jog from rest first wrote a non-zero setpoint."""
@@ -162,6 +166,7 @@ class ControlLoop:
             self._require_free()
             self._source = None
             self._params = params
+            self._jog_params = self._jog.params(params)
             self._jog.begin()
             self._begin(run_id, "jog", recorder, LoopMode.JOG)
             self._planned_pose = self._measured
@@ -202,7 +207,7 @@ class ControlLoop:
         write a zero setpoint, and let the active run settle. The loop holds zero from here on."""
         with self._lock:
             self._estopped = True
-            self._duty = (0.0,) * self._geometry.motor_count
+            self._duty = self._zero
             self._last_fault = "e-stop pressed"
             # Before the ESTOP command's round trip, so the loop's next tick finds the run
             # already settling instead of ending it on the e-stop tick.
@@ -279,6 +284,8 @@ class ControlLoop:
                         self._finish(EndStatus.FAULTED)
                 with contextlib.suppress(Exception):
                     self._driver.stop()
+            if self._gc is not None and self._run_id is None:
+                self._gc.idle_tick(now)
 
     def _step(self, now: float) -> None:
         with self._lock:
@@ -315,10 +322,10 @@ class ControlLoop:
         elif (lost := self._link.lost(now, status)) is not None:
             self._last_fault = lost
             self._end_status, self._end_at = EndStatus.FAULTED, now
-            self._duty = (0.0,) * self._geometry.motor_count
+            self._duty = self._zero
 
     def _compute_duty(self, now: float, sample: PoseSample | None) -> tuple[float, ...]:
-        zero = (0.0,) * self._geometry.motor_count
+        zero = self._zero
         if self._estopped or self._run_id is None:
             self._cmd = _ZERO
             return zero
@@ -340,16 +347,14 @@ class ControlLoop:
                 if self._end_at is None:
                     self._end_at = now + SETTLE_S
                 return zero
-        c = self._cmd
-        m = mix(self._geometry, np.array([c.vx_m_s]), np.array([c.vy_m_s]), np.array([c.wz_rad_s]))
-        return tuple(float(d) for d in m.duty[0])
+        return self._mixer.duty(self._cmd)
 
     def _jog_command(self, now: float, sample: PoseSample | None, dt: float) -> None:
         """This tick's jog command: the input through the limiter, to zero at once when the
         input is gone (see JOG_DEADMAN_S), bounded at the arena's walls."""
         jog = self._jog
         quiet = jog.quiet(now)
-        cmd = _ZERO if quiet else limit_twist(self._cmd, jog.target, jog.params(self._params), dt)
+        cmd = _ZERO if quiet else limit_twist(self._cmd, jog.target, self._jog_params, dt)
         if self._arena is not None:
             estimate = self._planned_pose or self._last_estimate or _ORIGIN
             cmd = arena_bound(
@@ -388,6 +393,8 @@ class ControlLoop:
         # Where the robot is believed to be when there is no measured pose (the arena bound).
         self._last_estimate = self._planned_pose or self._last_estimate
         self._planned_pose = None
+        if self._gc is not None:
+            self._gc.due()  # between runs
         if run_id is None or recorder is None:
             return
         planned_s = source.duration_s if source is not None else None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from collections.abc import Callable
@@ -43,3 +44,28 @@ class Ticker:
         """Absolute period errors of the recent ticks (s), oldest first."""
         with self._lock:
             return list(self._errors)
+
+
+class IdleCollector:
+    """The garbage collector of a process that is the loop's own. :meth:`take_over` at start
+    freezes the heap built so far (it lives as long as the process: out of every later
+    collection) and disables automatic collection, so none lands inside a tick; the loop calls
+    :meth:`idle_tick` after each tick's work while no run is active, which collects when a run
+    has ended since the last collection (:meth:`due`) or every ``every_s`` (s)."""
+
+    def __init__(self, every_s: float = 10.0) -> None:
+        self.every_s = every_s
+        self._at: float | None = None  # when it last collected; None: due now
+
+    def take_over(self) -> None:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def due(self) -> None:
+        self._at = None
+
+    def idle_tick(self, now: float) -> None:
+        if self._at is None or now - self._at >= self.every_s:
+            gc.collect()
+            self._at = now

@@ -106,6 +106,8 @@ def main() -> None:
             f"p99 {pct(loaded, 99):.3f} ms, max {max(loaded):.3f} ms "
             "(telemetry websocket client + back-to-back 50-waypoint 1 ms plans)"
         )
+        p99 = pct(loaded, 99)
+        print(f"control loop loaded p99 {p99:.3f} ms <= 0.5 ms: {'MET' if p99 <= 0.5 else 'NOT MET'}")
 
         # Jog latency: websocket message (client send time) → the control process writing the
         # first non-zero setpoint to the serial port (both on CLOCK_MONOTONIC).

@@ -7,10 +7,12 @@ stops it in reverse; viser runs its own server thread beside uvicorn.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import HTMLResponse
@@ -38,6 +40,10 @@ from omniball.server.settings import RobotKind, Settings
 from omniball.server.startup_errors import port_in_use, startup_error
 from omniball.server.storage import Database, open_database
 from omniball.server.storage.lock import acquire as acquire_db_lock
+
+if TYPE_CHECKING:  # imported where they start: only when enabled (viser, the Foxglove SDK)
+    from omniball.server.foxglove.live import FoxgloveBridge
+    from omniball.web.page import ConsolePage
 
 STATIC = Path(__file__).resolve().parent.parent / "web" / "static"
 
@@ -90,6 +96,19 @@ def open_console(settings: Settings, db: Database, *, api_base: str) -> ConsoleS
     return ConsoleService(parts, api_base=api_base)
 
 
+@dataclasses.dataclass(slots=True)
+class _Stack:
+    """What the lifespan has started, stopped in reverse order (:meth:`shutdown`)."""
+
+    db: Database | None = None
+    service: ConsoleService | None = None
+    page: ConsolePage | None = None
+    bridge: FoxgloveBridge | None = None
+
+    def shutdown(self) -> None:
+        _shutdown(self.page, self.service, self.db, self.bridge)
+
+
 def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
     token: str | None = None
     if not settings.is_loopback:
@@ -100,57 +119,11 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        db: Database | None = None
-        page = None
-        service = None
-        bridge = None
+        stack = _Stack()
         try:
-            # Before the control process starts, which then raises itself to real time.
-            web_scheduling = f"omniball web server (pid {os.getpid()}): {raise_nice()}"
-            db = open_database(settings.db)
-            if settings.viser:
-                check_pinned_viser()  # before anything starts: the page must be guardable
-            host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
-            service = open_console(settings, db, api_base=f"http://{host}:{settings.http_port}")
-            service.start()
-            app.state.service = service
-            if settings.viser:
-                from omniball.web.page import ConsolePage
-
-                page = ConsolePage(
-                    service, host=settings.host, port=settings.viser_port,
-                    floor_plan=settings.floor_plan_image(),
-                )
-                # The page's port answers only through the access policy (server/http/viser_guard.py).
-                guarded_start(page.start, policy.decide)
-                app.state.page = page
-                if settings.viser_port and page.port != settings.viser_port:  # viser moved up
-                    raise port_in_use("viser_port", settings.host, settings.viser_port)
-                policy.set_page_port(page.port)
-            if settings.foxglove:
-                from omniball.server.foxglove.live import FoxgloveBridge
-
-                # Loopback unless --host says otherwise; handshakes through the access policy.
-                bridge = FoxgloveBridge(
-                    service, host=settings.host, port=settings.foxglove_port, policy=policy.decide
-                )
-                bridge.start()
-                app.state.foxglove = bridge
-            if announce:
-                viser_url = f"http://{host}:{page.port}/" if page else "(viser disabled)"
-                print(f"omniball console: {viser_url}", flush=True)
-                print(f"API docs:         http://{host}:{settings.http_port}/docs", flush=True)
-                if token is not None:
-                    link = viser_url if page else f"http://{host}:{settings.http_port}/docs"
-                    print(f"open with token:  {link}?token={token}", flush=True)
-                if bridge is not None:
-                    query = f"?token={token}" if token is not None else ""
-                    print(f"Foxglove:         {bridge.url(host)}{query}", flush=True)
-                print(f"robot:            {_robot_line(settings)} on {service.host.device}", flush=True)
-                for line in (web_scheduling, *service.host.scheduling):
-                    print(line, flush=True)
+            _start(app, stack, settings, policy, token, announce)
         except Exception as exc:
-            _shutdown(page, service, db, bridge)
+            stack.shutdown()
             # `omniball serve` prints it (one line, exit 2) once uvicorn has returned.
             app.state.startup_error = error = startup_error(exc, settings)
             if error is exc:
@@ -159,7 +132,7 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
         try:
             yield
         finally:
-            _shutdown(page, service, db, bridge)
+            stack.shutdown()
 
     # docs_url/redoc_url None: server.http.docs serves both pages from local assets.
     app = FastAPI(
@@ -172,19 +145,82 @@ def create_app(settings: Settings, *, announce: bool = True) -> FastAPI:
     app.include_router(router, responses=ACCESS_ERRORS)
     app.include_router(ws_router)
     app.include_router(calibration_router, responses=ACCESS_ERRORS)
-
-    @app.get("/pad", response_class=HTMLResponse, include_in_schema=False)
-    def pad(request: Request, lease: str = Query("", max_length=128)) -> HTMLResponse:
-        """The on-screen joystick page of one page session (``?lease=``, as its jog socket);
-        it reads its socket parameters from its own URL."""
-        if not request.app.state.service.has_session(lease):
-            return HTMLResponse("<p>unknown lease: open the console page</p>", status_code=403)
-        path = STATIC / "pad.html"
-        if not path.exists():
-            return HTMLResponse("<p>pad page missing</p>", status_code=404)
-        return HTMLResponse(path.read_text(encoding="utf-8"))
-
+    app.get("/pad", response_class=HTMLResponse, include_in_schema=False)(_pad)
     return app
+
+
+def _start(
+    app: FastAPI, stack: _Stack, settings: Settings, policy: AccessPolicy, token: str | None, announce: bool
+) -> None:
+    """Start the database, the console, the page and the Foxglove bridge in order, each into
+    ``stack`` once it runs; then (``announce``) print where they answer."""
+    # Before the control process starts, which then raises itself to real time.
+    web_scheduling = f"omniball web server (pid {os.getpid()}): {raise_nice()}"
+    stack.db = db = open_database(settings.db)
+    if settings.viser:
+        check_pinned_viser()  # before anything starts: the page must be guardable
+    host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    stack.service = service = open_console(settings, db, api_base=f"http://{host}:{settings.http_port}")
+    service.start()
+    app.state.service = service
+    if settings.viser:
+        from omniball.web.page import ConsolePage
+
+        stack.page = page = ConsolePage(
+            service, host=settings.host, port=settings.viser_port, floor_plan=settings.floor_plan_image()
+        )
+        # The page's port answers only through the access policy (server/http/viser_guard.py).
+        guarded_start(page.start, policy.decide)
+        app.state.page = page
+        if settings.viser_port and page.port != settings.viser_port:  # viser moved up
+            raise port_in_use("viser_port", settings.host, settings.viser_port)
+        policy.set_page_port(page.port)
+    if settings.foxglove:
+        from omniball.server.foxglove.live import FoxgloveBridge
+
+        # Loopback unless --host says otherwise; handshakes through the access policy.
+        stack.bridge = bridge = FoxgloveBridge(
+            service, host=settings.host, port=settings.foxglove_port, policy=policy.decide
+        )
+        bridge.start()
+        app.state.foxglove = bridge
+    if announce:
+        _announce(settings, host, token, service, stack, web_scheduling)
+
+
+def _announce(
+    settings: Settings,
+    host: str,
+    token: str | None,
+    service: ConsoleService,
+    stack: _Stack,
+    web_scheduling: str,
+) -> None:
+    """Print where the console answers (page, API docs, the token link, Foxglove) and its robot."""
+    page, bridge = stack.page, stack.bridge
+    viser_url = f"http://{host}:{page.port}/" if page else "(viser disabled)"
+    print(f"omniball console: {viser_url}", flush=True)
+    print(f"API docs:         http://{host}:{settings.http_port}/docs", flush=True)
+    if token is not None:
+        link = viser_url if page else f"http://{host}:{settings.http_port}/docs"
+        print(f"open with token:  {link}?token={token}", flush=True)
+    if bridge is not None:
+        query = f"?token={token}" if token is not None else ""
+        print(f"Foxglove:         {bridge.url(host)}{query}", flush=True)
+    print(f"robot:            {_robot_line(settings)} on {service.host.device}", flush=True)
+    for line in (web_scheduling, *service.host.scheduling):
+        print(line, flush=True)
+
+
+def _pad(request: Request, lease: str = Query("", max_length=128)) -> HTMLResponse:
+    """The on-screen joystick page of one page session (``?lease=``, as its jog socket);
+    it reads its socket parameters from its own URL."""
+    if not request.app.state.service.has_session(lease):
+        return HTMLResponse("<p>unknown lease: open the console page</p>", status_code=403)
+    path = STATIC / "pad.html"
+    if not path.exists():
+        return HTMLResponse("<p>pad page missing</p>", status_code=404)
+    return HTMLResponse(path.read_text(encoding="utf-8"))
 
 
 def _shutdown(page: object, service: ConsoleService | None, db: object, bridge: object = None) -> None:

@@ -1,13 +1,15 @@
 """The access policy in front of the Foxglove SDK's WebSocket server.
 
 The SDK's server (Rust) has no hook for its HTTP handshake, so it listens on a loopback port of
-its own and :class:`GuardedPort` listens on the console's Foxglove port: every handshake goes
-through the console's access policy (Host, Origin, token off loopback: the same
-``decide`` as the API and the 3D page, via ``viser_guard.chain``), then the connection is
-relayed to the SDK message for message. Foxglove's own web app (``FOXGLOVE_APP_ORIGINS``) is the one
-foreign page allowed to connect: the bridge is read-only (the SDK server advertises no client
-publish, parameters or services). A client that does not offer the subprotocol
-``foxglove.sdk.v1`` gets HTTP 400, as from the SDK itself.
+its own and :class:`GuardedPort` listens on the console's Foxglove port: it reads each
+connection's HTTP request head, runs the console's access policy on it (Host, Origin, token off
+loopback: the same ``decide`` as the API and the 3D page) and answers a refusal itself; an
+admitted connection is handed to the SDK (head included, so the SDK does the websocket
+handshake) and its bytes are copied both ways in 64 KiB reads, not message by message, so
+the relay costs little CPU and adds no per-message wait. Foxglove's own web app
+(``FOXGLOVE_APP_ORIGINS``) is the one foreign page allowed to connect: the bridge is
+read-only (the SDK server advertises no client publish, parameters or services). A client
+that does not offer the subprotocol ``foxglove.sdk.v1`` gets HTTP 400, as from the SDK itself.
 
 The SDK's own port (a free one, on 127.0.0.1) is not guarded: it is announced nowhere, but a
 process on this machine that scans loopback ports can read the stream there.
@@ -17,26 +19,22 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import http
 import threading
 from collections.abc import Callable
 from dataclasses import replace
 
 from omniball.server.http.access_policy import Decision, Incoming, Reply
-from omniball.server.http.viser_guard import chain
 from omniball.server.startup_errors import port_in_use
-from websockets.asyncio.client import ClientConnection, connect
-from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.exceptions import ConnectionClosed, InvalidHandshake
-from websockets.typing import Subprotocol
 
 SUBPROTOCOL = "foxglove.sdk.v1"
-_SUBPROTOCOL = Subprotocol(SUBPROTOCOL)
 #: Origins of Foxglove's web app, allowed beside the console's own pages.
 FOXGLOVE_APP_ORIGINS = frozenset({"https://app.foxglove.dev"})
 Policy = Callable[[Incoming], Decision]
-#: The largest message a client may send (its subscribe/unsubscribe requests are small JSON);
-#: what the SDK sends to it (a scene, a schema) is not limited.
-CLIENT_MAX_BYTES = 1 << 20
+#: The longest request head read (request line and headers) and how long a client may take.
+HEAD_MAX_BYTES = 16 * 1024
+HEAD_TIMEOUT_S = 10.0
+_CHUNK = 1 << 16
 
 
 def foxglove_policy(policy: Policy) -> Policy:
@@ -54,9 +52,60 @@ def foxglove_policy(policy: Policy) -> Policy:
     return decide
 
 
-async def _pump(src: ServerConnection | ClientConnection, dst: ServerConnection | ClientConnection) -> None:
-    async for message in src:
-        await dst.send(message)
+def parse_head(raw: bytes, local_host: str, local_port: int) -> Incoming | None:
+    """The policy's view of an HTTP/1.x request head (ending in a blank line); None if malformed."""
+    lines = raw.decode("latin-1").split("\r\n")
+    parts = lines[0].split(" ")
+    if len(parts) != 3 or not parts[2].startswith("HTTP/1."):
+        return None
+    method, target, _ = parts
+    headers: dict[str, str] = {}
+    for line in lines[1:]:
+        if not line:
+            break
+        name, sep, value = line.partition(":")
+        if not sep or not name.strip() or name != name.strip():
+            return None
+        key, value = name.lower(), value.strip()
+        joiner = "; " if key == "cookie" else ", "
+        headers[key] = headers[key] + joiner + value if key in headers else value
+    path, _, query = target.partition("?")
+    return Incoming(
+        method=method.upper(),
+        path=path or "/",
+        query=query,
+        headers=headers,
+        websocket=headers.get("upgrade", "").lower() == "websocket",
+        local_host=local_host,
+        local_port=local_port,
+    )
+
+
+def http_reply(reply: Reply) -> bytes:
+    """A refusal as a complete HTTP/1.1 response that closes the connection."""
+    body, ctype = reply.payload()
+    try:
+        phrase = http.HTTPStatus(reply.status).phrase
+    except ValueError:
+        phrase = "Refused"
+    head = [f"HTTP/1.1 {reply.status} {phrase}", *(f"{k}: {v}" for k, v in reply.headers)]
+    if body or reply.status not in (204, 303):
+        head.append(f"Content-Type: {ctype}")
+    head += [f"Content-Length: {len(body)}", "Connection: close", "", ""]
+    return "\r\n".join(head).encode("latin-1") + body
+
+
+async def _pump(src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+    with contextlib.suppress(OSError, asyncio.IncompleteReadError):
+        while data := await src.read(_CHUNK):
+            dst.write(data)
+            await dst.drain()
+
+
+async def _close(writer: asyncio.StreamWriter) -> None:
+    writer.close()
+    with contextlib.suppress(OSError):
+        await writer.wait_closed()
 
 
 class GuardedPort:
@@ -66,9 +115,9 @@ class GuardedPort:
     def __init__(self, policy: Policy, host: str, port: int, upstream_port: int) -> None:
         self._policy = foxglove_policy(policy)
         self._host, self._port = host, port
-        self._upstream = f"ws://127.0.0.1:{upstream_port}"
+        self._upstream_port = upstream_port
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._server: Server | None = None
+        self._server: asyncio.Server | None = None
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
@@ -102,39 +151,39 @@ class GuardedPort:
             loop.close()
 
     async def _open(self) -> None:
-        self._server = await serve(
-            self._relay,
-            self._host,
-            self._port,
-            process_request=chain(self._policy, None),
-            subprotocols=[_SUBPROTOCOL],
-            compression=None,
-            max_size=CLIENT_MAX_BYTES,
-        )
-        sock = next(iter(self._server.sockets))
-        self.port = int(sock.getsockname()[1])
+        self._server = await asyncio.start_server(self._handle, self._host, self._port, limit=HEAD_MAX_BYTES)
+        self.port = int(self._server.sockets[0].getsockname()[1])
 
-    async def _relay(self, client: ServerConnection) -> None:
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
-            async with connect(
-                self._upstream,
-                subprotocols=[_SUBPROTOCOL],
-                compression=None,
-                max_size=None,
-                open_timeout=5,
-            ) as upstream:
-                tasks = {
-                    asyncio.create_task(_pump(client, upstream)),
-                    asyncio.create_task(_pump(upstream, client)),
-                }
-                _done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-                for t in pending:
-                    t.cancel()
-                for t in pending:
-                    with contextlib.suppress(asyncio.CancelledError, ConnectionClosed):
-                        await t
-        except (OSError, ConnectionClosed, InvalidHandshake, TimeoutError):
-            pass  # either side went away: the other is closed with it
+            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), HEAD_TIMEOUT_S)
+        except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, TimeoutError, OSError):
+            await _close(writer)
+            return
+        local = writer.get_extra_info("sockname") or ("", 0)
+        req = parse_head(head, str(local[0]), int(local[1]))
+        decision = self._policy(req) if req is not None else Reply(400, "malformed request")
+        if isinstance(decision, Reply):
+            with contextlib.suppress(OSError):
+                writer.write(http_reply(decision))
+                await writer.drain()
+            await _close(writer)
+            return
+        try:
+            up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self._upstream_port)
+        except OSError:
+            with contextlib.suppress(OSError):
+                writer.write(http_reply(Reply(503, "the Foxglove bridge is not running")))
+            await _close(writer)
+            return
+        up_writer.write(head)  # the SDK answers the handshake itself
+        tasks = {asyncio.create_task(_pump(reader, up_writer)), asyncio.create_task(_pump(up_reader, writer))}
+        _done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for t in pending:
+            t.cancel()
+        await asyncio.gather(*pending, return_exceptions=True)
+        await _close(up_writer)
+        await _close(writer)
 
     def stop(self) -> None:
         loop, server = self._loop, self._server
@@ -143,7 +192,9 @@ class GuardedPort:
 
         async def close() -> None:
             server.close()
-            await server.wait_closed()
+            for task in asyncio.all_tasks():  # open relays: the clients are disconnected
+                if task is not asyncio.current_task():
+                    task.cancel()
             loop.stop()
 
         with contextlib.suppress(RuntimeError):

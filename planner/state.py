@@ -98,6 +98,30 @@ def body_to_world(
     return c * vx_b - s * vy_b, s * vx_b + c * vy_b
 
 
+def compose(a: Pose2D, b: Pose2D) -> Pose2D:
+    """SE(2) composition a ∘ b: pose ``b``, given in the frame of ``a``, in the frame ``a`` is
+    given in (heading wrapped to (-π, π])."""
+    c, s = math.cos(a.heading_rad), math.sin(a.heading_rad)
+    return Pose2D(
+        a.x_m + c * b.x_m - s * b.y_m,
+        a.y_m + s * b.x_m + c * b.y_m,
+        wrap_angle(a.heading_rad + b.heading_rad),
+    )
+
+
+def inverse(a: Pose2D) -> Pose2D:
+    """The SE(2) inverse a⁻¹, with a ∘ a⁻¹ = identity (heading wrapped to (-π, π])."""
+    c, s = math.cos(a.heading_rad), math.sin(a.heading_rad)
+    return Pose2D(-c * a.x_m - s * a.y_m, s * a.x_m - c * a.y_m, wrap_angle(-a.heading_rad))
+
+
+def compose_points(a: Pose2D, x_m: FloatArray, y_m: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Points (m) given in the frame of ``a``, in the frame ``a`` is given in (the position
+    part of :func:`compose`, for arrays)."""
+    c, s = math.cos(a.heading_rad), math.sin(a.heading_rad)
+    return a.x_m + c * x_m - s * y_m, a.y_m + s * x_m + c * y_m
+
+
 def wrap_angle(angle_rad: float) -> float:
     """Angle wrapped to (-π, π]."""
     a = math.fmod(angle_rad + math.pi, 2.0 * math.pi)

@@ -15,7 +15,7 @@ from omniball.planner.calibrate_update import probe_schedule
 from omniball.planner.geometry import preset
 from omniball.planner.params import ATOM_GEN2
 from omniball.planner.plan import WaypointMode, plan_path
-from omniball.planner.state import Pose2D, Twist2D, wrap_angle
+from omniball.planner.state import Pose2D, Twist2D, compose, inverse, wrap_angle
 from omniball.planner.tracking import TrackingGains
 from omniball.planner.waypoints import Waypoint
 from omniball.server.control.sources import (
@@ -28,7 +28,7 @@ from omniball.server.control.sources import (
     make_source,
 )
 from omniball.server.lab.executors import ExecutorError
-from omniball.server.lab.live_executor import compose, final_pose, inverse
+from omniball.server.lab.live_executor import final_pose
 from omniball.server.lab.stream_log import StreamLog
 
 GEO = preset("diamond-4")

@@ -12,6 +12,9 @@ from omniball.planner.state import (
     Pose2D,
     Twist2D,
     body_to_world,
+    compose,
+    compose_points,
+    inverse,
     propagate,
     propagate_many,
     tracking_error,
@@ -155,3 +158,23 @@ def test_tracking_error_eq5_eq6() -> None:
     e_xy, e_th = tracking_error(Pose2D(3.3, 0.4, math.radians(350)), Pose2D(3.0, 0.0, math.radians(10)))
     assert e_xy == pytest.approx(0.5)
     assert math.degrees(e_th) == pytest.approx(-20.0)
+
+
+@settings(deadline=None)
+@given(a=pose_st, pts=st.lists(st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)), min_size=1, max_size=9))
+def test_compose_points_is_compose_for_each_point(a: Pose2D, pts: list[tuple[float, float]]) -> None:
+    xs, ys = compose_points(a, np.array([p[0] for p in pts]), np.array([p[1] for p in pts]))
+    for (x, y), cx, cy in zip(pts, xs, ys, strict=True):
+        c = compose(a, Pose2D(x, y, 0.0))
+        assert (float(cx), float(cy)) == (c.x_m, c.y_m)
+
+
+def test_compose_inverse_known_values() -> None:
+    # A quarter turn at (1, 2): the point 1 m ahead of it is (1, 3); its inverse maps (1, 2) home.
+    a = Pose2D(1.0, 2.0, math.pi / 2)
+    ahead = compose(a, Pose2D(1.0, 0.0, 0.0))
+    assert (ahead.x_m, ahead.y_m, ahead.heading_rad) == pytest.approx((1.0, 3.0, math.pi / 2), abs=1e-15)
+    inv = inverse(a)
+    assert (inv.x_m, inv.y_m, inv.heading_rad) == pytest.approx((-2.0, 1.0, -math.pi / 2), abs=1e-15)
+    home = compose(inv, Pose2D(1.0, 2.0, math.pi / 2))
+    assert (home.x_m, home.y_m, home.heading_rad) == pytest.approx((0.0, 0.0, 0.0), abs=1e-15)

@@ -31,7 +31,7 @@ from omniball.drivers.camera.opencv import cv2_module, undistort_points
 from omniball.drivers.camera.refine import refine_corners
 from omniball.drivers.pose_source import PoseSample
 from omniball.planner.errors import InvalidParameter
-from omniball.planner.state import Pose2D, wrap_angle
+from omniball.planner.state import Pose2D, compose, wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
 ImageU8 = npt.NDArray[np.uint8]
@@ -102,9 +102,10 @@ def robot_pose_from_corners(corners_xy: FloatArray, marker: RobotMarker) -> Robo
     marker_yaw = math.atan2(float(d[1]), float(d[0]))
     heading = wrap_angle(marker_yaw - marker.yaw_rad)
     centre = corners_xy.mean(axis=0)
-    c, s = math.cos(heading), math.sin(heading)
-    x = float(centre[0]) - (c * marker.offset_x_m - s * marker.offset_y_m)
-    y = float(centre[1]) - (s * marker.offset_x_m + c * marker.offset_y_m)
+    # The robot is at the marker centre composed with the inverse of the marker's offset.
+    at_centre = Pose2D(float(centre[0]), float(centre[1]), heading)
+    robot = compose(at_centre, Pose2D(-marker.offset_x_m, -marker.offset_y_m, 0.0))
+    x, y = robot.x_m, robot.y_m
     sides = np.linalg.norm(corners_xy - np.roll(corners_xy, -1, axis=0), axis=1)
     return RobotSighting(Pose2D(x, y, heading), float(centre[0]), float(centre[1]), float(sides.mean()))
 

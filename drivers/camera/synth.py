@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from omniball.drivers.camera.layout import Intrinsics, MarkerLayout
 from omniball.drivers.camera.opencv import cv2_module, undistort_points
-from omniball.planner.state import Pose2D
+from omniball.planner.state import Pose2D, compose
 
 FloatArray = npt.NDArray[np.float64]
 ImageU8 = npt.NDArray[np.uint8]
@@ -159,11 +159,8 @@ class SceneRenderer:
 
     def robot_marker_centre(self, pose: Pose2D) -> tuple[float, float]:
         r = self.layout.robot_marker
-        c, s = math.cos(pose.heading_rad), math.sin(pose.heading_rad)
-        return (
-            pose.x_m + c * r.offset_x_m - s * r.offset_y_m,
-            pose.y_m + s * r.offset_x_m + c * r.offset_y_m,
-        )
+        centre = compose(pose, Pose2D(r.offset_x_m, r.offset_y_m, 0.0))
+        return centre.x_m, centre.y_m
 
     def render(self, pose: Pose2D | None, effects: Effects = CLEAN, *, seed: int = 0) -> ImageU8:
         """A BGR uint8 frame with the robot at ``pose`` (None: no robot in view)."""

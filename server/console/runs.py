@@ -16,7 +16,7 @@ from omniball.planner.errors import InvalidParameter, PlannerError
 from omniball.planner.geometry import DriveGeometry, preset
 from omniball.planner.params import MotionParams
 from omniball.planner.plan import Plan, WaypointMode, plan_path
-from omniball.planner.state import Pose2D, wrap_angle
+from omniball.planner.state import Pose2D, compose_points, wrap_angle
 from omniball.planner.waypoints import Waypoint, waypoints_from_json
 from omniball.server.console.ownership import Ownership
 from omniball.server.console.records import Records, waypoints_json
@@ -179,8 +179,7 @@ class Runs:
                 arena.check_plan(spec.plan, what=what)
                 return
             sched, o = spec.schedule, spec.origin
-            c, sn = math.cos(o.heading_rad), math.sin(o.heading_rad)
-            xs, ys = o.x_m + c * sched.x_m - sn * sched.y_m, o.y_m + sn * sched.x_m + c * sched.y_m
+            xs, ys = compose_points(o, sched.x_m, sched.y_m)
             arena.check_samples(sched.t_s, xs, ys, robot_radius_m(self.geometry()), what)
         except OutsideArena as exc:
             raise _rejected(exc) from None

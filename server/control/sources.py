@@ -26,7 +26,7 @@ from omniball.planner.calibrate_update import CommandSchedule
 from omniball.planner.geometry import DriveGeometry, mix
 from omniball.planner.params import MotionParams
 from omniball.planner.plan import Plan
-from omniball.planner.state import Pose2D, Twist2D, wrap_angle
+from omniball.planner.state import Pose2D, Twist2D, compose
 from omniball.planner.tracking import TrackerState, TrackingGains, reference_at, track_step
 
 OPEN_LOOP_HOLD_S = 0.6
@@ -246,13 +246,7 @@ class _ScheduleSource:
         k = math.floor(elapsed_s / s.dt_s + 1e-9)
         x = float(np.interp(elapsed_s, s.t_s, s.x_m))
         y = float(np.interp(elapsed_s, s.t_s, s.y_m))
-        o = self._origin
-        c, sn = math.cos(o.heading_rad), math.sin(o.heading_rad)
-        planned = Pose2D(
-            o.x_m + c * x - sn * y,
-            o.y_m + sn * x + c * y,
-            wrap_angle(o.heading_rad + float(np.interp(elapsed_s, s.t_s, s.heading_rad))),
-        )
+        planned = compose(self._origin, Pose2D(x, y, float(np.interp(elapsed_s, s.t_s, s.heading_rad))))
         if k >= rows:
             return SourceStep(_ZERO, (0.0,) * s.duty.shape[1], planned)
         cmd = Twist2D(float(s.vx_m_s[k]), float(s.vy_m_s[k]), float(s.wz_rad_s[k]))

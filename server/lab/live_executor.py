@@ -29,7 +29,7 @@ from omniball.planner.calibrate_update import CommandSchedule
 from omniball.planner.errors import PlannerError
 from omniball.planner.plan import Plan, WaypointMode, plan_path
 from omniball.planner.run_errors import circular_mean, final_error, settled_pose
-from omniball.planner.state import Pose2D, wrap_angle
+from omniball.planner.state import Pose2D, compose, inverse, wrap_angle
 from omniball.planner.waypoints import Waypoint
 from omniball.server.control.sources import CLOSED_LOOP_HOLD_S, PlanRun, RunSpec, ScheduleRun, Tracking
 from omniball.server.lab.executors import (
@@ -96,22 +96,6 @@ class RobotSession(Protocol):
     def stop_run(self) -> bool:
         """Abort the run in progress (no lease check: the executor streams it); False if none."""
         ...
-
-
-def compose(a: Pose2D, b: Pose2D) -> Pose2D:
-    """Pose ``b`` (in frame ``a``) in the world: a ∘ b."""
-    c, s = math.cos(a.heading_rad), math.sin(a.heading_rad)
-    return Pose2D(
-        a.x_m + c * b.x_m - s * b.y_m,
-        a.y_m + s * b.x_m + c * b.y_m,
-        wrap_angle(a.heading_rad + b.heading_rad),
-    )
-
-
-def inverse(a: Pose2D) -> Pose2D:
-    """The pose a⁻¹ with a ∘ a⁻¹ = identity."""
-    c, s = math.cos(a.heading_rad), math.sin(a.heading_rad)
-    return Pose2D(-c * a.x_m - s * a.y_m, s * a.x_m - c * a.y_m, wrap_angle(-a.heading_rad))
 
 
 def _as_pose(w: Waypoint) -> Pose2D:

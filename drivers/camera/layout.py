@@ -317,9 +317,5 @@ def layout_from_json(data: object, where: str = "layout") -> MarkerLayout:
 def load_layout(path: str | Path, what: str = "--layout") -> MarkerLayout:
     """Read and validate a layout JSON file. A missing file or bad JSON is an InvalidParameter
     naming ``what`` and the path; a bad field names ``layout.<field>``."""
-    return layout_from_json(_read_json(Path(path), what))
-
-
-def _read_json(path: Path, what: str) -> Any:
-    # The same strict, size- and depth-capped reading as every other JSON input file.
-    return load_json_file(path, what)
+    # The same strict, size- and depth-capped reader as every other JSON input file.
+    return layout_from_json(load_json_file(path, what))

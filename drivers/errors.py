@@ -7,10 +7,7 @@ a programming or input error when building a message, not a link condition.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:  # imported for annotations only: protocol.py imports this module
-    from omniball.drivers.protocol import CommandCode, NakReason
+from enum import IntEnum
 
 
 class InvalidField(ValueError):
@@ -58,10 +55,11 @@ class LinkError(DriverError):
 class CommandRejected(DriverError):
     """The controller answered a COMMAND with NAK.
 
-    Attributes ``code`` (the rejected CommandCode) and ``reason`` (the NakReason).
+    Attributes ``code`` (the rejected ``protocol.CommandCode``) and ``reason`` (the
+    ``protocol.NakReason``); typed as their base class, as the protocol imports this module.
     """
 
-    def __init__(self, code: CommandCode, reason: NakReason, seq: int) -> None:
+    def __init__(self, code: IntEnum, reason: IntEnum, seq: int) -> None:
         super().__init__(f"controller rejected {code.name} (seq {seq}): {reason.name}")
         self.code = code
         self.reason = reason

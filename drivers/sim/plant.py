@@ -37,7 +37,15 @@ import math
 import random
 from collections.abc import Sequence
 
-import numpy as np
+from omniball.drivers.sim.plant_pieces import (
+    ROUND_OFF_SPEED,
+    angular_piece,
+    ball_tables,
+    bisector,
+    ramp_angular,
+    ramp_linear,
+    to_body,
+)
 from omniball.drivers.sim.truth import TruthParams
 from omniball.planner.errors import InvalidParameter
 from omniball.planner.state import Pose2D, Twist2D
@@ -46,7 +54,7 @@ LOCAL_ERROR_TOL_M = 1e-10
 """Target position error per turning-and-translating piece (m); sets their length."""
 NOISE_INTERVAL_S = 0.01
 """Slip noise is held constant for this long (s) between updates."""
-_ZERO = 1e-12  # m/s or rad/s: a commanded speed below this is round-off
+_ZERO = ROUND_OFF_SPEED  # a commanded speed below this is round-off
 _SLIVER_S = 1e-12
 _V_REF = 0.5  # m/s: below it a chase's error shrinks with the commanded speed
 MAX_TURNING_PIECE_S = 0.01
@@ -78,28 +86,7 @@ class SimulatedRobot:
             raise InvalidParameter("motor_count", motor_count, f"the truth robot has {n} motors")
         self._truth = truth
         self._n = n
-        kin = truth.geometry.kinematic_matrix()
-        pinv = np.linalg.pinv(kin)
-        # Round-off in the pseudo-inverse (1e-17) would turn "straight ahead" into a yaw of
-        # 1e-16 rad/s, and with it every piece into a coupled one.
-        pinv[np.abs(pinv) < 1e-12] = 0.0
-        k = truth.encoder_counts_per_m
-        # Per ball: signed inverse gain, deadband, its pseudo-inverse column (twist per m/s of
-        # surface speed), and its encoder row (counts per metre of body travel per DOF).
-        self._ball_table = tuple(
-            (
-                b.sign / b.gain_duty_per_m_s,
-                b.deadband_duty,
-                float(pinv[0, i]),
-                float(pinv[1, i]),
-                float(pinv[2, i]),
-            )
-            for i, b in enumerate(truth.geometry.balls)
-        )
-        self._enc_rows = tuple(
-            (b.sign * k * float(kin[i, 0]), b.sign * k * float(kin[i, 1]), b.sign * k * float(kin[i, 2]))
-            for i, b in enumerate(truth.geometry.balls)
-        )
+        self._ball_table, self._enc_rows = ball_tables(truth)
         lim = truth.limits
         self._v_max, self._a_lin, self._d_lin = lim.linear.max_speed, lim.linear.accel, lim.linear.decel
         self._w_max, self._a_ang, self._d_ang = lim.angular.max_speed, lim.angular.accel, lim.angular.decel
@@ -166,13 +153,13 @@ class SimulatedRobot:
         self._flush()
         g, nr = 1.0 + self._ns, self._nr
         vx, vy = self._vx, self._vy
-        bx, by = _to_body(g * vx - nr * vy, g * vy + nr * vx, self._th)
+        bx, by = to_body(g * vx - nr * vy, g * vy + nr * vx, self._th)
         return Twist2D(bx, by, (1.0 + self._nw) * self._w)
 
     def drive_twist(self) -> Twist2D:
         """Body twist before ground slip (the balls' motion, what the encoders see)."""
         self._flush()
-        bx, by = _to_body(self._vx, self._vy, self._th)
+        bx, by = to_body(self._vx, self._vy, self._th)
         return Twist2D(bx, by, self._w)
 
     def commanded_twist(self) -> Twist2D:
@@ -300,7 +287,7 @@ class SimulatedRobot:
         w, cw = self._w, self._cw
         if w == cw:
             return h, 0.0, cw, math.inf
-        ang, pw = _ramp_angular(w, cw, self._a_ang, self._d_ang)
+        ang, pw = ramp_angular(w, cw, self._a_ang, self._d_ang)
         h_ang = abs(pw - w) / ang
         if pw != cw and h_ang < h:
             h = h_ang
@@ -318,18 +305,18 @@ class SimulatedRobot:
         w, vx, vy, th = self._w, self._vx, self._vy, self._th
         cbx, cby = self._cx, self._cy
         cos_th, sin_th = self._cos_th, self._sin_th
-        nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+        nw, mw = angular_piece(w, pw, ang, h_ang, h)
         dth = (1.0 + self._nw) * mw * h
         c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
         tx, ty = c1 * cbx - s1 * cby, s1 * cbx + c1 * cby
         nvx, nvy, mx, my = vx, vy, vx, vy
         if vx != tx or vy != ty:
-            lin, px, py, dist = _ramp_linear(vx, vy, tx, ty, self._a_lin, self._d_lin)
+            lin, px, py, dist = ramp_linear(vx, vy, tx, ty, self._a_lin, self._d_lin)
             h_lin = dist / lin
             if (px != tx or py != ty) and h_lin < h:
                 # Braking to the point closest to zero, then speeding up: two pieces.
                 h = h_lin
-                nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+                nw, mw = angular_piece(w, pw, ang, h_ang, h)
                 dth = (1.0 + self._nw) * mw * h
                 c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
             if h >= h_lin:
@@ -363,7 +350,7 @@ class SimulatedRobot:
         h = min(h, h_turn, MAX_TURNING_PIECE_S)
         if remaining - h < _SLIVER_S:
             h = remaining  # no sliver of round-off for a piece of its own (_straight_piece)
-        nw, mw = _angular_piece(w, pw, ang, h_ang, h)
+        nw, mw = angular_piece(w, pw, ang, h_ang, h)
         dth = (1.0 + self._nw) * mw * h
         c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
         # Reaching the target is judged against its end-of-piece value; a chase that does not
@@ -390,7 +377,7 @@ class SimulatedRobot:
             else:
                 # Still catching up: the direction from the mid-piece velocity to the
                 # mid-piece target (a midpoint step, second order).
-                cm, sm = mid = _bisector(cos_th, sin_th, c1, s1)
+                cm, sm = mid = bisector(cos_th, sin_th, c1, s1)
                 qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
                 d0 = math.hypot(qx - vx, qy - vy)
                 f = min(1.0, 0.5 * lin * h / d0) if d0 > 0.0 else 0.0
@@ -418,64 +405,9 @@ class SimulatedRobot:
             if dth == 0.0:
                 cm, sm = c0, s0
             else:
-                cm, sm = _bisector(c0, s0, c1, s1) if mid is None else mid
+                cm, sm = bisector(c0, s0, c1, s1) if mid is None else mid
             self._ex += (cm * mx + sm * my) * h
             self._ey += (cm * my - sm * mx) * h
         self._ew += mw * h
         self._th += dth
         self._cos_th, self._sin_th = c1, s1
-
-
-def _angular_piece(w: float, pw: float, rate: float, h_reach: float, h: float) -> tuple[float, float]:
-    """Yaw rate at the end of a piece of ``h`` s and its mean over the piece (exact): ramp
-    from ``w`` towards ``pw`` at ``rate`` for ``h_reach`` s, then hold."""
-    if rate == 0.0:
-        return w, w
-    if h >= h_reach:
-        return pw, pw + (w - pw) * 0.5 * h_reach / h
-    nw = w + math.copysign(rate * h, pw - w)
-    return nw, 0.5 * (w + nw)
-
-
-def _bisector(c0: float, s0: float, c1: float, s1: float) -> tuple[float, float]:
-    """cos and sin of the angle halfway between two angles given by theirs (less than π apart)."""
-    c, s = c0 + c1, s0 + s1
-    n = math.hypot(c, s)
-    return c / n, s / n
-
-
-def _to_world(bx: float, by: float, th: float) -> tuple[float, float]:
-    c, s = math.cos(th), math.sin(th)
-    return c * bx - s * by, s * bx + c * by
-
-
-def _to_body(wx: float, wy: float, th: float) -> tuple[float, float]:
-    c, s = math.cos(th), math.sin(th)
-    return c * wx + s * wy, -s * wx + c * wy
-
-
-def _ramp_linear(
-    vx: float, vy: float, cx: float, cy: float, accel: float, decel: float
-) -> tuple[float, float, float, float]:
-    """Linear DOF at (vx, vy) commanded (cx, cy): (rate, the velocity it heads for now, the
-    distance to it in m/s). Straight towards the command; at ``accel`` if that makes the speed
-    grow all the way, else at ``decel``, stopping first at the point of the straight path
-    closest to zero when the speed would shrink and then grow again."""
-    dx, dy = cx - vx, cy - vy
-    rate = accel if cx * cx + cy * cy > vx * vx + vy * vy else decel
-    dot = vx * dx + vy * dy
-    if dot < 0.0:
-        s = -dot / (dx * dx + dy * dy)
-        if s < 1.0 and s * math.hypot(dx, dy) > _ZERO:
-            px, py = vx + s * dx, vy + s * dy
-            return decel, px, py, math.hypot(px - vx, py - vy)
-    return rate, cx, cy, math.hypot(dx, dy)
-
-
-def _ramp_angular(w: float, c: float, accel: float, decel: float) -> tuple[float, float]:
-    """Angular DOF at ``w`` commanded ``c``: (rate, the speed it heads for now). Speeding up in
-    the same direction (or from rest) at ``accel``; anything else slows down at ``decel``, to
-    zero first when the command has the other sign."""
-    if w * (c - w) >= 0.0 and abs(c) > abs(w):
-        return accel, c
-    return decel, (0.0 if w * c < 0.0 else c)

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test relink lint typecheck pytest bench fuzz clean
+.PHONY: run test relink lint typecheck pytest bench fuzz screenshots clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (Python 3.11+ is required; set PYTHON=...)" >&2; exit 2; }
@@ -44,6 +44,13 @@ bench: $(TREE)
 # The API against its OpenAPI document, longer than the suite's run (tests/test_contract.py).
 fuzz: $(TREE)
 	$(BIN)/python bench/fuzz_api.py --examples 200
+
+# The README's screenshots (docs/screenshots/*.png), from the browser tests that show what
+# each picture shows; `make test` writes its screenshots to test-artifacts/ only.
+screenshots: $(TREE)
+	bash .ci/ensure-chromium
+	OMNIBALL_README_SHOTS=1 $(BIN)/python -m pytest -q -p no:cacheprovider \
+		tests/test_page_operator.py tests/test_page_safety.py::test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_boundary
 
 clean:
 	rm -rf $(VENV) build .mypy_cache .pytest_cache .ruff_cache

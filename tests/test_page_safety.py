@@ -21,6 +21,7 @@ import httpx
 import pytest
 from omniball.drivers.protocol import ControllerState
 
+from tests.readme_shots import readme_shot
 from tests.serverproc import ServerProc, free_port, start_server, tls
 from tests.test_browser import (
     CHROMIUM,
@@ -269,6 +270,7 @@ def test_link_fault_shown_with_flags_and_since_cleared_by_the_owner_events_and_b
         page.get_by_text("faulted: ").first.wait_for()  # the jog that the fault ended
         page.get_by_text("control taken by browser").first.wait_for()
         _shot(page, "safety-3-fault")
+        readme_shot(page, "fault")  # docs/screenshots/fault.png under `make screenshots` only
 
         other = _open(browser, srv)  # another browser tab: not the owner
         try:

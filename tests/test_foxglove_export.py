@@ -204,3 +204,17 @@ def test_cli_runs_export_mcap_writes_the_same_channels(stored: Any, tmp_path: Pa
     msgs = _read(out.read_bytes())
     assert {t for t, *_ in msgs} == {*WELL_KNOWN, *JSON_CHANNELS}
     assert sum(1 for t, *_ in msgs if t == "/cmd/duty") == int(DURATION_S * 100) + 1
+
+
+def test_an_export_leaves_no_channel_behind(stored: tuple[Database, Run, Path]) -> None:
+    """The SDK keeps every JSON channel in a module registry; an export removes its own (a
+    console that exports often would grow by about 60 kB per export otherwise)."""
+    import foxglove.channel
+
+    db, run, _ = stored
+    table = db.load_samples(run.id)
+    run_mcap(db, run, table, arena_half_size_m=4.0)
+    before = len(foxglove.channel._channels_by_id)
+    for _ in range(3):
+        run_mcap(db, run, table, arena_half_size_m=4.0)
+    assert len(foxglove.channel._channels_by_id) == before

@@ -180,17 +180,17 @@ class RunChannels:
         self.events.log(_json(msg), log_time=ns)
 
     def close(self) -> None:
-        for ch in (
-            self.tf,
-            self.measured,
-            self.planned,
-            self.scene,
-            self.twist,
-            self.duty,
-            self.telemetry,
-            self.events,
-        ):
+        """Close every channel (unadvertised from live clients) and forget the JSON ones."""
+        typed = (self.tf, self.measured, self.planned, self.scene)
+        json_channels = (self.twist, self.duty, self.telemetry, self.events)
+        for ch in (*typed, *json_channels):
             ch.close()
+        # foxglove-sdk 0.30 keeps every foxglove.Channel in a module registry for good
+        # (foxglove.channel._channels_by_id): about 60 kB per export without this.
+        registry = getattr(foxglove.channel, "_channels_by_id", None)
+        if isinstance(registry, dict):
+            for ch in json_channels:
+                registry.pop(ch.id(), None)
 
 
 def _json(msg: Mapping[str, Any]) -> bytes:

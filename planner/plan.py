@@ -258,16 +258,17 @@ def plan_path(
     wp = _waypoint_array(waypoints)
     dt = _check_dt(dt_s)
     mode = _check_mode(mode)
-    pieces = None
+    pieces: tuple[FloatArray, FloatArray] | None = None
     with np.errstate(over="ignore"):
         # Absurdly small limits overflow durations to inf: refused just below, not warned.
         if wp.shape[0] == 2:
-            path, *pieces = single_move(wp, params)
+            path, *one = single_move(wp, params)
+            pieces = (one[0], one[1])
         else:
             path = build_segments(wp, params, mode)
         blended = np.zeros(path.starts.shape[0], dtype=np.bool_)
         if mode is WaypointMode.BLEND and path.starts.shape[0] > 1 and math.isfinite(path.total):
-            path, blended = _safe_blend(wp, params, path)
+            path, blended, pieces = _safe_blend(wp, params, path)
     total = path.total
     if math.isfinite(total) and total > max_duration_s:
         raise InvalidParameter(
@@ -279,7 +280,7 @@ def plan_path(
             "dt_s", dt_s, f"the plan lasts {total:.6g} s, which needs more than {cap} samples"
         )
     t = time_grid(total, dt)
-    smp = sample(path, t, MixTable.of(geometry), None if pieces is None else (pieces[0], pieces[1]))
+    smp = sample(path, t, MixTable.of(geometry), pieces)
     table = SegmentTable(
         start_s=path.starts, duration_s=path.durations, linear=path.lin, angular=path.ang, blended=blended
     )
@@ -298,31 +299,38 @@ def plan_path(
 _MAX_BLEND_PASSES = 8
 
 
-def _safe_blend(wp: FloatArray, params: MotionParams, path: PathSegments) -> tuple[PathSegments, BoolArray]:
+def _safe_blend(
+    wp: FloatArray, params: MotionParams, path: PathSegments
+) -> tuple[PathSegments, BoolArray, tuple[FloatArray, FloatArray] | None]:
     """Blend only at corners where the overlapping motion stays within every limit.
 
     Overlapping segments add their velocities and accelerations; at a sharp corner the sum of
     one segment's deceleration and the next one's acceleration exceeds the limits (1.15 m/s²
     at 90° with the paper's values, 1.6 m/s² on a reversal). Such corners become stops, and
     the check repeats until the whole plan is within the limits (a plan with every corner
-    stopped is the stop-mode plan, which always is).
+    stopped is the stop-mode plan, which always is). Returns the path, which segments blend,
+    and the path's piece table if the last check computed it.
     """
     k = path.starts.shape[0]
     stop_at = np.zeros(k, dtype=np.bool_)
     stop_at[-1] = True
     for _ in range(_MAX_BLEND_PASSES):
-        bad = _corner_violations(path, params)
+        pieces = piece_table(path)
+        bad = _corner_violations(path, params, pieces)
         if not bad.any():
-            return path, ~stop_at
+            return path, ~stop_at, pieces
         stop_at |= bad
         path = build_segments(wp, params, WaypointMode.BLEND, stop_at)
     stop_at[:] = True
-    return build_segments(wp, params, WaypointMode.BLEND, stop_at), ~stop_at
+    return build_segments(wp, params, WaypointMode.BLEND, stop_at), ~stop_at, None
 
 
-def _corner_violations(path: PathSegments, params: MotionParams) -> BoolArray:
-    """Per segment k: does the overlap of k with k + 1 contain a sample beyond a limit?"""
-    bp, st = piece_table(path)
+def _corner_violations(
+    path: PathSegments, params: MotionParams, pieces: tuple[FloatArray, FloatArray]
+) -> BoolArray:
+    """Per segment k: does the overlap of k with k + 1 contain a sample beyond a limit?
+    ``pieces`` is the path's :func:`piece_table`."""
+    bp, st = pieces
     tol = 1e-9
     lin, ang = params.linear, params.angular
 

@@ -134,11 +134,9 @@ class PathPanel:
             return
         self._followed = here
         cam = self.s.client.camera
-        offset = np.asarray(cam.position) - np.asarray(cam.look_at)
-        target = np.array([pose.x_m, pose.y_m, 0.0])
-        with self.s.client.atomic():
-            cam.look_at = target
-            cam.position = target + offset
+        # viser's position setter moves look_at by the same step: one move keeps the view.
+        step = np.array([pose.x_m, pose.y_m, 0.0]) - np.asarray(cam.look_at)
+        cam.position = np.asarray(cam.position) + step
 
     # ----- callbacks
     def _load_preset(self) -> None:

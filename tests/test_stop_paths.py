@@ -30,7 +30,8 @@ import pytest
 from omniball.server.app import open_console
 from omniball.server.console.service import ConsoleService
 from omniball.server.control.hosts import ThreadHost
-from omniball.server.control.loop import JOG_DEADMAN_S, SETTLE_S
+from omniball.server.control.jog import JOG_DEADMAN_S
+from omniball.server.control.loop import SETTLE_S
 from omniball.server.settings import Settings
 from omniball.server.storage import EventKind, open_database
 from websockets.exceptions import ConnectionClosed

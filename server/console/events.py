@@ -20,7 +20,7 @@ from omniball.drivers.motor_driver import DriverStatus, LinkState
 from omniball.drivers.protocol import ControllerState, Fault
 from omniball.server.console.event_log import EventLog
 from omniball.server.control.hosts import ControlHost
-from omniball.server.control.loop import LINK_LOSS_S
+from omniball.server.control.link_loss import LINK_LOSS_S
 from omniball.server.storage import Database, Event, EventKind, StorageError
 from omniball.web.service import Busy, ClientInfo, EventInfo, FaultInfo, Rejected
 

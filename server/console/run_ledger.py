@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import numpy.typing as npt
-from omniball.server.control.loop import EndStatus
+from omniball.server.control.status import EndStatus
 from omniball.server.lab.metrics import metrics_from_rows, motor_count_of
 from omniball.server.storage import Database, EventKind, RunStatus, StorageError, is_busy
 

@@ -22,8 +22,8 @@ from omniball.server.console.ownership import Ownership
 from omniball.server.console.records import Records, waypoints_json
 from omniball.server.console.run_ledger import RunLedger
 from omniball.server.control.hosts import ControlHost
-from omniball.server.control.loop import LoopBusy
 from omniball.server.control.sources import PlanRun, RunSpec, Tracking
+from omniball.server.control.status import LoopBusy
 from omniball.server.lab.metrics import sample_columns
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated, model_from_json
 from omniball.server.settings import Settings

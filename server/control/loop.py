@@ -26,18 +26,12 @@ from omniball.planner.limiter import limit_twist
 from omniball.planner.params import MotionParams
 from omniball.planner.state import Pose2D, Twist2D, propagate
 from omniball.server.control.jog import JOG_DEADMAN_S, JogInput, arena_bound
-from omniball.server.control.link_loss import LINK_LOSS_S, LinkLoss
+from omniball.server.control.link_loss import LinkLoss
 from omniball.server.control.mixer import TwistMixer
 from omniball.server.control.recorder import RunRecorder
 from omniball.server.control.sources import RunSource, RunSpec, make_source
 from omniball.server.control.status import EndStatus, LoopBusy, LoopMode, LoopSnapshot
 from omniball.server.control.ticker import IdleCollector, Ticker
-
-# The loop's vocabulary, importable from here as before the split.
-__all__ = [
-    "JOG_DEADMAN_S", "LINK_LOSS_S", "SETTLE_S", "ControlLoop", "EndStatus", "FinishCallback",
-    "LoopBusy", "LoopMode", "LoopSnapshot",
-]  # fmt: skip
 
 FinishCallback = Callable[[int, EndStatus, dict[str, float], RunRecorder, str | None], None]
 """``(run_id, status, metrics, recorder, reason)``; ``reason`` says why a run ended faulted or

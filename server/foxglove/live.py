@@ -28,7 +28,7 @@ from omniball.planner.geometry import DriveGeometry
 from omniball.planner.params import MotionParams
 from omniball.planner.plan import WaypointMode, plan_path
 from omniball.planner.waypoints import waypoints_from_json
-from omniball.server.control.loop import LoopSnapshot
+from omniball.server.control.status import LoopSnapshot
 from omniball.server.foxglove.channels import BASE_LINK, PLANNED, TOPIC_SCENE, PoseXY, RunChannels
 from omniball.server.foxglove.guard import GuardedPort, Policy
 from omniball.server.foxglove.scene import SceneSpec, scene_update, waypoints_of

@@ -284,15 +284,23 @@ def _mix_small(
     saturated: BoolArray,
     scale: FloatArray,
 ) -> None:
-    """:func:`mix_into` for a few samples: the same rules in a dozen numpy calls."""
-    lin = np.column_stack((vx, vy, wz)) @ table.duty_matrix.T
-    need = (np.abs(lin) * table.inv_headroom).max(axis=1, initial=0.0)
+    """:func:`mix_into` for a few samples: the same rules in a dozen numpy calls, motor by
+    row (a reduction over 4 contiguous rows is 3x faster than one along rows of 4)."""
+    lin = table.duty_matrix @ np.stack((vx, vy, wz))
+    need = np.abs(lin)
+    need *= table.inv_headroom[:, None]
+    need = need.max(axis=0, initial=0.0)
     np.greater(need, 1.0 + SATURATION_TOLERANCE, out=saturated)
-    np.divide(1.0, np.maximum(need, 1.0), out=scale)
-    lin *= scale[:, None]
+    np.maximum(need, 1.0, out=need)
+    np.divide(1.0, need, out=scale)
+    lin *= scale
     if table.has_deadband:
-        lin = np.where(np.abs(lin) > 1e-9, lin + np.copysign(table.deadband, lin), 0.0)
-    np.clip(lin, -1.0, 1.0, out=duty)
+        dead = table.deadband[:, None]
+        lin = np.where(np.abs(lin) > 1e-9, lin + np.copysign(dead, lin), 0.0)
+    # clip(lin, -1, 1) into the (samples, motors) output; np.clip's wrapper costs 3 µs more.
+    out = duty.T
+    np.maximum(lin, -1.0, out=out)
+    np.minimum(out, 1.0, out=out)
 
 
 def unmix(geometry: DriveGeometry, duty: FloatArray) -> FloatArray:

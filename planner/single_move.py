@@ -4,8 +4,8 @@ piece table as :func:`omniball.planner.sampler.piece_table` (to rounding: integr
 then scaled); ``tests/test_plan.py`` checks both.
 
 A single move is the common interactive case (a jog to a point, a preview being dragged). In
-numpy its two 1-element DOF profiles cost some 150 array calls, a fixed cost of about 0.1 ms
-that is 10x the sampling of a 1-second move; here they cost a few µs.
+numpy its two 1-element DOF profiles and its piece table cost about 100 small array calls (some
+µs each on the 2-core box, more than sampling a 1-second move); here they are float arithmetic.
 """
 
 from __future__ import annotations

@@ -24,8 +24,10 @@ from omniball.web.service import ConsoleStatus
 
 FloatArray = npt.NDArray[np.float64]
 
-#: The charts are resent at least this often while a run drives (10 Hz or faster).
-PUSH_PERIOD_S = 0.09
+#: The charts are resent on the first status read at least this long after the last push.
+#: The page reads status at ~30 Hz (33 ms), so this is every second read: ~15 Hz, and >= 10 Hz
+#: while the loop holds >= 20 Hz (0.09 s gave every third read: 9.6 Hz measured at 28 Hz).
+PUSH_PERIOD_S = 0.06
 #: Points sent per series; a longer run is strided down to this (the CSV keeps every sample).
 MAX_LIVE_POINTS = 900
 PLANNED_STROKE = "#2f6fde"

@@ -24,8 +24,9 @@
       const label = s.querySelector(".u-label");
       const st = marker ? getComputedStyle(marker) : null;
       const colour = st ? (st.borderColor || st.backgroundColor) : "#000";
-      return { colour: colour, label: label ? label.textContent : "" };
-    }).filter(function (e) { return e.label; });
+      const dashed = st ? st.borderStyle.indexOf("dash") >= 0 : false;
+      return { colour: colour, dashed: dashed, label: label ? label.textContent : "" };
+    }).filter(function (e, i) { return e.label && i > 0; }); // series 0 is the x axis
   }
 
   function exportPng(titles, filename, heading) {
@@ -37,11 +38,21 @@
       return { title: p[0], canvas: canvas, legend: legend(p[1]) };
     }).filter(function (p) { return p.canvas && p.canvas.width > 0; });
     const width = Math.max.apply(null, parts.map(function (p) { return p.canvas.width; })) + 2 * pad;
-    let height = headH + pad;
-    for (const p of parts) height += titleH + p.canvas.height + legendH + pad;
     const out = document.createElement("canvas");
-    out.width = width; out.height = height;
     const ctx = out.getContext("2d");
+    ctx.font = "12px system-ui, sans-serif";
+    // Legend entries wrap onto as many rows as the widest chart needs.
+    for (const p of parts) {
+      let x = pad; p.rows = 1;
+      for (const e of p.legend) {
+        const w = 24 + ctx.measureText(e.label).width;
+        if (x + w > width - pad && x > pad) { p.rows += 1; x = pad; }
+        x += w;
+      }
+    }
+    let height = headH + pad;
+    for (const p of parts) height += titleH + p.canvas.height + legendH * p.rows + pad;
+    out.width = width; out.height = height;
     ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, width, height);
     ctx.fillStyle = "#222"; ctx.font = "bold 16px system-ui, sans-serif";
     ctx.fillText(heading, pad, 20);
@@ -55,9 +66,13 @@
       let x = pad;
       ctx.font = "12px system-ui, sans-serif";
       for (const e of p.legend) {
-        ctx.fillStyle = e.colour; ctx.fillRect(x, y + 5, 12, 8);
+        const w = 24 + ctx.measureText(e.label).width;
+        if (x + w > width - pad && x > pad) { y += legendH; x = pad; }
+        ctx.fillStyle = e.colour;
+        if (e.dashed) { ctx.fillRect(x, y + 8, 4, 3); ctx.fillRect(x + 8, y + 8, 4, 3); } // planned: dashed
+        else ctx.fillRect(x, y + 8, 12, 3);
         ctx.fillStyle = "#222"; ctx.fillText(e.label, x + 16, y + 13);
-        x += 24 + ctx.measureText(e.label).width;
+        x += w;
       }
       y += legendH + pad;
     }

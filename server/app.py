@@ -90,8 +90,9 @@ def open_console(settings: Settings, db: Database, *, api_base: str) -> ConsoleS
                 undo.callback(host.stop)  # a process host's child runs from its construction
         raise
     parts = ConsoleParts(
-        settings, db, db_lock, events, lease, records, ledger, host, runs, controls, faults, link_watch,
-        calibrations,
+        settings=settings, db=db, db_lock=db_lock, events=events, lease=lease, records=records,
+        ledger=ledger, host=host, runs=runs, controls=controls, faults=faults, link_watch=link_watch,
+        calibrations=calibrations,
     )  # fmt: skip
     return ConsoleService(parts, api_base=api_base)
 

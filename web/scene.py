@@ -199,6 +199,9 @@ class SceneView:
         self._scene.add_image(
             "/floor_plan", plan.pixels(), render_width=w, render_height=h, format="png",
             cast_shadow=False, receive_shadow=False, position=(cx, cy, -0.003),
+            # viser draws an image with its top at local -y (turned π about x, image rows
+            # down); turning the node π about x too puts image up along world +y.
+            wxyz=(0.0, 1.0, 0.0, 0.0),
         )
         self.grid.plane_opacity = 0.15
 

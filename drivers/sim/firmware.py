@@ -3,7 +3,8 @@
 `FirmwareEmulator` never reads a clock: every call that can change state takes `now_s`
 (seconds on any monotonic time base chosen by the caller). Bytes from the host go into
 `receive`, time passes through `advance`, and bytes for the host come out of `take_output`.
-The physics live in a `Plant`; `NullPlant` is a trivial one for tests.
+The physics live in a `Plant`; `NullPlant` is a trivial one for tests (both in
+``plant_coupling``, re-exported here, with ``step_plant``).
 
 It implements docs/protocol.md §4 (states, commands, duplicates, setpoints, watchdog,
 telemetry). Choices that document leaves to the firmware:
@@ -24,9 +25,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Protocol
 
 from omniball.drivers.protocol import (
     DUTY_FULL_SCALE,
@@ -48,67 +47,15 @@ from omniball.drivers.protocol import (
     seq_newer,
 )
 from omniball.drivers.sim.faults import FaultCommands, FaultConfig, FaultCounters, FaultInjector, TxQueue
+from omniball.drivers.sim.plant_coupling import MAX_SUBSTEP_S as MAX_SUBSTEP_S
+from omniball.drivers.sim.plant_coupling import NullPlant as NullPlant
+from omniball.drivers.sim.plant_coupling import Plant as Plant
+from omniball.drivers.sim.plant_coupling import step_plant as step_plant
 
 WATCHDOG_MIN_MS = 20
 WATCHDOG_MAX_MS = 5000
-MAX_SUBSTEP_S = 0.001
-"""Longest single plant.step; advance() splits longer spans into equal sub-steps."""
 _TIME_EPS_S = 1e-9  # boot + k * period rounds differently from a caller's running sum
 _S = ControllerState
-
-
-class Plant(Protocol):
-    """The physical system driven by the controller's duty outputs."""
-
-    @property
-    def motor_count(self) -> int: ...
-
-    def step(self, duty: Sequence[float], dt_s: float) -> None:
-        """Advance the physics by dt_s seconds with duty in [-1, 1] per motor."""
-        ...
-
-    def encoder_counts(self) -> tuple[int, ...]:
-        """Cumulative encoder counts per motor."""
-        ...
-
-
-class NullPlant:
-    """Integrates duty into fake encoder counts: full duty = counts_per_s_at_full_duty."""
-
-    def __init__(self, motor_count: int = 4, *, counts_per_s_at_full_duty: float = 10_000.0):
-        if not (isinstance(motor_count, int) and 1 <= motor_count <= MAX_MOTORS):
-            raise ValueError(f"motor_count={motor_count!r}: must be an int in 1..{MAX_MOTORS}")
-        cps = counts_per_s_at_full_duty
-        if not (math.isfinite(cps) and cps > 0):
-            raise ValueError(f"counts_per_s_at_full_duty={cps!r}: must be > 0 and finite")
-        self._n = motor_count
-        self._cps = float(cps)
-        self._pos = [0.0] * motor_count
-
-    @property
-    def motor_count(self) -> int:
-        return self._n
-
-    def step(self, duty: Sequence[float], dt_s: float) -> None:
-        for i, d in enumerate(duty):
-            self._pos[i] += d * self._cps * dt_s
-
-    def encoder_counts(self) -> tuple[int, ...]:
-        return tuple(round(p) for p in self._pos)
-
-
-def step_plant(plant: Plant, duty: Sequence[float], span_s: float) -> None:
-    """Drive ``plant`` with ``duty`` for ``span_s`` seconds in equal sub-steps of at most
-    MAX_SUBSTEP_S: the plant coupling every controller emulator shares. A plant whose
-    ``step`` is exact for a span of any length (class attribute ``steps_any_span = True``,
-    e.g. the event-driven SimulatedRobot) gets the whole span, between two duty changes or
-    observations, in one call."""
-    if getattr(plant, "steps_any_span", False):
-        plant.step(duty, span_s)
-        return
-    steps = max(1, math.ceil(span_s / MAX_SUBSTEP_S - 1e-9))
-    for _ in range(steps):
-        plant.step(duty, span_s / steps)
 
 
 @dataclass(frozen=True, slots=True)

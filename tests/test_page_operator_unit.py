@@ -5,6 +5,8 @@ table units, calibration outcomes in words, the shortcut help and the Activate l
 from __future__ import annotations
 
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -269,3 +271,36 @@ def test_activate_label_comes_from_the_chosen_version() -> None:
     active = ParamSetInfo(1, "paper", ATOM_GEN2, "factory", None, 0.0, True)
     assert activate_label(active) == "Activate #1 “paper” (active now)"
     assert "Version" not in activate_label(None) and "pick a version" in activate_label(None)
+
+
+# ----- screenshots: `make test` never writes the tracked README pictures
+class _FakePage:
+    def screenshot(self, path: str) -> None:
+        Path(path).write_bytes(b"\x89PNG fake")
+
+
+def test_readme_shot_writes_docs_only_under_make_screenshots(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tests import readme_shots
+
+    monkeypatch.setattr(readme_shots, "ARTIFACTS", tmp_path / "artifacts")
+    monkeypatch.setattr(readme_shots, "README_DIR", tmp_path / "docs")
+    monkeypatch.delenv("OMNIBALL_README_SHOTS", raising=False)
+    readme_shots.readme_shot(_FakePage(), "x")
+    assert (tmp_path / "artifacts" / "x.png").exists() and not (tmp_path / "docs").exists()
+    monkeypatch.setenv("OMNIBALL_README_SHOTS", "1")
+    readme_shots.readme_shot(_FakePage(), "x")
+    assert (tmp_path / "docs" / "x.png").read_bytes() == b"\x89PNG fake"
+
+
+def test_no_test_names_the_tracked_screenshots_folder() -> None:
+    """Only tests/readme_shots.py may write docs/screenshots/ (a test once wrote over
+    docs/screenshots/calibrate.png and left every clone dirty)."""
+    here = Path(__file__).resolve().parent
+    pattern = re.compile(r"""["']docs/screenshots|["']docs["']\s*\)?\s*/\s*["']screenshots""")
+    offenders = [
+        p.name for p in here.glob("*.py")
+        if p.name not in ("readme_shots.py", Path(__file__).name) and pattern.search(p.read_text())
+    ]  # fmt: skip
+    assert offenders == []

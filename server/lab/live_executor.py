@@ -128,7 +128,7 @@ class LiveExecutor:
         cancelled: Callable[[], bool] | None = None,
         poll_s: float = 0.05,
     ) -> None:
-        self._svc = session
+        self._session = session
         self._client = client
         self._cancelled = cancelled or (lambda: False)
         self._poll_s = poll_s
@@ -142,7 +142,7 @@ class LiveExecutor:
         poses: list[Pose2D] = []
         end = time.monotonic() + window_s
         while True:
-            pose = self._svc.measured_pose()
+            pose = self._session.measured_pose()
             if pose is not None and (not poses or pose != poses[-1]):
                 poses.append(pose)
             if time.monotonic() >= end:
@@ -152,7 +152,7 @@ class LiveExecutor:
             raise ExecutorError(
                 "no measured pose: runs on the robot need a pose source "
                 "(--pose camera, or the simulator's camera; "
-                f"this console has --pose {self._svc.settings.pose})"
+                f"this console has --pose {self._session.settings.pose})"
             )
         return Pose2D(
             float(np.mean([p.x_m for p in poses])),
@@ -166,7 +166,7 @@ class LiveExecutor:
         """Refuse a run whose planned (or, for a probe, ideal) path leaves the arena, or that
         lasts too long: the console's one check (``RobotSession.check_spec``)."""
         try:
-            self._svc.check_spec(spec, what)
+            self._session.check_spec(spec, what)
         except ServiceError as exc:
             hint = "; start nearer the middle or enlarge the arena (arena_half_size_m)"
             raise ExecutorError(f"{exc}{hint if 'arena' in str(exc) else ''}") from None
@@ -178,7 +178,7 @@ class LiveExecutor:
         what = str(meta.get("role") or meta.get("experiment") or "the run")
         self._check_arena(spec, what if "dof" not in meta else f"the {meta['dof']} probe")
         try:
-            run_id = self._svc.start_spec(
+            run_id = self._session.start_spec(
                 spec, ctx.kind, self._client, meta=meta, session_id=ctx.session_id,
                 param_set_id=ctx.param_set_id,
             )  # fmt: skip
@@ -187,20 +187,20 @@ class LiveExecutor:
         deadline = time.monotonic() + timeout_s
         status: RunStatus | None = None
         while status is None:
-            status = self._svc.wait_run(run_id, self._poll_s)
+            status = self._session.wait_run(run_id, self._poll_s)
             if status is not None:
                 break
-            self._svc.renew_control(self._client)
+            self._session.renew_control(self._client)
             if self._cancelled():
-                self._svc.stop_run()
-                self._svc.wait_run(run_id, 10.0)
+                self._session.stop_run()
+                self._session.wait_run(run_id, 10.0)
                 raise Cancelled
             if time.monotonic() > deadline:
-                self._svc.stop_run()
-                self._svc.wait_run(run_id, 10.0)
+                self._session.stop_run()
+                self._session.wait_run(run_id, 10.0)
                 raise ExecutorError(f"run {run_id} did not end within {timeout_s:.0f} s")
         if status is not RunStatus.COMPLETED:
-            detail = self._svc.end_reason(run_id)
+            detail = self._session.end_reason(run_id)
             raise ExecutorError(f"run {run_id} ended {status.value}" + (f": {detail}" if detail else ""))
         return run_id
 
@@ -220,7 +220,7 @@ class LiveExecutor:
             try:
                 plan = plan_path(
                     wps, derated(model.limits, CLOSED_LOOP_HEADROOM), model.geometry,
-                    1.0 / self._svc.settings.loop_hz, WaypointMode.STOP,
+                    1.0 / self._session.settings.loop_hz, WaypointMode.STOP,
                 )  # fmt: skip
             except PlannerError as exc:
                 raise ExecutorError(f"cannot plan the return to the start: {exc}") from None
@@ -246,7 +246,7 @@ class LiveExecutor:
         frame = self.home if relative else Pose2D(0.0, 0.0, 0.0)
         first = _as_pose(waypoints[0])
         name = str((ctx.meta or {}).get("experiment", "the run"))
-        dt = 1.0 / self._svc.settings.loop_hz
+        dt = 1.0 / self._session.settings.loop_hz
 
         def planned(anchor: Pose2D) -> tuple[list[Waypoint], Plan]:
             world = [compose(anchor, _as_pose(w)) for w in waypoints]

@@ -224,9 +224,9 @@ def piece_table(path: PathSegments) -> tuple[FloatArray, FloatArray]:
 
     Each DOF of each segment changes its acceleration at four times (its start, ``t1``,
     ``t1 + t2`` and its end), by ``+a1, −a1, +a3, −a3``. Every world quantity is a sum of such
-    profiles, so its second rate on a piece is the running sum of these changes sorted by time,
-    and its rate and value at the piece starts follow by exact integration of the constant
-    pieces. The cost is a fixed number of numpy calls whatever the segment count.
+    profiles, so the pieces start where any of these changes happens and a piece's second rate
+    is the running sum of the changes sorted by time; value and rate at each piece start are
+    evaluated exactly (:func:`state_at`). A few dozen numpy calls whatever the segment count.
     """
     k = path.starts.shape[0]
     lp, ap = path.lin, path.ang
@@ -262,28 +262,17 @@ def piece_table(path: PathSegments) -> tuple[FloatArray, FloatArray]:
     # The last event of each group of equal times gives the second rate from then on.
     last = np.flatnonzero(np.append(times[1:] != times[:-1], True))
     starts = times[last]
-    n = starts.shape[0]
-    state = np.empty((15, n))
+    # Values and rates at the piece starts: the exact sum of every live segment's profile (an
+    # integration of the pieces would be as exact per piece, but its rounding adds up over
+    # thousands of pieces: 5e-10 m after 1000 moves, against 1e-13 this way).
+    state = state_at(path, starts).data
     acc = acc[:, last]
     acc[:, -1] = 0.0  # at rest after the end (the sums are 0 up to rounding)
     state[2::3] = acc
-    h = np.diff(starts)
-    vel = state[1::3]
-    pos = state[0::3]
-    vel[:, 0] = 0.0
-    ah = acc[:, :-1] * h
-    np.cumsum(ah, axis=1, out=vel[:, 1:])
-    # Δvalue = (v + ½·a·h)·h over each piece.
-    ah *= 0.5
-    ah += vel[:, :-1]
-    ah *= h
-    pos[:, 0] = (path.wp[0, 0], path.wp[0, 1], path.wp[0, 2], 0.0, 0.0)
-    np.cumsum(ah, axis=1, out=pos[:, 1:])
-    pos[:, 1:] += pos[:, :1]
-    # Every profile is rest to rest: the end is the last waypoint at rest (the sums agree to
-    # rounding; the exact values make the last sample land on the target).
-    pos[:, -1] = (path.wp[-1, 0], path.wp[-1, 1], path.wp[-1, 2], path.cum_len[-1], path.cum_ang[-1])
-    vel[:, -1] = 0.0
+    # Every profile is rest to rest: the end is the last waypoint at rest (the exact values
+    # make the last sample land on the target).
+    state[0::3, -1] = (path.wp[-1, 0], path.wp[-1, 1], path.wp[-1, 2], path.cum_len[-1], path.cum_ang[-1])
+    state[1::3, -1] = 0.0
     return starts, state
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -86,10 +87,12 @@ def lockstep_speed(truth: TruthParams, plans: list[Plan], rounds: int) -> float:
     return statistics.median(results)
 
 
-def experiment_all_wall_s() -> tuple[float, float]:
-    """Wall time (s) of ``omniball experiment all --repeat 20`` in a new process, and of
-    ``python -c pass`` (the interpreter's own start-up) measured next to it."""
+def experiment_all_wall_s() -> tuple[float, float, float]:
+    """Wall time (s) of ``omniball experiment all --repeat 20`` in a new process, its CPU
+    time (user + system, s: on a loaded machine the wall time also holds the waits for a
+    core), and the wall time of ``python -c pass`` (the interpreter's own start-up) next to it."""
     exe = Path(sys.executable).with_name("omniball")
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     with tempfile.TemporaryDirectory() as tmp:
         db = os.path.join(tmp, "bench.db")
         t0 = time.perf_counter()
@@ -98,9 +101,11 @@ def experiment_all_wall_s() -> tuple[float, float]:
             check=True, stdout=subprocess.DEVNULL,
         )  # fmt: skip
         wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", "pass"], check=True)
-    return wall, time.perf_counter() - t0
+    return wall, cpu, time.perf_counter() - t0
 
 
 def _met(ok: bool) -> str:
@@ -140,7 +145,9 @@ def main() -> None:
             truth, list(plans.values()), max(1, args.rounds // 2)
         )
     if not args.no_cli:
-        result["experiment_all_repeat20_wall_s"], result["python_startup_s"] = experiment_all_wall_s()
+        wall, cpu, startup = experiment_all_wall_s()
+        result["experiment_all_repeat20_wall_s"], result["experiment_all_repeat20_cpu_s"] = wall, cpu
+        result["python_startup_s"] = startup
     figures = open_loop_figures(plans, args.seeds)
     result["atom_open_loop"] = figures
     if args.json:
@@ -158,7 +165,8 @@ def main() -> None:
         wall = float(result["experiment_all_repeat20_wall_s"])  # type: ignore[arg-type]
         print(
             f"{'omniball experiment all -r 20':32s} {wall:8.2f} s wall, start-up included "
-            f"(python -c pass {result['python_startup_s']:.2f} s; target <= {TARGET_EXPERIMENT_ALL_S} s) "
+            f"({result['experiment_all_repeat20_cpu_s']:.2f} s CPU; python -c pass "
+            f"{result['python_startup_s']:.2f} s; target <= {TARGET_EXPERIMENT_ALL_S} s) "
             f"{_met(wall <= TARGET_EXPERIMENT_ALL_S)}"
         )
     print(f"atom open loop, mean ± std over seeds 0..{args.seeds - 1} (camera-measured):")

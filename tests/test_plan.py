@@ -237,6 +237,21 @@ def test_sampled_plan_equals_exact_evaluation(
     assert np.allclose(plan.samples.vy_m_s, c * exact.get("vy") - s * exact.get("vx"), atol=1e-10)
 
 
+@pytest.mark.parametrize("mode", list(WaypointMode))
+def test_long_plan_has_no_accumulated_rounding(mode: WaypointMode) -> None:
+    # 400 random moves: the samples stay within 1e-12 of the exact evaluation at every sample
+    # (4e-14 measured; integrating the pieces instead drifted to 1.4e-11 here, 5e-10 at 1000).
+    rng = np.random.default_rng(3)
+    steps = rng.uniform(-0.3, 0.3, (400, 3))
+    wps = make_waypoints([(float(a), float(b), float(c)) for a, b, c in steps])
+    plan = plan_path(wps, ATOM_GEN2, DIAMOND, 0.01, mode)
+    stop_at = None if mode is WaypointMode.STOP else ~plan.table.blended
+    path = build_segments(np.array([[w.x_m, w.y_m, w.heading_rad] for w in wps]), ATOM_GEN2, mode, stop_at)
+    exact = state_at(path, np.asarray(plan.samples.t_s))
+    for mine, name in ((plan.samples.x_m, "x"), (plan.samples.y_m, "y"), (plan.samples.vx_world_m_s, "vx")):
+        assert float(np.abs(mine - exact.get(name)).max()) <= 1e-12, name
+
+
 @settings(deadline=None)
 @given(move=st.tuples(step, step, turn), params=params_st, heading0=st.floats(-math.pi, math.pi))
 def test_single_move_fast_path_equals_the_general_one(

@@ -26,6 +26,8 @@ from omniball.web.replay import (
     next_waypoint_time,
     replay_legend,
     speed_label,
+    step_to_next,
+    stops_passed,
     waypoint_times,
 )
 from omniball.web.service import ConsoleStatus, ParamSetInfo, RunProgress, RunSummary, RunTrace
@@ -159,6 +161,16 @@ def test_waypoint_times_are_the_plans_stops_and_the_end() -> None:
     assert next_waypoint_time(times, 0.0) == pytest.approx(2.0, abs=0.03)
     assert next_waypoint_time(times, times[0]) == pytest.approx(3.0, abs=0.03)  # strictly after
     assert next_waypoint_time(times, 3.5) == pytest.approx(3.5, abs=0.03)  # none left: the end
+
+
+def test_next_waypoint_on_a_stepped_slider_reaches_every_stop() -> None:
+    times = np.array([2.013, 3.487, 3.71])
+    t, seen = 0.0, []
+    for _ in range(4):
+        t = step_to_next(times, t, 0.05, 3.7)
+        seen.append((round(t, 3), stops_passed(times, t, 0.05)))
+    # Rounded up to the step, so each stop is counted; the end clamps (3.71 → 3.7 still counts).
+    assert seen == [(2.05, 1), (3.5, 2), (3.7, 3), (3.7, 3)]
 
 
 def test_waypoint_times_of_short_traces() -> None:

@@ -20,10 +20,11 @@ from omniball.web.replay import (
     advance,
     frame_at,
     measured_xy,
-    next_waypoint_time,
     planned_xy,
     replay_legend,
     speed_label,
+    step_to_next,
+    stops_passed,
     swatch_md,
     trace_duration_s,
     waypoint_times,
@@ -46,6 +47,8 @@ if TYPE_CHECKING:
     from omniball.web.session import ClientSession
 
 NONE = "–"
+#: The replay slider's step (s); stops are >= 0.2 s apart, so one step never hides one.
+REPLAY_STEP_S = 0.05
 EXPORT_FORMATS = ("csv", "mcap")
 COLOURS = {"planned": PLANNED_COLOUR, "measured": MEASURED_COLOUR, "overlay": OVERLAY_COLOUR}
 
@@ -69,7 +72,9 @@ class RunsPanel:
         self.pick = gui.add_dropdown("Run", (NONE,))
         self.replay = gui.add_button("Replay in 3D", icon=viser.Icon.PLAYER_PLAY)
         session.on_click(self.replay, self._load, "Replay failed")
-        self.time = gui.add_slider("t (s)", min=0.0, max=1.0, step=0.05, initial_value=0.0, disabled=True)
+        self.time = gui.add_slider(
+            "t (s)", min=0.0, max=1.0, step=REPLAY_STEP_S, initial_value=0.0, disabled=True
+        )
         self.time.on_update(lambda _ev: self._place())
         self.state = gui.add_markdown("_no replay loaded_")
         self.play = gui.add_button("Play", disabled=True, icon=viser.Icon.PLAYER_PLAY)
@@ -192,8 +197,8 @@ class RunsPanel:
         if self._trace is None:
             return
         self._playing = False
-        target = next_waypoint_time(self._stops, float(self.time.value))
-        set_value(self.time, round(min(target, self.time.max), 3))
+        target = step_to_next(self._stops, float(self.time.value), REPLAY_STEP_S, float(self.time.max))
+        set_value(self.time, round(target, 3))
         self._place()
         self._show_state()
 
@@ -206,7 +211,7 @@ class RunsPanel:
             verb = f"▶ **playing** at {speed}" if self._playing else "⏸ **paused**"
             loop = " · loop" if self.loop.value else ""
             stops = self._stops
-            at = int((stops <= float(self.time.value) + 1e-6).sum())
+            at = stops_passed(stops, float(self.time.value), REPLAY_STEP_S)
             text = (
                 f"{verb}{loop} · {float(self.time.value):.2f} / {self.time.max:.2f} s · "
                 f"waypoint stop {at}/{stops.size}"

@@ -128,6 +128,19 @@ def next_waypoint_time(times: FloatArray, t_s: float) -> float:
     return float(times[-1]) if times.size else 0.0
 
 
+def step_to_next(times: FloatArray, t_s: float, step_s: float, end_s: float) -> float:
+    """Where *Next waypoint* puts a slider of step ``step_s`` showing ``t_s``: the next stop
+    more than half a step after it, rounded up to the step (so the slider reaches it),
+    at most ``end_s``."""
+    target = next_waypoint_time(times, t_s + 0.5 * step_s)
+    return min(math.ceil(target / step_s - 1e-9) * step_s, end_s)
+
+
+def stops_passed(times: FloatArray, t_s: float, step_s: float) -> int:
+    """How many stops a slider of step ``step_s`` showing ``t_s`` has reached."""
+    return int((times <= t_s + 0.5 * step_s).sum())
+
+
 @dataclass(frozen=True, slots=True)
 class LegendEntry:
     """One line of a colour legend: what is drawn, its RGB colour."""

@@ -377,7 +377,7 @@ def test_serve_exits_2_with_one_line_when_the_page_cannot_be_guarded(tmp_path: P
 
     http_port, viser_port = free_port(), free_port()
     code = (
-        "import sys, viser; viser.__version__ = '1.2.0'; from server.cli import main; "
+        "import sys, viser; viser.__version__ = '1.2.0'; from omniball.server.cli import main; "
         f"sys.exit(main(['serve', '--db', {str(tmp_path / 'v.db')!r}, '--http-port', '{http_port}', "
         f"'--viser-port', '{viser_port}']))"
     )

@@ -741,7 +741,7 @@ def test_without_opencv_the_project_imports_and_the_cli_says_how_to_install(
         " 'omniball.drivers.camera.markers',"
         " 'omniball.server.commands.camera_cmd', 'omniball.server.cli'):\n"
         "    importlib.import_module(m)\n"
-        "from drivers.camera.opencv import opencv_available\n"
+        "from omniball.drivers.camera.opencv import opencv_available\n"
         "assert 'cv2' not in sys.modules and not opencv_available()\n"
         "print('ok')\n"
     )

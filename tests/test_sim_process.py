@@ -67,9 +67,13 @@ def _thread_policies(pid: int) -> list[tuple[int, int]]:
     return out
 
 
-def _numpy_pool_threads() -> int:
+def _numpy_pool_threads(pid: int) -> int:
+    """Threads numpy's BLAS starts on import in an interpreter with ``pid``'s environment
+    (``OPENBLAS_NUM_THREADS`` and the like decide it; the CLI sets it for its children)."""
+    environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    env = dict(item.decode().split("=", 1) for item in environ if b"=" in item)
     code = "import os, numpy; print(len(os.listdir('/proc/self/task')) - 1)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     return int(out.stdout)
 
 
@@ -106,8 +110,8 @@ def test_serve_logs_what_scheduling_the_control_process_got(sim_console: ServerP
         # Every thread started after the call has it (the loop, the serial reader, the
         # pump; the simulated controller's pty thread): all but the BLAS pool numpy starts
         # when imported, which idles (the loop's arrays are far too small for it).
-        pool = _numpy_pool_threads()
         for pid in (control_pid, sim_pid):
+            pool = _numpy_pool_threads(pid)
             threads = _thread_policies(pid)
             assert threads.count((policy, prio)) == len(threads) - pool >= 2, (pid, threads, pool)
     else:
@@ -120,7 +124,7 @@ def test_serve_logs_what_scheduling_the_control_process_got(sim_console: ServerP
 def test_a_process_that_cannot_be_raised_says_so_and_why() -> None:
     # Without CAP_SYS_NICE (and with the default zero RLIMIT_RTPRIO / RLIMIT_NICE) neither
     # SCHED_RR nor a negative nice is allowed, whoever the user is.
-    code = "from drivers.realtime import raise_priority; print(raise_priority())"
+    code = "from omniball.drivers.realtime import raise_priority; print(raise_priority())"
     drop = [SETPRIV, "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run(

@@ -436,18 +436,20 @@ def test_jog_pad_round_at_any_width_and_two_finger_touch(server: ServerProc, pw:
                   "both sticks held")  # fmt: skip
             start = _status(server)
             _wait(lambda: _status(server)["mode"] == "jog", 10.0, "jog mode")
-            h0 = (start["pose"] or {}).get("heading_deg", 0.0)
-            for _ in range(8):  # keep both fingers down while the robot moves
-                touch("touchMove", 1.0)
-                time.sleep(0.1)
-            now = _status(server)
+            p0, h0 = start["pose"], start["pose"]["heading_deg"]
+
+            def moved_and_turned() -> tuple[float, float]:
+                touch("touchMove", 1.0)  # both fingers stay down while the robot moves
+                p1 = _status(server)["pose"]
+                return math.dist((p0["x_m"], p0["y_m"]), (p1["x_m"], p1["y_m"])), (
+                    p1["heading_deg"] - h0 + 180.0
+                ) % 360.0 - 180.0
+
+            # Translates and rotates (the turn stick right: clockwise) at once.
+            _wait(lambda: (m := moved_and_turned())[0] > 0.03 and m[1] < -1.0, 15.0, "a move and a turn")
             _shot(page, "op-6-tablet-two-finger-jog")
         finally:
             touch("touchEnd", 0.0)
-        p0, p1 = start["pose"], now["pose"]
-        assert math.dist((p0["x_m"], p0["y_m"]), (p1["x_m"], p1["y_m"])) > 0.03, (p0, p1)
-        turned = (p1["heading_deg"] - h0 + 180.0) % 360.0 - 180.0
-        assert turned < -1.0, (h0, p1)  # the turn stick right: clockwise
         _wait(lambda: all(d == 0.0 for d in _status(server)["duty"]), 10.0, "zero duty after lifting")
     finally:
         phone.close()

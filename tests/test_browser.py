@@ -37,8 +37,9 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-#: The three waypoints clicked in (m, world frame); the first is where the robot starts.
-CLICKS_M = ((0.0, 0.0), (1.5, 0.0), (1.5, 1.0))
+#: The three waypoints clicked in (m, world frame); the first is where the robot starts. The
+#: third is clear of the second's gizmo (110 px on screen at any zoom, and it takes clicks).
+CLICKS_M = ((0.0, 0.0), (1.5, 0.0), (2.5, 1.5))
 
 FIVE_FRAMES_JS = """() => new Promise(resolve => {
   let n = 0;
@@ -238,11 +239,11 @@ def test_click_adds_waypoints_path_and_preview(console: Any) -> None:
         assert xy is not None and math.dist(xy, (x, y)) < 0.08, (i, xy)
     assert _node(page, "/wp/2/label") and _node(page, "/path/planned")
     _tab(page, "Run")
-    total = page.locator("p", has_text="Total time")
+    total = page.locator("p:visible", has_text="Total time")
     total.wait_for()
     table = total.inner_text()
     assert "3 waypoints" in table and "stop mode" in table
-    assert page.get_by_text("lin m").count() == 2  # one row per segment and DOF
+    assert page.get_by_text("lin m").filter(visible=True).count() == 2  # one row per segment and DOF
     _shot(page, "1-waypoints")
 
 
@@ -258,7 +259,7 @@ def _drag(page: Any, start_m: tuple[float, float], end_m: tuple[float, float]) -
 
 def test_drag_moves_waypoint_updates_preview_and_undo_restores(console: Any) -> None:
     page = console
-    total = page.locator("p", has_text="Total time")
+    total = page.locator("p:visible", has_text="Total time")
     before = total.inner_text()
     x, y = CLICKS_M[2]
     moved: tuple[float, float] | None = None

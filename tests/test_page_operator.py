@@ -312,9 +312,11 @@ def test_replay_controls_legend_and_jog_sessions_apart(server: ServerProc, conso
     _wait(lambda: overlay in (legend.inner_text() if legend.count() else ""), 10.0, "the legend")
     text = legend.inner_text()
     assert f"planned, run #{first}" in text and f"measured, run #{first}" in text, text
-    header = page.locator("th", has_text=f"run #{second}").first.inner_html()
-    assert "color:#9628b4" in header.replace(" ", ""), header
-    assert "color:#e65a1e" in page.locator("th", has_text=f"run #{first}").first.inner_html().replace(" ", "")
+    def swatch(run: int) -> str:
+        cell = page.locator("th", has_text=f"run #{run}").first
+        return str(cell.locator("span").first.evaluate("e => getComputedStyle(e).color"))
+
+    assert swatch(first) == "rgb(230, 90, 30)" and swatch(second) == "rgb(150, 40, 180)"  # as drawn
     page.evaluate(FIVE_FRAMES_JS)
     readme_shot(page, "replay")
     page.get_by_role("button", name="Clear replay").click()

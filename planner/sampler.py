@@ -300,7 +300,6 @@ def sample(
     out = np.empty((16, n))
     pos, vel, acc, body = out[0:5], out[5:10], out[10:13], out[13:16]
     scratch = np.empty((5, min(BLOCK, n)))
-    rows = np.ascontiguousarray(state.T)
     duty = np.empty((n, table.duty_matrix.shape[0]))
     saturated = np.empty(n, dtype=np.bool_)
     for i0 in range(0, n, BLOCK):
@@ -310,7 +309,9 @@ def sample(
         tau, c, s, scale = scratch[0, :m], scratch[1, :m], scratch[2, :m], scratch[3, :m]
         np.take(starts, p, out=tau)
         np.subtract(t[i0:i1], tau, out=tau)
-        g = rows.take(p, axis=0).T  # gathering whole rows: 4x faster than take(axis=1)
+        # take(axis=1) keeps the rows contiguous: gathering (m, 15) rows and transposing is 4x
+        # faster to gather but the strided arithmetic after it costs more (measured 1.15-1.3x).
+        g = state.take(p, axis=1)
         v0, r0, a0 = g[0::3], g[1::3], g[2::3]
         # value = v0 + τ·(r0 + ½·a0·τ); rate = r0 + a0·τ
         h = a0 * tau

@@ -208,7 +208,8 @@ class RunsPanel:
             text = "_no replay loaded_"
         else:
             speed = self.speed.value
-            verb = f"▶ **playing** at {speed}" if self._playing else "⏸ **paused**"
+            # Words only: the ⏸ glyph is missing from common fonts (drawn as a box).
+            verb = f"**playing** at {speed}" if self._playing else "**paused**"
             loop = " · loop" if self.loop.value else ""
             stops = self._stops
             at = stops_passed(stops, float(self.time.value), REPLAY_STEP_S)

@@ -4,7 +4,7 @@ whole), at most :data:`MAX_JSON_DEPTH` levels of nesting, UTF-8, no NaN/Infinity
 error is an :class:`InputFileError` naming the input (``what``), the path and the rule.
 
 Here rather than in ``server/`` so ``omniball.drivers.camera`` reads its layout the same way;
-the text itself is parsed by :func:`omniball.planner.path_file.loads_strict`, which the page's
+the text itself is parsed by :func:`omniball.planner.json_text.loads_strict`, which the page's
 path import uses too."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from omniball.planner.errors import InvalidParameter
-from omniball.planner.path_file import MAX_JSON_DEPTH as MAX_JSON_DEPTH  # re-exported
-from omniball.planner.path_file import JsonTextError, loads_strict
+from omniball.planner.json_text import MAX_JSON_DEPTH as MAX_JSON_DEPTH  # re-exported
+from omniball.planner.json_text import JsonTextError, loads_strict
 
 #: The largest JSON input file read (bytes): far above any path, limits or layout file.
 MAX_JSON_BYTES = 16 * 1024 * 1024

@@ -1,8 +1,8 @@
 """Path files: the waypoint JSON the CLI reads (``{"waypoints": [{x_m, y_m, heading_deg}, …]}``)
 and CSV with the header ``x_m,y_m,heading_deg``, both ways, from bytes (pure: no file I/O).
 
-JSON text is read strictly (UTF-8, no NaN/Infinity, at most :data:`MAX_JSON_DEPTH` levels):
-``omniball.drivers.json_file`` reads the CLI's files with :func:`loads_strict` too, and each
+JSON text is read by :func:`omniball.planner.json_text.loads_strict`, as
+``omniball.drivers.json_file`` reads the CLI's files, and each
 waypoint is checked by :func:`~planner.waypoints.waypoints_from_json`, so the page refuses
 exactly what the CLI refuses. Every error is a :class:`PathFileError` naming the file, the
 row (CSV) and the field.
@@ -16,65 +16,18 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 from omniball.planner.errors import InvalidParameter
+from omniball.planner.json_text import JsonTextError, loads_strict, utf8_text
 from omniball.planner.waypoints import Waypoint, waypoint_from_json, waypoints_from_json
 
-#: The deepest nesting of arrays and objects accepted (these files nest 3 or 4 levels).
-MAX_JSON_DEPTH = 64
 #: The largest path file accepted from the page (bytes): far above any hand-made path.
 MAX_PATH_FILE_BYTES = 1024 * 1024
 CSV_HEADER = ("x_m", "y_m", "heading_deg")
 
 
-class JsonTextError(ValueError):
-    """JSON text that is not UTF-8, not valid JSON, has NaN/Infinity or nests too deep;
-    ``str(exc)`` is the rule broken."""
-
-
 class PathFileError(InvalidParameter):
     """A path file is refused; the message names the file, the row (CSV) and the field."""
-
-
-def _reject_constant(name: str) -> float:
-    # JSON has no NaN/Infinity; Python's json accepts them unless told otherwise.
-    raise ValueError(f"{name} is not allowed (numbers must be finite)")
-
-
-def _too_deep(value: Any, limit: int) -> bool:
-    """Whether ``value`` nests more than ``limit`` arrays/objects (stops at the limit)."""
-    stack = [(value, 1)]
-    while stack:
-        v, depth = stack.pop()
-        if isinstance(v, dict | list):
-            if depth > limit:
-                return True
-            stack.extend((c, depth + 1) for c in (v.values() if isinstance(v, dict) else v))
-    return False
-
-
-def _utf8(data: bytes) -> str:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise JsonTextError(f"not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
-
-
-def loads_strict(data: bytes) -> Any:
-    """Parse UTF-8 JSON text; :class:`JsonTextError` names the rule (line and column if invalid)."""
-    text = _utf8(data)
-    try:
-        value = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise JsonTextError(f"invalid JSON at line {exc.lineno} col {exc.colno}: {exc.msg}") from None
-    except RecursionError:
-        raise JsonTextError(f"nested deeper than {MAX_JSON_DEPTH} levels") from None
-    except ValueError as exc:
-        raise JsonTextError(str(exc)) from None
-    if _too_deep(value, MAX_JSON_DEPTH):
-        raise JsonTextError(f"nested deeper than {MAX_JSON_DEPTH} levels")
-    return value
 
 
 def _csv_number(text: str) -> object:
@@ -107,7 +60,7 @@ def waypoints_from_csv(data: bytes, name: str = "path.csv") -> tuple[Waypoint, .
 def read_csv(data: bytes, name: str = "path.csv") -> PathFile:
     """:func:`waypoints_from_csv` keeping the row of each waypoint."""
     try:
-        text = _utf8(data)
+        text = utf8_text(data)
     except JsonTextError as exc:
         raise PathFileError(name, "…", str(exc)) from None
     reader = csv.reader(io.StringIO(text.lstrip("\ufeff")))

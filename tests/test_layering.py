@@ -17,9 +17,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("planner", "drivers", "server", "web")
-#: What drivers/ may take from planner/: value types (poses, geometry, parameters, errors).
-#: Never the control law, the plan builder or calibration.
-PLANNER_VALUE_TYPES = frozenset({"errors", "state", "geometry", "params"})
+#: What drivers/ may take from planner/: value types (poses, geometry, parameters, errors) and
+#: the strict JSON text reader every file format shares. Never the control law, the plan
+#: builder or calibration.
+PLANNER_VALUE_TYPES = frozenset({"errors", "state", "geometry", "params", "json_text"})
 #: web/ talks to the console through its own service Protocol only.
 WEB_FORBIDDEN = ("omniball.server", "omniball.drivers", "fastapi", "starlette", "uvicorn")
 

@@ -36,7 +36,7 @@ from omniball.web.editing import (
 from omniball.web.floor_plan import FloorPlan
 from omniball.web.footprint import footprint_poses
 from omniball.web.live_run import PUSH_PERIOD_S, LiveRunBuffer
-from omniball.web.panels_events import SafetyFeed
+from omniball.web.safety_feed import SafetyFeed
 from omniball.web.scene import SceneView
 from omniball.web.service import (
     ClientInfo,
@@ -284,6 +284,14 @@ class ConsolePage:
         self.path.invalidate()
         for s in self.sessions():
             s.show_params()
+
+    def ownership_changed(self) -> None:
+        for s in self.sessions():
+            s.apply_ownership()
+
+    def saved_paths_changed(self) -> None:
+        for s in self.sessions():
+            s.path.refresh_saved()
 
     # ----- scene callbacks
     def _session(self, client_id: int | None) -> ClientSession | None:

@@ -32,7 +32,7 @@ from omniball.web.editing import EditRefused
 from omniball.web.gui_util import set_value
 
 if TYPE_CHECKING:
-    from omniball.web.session import ClientSession
+    from omniball.web.panel_host import PanelHost
 
 LIMIT_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9b59b6", "#16a085", "#d35400")
 
@@ -51,7 +51,7 @@ def _chart_data(series: ConvergenceSeries) -> tuple[tuple[Any, ...], tuple[Any, 
 
 
 class CalibratePanel:
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.s = session
         gui = session.gui
         self._job_id: int | None = None

@@ -15,10 +15,10 @@ import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from omniball.web.service import EventInfo, FaultInfo, RobotService, ServiceError
+from omniball.web.service import EventInfo, FaultInfo
 
 if TYPE_CHECKING:
-    from omniball.web.session import ClientSession
+    from omniball.web.panel_host import PanelHost
 
 #: What each controller fault flag means (docs/protocol.md), for the operator.
 FLAG_MEANING = {
@@ -28,7 +28,6 @@ FLAG_MEANING = {
     "UNDERVOLTAGE": "supply under-voltage",
     "RESET": "the controller rebooted",
 }
-EVENTS_SHOWN = 30
 _KIND_LABEL = {
     "link_up": "link",
     "link_down": "link",
@@ -101,7 +100,7 @@ def events_md(events: Sequence[EventInfo], now_s: float) -> str:
 class FaultPanel:
     """The fault block and its *Clear fault* button (hidden while nothing is wrong)."""
 
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.s = session
         gui = session.gui
         self.text = gui.add_markdown("", visible=False)
@@ -136,49 +135,8 @@ class FaultPanel:
 class EventsPanel:
     """The Events tab: a table of the newest safety events."""
 
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.table = session.gui.add_markdown(events_md((), time.time()))
 
     def show(self, events: Sequence[EventInfo], now_s: float) -> None:
         self.table.content = events_md(events, now_s)
-
-
-class SafetyFeed:
-    """Polls ``fault()`` and ``events()`` once for all sessions; sessions get the result."""
-
-    #: Events are polled every this many calls of :meth:`tick` (the page calls it at ~5 Hz).
-    EVENTS_EVERY = 5
-
-    def __init__(self, service: RobotService) -> None:
-        self.service = service
-        self.fault: FaultInfo | None = None
-        self.events: tuple[EventInfo, ...] = ()
-        self._calls = 0
-
-    def poll_fault(self) -> FaultInfo | None:
-        try:
-            self.fault = self.service.fault()
-        except ServiceError:
-            self.fault = None
-        return self.fault
-
-    def poll_events(self) -> bool:
-        """Re-read the events; True if they changed."""
-        try:
-            events = tuple(self.service.events(EVENTS_SHOWN))
-        except ServiceError:
-            return False
-        changed = [e.event_id for e in events] != [e.event_id for e in self.events]
-        self.events = events
-        return changed
-
-    def tick(self, sessions: Sequence[ClientSession]) -> None:
-        """Show the fault in every session and, about once a second, changed events."""
-        now = time.time()
-        info = self.poll_fault()
-        events_changed = self._calls % self.EVENTS_EVERY == 0 and self.poll_events()
-        self._calls += 1
-        for s in sessions:
-            s.show_fault(info, now)
-            if events_changed:
-                s.show_events(self.events, now)

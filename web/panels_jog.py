@@ -8,7 +8,7 @@ from omniball.web.formatting import jog_limits_md
 from omniball.web.teleop import pad_iframe_html, run_js, set_enabled_source, set_scale_source, teleop_source
 
 if TYPE_CHECKING:
-    from omniball.web.session import ClientSession
+    from omniball.web.panel_host import PanelHost
 
 DEFAULT_SCALE = 0.5
 
@@ -16,7 +16,7 @@ DEFAULT_SCALE = 0.5
 class JogPanel:
     """Per client: the pad URL and the jog socket carry this client's key."""
 
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.s = session
         gui = session.gui
         self._enabled: bool | None = None

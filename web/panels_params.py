@@ -15,7 +15,7 @@ from omniball.web.gui_util import set_value
 from omniball.web.service import ParamSetInfo
 
 if TYPE_CHECKING:
-    from omniball.web.session import ClientSession
+    from omniball.web.panel_host import PanelHost
 
 NONE = "–"
 #: (label, edge field) of the six number inputs.
@@ -51,7 +51,7 @@ def _label(p: ParamSetInfo) -> str:
 
 
 class ParamsPanel:
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.s = session
         gui = session.gui
         self._sets: dict[str, ParamSetInfo] = {}

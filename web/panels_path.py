@@ -19,7 +19,7 @@ from omniball.web.gui_util import set_value
 from omniball.web.path_files import ACCEPT, export_path, import_path
 
 if TYPE_CHECKING:
-    from omniball.web.session import ClientSession
+    from omniball.web.panel_host import PanelHost
     from omniball.web.shared_path import PathSnapshot
 
 NONE_SELECTED = "–"
@@ -45,7 +45,7 @@ def last_edit_md(line: str | None) -> str:
 class PathPanel:
     """Editing controls of one client (the path itself is shared, see ``ConsolePage.edit``)."""
 
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.s = session
         gui = session.gui
         self._last_commit: tuple[int, float] | None = None
@@ -248,8 +248,7 @@ class PathPanel:
             raise EditRefused("waypoints: a saved path needs at least 2 waypoints")
         info = self.s.page.save_path(self.s.key, name)
         self.s.notify("Saved", f"path “{info.name}” version {info.version}", error=False)
-        for other in self.s.page.sessions():
-            other.path.refresh_saved()
+        self.s.page.saved_paths_changed()
 
     def _load(self) -> None:
         label = self.saved.value

@@ -21,7 +21,7 @@ from omniball.web.service import RunSummary
 from omniball.web.teleop import run_js
 
 if TYPE_CHECKING:
-    from omniball.web.session import ClientSession
+    from omniball.web.panel_host import PanelHost
     from omniball.web.shared_path import PathSnapshot, PlanResult
 
 MODE_LABELS = {WaypointMode.STOP: "stop at waypoints", WaypointMode.BLEND: "blend (waypoint radius)"}
@@ -33,7 +33,7 @@ START_OFFSET_WARN_M = 0.10
 class RunPanel:
     """One-click run of the edited path and what happened."""
 
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.s = session
         gui = session.gui
         self.mode = session.owned(gui.add_dropdown("Waypoints", tuple(MODE_LABELS.values())))
@@ -124,7 +124,7 @@ class ChartExport:
 
     def __init__(
         self,
-        session: ClientSession,
+        session: PanelHost,
         what: str,
         titles: tuple[str, ...],
         table: Callable[[], tuple[str, ChartTable]],
@@ -149,7 +149,7 @@ class ChartExport:
 class PreviewPanel:
     """Live profile preview: charts + segment table, updated on every (throttled) replan."""
 
-    def __init__(self, session: ClientSession, container: AbstractContextManager[Any]) -> None:
+    def __init__(self, session: PanelHost, container: AbstractContextManager[Any]) -> None:
         self.s = session
         gui = session.gui
         self.summary = gui.add_markdown("_no plan yet_")

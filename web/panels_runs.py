@@ -44,7 +44,7 @@ from omniball.web.service import RunSummary, RunTrace
 from omniball.web.teleop import legend_source, run_js
 
 if TYPE_CHECKING:
-    from omniball.web.session import ClientSession
+    from omniball.web.panel_host import PanelHost
 
 NONE = "–"
 #: The replay slider's step (s); stops are >= 0.2 s apart, so one step never hides one.
@@ -56,7 +56,7 @@ COLOURS = {"planned": PLANNED_COLOUR, "measured": MEASURED_COLOUR, "overlay": OV
 class RunsPanel:
     """Run list and the replay of one selected run."""
 
-    def __init__(self, session: ClientSession) -> None:
+    def __init__(self, session: PanelHost) -> None:
         self.s = session
         gui = session.gui
         self._runs: dict[str, RunSummary] = {}

@@ -11,20 +11,20 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any
 
 import viser
 from omniball.planner.errors import PlannerError
 from omniball.web.editing import EditRefused
 from omniball.web.formatting import holder_text, progress_text, status_md, taken_text
 from omniball.web.gui_util import set_value
+from omniball.web.panel_host import Disableable, H, PageActions
 from omniball.web.service import ConsoleStatus, OwnerInfo, RunSummary, ServiceError, Takeover
 from omniball.web.shortcuts import OPEN_HELP_JS, help_source
 from omniball.web.teleop import estop_source, run_js
 from omniball.web.urls import as_seen_by
 
 if TYPE_CHECKING:
-    from omniball.web.page import ConsolePage
     from omniball.web.panels_calibrate import CalibratePanel
     from omniball.web.panels_events import EventsPanel, FaultPanel
     from omniball.web.panels_jog import JogPanel
@@ -36,12 +36,6 @@ if TYPE_CHECKING:
     from omniball.web.shared_path import PathSnapshot, PlanResult
 
 
-class _Disableable(Protocol):
-    disabled: bool
-
-
-H = TypeVar("H", bound=_Disableable)
-
 STATUS_MIN_INTERVAL_S = 0.5
 #: Errors shown to the operator as a notification instead of propagating.
 OPERATOR_ERRORS = (ServiceError, EditRefused, PlannerError)
@@ -51,7 +45,7 @@ class ClientSession:
     """The GUI handles and per-client state of one connected browser."""
 
     def __init__(
-        self, page: ConsolePage, client: viser.ClientHandle, key: str, browser_host: str | None = None
+        self, page: PageActions, client: viser.ClientHandle, key: str, browser_host: str | None = None
     ) -> None:
         self.page = page
         #: The host name this browser reached the page by: API URLs sent to it use it.
@@ -64,7 +58,7 @@ class ClientSession:
         #: The takeover that took control from this page (shown until it holds control again).
         self.taken: Takeover | None = None
         self._taken_lock = threading.Lock()
-        self._owner_only: list[_Disableable] = []
+        self._owner_only: list[Disableable] = []
         self._last_status_md = ""
         self._status_sent = -float("inf")
 
@@ -221,8 +215,7 @@ class ClientSession:
         self.page_ownership_changed()
 
     def page_ownership_changed(self) -> None:
-        for s in self.page.sessions():
-            s.apply_ownership()
+        self.page.ownership_changed()
 
     def apply_ownership(self) -> None:
         """Enable owner-only controls if this client holds the lease, else disable them."""

@@ -407,18 +407,24 @@ def test_second_client_is_read_only(server: ServerProc, pw: Any, console: Any) -
 def test_closed_loop_run_from_the_run_tab_ends_on_the_goal(server: ServerProc, console: Any) -> None:
     page = console
     _wait(lambda: _status(server)["active_run"] is None, 15.0, "the robot to be idle")
-    # A short path from where the robot stands (0.6 m along +x: clear of waypoint 0's gizmo),
-    # so that the run takes a few seconds.
+    # A short path from where the robot stands, so that the run takes a few seconds.
     _tab(page, "Path")
     page.get_by_role("button", name="Clear all").click()
     _wait(lambda: not _node(page, "/wp/0"), 10.0, "the path to clear")
+    page.get_by_label("Add waypoints by clicking").check()  # a plain click only selects
     x, y, _ = _pose(server)
-    for i, (px, py) in enumerate(page.evaluate(PROJECT_JS, [[x, y], [x + 0.6, y]])):
+    # The goal is clicked clear of waypoint 0's gizmo, which is drawn 110 px wide at any zoom:
+    # the shortest step along +x that is 150 px away on screen.
+    for step_m in (0.6, 0.9, 1.2, 1.5):
+        here, there = page.evaluate(PROJECT_JS, [[x, y], [x + step_m, y]])
+        if math.dist(here, there) >= 150:
+            break
+    for i, (px, py) in enumerate((here, there)):
         page.mouse.click(px, py)
         page.wait_for_function("(n) => !!window.__viserSceneTree.getState()[n]", arg=f"/wp/{i}")
     assert not _node(page, "/wp/2")
     goal = _node_xy(page, "/wp/1")
-    assert goal is not None and math.dist(goal, (x + 0.6, y)) < 0.08, goal
+    assert goal is not None and math.dist(goal, (x + step_m, y)) < 0.08, goal
     _tab(page, "Run")
     closed = page.get_by_label("Closed loop", exact=True)
     closed.check()

@@ -11,6 +11,8 @@ started, positions in m, headings in °, the error in mm, duty in [-1, 1].
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -232,3 +234,24 @@ def live_caption(data: LiveData, driving: bool) -> str:
         f"**Run #{data.run_id} {state}:** {data.t_s[-1]:.1f} s · position error "
         f"{err[-1]:.1f} mm (max {float(np.nanmax(err)):.1f} mm)"
     )
+
+
+class LiveRunFeed:
+    """The live run view's samples and when its charts were last sent to the sessions."""
+
+    def __init__(self, motor_names: tuple[str, ...] = ()) -> None:
+        self.buffer = LiveRunBuffer(motor_names)
+        self._sent: tuple[int, bool] = (-1, False)
+        self._push_s = 0.0
+
+    def feed(self, status: ConsoleStatus, show: Callable[[LiveData, bool], object]) -> None:
+        """Record the status sample and ``show`` the live charts every PUSH_PERIOD_S (>= 10 Hz)
+        while a plan run drives, and once more when it ends."""
+        self.buffer.feed(status)
+        driving = status.run is not None and status.run.kind != "jog"
+        state = (self.buffer.version, driving)
+        now = time.monotonic()
+        if state == self._sent or (driving and now - self._push_s < PUSH_PERIOD_S):
+            return
+        self._sent, self._push_s = state, now
+        show(self.buffer.data(), driving)

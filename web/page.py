@@ -35,9 +35,9 @@ from omniball.web.editing import (
 )
 from omniball.web.floor_plan import FloorPlan
 from omniball.web.footprint import footprint_poses
-from omniball.web.live_run import PUSH_PERIOD_S, LiveRunBuffer
+from omniball.web.live_run import LiveData, LiveRunFeed
 from omniball.web.safety_feed import SafetyFeed
-from omniball.web.scene import SceneView
+from omniball.web.scene import MeasuredTrace, SceneView
 from omniball.web.service import (
     ClientInfo,
     ClientKind,
@@ -49,7 +49,7 @@ from omniball.web.service import (
 )
 from omniball.web.session import ClientSession
 from omniball.web.shared_path import KEEP, Keep, PathSnapshot, PlanResult, SharedPath
-from omniball.web.urls import host_from_header
+from omniball.web.urls import browser_host, remote_address
 
 log = logging.getLogger(__name__)
 
@@ -64,31 +64,6 @@ CALIBRATION_EVERY_TICKS = 15
 LEASE_RENEW_TICKS = 300
 #: Every ~1 s: notice a geometry change made outside this page.
 GEOMETRY_CHECK_TICKS = 30
-#: The live measured trace is resent at most this often (s); it is the heaviest message.
-TRACE_RESEND_S = 0.25
-
-
-def remote_address(client: viser.ClientHandle) -> str | None:
-    """The browser's IP address from viser's websocket connection (private in viser 1.1.1;
-    None if it is not exposed, e.g. behind a proxy that hides it)."""
-    try:
-        conns = client._viser_server._websock_server._live_connections
-        addr = conns[client.client_id].remote_address
-    except (AttributeError, KeyError, TypeError):
-        return None
-    return str(addr[0]) if isinstance(addr, tuple) and addr else None
-
-
-def browser_host(client: viser.ClientHandle) -> str | None:
-    """The host name the browser reached the page by (its ``Host`` header; private in viser
-    1.1.1; None if not exposed), so API URLs given to it point at the same machine."""
-    try:
-        conns = client._viser_server._websock_server._live_connections
-        request = conns[client.client_id].request
-        header = request.headers.get("Host") if request is not None else None
-    except (AttributeError, KeyError, TypeError):
-        return None
-    return host_from_header(header if isinstance(header, str) else None)
 
 
 class ConsolePage:
@@ -109,9 +84,7 @@ class ConsolePage:
         self._sessions: dict[int, ClientSession] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._trace_run: int | None = None
-        self._trace: list[tuple[float, float]] = []
-        self._trace_sent = 0.0
+        self._trace = MeasuredTrace()
         self._last_run_id: int | None = None
         self._owner: tuple[str | None, float | None] = (None, None)
         self._browsers = itertools.count(1)
@@ -121,9 +94,7 @@ class ConsolePage:
         self.safety = SafetyFeed(service)
         self._robot_pose: Pose2D | None = None
         #: The live run view's samples (one per status read while a plan run drives).
-        self.live = LiveRunBuffer(())
-        self._live_sent: tuple[int, bool] = (-1, False)
-        self._live_push = 0.0
+        self.live = LiveRunFeed()
 
     # ----- lifecycle
     @property
@@ -148,7 +119,7 @@ class ConsolePage:
         server.initial_camera.look_at = (1.4, 1.0, 0.0)
         geometry = self.service.geometry()
         self._geometry_name = geometry.name
-        self.live = LiveRunBuffer(tuple(b.name for b in geometry.balls))
+        self.live = LiveRunFeed(tuple(b.name for b in geometry.balls))
         self._scene = SceneView(server.scene, geometry, self.path.half_size_m)
         if self.floor_plan is not None:
             self._scene.show_floor_plan(self.floor_plan)
@@ -390,9 +361,9 @@ class ConsolePage:
                 # A jog session is a run too, but its "planned" pose is the measured one.
                 run = status.run
                 scene.show_ghost(run.planned_pose if run is not None and run.kind != "jog" else None)
-                self._follow_trace(status, scene)
+                self._trace.follow(status, scene)
         if status is not None:
-            self._feed_live(status)
+            self.live.feed(status, self._show_live)
         result = self.path.replan(self.service.plan)
         if result is not None:
             self._show_plan(result)
@@ -420,23 +391,13 @@ class ConsolePage:
             s.show_status(status)
         self.safety.tick(self.sessions())
 
-    def _feed_live(self, status: ConsoleStatus) -> None:
-        """Record the status sample and resend the live charts every PUSH_PERIOD_S (>= 10 Hz)
-        while a plan run drives, and once more when it ends."""
-        self.live.feed(status)
-        driving = status.run is not None and status.run.kind != "jog"
-        state = (self.live.version, driving)
-        now = time.monotonic()
-        if state == self._live_sent or (driving and now - self._live_push < PUSH_PERIOD_S):
-            return
-        self._live_sent, self._live_push = state, now
-        data = self.live.data()
+    def _show_live(self, data: LiveData, driving: bool) -> None:
         for s in self.sessions():
             s.run.show_live(data, driving)
 
     def live_table(self) -> ChartTable:
         """Every sample of the current (or last) plan run, for the CSV export."""
-        return self.live.data(max_points=None).table()
+        return self.live.buffer.data(max_points=None).table()
 
     def _show_camera(self) -> None:
         """The newest overhead-camera frame with detections (only when a camera is in use)."""
@@ -470,21 +431,6 @@ class ConsolePage:
                 self._scene.show_footprints(footprint_poses(*(np.zeros(0),) * 4, wps) if wps else None)
         for s in self.sessions():
             s.show_plan(result)
-
-    def _follow_trace(self, status: ConsoleStatus, scene: SceneView) -> None:
-        # The executed trace is that of the last path run; jogging does not replace it.
-        run = status.run
-        if run is None or run.kind == "jog" or status.pose is None:
-            return
-        if run.run_id != self._trace_run:
-            self._trace_run, self._trace = run.run_id, []
-        p = (status.pose.x_m, status.pose.y_m)
-        if not self._trace or math.dist(self._trace[-1], p) > 0.01:
-            self._trace.append(p)
-        now = time.monotonic()
-        if len(self._trace) >= 2 and now - self._trace_sent >= TRACE_RESEND_S:
-            self._trace_sent = now
-            scene.show_measured(np.array(self._trace))
 
     def _run_finished(self, run_id: int | None) -> None:
         runs: list[RunSummary] = []

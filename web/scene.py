@@ -13,6 +13,7 @@ through ``window.__viserSceneTree``): ``/ground``, ``/world_axes``, ``/robot``, 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -25,6 +26,7 @@ from omniball.planner.waypoints import Waypoint
 from omniball.web.editing import wxyz_from_yaw, yaw_from_wxyz
 from omniball.web.floor_plan import FloorPlan
 from omniball.web.footprint import footprint_segments
+from omniball.web.service import ConsoleStatus
 
 FloatArray = npt.NDArray[np.float64]
 Rgb = tuple[int, int, int]
@@ -353,3 +355,32 @@ class SceneView:
     def handle_poses(self) -> list[tuple[float, float, float]]:
         """(x m, y m, heading rad) of every handle as the server last set or saw it."""
         return [(float(h.position[0]), float(h.position[1]), yaw_from_wxyz(h.wxyz)) for h in self.handles]
+
+
+#: The live measured trace is resent at most this often (s); it is the heaviest message.
+TRACE_RESEND_S = 0.25
+
+
+class MeasuredTrace:
+    """The measured path of the plan run that is driving, drawn as it grows (jogging does
+    not replace it): a point per centimetre travelled, resent every TRACE_RESEND_S."""
+
+    def __init__(self) -> None:
+        self._run_id: int | None = None
+        self._points: list[tuple[float, float]] = []
+        self._sent_s = 0.0
+
+    def follow(self, status: ConsoleStatus, scene: SceneView) -> None:
+            # The executed trace is that of the last path run; jogging does not replace it.
+            run = status.run
+            if run is None or run.kind == "jog" or status.pose is None:
+                return
+            if run.run_id != self._run_id:
+                self._run_id, self._points = run.run_id, []
+            p = (status.pose.x_m, status.pose.y_m)
+            if not self._points or math.dist(self._points[-1], p) > 0.01:
+                self._points.append(p)
+            now = time.monotonic()
+            if len(self._points) >= 2 and now - self._sent_s >= TRACE_RESEND_S:
+                self._sent_s = now
+                scene.show_measured(np.array(self._points))

@@ -11,6 +11,7 @@ import itertools
 import threading
 from collections.abc import Callable
 from dataclasses import asdict
+from enum import Enum
 from typing import Any
 
 from omniball.planner.arena import Arena
@@ -25,16 +26,31 @@ from omniball.server.storage import Database
 from omniball.web.service import Busy
 
 
+class JobState(Enum):
+    """Where a job's thread is."""
+
+    RUNNING = "running"
+    FINISHED = "finished"  # the loop returned a result (its outcome says how it ended)
+    FAILED = "failed"  # the loop raised; ``error`` says what
+
+
 class CalibrationJob:
     def __init__(self, job_id: int) -> None:
         self.job_id = job_id
-        self.status = "running"
+        self.state = JobState.RUNNING
         self.progress: CalibrationProgress | None = None
         self.result: CalibrationResult | None = None
         self.error: str | None = None
         self.decision: str | None = None
         self.cancel = threading.Event()
         self.history: dict[int, dict[str, Any]] = {}
+
+    @property
+    def status(self) -> str:
+        """The API's ``status``: "running", "failed", or the finished loop's outcome."""
+        if self.state is JobState.FINISHED and self.result is not None:
+            return self.result.outcome.value
+        return self.state.value
 
     def to_json(self) -> dict[str, Any]:
         prog = asdict(self.progress) if self.progress is not None else None
@@ -62,7 +78,7 @@ class CalibrationJobs:
 
     def running(self) -> CalibrationJob | None:
         with self._lock:
-            return next((j for j in self._jobs.values() if j.status == "running"), None)
+            return next((j for j in self._jobs.values() if j.state is JobState.RUNNING), None)
 
     def get(self, job_id: int) -> CalibrationJob | None:
         with self._lock:
@@ -94,7 +110,7 @@ class CalibrationJobs:
             raise Busy(f"executor = 'live': no measured pose (--pose {settings.pose}); calibration needs one")
         config = config_from_json(body, load_truth(settings) if target == "virtual" else None)
         with self._lock:
-            if any(j.status == "running" for j in self._jobs.values()):
+            if any(j.state is JobState.RUNNING for j in self._jobs.values()):
                 raise Busy("a calibration is already running")
             if host.snapshot().run_id is not None:
                 raise Busy("a run is in progress; calibrate when the robot is idle")
@@ -118,9 +134,10 @@ class CalibrationJobs:
                 job.result = run_calibration(
                     db, config, progress, cancelled=job.cancel.is_set, executor=executor
                 )
-                job.status = job.result.outcome.value
+                job.state = JobState.FINISHED
             except Exception as exc:
-                job.status, job.error = "failed", f"{type(exc).__name__}: {exc}"
+                job.error = f"{type(exc).__name__}: {exc}"
+                job.state = JobState.FAILED
 
         threading.Thread(target=work, name=f"omniball-calibration-{job.job_id}", daemon=True).start()
         return job

@@ -37,9 +37,12 @@ test: $(TREE)
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q
 
+# Every issue-18 performance target in one run, MET / NOT MET in one table at the end;
+# `make bench BENCH_ARGS=--quick` for fewer rounds. Without Chromium the browser figure is NOT MET.
 bench: $(TREE)
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]' --config-settings editable_mode=strict
-	$(BIN)/python bench/plan_bench.py
+	-bash .ci/ensure-chromium
+	$(BIN)/python bench/targets.py $(BENCH_ARGS)
 
 # The API against its OpenAPI document, longer than the suite's run (tests/test_contract.py).
 fuzz: $(TREE)

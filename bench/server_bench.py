@@ -5,7 +5,13 @@ Runs the real console in-process (uvicorn on 127.0.0.1, simulated robot behind t
 emulator on a pty, a real SQLite file in a temp dir). Figures are printed; nothing is
 asserted, because these shared machines are noisy: compare ratios within one run.
 
-    .venv/bin/python bench/server_bench.py [--seconds 5]
+``--browser`` also serves the viser page and, with runs kept in progress back to back, measures
+the loop's period error first with no page open, then with the page open in a headless
+Chromium (Debian's /usr/bin/chromium through Playwright, the browser tests' helper) drawing the
+live run, against 1 ms; a screenshot from the middle of it goes to
+build/server_bench_browser.png.
+
+    .venv/bin/python bench/server_bench.py [--seconds 5] [--browser]
 """
 
 from __future__ import annotations
@@ -14,9 +20,11 @@ import argparse
 import json
 import socket
 import statistics
+import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
@@ -26,6 +34,15 @@ from omniball.server.app import create_app
 from omniball.server.settings import Settings
 from omniball.server.storage import RunKind, open_database
 from websockets.sync.client import connect
+
+ROOT = Path(__file__).resolve().parent.parent
+#: Browser-mode target: the loop's period error p99 with a headless Chromium showing the page (ms).
+TARGET_BROWSER_P99_MS = 1.0
+#: The runs kept in progress in browser mode: a 2 m square one way, then back (m, deg).
+SQUARES = (
+    [(0.0, 0.0, 0.0), (2.0, 0.0, 90.0), (2.0, 2.0, 180.0), (0.0, 2.0, -90.0), (0.0, 0.0, 0.0)],
+    [(0.0, 0.0, 0.0), (0.0, 2.0, -90.0), (2.0, 2.0, 180.0), (2.0, 0.0, 90.0), (0.0, 0.0, 0.0)],
+)
 
 
 def free_port() -> int:
@@ -38,36 +55,139 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
-def start(tmp: Path) -> tuple[uvicorn.Server, threading.Thread, Settings, object]:
+def start(tmp: Path, viser: bool = False) -> tuple[uvicorn.Server, threading.Thread, Settings, object]:
     s = Settings(
-        db=str(tmp / "bench.db"), http_port=free_port(), viser_port=free_port(), viser=False
+        db=str(tmp / "bench.db"), http_port=free_port(), viser_port=free_port(), viser=viser
     ).validated()
     app = create_app(s, announce=False)
     server = uvicorn.Server(uvicorn.Config(app, host=s.host, port=s.http_port, log_level="warning"))
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
-    deadline = time.monotonic() + 20
-    while not server.started and time.monotonic() < deadline:
+    # A readiness bound, not a speed check: a start on the loaded 2-core machine has taken 40 s.
+    deadline = time.monotonic() + 120
+    while not server.started and th.is_alive() and time.monotonic() < deadline:
         time.sleep(0.05)
+    if not server.started:
+        raise SystemExit("the console did not start within 120 s")
     return server, th, s, app
 
 
-def loop_errors(app: object, seconds: float) -> list[float]:
+def loop_errors(app: object, seconds: float, midway: Callable[[], object] | None = None) -> list[float]:
+    """The period errors (ms) of the ticks in the next ``seconds``; ``midway`` is called half-way."""
     host = app.state.service.host  # type: ignore[attr-defined]
     before = len(host.period_errors_s())
-    time.sleep(seconds)
-    errs: list[float] = host.period_errors_s()[before:]
-    return [e * 1e3 for e in errs]
+    if midway is None:
+        time.sleep(seconds)
+    else:
+        time.sleep(seconds / 2)
+        midway()
+        time.sleep(seconds / 2)
+    errs: list[float] = host.period_errors_s()
+    # The loop keeps its last 20000 errors and drops the oldest half when full: count from the end.
+    new = len(errs) - before if len(errs) > before else round(seconds * host_hz(app))
+    return [e * 1e3 for e in errs[-new:]]
+
+
+def host_hz(app: object) -> float:
+    return float(app.state.service.settings.loop_hz)  # type: ignore[attr-defined]
+
+
+def figure(name: str, errs: list[float]) -> str:
+    return (
+        f"control loop, {name}: period error p50 {pct(errs, 50):.3f} ms, p99 {pct(errs, 99):.3f} ms, "
+        f"max {max(errs, default=float('nan')):.3f} ms ({len(errs)} ticks)"
+    )
+
+
+class RunsInProgress:
+    """Keeps a run in progress (the two squares in turn, a new one when the last has ended) on a
+    thread, holding the control lease, until :meth:`stop`."""
+
+    def __init__(self, base: str) -> None:
+        self.started = 0
+        self._base = base
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._go, name="bench-runs", daemon=True)
+        self._thread.start()
+
+    def _go(self) -> None:
+        with httpx.Client(base_url=self._base, timeout=10) as c:
+            r = c.post("/api/control", json={"name": "server_bench runs", "takeover": True})
+            c.headers["X-Control-Lease"] = r.json()["lease"]
+            while not self._stop.is_set():
+                if c.get("/api/status").json()["active_run"] is None:
+                    path = SQUARES[self.started % 2]
+                    wps = [{"x_m": x, "y_m": y, "heading_deg": h} for x, y, h in path]
+                    c.post("/api/runs", json={"waypoints": wps}).raise_for_status()
+                    self.started += 1
+                self._stop.wait(0.1)
+            c.delete("/api/control")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=15)
+
+
+ROBOT_X_JS = "() => window.__viserMutable.nodePoseData['/robot']?.position?.[0] ?? null"
+FPS_JS = """() => new Promise(resolve => {
+  let n = 0; const t0 = performance.now();
+  const step = () => (performance.now() - t0 >= 1000 ? resolve(n) : (n++, requestAnimationFrame(step)));
+  requestAnimationFrame(step);
+})"""
+
+
+def browser_figures(app: object, s: Settings, seconds: float, shot: Path) -> tuple[list[float], list[float]]:
+    """Period errors (ms) with a run in progress: no page open, then the page open in Chromium."""
+    sys.path.insert(0, str(ROOT))
+    from tests.test_browser import Browser, playwright_sync
+
+    runs = RunsInProgress(f"http://127.0.0.1:{s.http_port}")
+    deadline = time.monotonic() + 30
+    while runs.started == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    no_page = loop_errors(app, seconds)
+    with playwright_sync.sync_playwright() as pw:
+        browser = Browser(pw)  # the browser tests' Chromium, at nice 10 as there
+        try:
+            page = browser.open_console(s, 300_000)  # type: ignore[arg-type]  # uses only .viser_port
+            page.get_by_role("tab", name="Run", exact=True).click()  # the live run view, its charts
+            # Drawing the live stream: the robot node's position changes on the page.
+            x0 = page.evaluate(ROBOT_X_JS)
+            page.wait_for_function(f"() => ({ROBOT_X_JS})() !== {json.dumps(x0)}", timeout=30_000)
+            shot.parent.mkdir(exist_ok=True)
+            with_page = loop_errors(app, seconds, midway=lambda: page.screenshot(path=str(shot)))
+            fps = page.evaluate(FPS_JS)
+        finally:
+            browser.close()
+    runs.stop()
+    print(f"page: {fps} frames/s drawn while the run streamed; screenshot {shot.relative_to(ROOT)}")
+    return no_page, with_page
+
+
+def print_browser_figures(app: object, s: Settings, seconds: float) -> None:
+    target = f"<= {TARGET_BROWSER_P99_MS:g} ms"
+    if not Path("/usr/bin/chromium").exists():
+        print(f"control loop with a headless Chromium showing the page p99 {target}: NOT MET "
+              "(no /usr/bin/chromium: run .ci/ensure-chromium)")  # fmt: skip
+        return
+    for line in app.state.service.host.scheduling:  # type: ignore[attr-defined]
+        print(line)
+    no_page, with_page = browser_figures(app, s, seconds, ROOT / "build" / "server_bench_browser.png")
+    print(figure("run in progress, no page open", no_page))
+    print(figure("run in progress, page open in headless Chromium", with_page))
+    p99 = pct(with_page, 99)
+    verdict = "MET" if p99 <= TARGET_BROWSER_P99_MS else "NOT MET"
+    print(f"control loop with a headless Chromium showing the page p99 {p99:.3f} ms {target}: {verdict}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--browser", action="store_true", help="also the loop with the page open in Chromium")
     args = ap.parse_args()
-    root = Path(__file__).resolve().parent.parent
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        server, th, s, app = start(tmp)
+        server, th, s, app = start(tmp, viser=args.browser)
         base = f"http://127.0.0.1:{s.http_port}"
         idle = loop_errors(app, args.seconds)
         print(
@@ -135,6 +255,8 @@ def main() -> None:
             f"jog latency (ws message → first non-zero setpoint written): p50 {pct(lat, 50):.2f} ms, "
             f"p99 {pct(lat, 99):.2f} ms ({len(lat)} steps; includes up to one 10 ms loop period)"
         )
+        if args.browser:
+            print_browser_figures(app, s, args.seconds)
         server.should_exit = True
         th.join(timeout=10)
 
@@ -162,7 +284,7 @@ def main() -> None:
             f"(min {min(loads):.1f}), bit-exact {ok}"
         )
         print(
-            f"targets: loop p99 <= 0.5 ms, jog p99 <= 15 ms, ingest >= 100k/s, load <= 30 ms  [{root.name}]"
+            f"targets: loop p99 <= 0.5 ms, jog p99 <= 15 ms, ingest >= 100k/s, load <= 30 ms  [{ROOT.name}]"
         )
 
 

@@ -9,7 +9,8 @@ asserted, because these shared machines are noisy: compare ratios within one run
 the loop's period error first with no page open, then with the page open in a headless
 Chromium (Debian's /usr/bin/chromium through Playwright, the browser tests' helper) drawing the
 live run, against 1 ms; a screenshot from the middle of it goes to
-build/server_bench_browser.png.
+build/server_bench_browser.png. Chromium runs at ``--browser-nice`` (default 0: the priority
+everything else on the host has; the browser tests lower it to 10).
 
     .venv/bin/python bench/server_bench.py [--seconds 5] [--browser]
 """
@@ -136,10 +137,13 @@ FPS_JS = """() => new Promise(resolve => {
 })"""
 
 
-def browser_figures(app: object, s: Settings, seconds: float, shot: Path) -> tuple[list[float], list[float]]:
-    """Period errors (ms) with a run in progress: no page open, then the page open in Chromium."""
+def browser_figures(
+    app: object, s: Settings, seconds: float, shot: Path, nice: int
+) -> tuple[list[float], list[float]]:
+    """Period errors (ms) with a run in progress: no page open, then the page open in Chromium
+    with every Chromium process at ``nice``."""
     sys.path.insert(0, str(ROOT))
-    from tests.test_browser import Browser, playwright_sync
+    from tests.test_browser import Browser, deprioritise_browsers, playwright_sync
 
     runs = RunsInProgress(f"http://127.0.0.1:{s.http_port}")
     deadline = time.monotonic() + 30
@@ -147,10 +151,11 @@ def browser_figures(app: object, s: Settings, seconds: float, shot: Path) -> tup
         time.sleep(0.05)
     no_page = loop_errors(app, seconds)
     with playwright_sync.sync_playwright() as pw:
-        browser = Browser(pw)  # the browser tests' Chromium, at nice 10 as there
+        browser = Browser(pw)  # the browser tests' Chromium (it sets nice 10, as the tests run it)
         try:
             page = browser.open_console(s, 300_000)  # type: ignore[arg-type]  # uses only .viser_port
             page.get_by_role("tab", name="Run", exact=True).click()  # the live run view, its charts
+            deprioritise_browsers(nice)
             # Drawing the live stream: the robot node's position changes on the page.
             x0 = page.evaluate(ROBOT_X_JS)
             page.wait_for_function(f"() => ({ROBOT_X_JS})() !== {json.dumps(x0)}", timeout=30_000)
@@ -164,7 +169,7 @@ def browser_figures(app: object, s: Settings, seconds: float, shot: Path) -> tup
     return no_page, with_page
 
 
-def print_browser_figures(app: object, s: Settings, seconds: float) -> None:
+def print_browser_figures(app: object, s: Settings, seconds: float, nice: int) -> None:
     target = f"<= {TARGET_BROWSER_P99_MS:g} ms"
     if not Path("/usr/bin/chromium").exists():
         print(f"control loop with a headless Chromium showing the page p99 {target}: NOT MET "
@@ -172,9 +177,10 @@ def print_browser_figures(app: object, s: Settings, seconds: float) -> None:
         return
     for line in app.state.service.host.scheduling:  # type: ignore[attr-defined]
         print(line)
-    no_page, with_page = browser_figures(app, s, seconds, ROOT / "build" / "server_bench_browser.png")
+    shot = ROOT / "build" / "server_bench_browser.png"
+    no_page, with_page = browser_figures(app, s, seconds, shot, nice)
     print(figure("run in progress, no page open", no_page))
-    print(figure("run in progress, page open in headless Chromium", with_page))
+    print(figure(f"run in progress, page open in headless Chromium at nice {nice}", with_page))
     p99 = pct(with_page, 99)
     verdict = "MET" if p99 <= TARGET_BROWSER_P99_MS else "NOT MET"
     print(f"control loop with a headless Chromium showing the page p99 {p99:.3f} ms {target}: {verdict}")
@@ -184,6 +190,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--browser", action="store_true", help="also the loop with the page open in Chromium")
+    ap.add_argument("--browser-nice", type=int, default=0, help="Chromium's nice value (the tests set 10)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -256,7 +263,7 @@ def main() -> None:
             f"p99 {pct(lat, 99):.2f} ms ({len(lat)} steps; includes up to one 10 ms loop period)"
         )
         if args.browser:
-            print_browser_figures(app, s, args.seconds)
+            print_browser_figures(app, s, args.seconds, args.browser_nice)
         server.should_exit = True
         th.join(timeout=10)
 

@@ -25,14 +25,17 @@ from omniball.server.lab.executors import Cancelled, Executor, ExecutorError, Lo
 from omniball.server.lab.experiments import (
     EXPERIMENTS,
     ExperimentRun,
+    ExperimentSpec,
     ensure_param_set,
     format_table,
-    run_experiment,
+    run_experiments,
 )
+from omniball.server.lab.parallel import default_jobs
 from omniball.server.lab.robot_model import model_from_json
 from omniball.server.storage import Database, NotFound, StorageError
 
 MAX_REPEAT = 1000
+MAX_JOBS = 256
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -53,21 +56,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed", type=int, default=None, help="noise seed of the first run (then +1 per run)")
     p.add_argument("--geometry", default="diamond-4", choices=sorted(PRESETS), help="planner geometry")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="virtual runs simulated at once, one process each (default: one per core; 1: one after "
+        "the other); the stored runs are the same",
+    )
     add_live_flags(p)
     p.set_defaults(handler=run)
 
 
 @contextlib.contextmanager
-def executor_for(args: argparse.Namespace, db: Database) -> Iterator[tuple[Executor, str]]:
-    """The virtual clock on the truth of --preset/--truth, or with --live the configured
-    robot; and its name for the table."""
+def executor_for(args: argparse.Namespace, db: Database, jobs: int = 1) -> Iterator[tuple[Executor, str]]:
+    """The virtual clock on the truth of --preset/--truth (``jobs`` runs at once), or with
+    --live the configured robot; and its name for the table."""
     if args.live:
         with live_session(args, db) as (_service, live):
             yield live, live.label
         return
     truth = load_truth(args)
     geometry_for(args.geometry, truth)
-    yield LockstepExecutor(truth, settings_arena()), f"truth {truth.name} (virtual clock)"
+    yield LockstepExecutor(truth, settings_arena(), jobs=jobs), f"truth {truth.name} (virtual clock)"
+
+
+def jobs_of(args: argparse.Namespace) -> int:
+    """--jobs: an integer within [1, MAX_JOBS], by default the number of cores; not with --live
+    (one robot runs one run at a time)."""
+    if args.jobs is None:
+        return min(default_jobs(), MAX_JOBS)
+    if args.live:
+        raise UsageError(
+            f"--jobs = {args.jobs!r}: only on the virtual clock (a live robot runs one at a time)"
+        )
+    if not 1 <= args.jobs <= MAX_JOBS:
+        raise UsageError(f"--jobs = {args.jobs!r}: must be within [1, {MAX_JOBS}]")
+    return int(args.jobs)
 
 
 def resolve_waypoints(db: Database, spec: str) -> tuple[str, tuple[Waypoint, ...], bool]:
@@ -93,14 +117,14 @@ def resolve_waypoints(db: Database, spec: str) -> tuple[str, tuple[Waypoint, ...
     return Path(spec).stem, waypoints_from_json(load_json_file(spec, "experiment")), False
 
 
-def _progress(name: str, repeat: int) -> Callable[[ExperimentRun], None]:
+def _progress(repeat: int) -> Callable[[str, ExperimentRun], None]:
     """One line per finished run on stderr (a live run takes seconds each)."""
-    done = [0]
+    done: dict[str, int] = {}
 
-    def show(r: ExperimentRun) -> None:
-        done[0] += 1
+    def show(name: str, r: ExperimentRun) -> None:
+        done[name] = done.get(name, 0) + 1
         print(
-            f"[{name} {done[0]}/{repeat}] run {r.run_id}: position {r.position_error_m * 100:.2f} cm, "
+            f"[{name} {done[name]}/{repeat}] run {r.run_id}: position {r.position_error_m * 100:.2f} cm, "
             f"heading {r.heading_error_deg:+.2f}°",
             file=sys.stderr,
         )
@@ -112,35 +136,24 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.repeat <= MAX_REPEAT:
         raise UsageError(f"--repeat = {args.repeat!r}: must be within [1, {MAX_REPEAT}]")
     check_live_flags(args)
+    jobs = jobs_of(args)
     db = open_db(args.db)
     try:
-        targets = (
-            [(name, wps, True) for name, wps in EXPERIMENTS.items()]
+        specs = (
+            [ExperimentSpec(name, wps) for name, wps in EXPERIMENTS.items()]
             if args.experiment == "all"
-            else [resolve_waypoints(db, args.experiment)]
+            else [ExperimentSpec(*resolve_waypoints(db, args.experiment))]
         )
         active = ensure_param_set(db)
         model = model_from_json(active.params, preset(args.geometry))
-        with executor_for(args, db) as (executor, robot):
+        with executor_for(args, db, jobs) as (executor, robot):
             seed = args.seed if args.seed is not None else 0
             if isinstance(executor, LockstepExecutor):
                 seed = executor.truth.seed
-            summaries = [
-                run_experiment(
-                    db,
-                    name,
-                    waypoints,
-                    model,
-                    executor,
-                    repeat=args.repeat,
-                    closed_loop=args.closed_loop,
-                    seed=seed,
-                    param_set_id=active.id,
-                    relative=relative,
-                    on_run=None if args.json else _progress(name, args.repeat),
-                )
-                for name, waypoints, relative in targets
-            ]
+            summaries = run_experiments(
+                db, specs, model, executor, repeat=args.repeat, closed_loop=args.closed_loop, seed=seed,
+                param_set_id=active.id, on_run=None if args.json else _progress(args.repeat),
+            )  # fmt: skip
     except StorageError as exc:
         raise UsageError(f"--db = {args.db!r}: {exc}") from None
     except ExecutorError as exc:

@@ -11,20 +11,20 @@ from __future__ import annotations
 import argparse
 import contextlib
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from omniball.planner.arena import Arena
-from omniball.server.console.service import ConsoleService
 from omniball.server.errors import UsageError
-from omniball.server.lab.executors import ExecutorError
-from omniball.server.lab.live_executor import LiveExecutor
 from omniball.server.settings import load_settings
-from omniball.server.startup_errors import startup_error
-from omniball.server.storage import Database
-from omniball.web.service import ClientInfo, ClientKind
 
-#: How the event log and run records name the command line as control client.
-CLI_CLIENT = ClientInfo("omniball CLI", ClientKind.CLI, "local")
+if TYPE_CHECKING:  # the console is imported only by a --live run (live_session)
+    from omniball.server.console.service import ConsoleService
+    from omniball.server.lab.live_executor import LiveExecutor
+    from omniball.server.storage import Database
+
+#: How the event log and run records name the command line as control client
+#: (``omniball.web.service.ClientInfo``'s name, kind and address).
+CLI_CLIENT_NAME = "omniball CLI"
 _ROBOT_FLAGS = (
     "config", "robot", "controller", "device", "baud", "pose", "camera_device", "camera_replay", "layout",
 )  # fmt: skip
@@ -77,9 +77,13 @@ def live_session(args: argparse.Namespace, db: Database) -> Iterator[tuple[Conso
     flags: dict[str, Any] = {k: getattr(args, k) for k in _ROBOT_FLAGS if k != "config"}
     flags.update(db=args.db, preset=args.preset, truth=args.truth, geometry=args.geometry, viser=False)
     settings = load_settings(flags, config=args.config)
-    # The composition root; imported here, so the commands that import this module for its
-    # flags (simulate) do not load the web framework.
+    # The composition root and the console; imported here, so the commands that import this
+    # module for its flags (simulate, a virtual experiment or calibration) load neither.
     from omniball.server.app import open_console
+    from omniball.server.lab.executors import ExecutorError
+    from omniball.server.lab.live_executor import LiveExecutor
+    from omniball.server.startup_errors import startup_error
+    from omniball.web.service import ClientInfo, ClientKind
 
     try:
         service = open_console(settings, db, api_base="http://127.0.0.1")
@@ -90,7 +94,7 @@ def live_session(args: argparse.Namespace, db: Database) -> Iterator[tuple[Conso
         raise error from None
     try:
         service.start()
-        client = service.open_session(CLI_CLIENT)
+        client = service.open_session(ClientInfo(CLI_CLIENT_NAME, ClientKind.CLI, "local"))
         service.take_control(client)
         try:
             executor = LiveExecutor(service, client)

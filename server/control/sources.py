@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from omniball.drivers.pose_source import PoseSample
@@ -83,10 +83,12 @@ class ScheduleRun:
 RunSpec = PlanRun | ScheduleRun
 
 
-@dataclass(frozen=True, slots=True)
-class SourceStep:
+class SourceStep(NamedTuple):
     """One period's command: body twist (m/s, m/s, rad/s), duty per motor, the planned pose;
-    whether the mixer saturated and (closed loop) whether the limiter cut the command."""
+    whether the mixer saturated and (closed loop) whether the limiter cut the command.
+
+    A named tuple, not a frozen dataclass: one is built every tick of every run, on the live
+    loop and on the virtual clock, and a tuple is built several times faster."""
 
     command: Twist2D
     duty: tuple[float, ...]
@@ -142,12 +144,17 @@ class _OpenLoopPlan:
         self._duty: list[list[float]] = smp.duty.tolist()
         self._sat: list[bool] = smp.saturated.tolist()
         self._zero = (0.0,) * plan.geometry.motor_count
-        self._motors = range(plan.geometry.motor_count)
+        self._rest: Pose2D | None = None  # the last sample's pose, held after the plan
 
     def step(self, elapsed_s: float, dt_s: float, sample: PoseSample | None, t0_s: float) -> SourceStep:
         last, dt, end = self._last, self._dt, self.duration_s
         k = int(elapsed_s / dt + 1e-9)
-        planned = Pose2D(*self._pose[k if k < last else last])
+        if k < last:
+            planned = Pose2D(*self._pose[k])
+        else:  # the hold: one pose for every tick of it
+            if self._rest is None:
+                self._rest = Pose2D(*self._pose[last])
+            planned = self._rest
         if elapsed_s >= end:
             return SourceStep(_ZERO, self._zero, planned)
         # The drive ramps toward a commanded speed at its acceleration limit, so it is told
@@ -164,7 +171,7 @@ class _OpenLoopPlan:
                 f = (lead - t[j]) / span
                 f = 0.0 if f < 0.0 else 1.0 if f > 1.0 else f
         d0, d1 = self._duty[j], self._duty[j1]
-        duty = tuple([d0[i] + (d1[i] - d0[i]) * f for i in self._motors])
+        duty = tuple([a + (b - a) * f for a, b in zip(d0, d1, strict=True)])
         (vx0, vy0, wz0), (vx1, vy1, wz1) = self._twist[j], self._twist[j1]
         twist = Twist2D(vx0 + (vx1 - vx0) * f, vy0 + (vy1 - vy0) * f, wz0 + (wz1 - wz0) * f)
         sat = self._sat

@@ -11,8 +11,8 @@ run and returns what the analysis needs. Two exist:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Generator, Mapping, Sequence
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -21,6 +21,7 @@ from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import TruthParams
 from omniball.planner.arena import Arena, OutsideArena, robot_radius_m
 from omniball.planner.calibrate_update import CommandSchedule
+from omniball.planner.errors import InvalidParameter
 from omniball.planner.geometry import DriveGeometry
 from omniball.planner.plan import Plan, WaypointMode, plan_path
 from omniball.planner.run_errors import final_error
@@ -28,6 +29,7 @@ from omniball.planner.sample_layout import layout_of
 from omniball.planner.state import Pose2D
 from omniball.planner.waypoints import Waypoint
 from omniball.server.control.recorder import RunRecorder
+from omniball.server.lab.parallel import fork_map
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
 from omniball.server.lab.stream_log import StreamLog
 from omniball.server.lab.virtual_clock import execute_closed_loop, execute_open_loop, stream_schedule
@@ -84,6 +86,17 @@ class ScheduleOutcome:
     log: StreamLog
 
 
+@dataclass(frozen=True, slots=True)
+class PlanRequest:
+    """One plan run, as ``Executor.run_plan`` takes it."""
+
+    waypoints: tuple[Waypoint, ...]
+    model: RobotModel
+    closed_loop: bool
+    relative: bool
+    ctx: RunContext
+
+
 class Executor(Protocol):
     """Runs plans and schedules on some robot and stores them (see module doc)."""
 
@@ -105,11 +118,26 @@ class Executor(Protocol):
         otherwise they are world coordinates (a stored path)."""
         ...
 
+    def run_plans(self, db: Database, requests: Sequence[PlanRequest]) -> Generator[RunOutcome, None, None]:
+        """``run_plan`` of each request, stored and yielded in the requests' order (the
+        virtual clock runs them in parallel, with the same results)."""
+        ...
+
     def run_schedule(
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
     ) -> ScheduleOutcome:
         """Stream ``schedule`` open loop from rest at the session's start pose; its log."""
         ...
+
+
+def run_serially(
+    executor: Executor, db: Database, requests: Sequence[PlanRequest]
+) -> Generator[RunOutcome, None, None]:
+    """``Executor.run_plans`` one run after the other."""
+    for r in requests:
+        yield executor.run_plan(
+            db, r.waypoints, r.model, closed_loop=r.closed_loop, relative=r.relative, ctx=r.ctx
+        )
 
 
 def plan_for(
@@ -136,7 +164,8 @@ def ensure_geometry(db: Database, geometry: DriveGeometry) -> int:
 def store_run(
     db: Database,
     kind: RunKind,
-    recorder: RunRecorder,
+    columns: tuple[str, ...],
+    rows: FloatArray,
     *,
     meta: Mapping[str, object],
     metrics: Mapping[str, object],
@@ -144,25 +173,44 @@ def store_run(
     geometry_id: int | None,
     session_id: int | None = None,
 ) -> int:
-    """Store one finished virtual run: the rows ``recorder`` collected, its metrics and meta."""
+    """Store one finished virtual run: the rows its recorder collected (in ``columns``; a
+    virtual run's rows are stored at its end, not as they come: its recorder has no sink), its
+    metrics and meta."""
     run = db.start_run(
-        kind, sample_columns=recorder.columns, param_set_id=param_set_id, geometry_id=geometry_id,
+        kind, sample_columns=columns, param_set_id=param_set_id, geometry_id=geometry_id,
         calibration_session_id=session_id, meta=dict(meta),
     )  # fmt: skip
-    db.append_samples(run.id, recorder.rows())
+    db.append_samples(run.id, rows)
     db.finish_run(run.id, RunStatus.COMPLETED, dict(metrics))
     return run.id
+
+
+@dataclass(frozen=True, slots=True)
+class VirtualPlanRun:
+    """A plan run simulated on the virtual clock and not yet stored: its sample rows (in
+    ``columns``), metrics and meta as they will be stored, and its outcome (``run_id`` 0
+    until stored). It crosses from a worker process to the one that stores it."""
+
+    columns: tuple[str, ...]
+    rows: FloatArray
+    metrics: Mapping[str, object]
+    meta: Mapping[str, object]
+    outcome: RunOutcome
 
 
 class LockstepExecutor:
     """The simulated robot ``truth`` on the virtual clock; each run starts at rest on the
     plan's first waypoint, with noise seed ``ctx.seed``. With ``arena``, a plan that leaves it
     is refused (ExecutorError) as on the robot, and so is a probe that would not fit centred
-    on the start (``probe_offset``), as the live executor places it."""
+    on the start (``probe_offset``), as the live executor places it. ``run_plans`` simulates
+    on ``jobs`` worker processes (``omniball.server.lab.parallel``), storing here, in order."""
 
-    def __init__(self, truth: TruthParams, arena: Arena | None = None) -> None:
+    def __init__(self, truth: TruthParams, arena: Arena | None = None, *, jobs: int = 1) -> None:
+        if not (isinstance(jobs, int) and jobs >= 1):
+            raise InvalidParameter("jobs", jobs, "must be an integer >= 1")
         self.truth = truth
         self.arena = arena
+        self.jobs = jobs
         self.label = f"virtual {truth.name}"
 
     def _link(self, seed: int) -> LockstepLink:
@@ -178,14 +226,24 @@ class LockstepExecutor:
         relative: bool,
         ctx: RunContext,
     ) -> RunOutcome:
-        plan = plan_for(waypoints, model, closed_loop=closed_loop)
+        request = PlanRequest(tuple(waypoints), model, closed_loop, relative, ctx)
+        return self._store(db, request, self.simulate(request))
+
+    def run_plans(self, db: Database, requests: Sequence[PlanRequest]) -> Generator[RunOutcome, None, None]:
+        for request, run in zip(requests, fork_map(self.simulate, requests, self.jobs), strict=False):
+            yield self._store(db, request, run)
+
+    def simulate(self, request: PlanRequest) -> VirtualPlanRun:
+        """Plan and run ``request`` on the virtual clock; nothing is stored."""
+        model, ctx, closed_loop = request.model, request.ctx, request.closed_loop
+        plan = plan_for(request.waypoints, model, closed_loop=closed_loop)
         name = str((ctx.meta or {}).get("experiment", ""))
         try:
             if self.arena is not None:
                 self.arena.check_plan(plan, what=name)
         except OutsideArena as exc:
             raise ExecutorError(str(exc)) from None
-        recorder = RunRecorder(model.geometry.motor_count, _discard, plan)
+        recorder = RunRecorder(model.geometry.motor_count, None, plan)
         link = self._link(ctx.seed)
         if closed_loop:
             ex = execute_closed_loop(
@@ -194,7 +252,7 @@ class LockstepExecutor:
             ).execution  # fmt: skip
         else:
             ex = execute_open_loop(plan, link, recorder=recorder)
-        goal = waypoints[-1]
+        goal = request.waypoints[-1]
         err = final_error(ex.final_pose, Pose2D(goal.x_m, goal.y_m, goal.heading_rad))
         # The recorder's metrics, as a live run stores them, with the camera-measured errors
         # of the virtual run (eq. 5 and 6 on the settle window) and the true final error.
@@ -204,14 +262,20 @@ class LockstepExecutor:
         }  # fmt: skip
         meta = {"seed": ctx.seed, "truth": self.truth.name, "closed_loop": closed_loop,
                 "executor": self.label, **(ctx.meta or {})}  # fmt: skip
-        run_id = store_run(
-            db, ctx.kind, recorder, meta=meta, metrics=metrics, param_set_id=ctx.param_set_id,
-            geometry_id=ensure_geometry(db, model.geometry), session_id=ctx.session_id,
-        )  # fmt: skip
-        return RunOutcome(
-            run_id, ex.log, ex.final_position_error_m, ex.final_heading_error_deg, err.x_m, err.y_m,
+        outcome = RunOutcome(
+            0, ex.log, ex.final_position_error_m, ex.final_heading_error_deg, err.x_m, err.y_m,
             ex.rms_position_error_m, ex.true_final_position_error_m, ex.true_final_heading_error_deg,
         )  # fmt: skip
+        return VirtualPlanRun(recorder.columns, recorder.rows(), metrics, meta, outcome)
+
+    def _store(self, db: Database, request: PlanRequest, run: VirtualPlanRun) -> RunOutcome:
+        ctx = request.ctx
+        run_id = store_run(
+            db, ctx.kind, run.columns, run.rows, meta=run.meta, metrics=run.metrics,
+            param_set_id=ctx.param_set_id, geometry_id=ensure_geometry(db, request.model.geometry),
+            session_id=ctx.session_id,
+        )  # fmt: skip
+        return replace(run.outcome, run_id=run_id)
 
     def run_schedule(
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext
@@ -226,18 +290,15 @@ class LockstepExecutor:
                 )  # fmt: skip
             except OutsideArena as exc:
                 raise ExecutorError(str(exc)) from None
-        recorder = RunRecorder(model.geometry.motor_count, _discard, None)
+        recorder = RunRecorder(model.geometry.motor_count, None, None)
         log = stream_schedule(schedule, self._link(ctx.seed), recorder=recorder)
         meta = {"seed": ctx.seed, "truth": self.truth.name, "executor": self.label, **(ctx.meta or {})}
         run_id = store_run(
-            db, ctx.kind, recorder, meta=meta, metrics={}, param_set_id=ctx.param_set_id,
-            geometry_id=ensure_geometry(db, model.geometry), session_id=ctx.session_id,
+            db, ctx.kind, recorder.columns, recorder.rows(), meta=meta, metrics={},
+            param_set_id=ctx.param_set_id, geometry_id=ensure_geometry(db, model.geometry),
+            session_id=ctx.session_id,
         )  # fmt: skip
         return ScheduleOutcome(run_id, log)
-
-
-def _discard(_row: FloatArray) -> None:
-    """A virtual run's rows are stored at its end (``store_run``), not as they come."""
 
 
 def log_from_samples(table: SampleTable) -> StreamLog:

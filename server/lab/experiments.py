@@ -10,9 +10,10 @@ in the console's layout (``omniball.planner.sample_layout``), recorded by the sa
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -20,10 +21,11 @@ import numpy as np
 from omniball.planner.calibrate import RunLog
 from omniball.planner.errors import InvalidParameter
 from omniball.planner.params import ATOM_GEN2, MotionParams
+from omniball.planner.plan import Plan
 from omniball.planner.profile import solve_min_time
 from omniball.planner.tracking import TrackingGains
 from omniball.planner.waypoints import Waypoint
-from omniball.server.lab.executors import Executor, RunContext, plan_for
+from omniball.server.lab.executors import Executor, PlanRequest, RunContext, RunOutcome, plan_for
 from omniball.server.lab.robot_model import RobotModel
 from omniball.server.storage import Database, ParamSet, Provenance, RunKind
 
@@ -135,6 +137,85 @@ class ExperimentSummary:
         }
 
 
+@dataclass(frozen=True, slots=True)
+class ExperimentSpec:
+    """One experiment to repeat: its name, waypoints, and whether they are relative (in the
+    experiment's frame, see ``Executor.run_plan``) rather than world coordinates."""
+
+    name: str
+    waypoints: tuple[Waypoint, ...]
+    relative: bool = True
+
+
+def run_experiments(
+    db: Database,
+    specs: Sequence[ExperimentSpec],
+    model: RobotModel,
+    executor: Executor,
+    *,
+    repeat: int,
+    closed_loop: bool,
+    seed: int,
+    param_set_id: int | None,
+    kind: RunKind = RunKind.EXPERIMENT,
+    session_id: int | None = None,
+    meta: Mapping[str, object] | None = None,
+    on_run: Callable[[str, ExperimentRun], None] | None = None,
+    logs: list[RunLog] | None = None,
+) -> list[ExperimentSummary]:
+    """Each of ``specs`` planned with ``model`` and run ``repeat`` times on ``executor``
+    (virtual seeds ``seed``, ``seed + 1``, … for each), every run stored in order (all of one
+    experiment, then the next), and summarised. The runs go to ``executor.run_plans`` at
+    once (the virtual clock runs them in parallel). ``on_run`` is told of each stored run with
+    its experiment's name; ``logs`` (if given) collects each run's log."""
+    if not 1 <= repeat <= 1000:
+        raise InvalidParameter("repeat", repeat, "must be within [1, 1000]")
+    plans = [plan_for(s.waypoints, model, closed_loop=closed_loop) for s in specs]
+    requests = [
+        PlanRequest(s.waypoints, model, closed_loop, s.relative, RunContext(kind, param_set_id, session_id, {
+            "experiment": s.name, "repeat_index": i, "closed_loop": closed_loop,
+            "waypoints": [w.to_json() for w in s.waypoints], **(meta or {}),
+        }, seed + i))
+        for s in specs for i in range(repeat)
+    ]  # fmt: skip
+    summaries = []
+    # Closed on the way out, an error or Ctrl-C included: the workers of the runs not yet
+    # stored are stopped there.
+    with contextlib.closing(executor.run_plans(db, requests)) as outcomes:
+        for spec, plan in zip(specs, plans, strict=True):
+            summaries.append(_summary(db, spec, plan, outcomes, repeat, closed_loop, seed, on_run, logs))
+    return summaries
+
+
+def _summary(
+    db: Database,
+    spec: ExperimentSpec,
+    plan: Plan,
+    outcomes: Iterator[RunOutcome],
+    repeat: int,
+    closed_loop: bool,
+    seed: int,
+    on_run: Callable[[str, ExperimentRun], None] | None,
+    logs: list[RunLog] | None,
+) -> ExperimentSummary:
+    """The next ``repeat`` of ``outcomes``, the runs of ``spec``, summarised."""
+    runs = []
+    for i in range(repeat):
+        out = next(outcomes)
+        run = ExperimentRun(
+            out.run_id, seed + i, out.position_error_m, out.heading_error_deg, out.x_error_m,
+            out.y_error_m, out.rms_position_error_m, out.true_position_error_m, out.true_heading_error_deg,
+        )  # fmt: skip
+        runs.append(run)
+        if logs is not None:
+            logs.append(out.log.run_log())
+        if on_run is not None:
+            on_run(spec.name, run)
+    db.flush_samples()
+    bound = time_optimal_s(spec.waypoints, plan.params)
+    return ExperimentSummary(spec.name, closed_loop, plan.duration_s, bound, tuple(runs))
+
+
 def run_experiment(
     db: Database,
     name: str,
@@ -153,33 +234,13 @@ def run_experiment(
     on_run: Callable[[ExperimentRun], None] | None = None,
     logs: list[RunLog] | None = None,
 ) -> ExperimentSummary:
-    """Plan ``waypoints`` with ``model``, run it ``repeat`` times on ``executor`` (virtual
-    seeds ``seed``, ``seed + 1``, …), store every run, and summarise. ``relative``: the
-    waypoints are in the experiment's frame (see ``Executor.run_plan``). ``logs`` (if given)
-    collects each run's log."""
-    if not 1 <= repeat <= 1000:
-        raise InvalidParameter("repeat", repeat, "must be within [1, 1000]")
-    plan = plan_for(waypoints, model, closed_loop=closed_loop)
-    runs = []
-    for i in range(repeat):
-        run_meta = {
-            "experiment": name, "repeat_index": i, "closed_loop": closed_loop,
-            "waypoints": [w.to_json() for w in waypoints], **(meta or {}),
-        }  # fmt: skip
-        ctx = RunContext(kind, param_set_id, session_id, run_meta, seed + i)
-        out = executor.run_plan(db, waypoints, model, closed_loop=closed_loop, relative=relative, ctx=ctx)
-        run = ExperimentRun(
-            out.run_id, seed + i, out.position_error_m, out.heading_error_deg, out.x_error_m,
-            out.y_error_m, out.rms_position_error_m, out.true_position_error_m, out.true_heading_error_deg,
-        )  # fmt: skip
-        runs.append(run)
-        if logs is not None:
-            logs.append(out.log.run_log())
-        if on_run is not None:
-            on_run(run)
-    db.flush_samples()
-    bound = time_optimal_s(waypoints, plan.params)
-    return ExperimentSummary(name, closed_loop, plan.duration_s, bound, tuple(runs))
+    """``run_experiments`` of one experiment: ``waypoints`` run ``repeat`` times."""
+    (summary,) = run_experiments(
+        db, [ExperimentSpec(name, tuple(waypoints), relative)], model, executor, repeat=repeat,
+        closed_loop=closed_loop, seed=seed, param_set_id=param_set_id, kind=kind, session_id=session_id,
+        meta=meta, on_run=None if on_run is None else lambda _name, run: on_run(run), logs=logs,
+    )  # fmt: skip
+    return summary
 
 
 def format_table(summaries: Sequence[ExperimentSummary], robot: str) -> str:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -35,12 +35,14 @@ from omniball.server.control.sources import CLOSED_LOOP_HOLD_S, PlanRun, RunSpec
 from omniball.server.lab.executors import (
     Cancelled,
     ExecutorError,
+    PlanRequest,
     RunContext,
     RunOutcome,
     ScheduleOutcome,
     log_from_samples,
     plan_for,
     probe_offset,
+    run_serially,
 )
 from omniball.server.lab.metrics import FINAL_WINDOW_S
 from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, derated
@@ -282,6 +284,9 @@ class LiveExecutor:
              "x_error_m": xe, "y_error_m": ye, "final_window_s": FINAL_WINDOW_S},
         )  # fmt: skip
         return RunOutcome(run_id, log, err.position_m, he, xe, ye, rms)
+
+    def run_plans(self, db: Database, requests: Sequence[PlanRequest]) -> Generator[RunOutcome, None, None]:
+        return run_serially(self, db, requests)  # one robot: one run at a time
 
     def run_schedule(
         self, db: Database, schedule: CommandSchedule, model: RobotModel, ctx: RunContext

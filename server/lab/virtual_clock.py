@@ -104,20 +104,24 @@ def stream(
     sent0 = link.setpoints_sent
     latest = (link.camera if feedback is None else feedback).latest
     step, send, advance, drain = source.step, link.send_duty, link.advance, link.camera.drain
+    record, status = (None, None) if recorder is None else (recorder.record, link.status)
     frames: list[PoseSample] = []
     sent: list[SourceStep] = []
+    append = sent.append
     for k in range(steps):
         t = k * dt_s
         out = step(t, dt_s, latest(), t0)
         send(out.duty)
         advance(dt_s)
         new = drain()
-        frames += new
-        sent.append(out)
-        if recorder is not None:
+        append(out)
+        pose = None
+        if new:
+            frames += new
             # Only a frame captured after the start counts: one at t0 may predate the reset.
-            pose = new[-1] if new and new[-1].t_s > t0 else None
-            recorder.record(t, out.planned, out.command, out.duty, pose, link.status(), t0)
+            pose = new[-1] if new[-1].t_s > t0 else None
+        if record is not None and status is not None:
+            record(t, out.planned, out.command, out.duty, pose, status(), t0)
     link.disarm()
     tm, mx, my, mth = _meas(frames, t0)
     tw = np.array([(o.command.vx_m_s, o.command.vy_m_s, o.command.wz_rad_s) for o in sent])

@@ -102,25 +102,40 @@ def figure(name: str, errs: list[float]) -> str:
 
 class RunsInProgress:
     """Keeps a run in progress (the two squares in turn, a new one when the last has ended) on a
-    thread, holding the control lease, until :meth:`stop`."""
+    thread, holding the control lease, until :meth:`stop`; counts the status polls (every
+    0.1 s) that saw a run active since the last :meth:`active_share`."""
 
     def __init__(self, base: str) -> None:
         self.started = 0
+        self.refusals: list[str] = []  # a start refused (409: the loop still busy), retried
+        self._polls = [0, 0]  # [polls, polls with a run active]
         self._base = base
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._go, name="bench-runs", daemon=True)
         self._thread.start()
+
+    def active_share(self) -> float:
+        """The share of polls that saw a run active since the last call (0..1); resets."""
+        polls, active = self._polls
+        self._polls = [0, 0]
+        return active / polls if polls else 0.0
 
     def _go(self) -> None:
         with httpx.Client(base_url=self._base, timeout=10) as c:
             r = c.post("/api/control", json={"name": "server_bench runs", "takeover": True})
             c.headers["X-Control-Lease"] = r.json()["lease"]
             while not self._stop.is_set():
-                if c.get("/api/status").json()["active_run"] is None:
+                active = c.get("/api/status").json()["active_run"] is not None
+                self._polls = [self._polls[0] + 1, self._polls[1] + active]
+                if not active:
                     path = SQUARES[self.started % 2]
                     wps = [{"x_m": x, "y_m": y, "heading_deg": h} for x, y, h in path]
-                    c.post("/api/runs", json={"waypoints": wps}).raise_for_status()
-                    self.started += 1
+                    r = c.post("/api/runs", json={"waypoints": wps})
+                    if r.status_code == 409:
+                        self.refusals.append(r.text)
+                    else:
+                        r.raise_for_status()
+                        self.started += 1
                 self._stop.wait(0.1)
             c.delete("/api/control")
 
@@ -149,7 +164,9 @@ def browser_figures(
     deadline = time.monotonic() + 30
     while runs.started == 0 and time.monotonic() < deadline:
         time.sleep(0.05)
+    runs.active_share()
     no_page = loop_errors(app, seconds)
+    active = [runs.active_share()]
     with playwright_sync.sync_playwright() as pw:
         browser = Browser(pw)  # the browser tests' Chromium (it sets nice 10, as the tests run it)
         try:
@@ -160,11 +177,18 @@ def browser_figures(
             x0 = page.evaluate(ROBOT_X_JS)
             page.wait_for_function(f"() => ({ROBOT_X_JS})() !== {json.dumps(x0)}", timeout=30_000)
             shot.parent.mkdir(exist_ok=True)
+            runs.active_share()
             with_page = loop_errors(app, seconds, midway=lambda: page.screenshot(path=str(shot)))
+            active.append(runs.active_share())
             fps = page.evaluate(FPS_JS)
         finally:
             browser.close()
     runs.stop()
+    print(
+        f"runs: {runs.started} started, {len(runs.refusals)} starts refused and retried; a run active "
+        f"in {active[0]:.0%} (no page) and {active[1]:.0%} (page) of the status polls"
+        + (f"; first refusal: {runs.refusals[0]}" if runs.refusals else "")
+    )
     print(f"page: {fps} frames/s drawn while the run streamed; screenshot {shot.relative_to(ROOT)}")
     return no_page, with_page
 

@@ -3,6 +3,8 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# pytest-xdist workers for `make test` (tests/conftest.py groups what must not run at once).
+PYTEST_WORKERS ?= 2
 
 .PHONY: run test relink lint typecheck pytest bench fuzz screenshots clean
 
@@ -35,7 +37,7 @@ test: $(TREE)
 	$(MAKE) -C firmware avr host sim
 	$(BIN)/ruff check _omniball planner drivers server web tests bench
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS)
 
 # Every issue-18 performance target in one run, MET / NOT MET in one table at the end;
 # `make bench BENCH_ARGS=--quick` for fewer rounds. Without Chromium the browser figure is NOT MET.

@@ -29,10 +29,24 @@ def tls() -> ssl.SSLContext:
     return httpx.create_ssl_context()
 
 
+_HANDED_OUT: set[int] = set()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A loopback port nothing listens on now, never one this process handed out before.
+
+    A server binds it seconds later, so under pytest-xdist worker k of n takes only ports with
+    ``(port // 2) % n == k`` (the kernel gives ``bind`` odd ports): two workers never race
+    for one port."""
+    k = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
+    n = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if (port // 2) % n == k and port not in _HANDED_OUT:
+            _HANDED_OUT.add(port)
+            return port
 
 
 @dataclass

@@ -45,8 +45,9 @@ class _Session:
 
 
 class Ownership:
-    """Sessions and the lease over them. Thread-safe. ``on_change(old, new, why)`` is called
-    outside the lock with readable identities; ``why`` is acquired, takeover or released."""
+    """Sessions and the lease over them. Thread-safe. A ``client`` argument is a session's
+    secret (as everywhere in the service). ``on_change(old, new, why)`` is called outside the
+    lock with readable identities; ``why`` is acquired, takeover or released."""
 
     def __init__(
         self,
@@ -76,22 +77,22 @@ class Ownership:
             self._sessions[secret] = _Session(info, self._clock())
         return secret
 
-    def close(self, secret: str) -> None:
-        """Forget ``secret``; releases the lease if it holds it."""
-        self.release(secret)
+    def close(self, client: str) -> None:
+        """Forget session ``client``; releases the lease if it holds it."""
+        self.release(client)
         with self._lock:
-            self._sessions.pop(secret, None)
+            self._sessions.pop(client, None)
 
-    def info(self, secret: str) -> ClientInfo | None:
+    def info(self, client: str) -> ClientInfo | None:
         with self._lock:
-            s = self._sessions.get(secret)
+            s = self._sessions.get(client)
             return s.info if s is not None else None
 
-    def label(self, secret: str) -> str:
-        """The readable name of session ``secret``; any other string is a name the server
+    def label(self, client: str) -> str:
+        """The readable name of session ``client``; any other string is a name the server
         chose itself (an API e-stop without a lease) and is returned as is."""
-        info = self.info(secret)
-        return info.label if info is not None else secret
+        info = self.info(client)
+        return info.label if info is not None else client
 
     def _prune(self, now: float) -> None:
         def droppable(key: str, s: _Session) -> bool:
@@ -120,60 +121,60 @@ class Ownership:
                 return None
             return OwnerInfo(self._sessions[key].info, self._since)
 
-    def is_owner(self, secret: str) -> bool:
+    def is_owner(self, client: str) -> bool:
         with self._lock:
-            return secret in self._sessions and self._live_owner(self._clock()) == secret
+            return client in self._sessions and self._live_owner(self._clock()) == client
 
-    def require(self, secret: str) -> None:
-        """Renew ``secret``'s lease, taking a free or lapsed one; raise if it is no session
+    def require(self, client: str) -> None:
+        """Renew ``client``'s lease, taking a free or lapsed one; raise if it is no session
         (UnknownLeaseError) or another session holds the lease (NotOwnerError)."""
         with self._lock:
             now = self._clock()
-            session = self._session(secret, now)
+            session = self._session(client, now)
             holder = self._live_owner(now)
-            if holder is not None and holder != secret:
+            if holder is not None and holder != client:
                 raise NotOwnerError(self._refusal(session, holder))
-            change = self._acquire(secret, now) if holder is None else None
+            change = self._acquire(client, now) if holder is None else None
             self._renewed = now
         if change:
             self._on_change(*change)
 
-    def take(self, secret: str) -> None:
+    def take(self, client: str) -> None:
         """Take the lease from whoever holds it; the holder's session remembers who and when."""
         with self._lock:
             now = self._clock()
-            self._session(secret, now)
+            self._session(client, now)
             holder = self._live_owner(now)
-            if holder == secret:
+            if holder == client:
                 self._renewed = now
                 return
             if holder is not None:
-                self._sessions[holder].taken = (secret, Takeover(self._sessions[secret].info, self._wall()))
-            change = self._acquire(secret, now)
+                self._sessions[holder].taken = (client, Takeover(self._sessions[client].info, self._wall()))
+            change = self._acquire(client, now)
             if holder is not None:
                 change = (self._sessions[holder].info, change[1], "takeover")
         self._on_change(*change)
 
-    def renew(self, secret: str) -> None:
-        """Renew the lease if ``secret`` still holds it; never takes it."""
+    def renew(self, client: str) -> None:
+        """Renew the lease if ``client`` still holds it; never takes it."""
         with self._lock:
             now = self._clock()
-            if secret in self._sessions and self._live_owner(now) == secret:
+            if client in self._sessions and self._live_owner(now) == client:
                 self._renewed = now
-                self._sessions[secret].used = now
+                self._sessions[client].used = now
 
-    def release(self, secret: str) -> None:
+    def release(self, client: str) -> None:
         with self._lock:
-            if self._owner != secret or secret not in self._sessions:
+            if self._owner != client or client not in self._sessions:
                 return
             self._owner = None
-            info = self._sessions[secret].info
+            info = self._sessions[client].info
         self._on_change(info, None, "released")
 
-    def taken_from(self, secret: str) -> Takeover | None:
-        """The takeover that ended ``secret``'s control while its taker still holds it."""
+    def taken_from(self, client: str) -> Takeover | None:
+        """The takeover that ended ``client``'s control while its taker still holds it."""
         with self._lock:
-            s = self._sessions.get(secret)
+            s = self._sessions.get(client)
             if s is None or s.taken is None or self._live_owner(self._clock()) != s.taken[0]:
                 return None
             return s.taken[1]

@@ -4,24 +4,19 @@ It is composed of small parts with explicit dependencies, built by the compositi
 (``omniball.server.app.open_console``, see :class:`ConsoleParts`): the control lease, the
 stored records, the runs (also the robot session live executors use) and their ends, the
 e-stop and jog controls, the faults and safety log, and the calibration jobs. The service keeps
-the status and the URLs and passes every other call to its part. Every method is
+the lifecycle, the status and the URLs; every other method *is* its part's method (a
+:class:`_Forward`: same signature, same docstring, no second body). Every method is
 thread-safe: FastAPI handlers and viser callbacks (a thread pool) call it concurrently.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Concatenate, Generic, ParamSpec, Self, TypeVar, overload
 
-import numpy as np
-import numpy.typing as npt
 from omniball.drivers.protocol import counts_to_duty
-from omniball.planner.geometry import PRESETS, DriveGeometry
-from omniball.planner.params import MotionParams
-from omniball.planner.plan import Plan, WaypointMode
-from omniball.planner.state import Pose2D
-from omniball.planner.waypoints import Waypoint
+from omniball.planner.geometry import PRESETS
 from omniball.server.console.calibrations import Calibrations
 from omniball.server.console.controls import Controls
 from omniball.server.console.event_log import EventLog, LinkWatch
@@ -31,34 +26,34 @@ from omniball.server.console.records import Records
 from omniball.server.console.run_ledger import RunLedger
 from omniball.server.console.runs import Runs
 from omniball.server.control.hosts import ControlHost
-from omniball.server.control.sources import RunSpec
-from omniball.server.lab.robot_model import RobotModel
 from omniball.server.settings import Settings
-from omniball.server.storage import (
-    Database,
-    Event,
-    ParamSet,
-    PathVersion,
-    Provenance,
-    Run,
-    RunKind,
-    RunStatus,
-    SampleTable,
-)
+from omniball.server.storage import Database
 from omniball.server.storage.lock import DatabaseLock
-from omniball.web.service import (
-    ClientInfo,
-    ConsoleStatus,
-    EventInfo,
-    FaultInfo,
-    OwnerInfo,
-    ParamSetInfo,
-    PathInfo,
-    RunProgress,
-    RunSummary,
-    RunTrace,
-    Takeover,
-)
+from omniball.web.service import ConsoleStatus, RunProgress
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+class _Forward(Generic[_P, _R]):
+    """A facade method that is a part's method: ``_Forward("runs", Runs.plan)`` on the class
+    makes ``service.plan`` the bound ``service.runs.plan``, typed with its signature (so the
+    facade still satisfies ``RobotService`` and ``RobotSession`` for the type checker)."""
+
+    def __init__(self, part: str, method: Callable[Concatenate[Any, _P], _R]) -> None:
+        self._part = part
+        self._name = method.__name__
+        self.__doc__ = method.__doc__
+
+    @overload
+    def __get__(self, obj: None, owner: type[object]) -> Self: ...
+    @overload
+    def __get__(self, obj: object, owner: type[object]) -> Callable[_P, _R]: ...
+    def __get__(self, obj: object | None, owner: type[object]) -> Self | Callable[_P, _R]:
+        if obj is None:
+            return self
+        method: Callable[_P, _R] = getattr(getattr(obj, self._part), self._name)
+        return method
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,59 +146,29 @@ class ConsoleService:
         tel = self.host.driver_status().telemetry
         return [counts_to_duty(d) for d in tel.duty] if tel is not None else None
 
-    # -- stopping and jogging (Controls) ------------------------------------------------------
+    # -- stopping and jogging (Controls); the camera (the control host) -----------------------
 
-    def abort_run(self, client: str, run_id: int | None = None) -> None:
-        self.controls.abort_run(client, run_id)
-
-    def estop(self, client: str) -> None:
-        self.controls.estop(client)
-
-    def clear_estop(self, client: str) -> None:
-        self.controls.clear_estop(client)
-
-    def jog(self, vx: float, vy: float, wz: float, client: str, *, received_s: float | None = None) -> None:
-        self.controls.jog(vx, vy, wz, client, received_s=received_s)
-
-    def jog_release(self, client: str) -> None:
-        self.controls.jog_release(client)
-
-    def camera_frame(self) -> npt.NDArray[np.uint8] | None:
-        """The newest camera frame (RGB preview with detections), or None without a camera."""
-        return self.host.camera_frame()
+    abort_run = _Forward("controls", Controls.abort_run)
+    estop = _Forward("controls", Controls.estop)
+    clear_estop = _Forward("controls", Controls.clear_estop)
+    jog = _Forward("controls", Controls.jog)
+    jog_release = _Forward("controls", Controls.jog_release)
+    camera_frame = _Forward("host", ControlHost.camera_frame)
 
     # -- the control lease (Ownership) ---------------------------------------------------------
 
-    def open_session(self, info: ClientInfo) -> str:
-        return self.lease.open(info)
-
-    def close_session(self, client: str) -> None:
-        self.lease.close(client)
+    open_session = _Forward("lease", Ownership.open)
+    close_session = _Forward("lease", Ownership.close)
+    owner = _Forward("lease", Ownership.owner)
+    require_owner = _Forward("lease", Ownership.require)
+    take_control = _Forward("lease", Ownership.take)
+    renew_control = _Forward("lease", Ownership.renew)
+    release_control = _Forward("lease", Ownership.release)
+    is_owner = _Forward("lease", Ownership.is_owner)
+    taken_from = _Forward("lease", Ownership.taken_from)
 
     def has_session(self, client: str) -> bool:
         return self.lease.info(client) is not None
-
-    def owner(self) -> OwnerInfo | None:
-        return self.lease.owner()
-
-    def require_owner(self, client: str) -> None:
-        """Renew ``client``'s lease, taking a free one; NotOwner (UnknownLease) otherwise."""
-        self.lease.require(client)
-
-    def take_control(self, client: str) -> None:
-        self.lease.take(client)
-
-    def renew_control(self, client: str) -> None:
-        self.lease.renew(client)
-
-    def release_control(self, client: str) -> None:
-        self.lease.release(client)
-
-    def is_owner(self, client: str) -> bool:
-        return self.lease.is_owner(client)
-
-    def taken_from(self, client: str) -> Takeover | None:
-        return self.lease.taken_from(client)
 
     # -- URLs --------------------------------------------------------------------------------
     # No access token in these: off loopback the browser carries it in its HttpOnly cookie,
@@ -224,171 +189,61 @@ class ConsoleService:
 
     # -- faults and the safety event log (FaultEvents) -------------------------------------------
 
-    def fault(self) -> FaultInfo | None:
-        return self.fault_events.fault()
-
-    def clear_fault(self, client: str) -> None:
-        self.fault_events.clear_fault(client)
-
-    def events(self, limit: int = 50) -> Sequence[EventInfo]:
-        return self.fault_events.events(limit)
+    fault = _Forward("fault_events", FaultEvents.fault)
+    clear_fault = _Forward("fault_events", FaultEvents.clear_fault)
+    events = _Forward("fault_events", FaultEvents.events)
 
     # -- geometry, plans and runs (Runs; also the robot session of live executors) --------------
 
-    def geometry(self) -> DriveGeometry:
-        return self.runs.geometry()
+    geometry = _Forward("runs", Runs.geometry)
+    set_geometry = _Forward("runs", Runs.set_geometry)
+    drive_model = _Forward("runs", Runs.drive_model)
+    plan = _Forward("runs", Runs.plan)
+    check_spec = _Forward("runs", Runs.check_spec)
+    start_run = _Forward("runs", Runs.start_run)
+    start_spec = _Forward("runs", Runs.start_spec)
+    wait_run = _Forward("runs", Runs.wait_run)
+    end_reason = _Forward("runs", Runs.end_reason)
+    robot_label = _Forward("runs", Runs.robot_label)
+    measured_pose = _Forward("runs", Runs.measured_pose)
+    stop_run = _Forward("runs", Runs.stop_run)
 
     def geometry_presets(self) -> Sequence[str]:
         return sorted(PRESETS)
 
-    def set_geometry(self, name: str, client: str) -> None:
-        self.runs.set_geometry(name, client)
-
     def arena_half_size_m(self) -> float:
         return self.settings.arena_half_size_m
 
-    def drive_model(self) -> RobotModel:
-        return self.runs.drive_model()
+    # -- stored records (Records), also as the HTTP API shows them (NotFound: no such record) --
 
-    def plan(
-        self,
-        waypoints: Sequence[Waypoint],
-        mode: WaypointMode,
-        params: MotionParams | None = None,
-        dt_s: float | None = None,
-        *,
-        lead_in: bool = False,
-    ) -> Plan:
-        return self.runs.plan(waypoints, mode, params, dt_s, lead_in=lead_in)
-
-    def check_spec(self, spec: RunSpec, what: str = "") -> None:
-        self.runs.check_spec(spec, what)
-
-    def start_run(
-        self,
-        waypoints: Sequence[Waypoint],
-        mode: WaypointMode,
-        client: str,
-        path_id: int | None = None,
-        closed_loop: bool = False,
-        kind: RunKind = RunKind.PLAN,
-    ) -> int:
-        return self.runs.start_run(waypoints, mode, client, path_id, closed_loop, kind)
-
-    def start_spec(
-        self,
-        spec: RunSpec,
-        kind: RunKind,
-        client: str,
-        *,
-        meta: Mapping[str, object],
-        session_id: int | None = None,
-        param_set_id: int | None = None,
-    ) -> int:
-        return self.runs.start_spec(
-            spec, kind, client, meta=meta, session_id=session_id, param_set_id=param_set_id
-        )
-
-    def wait_run(self, run_id: int, timeout_s: float) -> RunStatus | None:
-        return self.runs.wait_run(run_id, timeout_s)
-
-    def end_reason(self, run_id: int) -> str | None:
-        return self.runs.end_reason(run_id)
-
-    def robot_label(self) -> str:
-        return self.runs.robot_label()
-
-    def measured_pose(self) -> Pose2D | None:
-        return self.runs.measured_pose()
-
-    def stop_run(self) -> bool:
-        return self.runs.stop_run()
-
-    # -- stored records (Records) ------------------------------------------------------------
-
-    def list_runs(self, limit: int = 50) -> Sequence[RunSummary]:
-        return self.records.list_runs(limit)
-
-    def run_trace(self, run_id: int) -> RunTrace:
-        return self.records.run_trace(run_id)
-
-    def list_paths(self) -> Sequence[PathInfo]:
-        return self.records.list_paths()
-
-    def save_path(
-        self, name: str, waypoints: Sequence[Waypoint], client: str, path_id: int | None = None
-    ) -> PathInfo:
-        return self.records.save_path(name, waypoints, client, path_id)
-
-    def load_path(self, path_id: int) -> PathInfo:
-        return self.records.load_path(path_id)
-
-    def active_params(self) -> ParamSetInfo:
-        return self.records.active_params()
-
-    def list_param_sets(self) -> Sequence[ParamSetInfo]:
-        return self.records.list_param_sets()
-
-    def save_params(
-        self, params: MotionParams, name: str, client: str, provenance: Provenance = Provenance.MANUAL
-    ) -> ParamSetInfo:
-        return self.records.save_params(params, name, client, provenance)
-
-    def activate_params(self, param_set_id: int, client: str) -> None:
-        self.records.activate_params(param_set_id, client)
-
-    def jog_limits(self) -> MotionParams:
-        return self.records.jog_limits()
-
-    # -- stored records as the HTTP API shows them (NotFound: no such record) ------------------
-
-    def path_records(self) -> list[PathVersion]:
-        return self.records.path_records()
-
-    def path_record(self, path_id: int) -> PathVersion:
-        return self.records.path_record(path_id)
-
-    def delete_path(self, path_id: int, client: str) -> None:
-        self.records.delete_path(path_id, client)
-
-    def param_set_records(self) -> list[ParamSet]:
-        return self.records.param_set_records()
-
-    def param_set_record(self, param_set_id: int) -> ParamSet:
-        return self.records.param_set_record(param_set_id)
-
-    def run_records(self, limit: int, kind: str | None = None) -> list[Run]:
-        return self.records.run_records(limit, kind)
-
-    def run_record(self, run_id: int) -> Run:
-        return self.records.run_record(run_id)
-
-    def samples(self, run_id: int) -> SampleTable:
-        return self.records.samples(run_id)
-
-    def event_records(self, limit: int) -> list[Event]:
-        return self.records.event_records(limit)
-
-    def export_run(self, run_id: int, fmt: str) -> str | bytes:
-        return self.records.export_run(run_id, fmt)
+    list_runs = _Forward("records", Records.list_runs)
+    run_trace = _Forward("records", Records.run_trace)
+    list_paths = _Forward("records", Records.list_paths)
+    save_path = _Forward("records", Records.save_path)
+    load_path = _Forward("records", Records.load_path)
+    active_params = _Forward("records", Records.active_params)
+    list_param_sets = _Forward("records", Records.list_param_sets)
+    save_params = _Forward("records", Records.save_params)
+    activate_params = _Forward("records", Records.activate_params)
+    jog_limits = _Forward("records", Records.jog_limits)
+    path_records = _Forward("records", Records.path_records)
+    path_record = _Forward("records", Records.path_record)
+    delete_path = _Forward("records", Records.delete_path)
+    param_set_records = _Forward("records", Records.param_set_records)
+    param_set_record = _Forward("records", Records.param_set_record)
+    run_records = _Forward("records", Records.run_records)
+    run_record = _Forward("records", Records.run_record)
+    samples = _Forward("records", Records.samples)
+    event_records = _Forward("records", Records.event_records)
+    export_run = _Forward("records", Records.export_run)
 
     # -- calibration (Calibrations) ----------------------------------------------------------
 
-    def calibration_executors(self) -> Sequence[str]:
-        return self.calibrations.executors()
-
-    def start_calibration(self, config: Mapping[str, Any], client: str) -> int:
-        return self.calibrations.start(config, client)
+    calibration_executors = _Forward("calibrations", Calibrations.executors)
+    start_calibration = _Forward("calibrations", Calibrations.start)
+    calibration_job = _Forward("calibrations", Calibrations.job)
+    cancel_calibration = _Forward("calibrations", Calibrations.cancel)
+    decide_calibration = _Forward("calibrations", Calibrations.decide)
 
     def calibration(self, job_id: int | None = None) -> dict[str, Any] | None:
         return self.calibrations.latest() if job_id is None else self.calibrations.find(job_id)
-
-    def calibration_job(self, job_id: int) -> dict[str, Any]:
-        """Job ``job_id`` as JSON; NoSuchJob if there is none."""
-        return self.calibrations.job(job_id)
-
-    def cancel_calibration(self, job_id: int, client: str) -> None:
-        self.calibrations.cancel(job_id, client)
-
-    def decide_calibration(self, job_id: int, accept: bool, client: str) -> None:
-        self.calibrations.decide(job_id, accept, client)

@@ -58,6 +58,18 @@ def test_plan_imports_only_the_planner() -> None:
     }
 
 
+def test_a_virtual_experiment_imports_no_console(tmp_path: Path) -> None:
+    # The virtual clock needs the simulator, the planner and the storage; not the console,
+    # its web framework, 3D server, camera or serial port (they are for --live).
+    db = str(tmp_path / "x.db")
+    names = imported_modules([OMNIBALL, "experiment", "rotate90", "--repeat", "1", "--db", db, "--json"])
+    assert "omniball.server.commands.experiment_cmd" in names
+    assert not names & {*HEAVY, "serial", "foxglove", "basicmicro"}
+    console = ("omniball.server.console", "omniball.server.http", "omniball.server.foxglove", "omniball.web")
+    # The settings (for the arena) read a floor-plan PNG with web/floor_plan.py: numpy only.
+    assert not {n for n in names if n.startswith(console)} - {"omniball.web", "omniball.web.floor_plan"}
+
+
 def test_importing_cli_and_building_the_parser_loads_no_server() -> None:
     code = (
         "import sys; from omniball.server.cli import build_parser; build_parser(); "

@@ -34,11 +34,8 @@ def _stored(db: Path) -> list[tuple[Any, ...]]:
             "select id, kind, param_set_id, geometry_id, status, metrics_json, meta_json, "
             "sample_columns_json from runs order by id"
         ).fetchall()
-        return [
-            (*r, con.execute("select chunk_index, t0, n, data from samples where run_id = ? order by chunk_index",
-                             (r[0],)).fetchall())
-            for r in runs
-        ]  # fmt: skip
+        chunks = "select chunk_index, t0, n, data from samples where run_id = ? order by chunk_index"
+        return [(*r, con.execute(chunks, (r[0],)).fetchall()) for r in runs]
 
 
 @pytest.mark.parametrize("closed", [False, True], ids=["open", "closed"])
@@ -69,8 +66,10 @@ def test_an_error_in_a_worker_is_the_same_one_line_exit_2(tmp_path: Path) -> Non
 
 
 def test_jobs_is_checked_and_refused_with_live(tmp_path: Path) -> None:
-    cases = ((["--jobs", "0"], "--jobs = 0: must be within [1, "), (["--jobs", "2", "--live"], "--jobs = 2: only"))
-    for argv, message in cases:
+    for argv, message in (
+        (["--jobs", "0"], "--jobs = 0: must be within [1, "),
+        (["--jobs", "2", "--live"], "--jobs = 2: only"),
+    ):
         r = _cli("experiment", "rotate90", "--db", str(tmp_path / "x.db"), *argv)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
 

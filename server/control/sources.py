@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 from omniball.drivers.pose_source import PoseSample
@@ -22,12 +22,14 @@ from omniball.planner.arena import (
     bound_twist,
     robot_radius_m,
 )
-from omniball.planner.calibrate_update import CommandSchedule
 from omniball.planner.geometry import DriveGeometry, mix
 from omniball.planner.params import MotionParams
 from omniball.planner.plan import Plan
 from omniball.planner.state import Pose2D, Twist2D, compose
 from omniball.planner.tracking import TrackerState, TrackingGains, reference_at, track_step
+
+if TYPE_CHECKING:  # the calibration probes' maths, imported by a calibration only
+    from omniball.planner.calibrate_update import CommandSchedule
 
 OPEN_LOOP_HOLD_S = 0.6
 """Zero duty after an open-loop plan before the run ends (the robot coasts to rest)."""

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 from collections.abc import Generator, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import numpy.typing as npt
 from omniball.drivers.sim.lockstep import LockstepLink
 from omniball.drivers.sim.truth import TruthParams
 from omniball.planner.arena import Arena, OutsideArena, robot_radius_m
-from omniball.planner.calibrate_update import CommandSchedule
 from omniball.planner.errors import InvalidParameter
 from omniball.planner.geometry import DriveGeometry
 from omniball.planner.plan import Plan, WaypointMode, plan_path
@@ -34,6 +33,9 @@ from omniball.server.lab.robot_model import CLOSED_LOOP_HEADROOM, RobotModel, de
 from omniball.server.lab.stream_log import StreamLog
 from omniball.server.lab.virtual_clock import execute_closed_loop, execute_open_loop, stream_schedule
 from omniball.server.storage import Database, RunKind, RunStatus, SampleTable
+
+if TYPE_CHECKING:  # the calibration probes' maths, imported by a calibration only
+    from omniball.planner.calibrate_update import CommandSchedule
 
 FloatArray = npt.NDArray[np.float64]
 SIM_TELEMETRY_PERIOD_S = 0.1

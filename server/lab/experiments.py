@@ -15,10 +15,9 @@ import itertools
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from omniball.planner.calibrate import RunLog
 from omniball.planner.errors import InvalidParameter
 from omniball.planner.params import ATOM_GEN2, MotionParams
 from omniball.planner.plan import Plan
@@ -28,6 +27,9 @@ from omniball.planner.waypoints import Waypoint
 from omniball.server.lab.executors import Executor, PlanRequest, RunContext, RunOutcome, plan_for
 from omniball.server.lab.robot_model import RobotModel
 from omniball.server.storage import Database, ParamSet, Provenance, RunKind
+
+if TYPE_CHECKING:  # the estimator, imported by a calibration only (not at a run's start-up)
+    from omniball.planner.calibrate import RunLog
 
 _D = math.radians
 EXPERIMENTS: dict[str, tuple[Waypoint, ...]] = {

@@ -14,12 +14,10 @@ for the ones in flight (one per worker).
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import signal
 import traceback
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -77,6 +75,10 @@ def fork_map(fn: Callable[[T], R], items: Sequence[T], jobs: int) -> Iterator[R]
     if workers <= 1:
         yield from map(fn, items)
         return
+    # Imported here: a single run (and the serial path) does not pay for them at start-up.
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     pool = ProcessPoolExecutor(
         max_workers=workers, mp_context=multiprocessing.get_context("fork"), initializer=_ignore_sigint
     )

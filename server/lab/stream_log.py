@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from omniball.planner.calibrate import RunLog
+
+if TYPE_CHECKING:  # the estimator, imported by a calibration only (not at a run's start-up)
+    from omniball.planner.calibrate import RunLog
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -31,6 +34,8 @@ class StreamLog:
 
     def run_log(self) -> RunLog:
         """The log in the estimator's form (``omniball.planner.calibrate.RunLog``)."""
+        from omniball.planner.calibrate import RunLog
+
         return RunLog(
             self.t_cmd_s, self.duty, self.t_meas_s, self.meas_x_m, self.meas_y_m, self.meas_heading_rad
         )

@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 from omniball.drivers.pose_source import PoseSample, PoseSource
 from omniball.drivers.protocol import ControllerState
 from omniball.drivers.sim.lockstep import LockstepLink
-from omniball.planner.calibrate_update import CommandSchedule
 from omniball.planner.errors import InvalidParameter
 from omniball.planner.params import ATOM_GEN2, MotionParams
 from omniball.planner.plan import Plan
@@ -41,6 +41,9 @@ from omniball.server.control.sources import (
     make_source,
 )
 from omniball.server.lab.stream_log import StreamLog
+
+if TYPE_CHECKING:  # the calibration probes' maths, imported by a calibration only
+    from omniball.planner.calibrate_update import CommandSchedule
 
 FloatArray = npt.NDArray[np.float64]
 

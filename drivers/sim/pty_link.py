@@ -24,10 +24,17 @@ import sys
 import time
 import tty
 from collections.abc import Callable, Sequence
+from typing import Unpack
 
 from omniball.drivers.sim.faults import FaultConfig, InvalidFaultConfig
 from omniball.drivers.sim.firmware import FirmwareEmulator, NullPlant, Plant
-from omniball.drivers.sim.wire_link import BITS_PER_BYTE, LinkCounters, WireEmulator, WireFirmware
+from omniball.drivers.sim.wire_link import (
+    BITS_PER_BYTE,
+    LinkCounters,
+    WireEmulator,
+    WireFirmware,
+    WireOptions,
+)
 
 __all__ = ["BITS_PER_BYTE", "LinkCounters", "PtyFirmware", "main"]
 
@@ -36,26 +43,14 @@ class PtyFirmware(WireFirmware):
     """A firmware emulator served on a pty; use as a context manager or start()/stop().
 
     The host opens `device_path` (the symlink ``link_path`` if one was asked for, else the
-    slave device). See :class:`WireFirmware` for the pacing, the TX FIFO and ``on_step``.
+    slave device). See :class:`WireFirmware` for the pacing options (``baudrate``,
+    ``tx_fifo_bytes``, ``poll_interval_s``, ``on_step``) and their defaults.
     """
 
     def __init__(
-        self,
-        emulator: WireEmulator,
-        *,
-        baudrate: int = 115200,
-        link_path: str | None = None,
-        tx_fifo_bytes: int = 16,
-        poll_interval_s: float = 0.01,
-        on_step: Callable[[float], None] | None = None,
+        self, emulator: WireEmulator, *, link_path: str | None = None, **wire: Unpack[WireOptions]
     ) -> None:
-        super().__init__(
-            emulator,
-            baudrate=baudrate,
-            tx_fifo_bytes=tx_fifo_bytes,
-            poll_interval_s=poll_interval_s,
-            on_step=on_step,
-        )
+        super().__init__(emulator, **wire)
         self.link_path = link_path
         self._master: int | None = None
         self._slave: int | None = None

@@ -22,34 +22,22 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
-from collections.abc import Callable
 from pathlib import Path
+from typing import Unpack
 
-from omniball.drivers.sim.wire_link import WireEmulator, WireFirmware
+from omniball.drivers.sim.wire_link import WireEmulator, WireFirmware, WireOptions
 
 _BACKLOG = 2
 
 
 class SocketFirmware(WireFirmware):
-    """A firmware emulator served on the Unix socket ``socket_path``; see :class:`WireFirmware`."""
+    """A firmware emulator served on the Unix socket ``socket_path``; see :class:`WireFirmware`
+    for the pacing options (``baudrate``, ``tx_fifo_bytes``, ``poll_interval_s``, ``on_step``)."""
 
     def __init__(
-        self,
-        emulator: WireEmulator,
-        *,
-        socket_path: str | Path,
-        baudrate: int = 115200,
-        tx_fifo_bytes: int = 16,
-        poll_interval_s: float = 0.01,
-        on_step: Callable[[float], None] | None = None,
+        self, emulator: WireEmulator, *, socket_path: str | Path, **wire: Unpack[WireOptions]
     ) -> None:
-        super().__init__(
-            emulator,
-            baudrate=baudrate,
-            tx_fifo_bytes=tx_fifo_bytes,
-            poll_interval_s=poll_interval_s,
-            on_step=on_step,
-        )
+        super().__init__(emulator, **wire)
         self.socket_path = Path(socket_path)
         if len(os.fsencode(self.socket_path)) > 100:  # sun_path holds 108 bytes on Linux
             raise ValueError(f"socket_path={str(self.socket_path)!r}: longer than 100 bytes")

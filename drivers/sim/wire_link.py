@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol
+from typing import Protocol, TypedDict
 
 BITS_PER_BYTE = 10
 """8N1: start bit, 8 data bits, stop bit."""
@@ -72,6 +72,16 @@ class WireEmulator(Protocol):
     def take_output(self, max_bytes: int | None = None) -> bytes: ...
     def next_event_s(self) -> float: ...
     def power_on(self) -> None: ...
+
+
+class WireOptions(TypedDict, total=False):
+    """:class:`WireFirmware`'s pacing options (see there for their meaning and defaults), as a
+    subclass takes them (``**wire: Unpack[WireOptions]``) and passes them on unchanged."""
+
+    baudrate: int
+    tx_fifo_bytes: int
+    poll_interval_s: float
+    on_step: Callable[[float], None] | None
 
 
 @dataclass(frozen=True, slots=True)

@@ -22,22 +22,9 @@ import numpy.typing as npt
 from omniball.drivers.realtime import raise_priority
 from omniball.planner.geometry import DriveGeometry
 from omniball.planner.params import MotionParams
+from omniball.server.control import messages
 from omniball.server.control.commands import Estop
 from omniball.server.control.core import LoopCore, confirm_estop
-from omniball.server.control.messages import (
-    Answer,
-    Finished,
-    Frame,
-    Ready,
-    Refused,
-    Request,
-    Rows,
-    Shutdown,
-    StartFailed,
-    Status,
-    Stopped,
-    ToServer,
-)
 from omniball.server.control.status import EndStatus, LoopBusy
 from omniball.server.settings import Settings
 from omniball.server.startup_errors import startup_error
@@ -59,7 +46,7 @@ class _Outbox:
         self._rows: dict[int, list[npt.NDArray[np.float64]]] = {}
         self._rows_lock = threading.Lock()
 
-    def send(self, msg: ToServer) -> None:
+    def send(self, msg: messages.ToServer) -> None:
         with self._send_lock:
             self._conn.send(msg)
 
@@ -72,28 +59,28 @@ class _Outbox:
             batch = {k: np.vstack(v) for k, v in self._rows.items() if v}
             self._rows.clear()
         for run_id, block in batch.items():
-            self.send(Rows(run_id, block))
+            self.send(messages.Rows(run_id, block))
 
     def on_finish(
         self, run_id: int, status: EndStatus, metrics: dict[str, float], reason: str | None
     ) -> None:
         self.flush_rows()  # every row reaches the parent before the run is closed
-        self.send(Finished(run_id, status, metrics, reason))
+        self.send(messages.Finished(run_id, status, metrics, reason))
 
 
 class _Commands:
     """Serves the requests that reach the child: ``handle`` each one, ``close`` at the end."""
 
-    def __init__(self, core: LoopCore, send: Callable[[ToServer], None]) -> None:
+    def __init__(self, core: LoopCore, send: Callable[[messages.ToServer], None]) -> None:
         self._core, self._send = core, send
-        self._queue: queue.SimpleQueue[Request | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[messages.Request | None] = queue.SimpleQueue()
         # Held while a command runs and while the controller confirms an e-stop, so a command
         # sent after the e-stop (a clear, say) never reaches the controller before its ESTOP.
         self._order = threading.Lock()
         self._worker = threading.Thread(target=self._serve, name="omniball-commands", daemon=True)
         self._worker.start()
 
-    def handle(self, request: Request) -> None:
+    def handle(self, request: messages.Request) -> None:
         match request.command:
             case Estop():
                 self._estop_now(request.call_id)
@@ -109,14 +96,14 @@ class _Commands:
             with self._order:
                 self._reply(request)
 
-    def _reply(self, request: Request) -> None:
+    def _reply(self, request: messages.Request) -> None:
         call_id, send = request.call_id, self._send
         try:
-            send(Answer(call_id, self._core.call(request.command)))
+            send(messages.Answer(call_id, self._core.call(request.command)))
         except LoopBusy as exc:
-            send(Refused(call_id, True, str(exc)))
+            send(messages.Refused(call_id, True, str(exc)))
         except Exception as exc:
-            send(Refused(call_id, False, f"{type(exc).__name__}: {exc}"))
+            send(messages.Refused(call_id, False, f"{type(exc).__name__}: {exc}"))
 
     def _estop_now(self, call_id: int) -> None:
         """Latch the e-stop and zero the duty, answer, then have the controller confirm its
@@ -125,9 +112,9 @@ class _Commands:
         try:
             loop.latch_estop()
         except Exception as exc:
-            self._send(Refused(call_id, False, f"{type(exc).__name__}: {exc}"))
+            self._send(messages.Refused(call_id, False, f"{type(exc).__name__}: {exc}"))
             return
-        self._send(Answer(call_id, None))
+        self._send(messages.Answer(call_id, None))
         confirm_estop(loop, self._order, _report_unconfirmed)
 
 
@@ -141,9 +128,9 @@ def _pump(core: LoopCore, out: _Outbox, done: threading.Event) -> None:
         ticks += 1
         try:
             out.flush_rows()
-            out.send(Status(core.loop.snapshot(), core.hardware.driver.status()))
+            out.send(messages.Status(core.loop.snapshot(), core.hardware.driver.status()))
             if ticks % _FRAME_EVERY == 0 and core.camera_layout is not None:
-                out.send(Frame(core.camera_frame()))
+                out.send(messages.Frame(core.camera_frame()))
         except _PIPE_GONE:
             done.set()
 
@@ -156,9 +143,9 @@ def _receive(conn: Any, commands: _Commands) -> None:
         except (EOFError, OSError):
             return  # the parent is gone: stop the robot and exit
         match msg:
-            case Shutdown():
+            case messages.Shutdown():
                 return
-            case Request():
+            case messages.Request():
                 commands.handle(msg)
 
 
@@ -177,12 +164,13 @@ def child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limit
     except Exception as exc:
         # A bad --truth, --device or camera is the user's: its one line crosses as text.
         user = startup_error(exc, settings)
-        out.send(StartFailed(f"{type(exc).__name__}: {exc}" if user is exc else str(user), user is not exc))
+        text = f"{type(exc).__name__}: {exc}" if user is exc else str(user)
+        out.send(messages.StartFailed(text, user is not exc))
         return
     core.loop.start()
     if core.hardware.sim is not None:
         scheduling.append(core.hardware.sim.scheduling)
-    out.send(Ready(core.hardware.device, tuple(scheduling)))
+    out.send(messages.Ready(core.hardware.device, tuple(scheduling)))
     done = threading.Event()
     threading.Thread(target=_pump, args=(core, out, done), name="omniball-pump", daemon=True).start()
     commands = _Commands(core, out.send)
@@ -194,6 +182,6 @@ def child_main(conn: Any, settings: Settings, geometry: DriveGeometry, jog_limit
         core.close()
         try:
             out.flush_rows()
-            out.send(Stopped())
+            out.send(messages.Stopped())
         except _PIPE_GONE:
             pass

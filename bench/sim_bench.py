@@ -6,13 +6,16 @@ Prints (medians over ``--rounds``):
     two agree), driven the way the firmware emulator
     drives it: ``step`` every 1 ms, the duty of the paper's plans changing every 10 ms, the
     encoders read every 10 ms (target >= 1000x real time);
-  * the same through the whole lockstep link (protocol bytes, emulator, camera);
   * the same through the whole lockstep link (protocol bytes, emulator, camera), target
     >= 1000x real time on the atom preset (issue 18), printed MET / NOT MET;
   * the wall time of ``omniball experiment all --repeat 20`` in a fresh process (start-up
     and storage included; a throw-away SQLite file), against 1.5 s, unless ``--no-cli``;
   * the open-loop errors of the ``atom`` preset on the paper's three experiments, mean and
-    standard deviation over ``--seeds`` seeds, next to the paper's §VII figures.
+    standard deviation over ``--seeds`` seeds, next to the paper's §VII figures;
+  * the lockstep path's cost per 10 ms tick by layer (µs of CPU time, atom preset): each layer
+    replayed alone on the calls and bytes a recorded run gave it (``sim_layers.py``); the
+    rest (emulator and link event loops, run source, bookkeeping) is the whole path's per-tick
+    cost less their sum.
 Run: ``.venv/bin/python bench/sim_bench.py``.
 """
 
@@ -37,6 +40,7 @@ from omniball.planner.params import ATOM_GEN2
 from omniball.planner.plan import Plan, plan_path
 from omniball.planner.waypoints import waypoints_from_json
 from omniball.server.lab.virtual_clock import execute_open_loop
+from sim_layers import LAYERS, layer_costs_us
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 EXPERIMENTS = ("rotate_90", "line_3m", "l_path_3x3")
@@ -108,6 +112,18 @@ def experiment_all_wall_s() -> tuple[float, float, float]:
     return wall, cpu, time.perf_counter() - t0
 
 
+def _print_layers(us: dict[str, float]) -> None:
+    """The per-layer cost per 10 ms tick, and the speed the layers alone would allow."""
+    print("lockstep cost per 10 ms tick, atom, µs of CPU (each layer replayed alone, sim_layers.py):")
+    print("  " + "  ".join(f"{k} {us[k]:.1f}" for k in LAYERS))
+    layers = sum(us[k] for k in LAYERS)
+    print(
+        f"  layers {layers:.1f} + rest (event loops, run source, bookkeeping) {us['rest']:.1f} = "
+        f"whole {us['whole']:.1f}; the layers alone would run at {1e4 / layers:.0f}x real time, "
+        f"{TARGET_LOCKSTEP_X:.0f}x needs {1e4 / TARGET_LOCKSTEP_X:.0f} µs a tick in all"
+    )
+
+
 def _met(ok: bool) -> str:
     return "MET" if ok else "NOT MET"
 
@@ -135,6 +151,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-cli", action="store_true", help="skip the experiment-all CLI timing")
+    ap.add_argument("--no-layers", action="store_true", help="skip the per-layer cost per tick")
     args = ap.parse_args()
     plans = {name: load_plan(name) for name in EXPERIMENTS}
     result: dict[str, object] = {}
@@ -148,6 +165,10 @@ def main() -> None:
         wall, cpu, startup = experiment_all_wall_s()
         result["experiment_all_repeat20_wall_s"], result["experiment_all_repeat20_cpu_s"] = wall, cpu
         result["python_startup_s"] = startup
+    if not args.no_layers:
+        result["lockstep_us_per_tick_atom"] = layer_costs_us(
+            truth_preset("atom"), list(plans.values()), max(3, args.rounds)
+        )
     figures = open_loop_figures(plans, args.seeds)
     result["atom_open_loop"] = figures
     if args.json:
@@ -169,6 +190,8 @@ def main() -> None:
             f"{result['python_startup_s']:.2f} s; target <= {TARGET_EXPERIMENT_ALL_S} s) "
             f"{_met(wall <= TARGET_EXPERIMENT_ALL_S)}"
         )
+    if "lockstep_us_per_tick_atom" in result:
+        _print_layers(result["lockstep_us_per_tick_atom"])  # type: ignore[arg-type]
     print(f"atom open loop, mean ± std over seeds 0..{args.seeds - 1} (camera-measured):")
     for name, f in figures.items():
         print(

@@ -17,6 +17,7 @@ from __future__ import annotations
 import binascii
 import math
 import struct
+from collections.abc import Callable
 
 from omniball.drivers.cobs import CobsCDecodeError, cobs_decode_nonempty, cobs_encode_short
 from omniball.drivers.errors import ForeignVersionError, FrameError, InvalidField
@@ -187,46 +188,55 @@ def _motor_count(payload: bytes, at: int, field: str) -> int:
 
 def _decode_setpoint(payload: bytes) -> Setpoint:
     n = _motor_count(payload, _SETPOINT_N_AT, "SETPOINT")
-    _, _, seq, flags, _, *duty = _SETPOINT_S[n].unpack(payload)
+    v = _SETPOINT_S[n].unpack(payload)  # version, type, seq, flags, n, duty[n]
+    flags = v[3]
     if flags & ~SETPOINT_FLAG_ENABLE:
         raise FrameError(f"SETPOINT: unknown flag bits {flags:#04x}")
-    sp_duty = tuple(duty)
+    sp_duty = v[5:]
     _check_wire_duty("Setpoint", sp_duty)
-    return _trusted_setpoint(seq, flags == SETPOINT_FLAG_ENABLE, sp_duty)
+    return _trusted_setpoint(v[2], flags == SETPOINT_FLAG_ENABLE, sp_duty)
 
 
 def _decode_telemetry(payload: bytes) -> Telemetry:
     n = _motor_count(payload, _TELEMETRY_N_AT, "TELEMETRY")
-    _, _, last_seq, time_us, _, *rest = _TELEMETRY_S[n].unpack(payload)
-    tm_duty = tuple(rest[n : 2 * n])
+    # version, type, last_seq, time_us, n, encoders[n], duty[n], faults, state
+    v = _TELEMETRY_S[n].unpack(payload)
+    tm_duty = v[5 + n : 5 + 2 * n]
     _check_wire_duty("Telemetry", tm_duty)
-    faults = rest[2 * n]
+    faults, state_value = v[-2], v[-1]
     if faults & ~FAULT_MASK:
         _check_faults("Telemetry.faults", Fault(faults))
-    state = _STATES.get(rest[2 * n + 1])
+    state = _STATES.get(state_value)
     if state is None:
-        state = ControllerState(rest[2 * n + 1])  # raises the ValueError naming the value
-    return _trusted_telemetry(last_seq, time_us, tuple(rest[:n]), tm_duty, _FAULTS[faults], state)
+        state = ControllerState(state_value)  # raises the ValueError naming the value
+    return _trusted_telemetry(v[2], v[3], v[5 : 5 + n], tm_duty, _FAULTS[faults], state)
 
 
-def _decode_payload(kind: int, payload: bytes) -> Message:
-    # SETPOINT and TELEMETRY arrive every tick: the struct layout already bounds every field
-    # but the duty's -32768, the flags, the fault bits and the state; those are checked here
-    # (the bytes' point of entry) and the message is built without re-checking the rest.
-    if kind == _T_TELEMETRY:
-        return _decode_telemetry(payload)
-    if kind == _T_SETPOINT:
-        return _decode_setpoint(payload)
-    if kind == _T_COMMAND:
-        _, _, seq, code, arg = _COMMAND_S.unpack(payload)
-        return Command(seq, CommandCode(code), arg)
-    if kind == _T_ACK:
-        _, _, seq, code, state, faults, version, count, schema = _ACK_S.unpack(payload)
-        return Ack(seq, CommandCode(code), ControllerState(state), Fault(faults), version, count, schema)
-    if kind == _T_NAK:
-        _, _, seq, code, reason = _NAK_S.unpack(payload)
-        return Nak(seq, CommandCode(code), NakReason(reason))
-    raise FrameError(f"unknown message type {kind}")
+def _decode_command(payload: bytes) -> Command:
+    _, _, seq, code, arg = _COMMAND_S.unpack(payload)
+    return Command(seq, CommandCode(code), arg)
+
+
+def _decode_ack(payload: bytes) -> Ack:
+    _, _, seq, code, state, faults, version, count, schema = _ACK_S.unpack(payload)
+    return Ack(seq, CommandCode(code), ControllerState(state), Fault(faults), version, count, schema)
+
+
+def _decode_nak(payload: bytes) -> Nak:
+    _, _, seq, code, reason = _NAK_S.unpack(payload)
+    return Nak(seq, CommandCode(code), NakReason(reason))
+
+
+# SETPOINT and TELEMETRY arrive every tick: the struct layout already bounds every field but
+# the duty's -32768, the flags, the fault bits and the state; those are checked by their
+# decoders (the bytes' point of entry) and the message is built without re-checking the rest.
+_DECODERS: dict[int, Callable[[bytes], Message]] = {
+    _T_TELEMETRY: _decode_telemetry,
+    _T_SETPOINT: _decode_setpoint,
+    _T_COMMAND: _decode_command,
+    _T_ACK: _decode_ack,
+    _T_NAK: _decode_nak,
+}
 
 
 def decode_frame(body: bytes) -> Message:
@@ -246,11 +256,14 @@ def decode_frame(body: bytes) -> Message:
     computed = _crc16(payload, 0)
     if computed != crc:
         raise FrameError(f"CRC mismatch: frame says {crc:#06x}, computed {computed:#06x}")
-    if payload[0] != PROTOCOL_VERSION:
+    if payload[0] != _V:
         raise ForeignVersionError(payload[0], PROTOCOL_VERSION)
     kind = payload[1]
+    decoder = _DECODERS.get(kind)
+    if decoder is None:
+        raise FrameError(f"unknown message type {kind}")
     try:
-        return _decode_payload(kind, payload)
+        return decoder(payload)
     except FrameError:
         raise
     except (struct.error, ValueError) as exc:  # wrong length, unknown enum value, bad range

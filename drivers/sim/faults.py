@@ -232,12 +232,16 @@ class TxQueue:
     def push(self, frame: bytes, now_s: float, *, telemetry: bool = False) -> None:
         """Queue `frame` generated at now_s; it becomes due after the reply delay."""
         injector = self._injector
-        if not injector.clean and injector.silence(frame):
+        if injector.clean:  # no silence, no delay: the per-tick case
+            delay_s = 0.0
+        elif injector.silence(frame):
             return
+        else:
+            delay_s = injector.config.reply_delay_s
         if len(self._q) >= self._max_frames:
             self.overflowed += 1
             return
-        self._q.append(_Queued(now_s + injector.config.reply_delay_s, telemetry, frame))
+        self._q.append(_Queued(now_s + delay_s, telemetry, frame))
 
     def take(self, now_s: float, max_bytes: int | None = None) -> bytes:
         """Whole frames due by now_s, in order, after drop/garble injection.

@@ -89,6 +89,8 @@ _DERIVED = ("frames_rx_ok", "frames_rx_bad", "rx_bytes_dropped", "tx_frames_over
 
 # Encoder counts wrap to int32 on the wire: ((x + 2**31) mod 2**32) - 2**31.
 _I32, _U32 = 1 << 31, (1 << 32) - 1
+_REAL = (int, float)
+_PER_COUNT = float(DUTY_FULL_SCALE).__rtruediv__  # c ↦ c / DUTY_FULL_SCALE
 
 
 class FirmwareEmulator(FaultCommands):
@@ -129,11 +131,11 @@ class FirmwareEmulator(FaultCommands):
         own = (f.name for f in fields(FirmwareCounters) if f.name not in _DERIVED)
         self._c = dict.fromkeys(own, 0)
         self._reader = FrameReader()
+        self._duty_counts = self._zero_counts = (0,) * n
+        self._duty_float: tuple[float, ...] = (0.0,) * n
         # Per-boot state, (re)initialised by _reboot().
         self._state: ControllerState
         self._faults: Fault
-        self._duty_counts: tuple[int, ...]
-        self._duty_float: tuple[float, ...]
         self._last_seq: int | None
         self._wd_ref_s: float
         self._watchdog_ms: int
@@ -150,34 +152,37 @@ class FirmwareEmulator(FaultCommands):
         with self._lock:
             if now_s != self._now_s:  # at the same time there is nothing to step or fire
                 self.advance(now_s)
-            for msg in self._reader.feed(self._injector.corrupt_rx(bytes(data))):
+            raw = bytes(data) if self._injector.clean else self._injector.corrupt_rx(bytes(data))
+            for msg in self._reader.feed(raw):
                 self._handle(msg)
 
     def advance(self, now_s: float) -> None:
         """Step the plant to now_s, firing watchdog and telemetry events in time order."""
         with self._lock:
             last = self._now_s
-            if not (isinstance(now_s, int | float) and math.isfinite(now_s)):
+            if not (isinstance(now_s, _REAL) and -math.inf < now_s < math.inf):
                 raise ValueError(f"now_s={now_s!r}: must be finite")
             if last is None:
                 self._now_s = self._boot_s = float(now_s)
                 return
             if now_s < last:
                 raise ValueError(f"now_s={now_s!r}: must not be earlier than {last!r}")
+            t = float(last)
             while True:
                 t_tel = self._boot_s + self._tel_index * self._period_s
-                t_wd = self._watchdog_deadline_s()
+                # _watchdog_deadline_s inline (once or twice per event):
+                t_wd = self._wd_ref_s + self._watchdog_ms / 1000.0 if self._state is _S.ARMED else math.inf
                 t_evt = t_tel if t_tel < t_wd else t_wd
                 if t_evt > now_s + _TIME_EPS_S:
                     break
-                self._step_plant_to(t_evt if t_evt < now_s else now_s)
+                t = self._step_plant_to(t, t_evt if t_evt < now_s else now_s)
                 if t_wd <= t_evt and self._state is _S.ARMED:
                     self._trip_watchdog()
                 if t_tel <= t_evt:
                     self._tel_index += 1
                     self._c["telemetry_sent"] += 1
-                    self._tx.push(self._telemetry_frame(), self._now(), telemetry=True)
-            self._step_plant_to(float(now_s))
+                    self._tx.push(self._telemetry_frame(), t, telemetry=True)
+            self._step_plant_to(t, float(now_s))
 
     def take_output(self, max_bytes: int | None = None) -> bytes:
         """Whole frames due for the host by the current time, after drop/garble injection.
@@ -297,22 +302,25 @@ class FirmwareEmulator(FaultCommands):
             return math.inf
         return self._wd_ref_s + self._watchdog_ms / 1000.0
 
-    def _step_plant_to(self, t_s: float) -> None:
-        span = t_s - self._now()
+    def _step_plant_to(self, now_s: float, t_s: float) -> float:
+        """Hold the duty from ``now_s`` (the time now) to ``t_s`` if later; the time after."""
+        span = t_s - now_s
         if span > 0.0:
             if self._whole_span:  # step_plant's first case, without its lookup per span
                 self._plant.step(self._duty_float, span)
             else:
                 step_plant(self._plant, self._duty_float, span)
-            self._now_s = t_s
+            self._now_s = now_s = t_s
+        return now_s
 
     def _set_duty(self, counts: tuple[int, ...]) -> None:
-        self._duty_counts = counts
-        # counts_to_duty inline: one call per motor per setpoint is a third of this.
-        self._duty_float = tuple([c / DUTY_FULL_SCALE for c in counts])
+        # The same duty keeps its tuple (the plant knows it by identity). counts_to_duty mapped
+        # (the same quotient): one Python call per motor per setpoint would be a third of this.
+        if counts != self._duty_counts:
+            self._duty_counts, self._duty_float = counts, tuple(map(_PER_COUNT, counts))
 
     def _zero_duty(self) -> None:
-        self._set_duty((0,) * self._n)
+        self._set_duty(self._zero_counts)
 
     def _trip_watchdog(self) -> None:
         self._zero_duty()
@@ -328,8 +336,9 @@ class FirmwareEmulator(FaultCommands):
         return encode_telemetry(
             self._last_seq if self._last_seq is not None else 0,
             round((self._now() - self._boot_s) * 1e6) % (1 << 32),
-            # Wrapped to int32 inline: a helper call per motor is a tenth of the frame's cost.
-            tuple([((e - o + _I32) & _U32) - _I32 for e, o in zip(counts, off, strict=True)]),
+            # Wrapped to int32 inline (a helper call per motor is a tenth of the frame's cost);
+            # not strict: a plant's wrong count fails encode_telemetry's pack with duty's n.
+            tuple([((e - o + _I32) & _U32) - _I32 for e, o in zip(counts, off, strict=False)]),
             self._duty_counts,
             self._faults,
             self._state,

@@ -44,6 +44,7 @@ _FULL = float(DUTY_FULL_SCALE)
 COMMAND_TIMEOUT_S = 0.2
 COMMAND_TRIES = 3
 _POLL_S = 0.001
+_REAL = (int, float)
 
 
 class LockstepLink:
@@ -137,7 +138,7 @@ class LockstepLink:
 
     def advance(self, dt_s: float) -> None:
         """Let ``dt_s`` seconds pass; the camera captures at its exact frame times on the way."""
-        if not (isinstance(dt_s, int | float) and math.isfinite(dt_s) and dt_s >= 0.0):
+        if not (isinstance(dt_s, _REAL) and 0.0 <= dt_s < math.inf):
             raise InvalidParameter("dt_s", dt_s, "must be >= 0 and finite")
         target = self._now + float(dt_s)
         while True:

@@ -34,7 +34,6 @@ finer pieces to 2 µm; a streamed spin-while-translating plan to 0.1 mm.
 from __future__ import annotations
 
 import math
-import random
 from collections.abc import Sequence
 
 from omniball.drivers.sim.plant_pieces import (
@@ -42,8 +41,10 @@ from omniball.drivers.sim.plant_pieces import (
     angular_piece,
     ball_tables,
     bisector,
+    chase_midpoint,
     ramp_angular,
     ramp_linear,
+    slip_noise,
     to_body,
 )
 from omniball.drivers.sim.truth import TruthParams
@@ -93,9 +94,9 @@ class SimulatedRobot:
         self._sat = truth.duty_saturation
         self._sigma = truth.slip_sigma
         phi = math.exp(-NOISE_INTERVAL_S / truth.slip_tau_s)
-        self._noise_phi = phi
-        self._noise_q = truth.slip_sigma * math.sqrt(1.0 - phi * phi)
-        self._rng = random.Random(truth.seed if seed is None else seed)
+        q = truth.slip_sigma * math.sqrt(1.0 - phi * phi)
+        # Started in its stationary distribution, so every run is alike.
+        self._noise = slip_noise(truth.seed if seed is None else seed, self._sigma, phi, q).__next__
         start = Pose2D(0.0, 0.0, 0.0) if pose is None else pose
         self._x, self._y, self._th = start.x_m, start.y_m, start.heading_rad
         self._cos_th, self._sin_th = math.cos(self._th), math.sin(self._th)  # kept with _th
@@ -106,10 +107,7 @@ class SimulatedRobot:
         self._ex = self._ey = self._ew = 0.0  # ∫ pre-slip body twist dt (encoder travel)
         self._duty_ref: object = None
         self._duty: tuple[float, ...] = (0.0,) * n
-        sigma = self._sigma
-        gauss = self._rng.gauss
-        # Start the slip noise in its stationary distribution, so every run is alike.
-        self._ns, self._nr, self._nw = gauss(0.0, sigma), gauss(0.0, sigma), gauss(0.0, sigma)
+        self._ns, self._nr, self._nw = self._noise()
         self._noise_index = 1
         self._next_noise_s = NOISE_INTERVAL_S
 
@@ -129,7 +127,8 @@ class SimulatedRobot:
 
     def encoder_counts(self) -> tuple[int, ...]:
         """Cumulative counts per motor: ``sign · counts_per_m ·`` ball surface travel (m)."""
-        self._flush()
+        if self._pending > 0.0:
+            self._flush()
         ex, ey, ew = self._ex, self._ey, self._ew
         return tuple([round(a * ex + b * ey + c * ew) for a, b, c in self._enc_rows])
 
@@ -145,7 +144,8 @@ class SimulatedRobot:
 
     def true_pose(self) -> Pose2D:
         """World pose now (m, m, rad unwrapped)."""
-        self._flush()
+        if self._pending > 0.0:
+            self._flush()
         return Pose2D(self._x, self._y, self._th)
 
     def true_twist(self) -> Twist2D:
@@ -224,12 +224,6 @@ class SimulatedRobot:
         self._cx, self._cy = cx, cy
         self._cw = cw if -wm <= cw <= wm else math.copysign(wm, cw)
 
-    def _update_noise(self) -> None:
-        phi, q, gauss = self._noise_phi, self._noise_q, self._rng.gauss
-        self._ns = phi * self._ns + q * gauss(0.0, 1.0)
-        self._nr = phi * self._nr + q * gauss(0.0, 1.0)
-        self._nw = phi * self._nw + q * gauss(0.0, 1.0)
-
     def _coast(self, h: float) -> None:
         """No slip, no turning, at the commanded velocity: ``h`` seconds in one exact step."""
         vx, vy = self._vx, self._vy
@@ -260,7 +254,12 @@ class SimulatedRobot:
         noisy = self._sigma > 0.0
         t = self._t
         while remaining > 0.0:
-            h = self._noise_cut(t, remaining) if noisy else remaining
+            h = remaining
+            if noisy:  # cut at the next noise update (_next_noise)
+                if self._next_noise_s - t <= 1e-6:
+                    self._next_noise()
+                due = self._next_noise_s - t
+                h = due if due < h else h
             if c_abs > 0.0 and (self._w != 0.0 or self._cw != 0.0):
                 h = self._turning_piece(h, remaining, c_abs)
             else:
@@ -269,16 +268,13 @@ class SimulatedRobot:
             remaining -= h
         self._t = t
 
-    def _noise_cut(self, t: float, h: float) -> float:
-        """Update the slip noise if it is due at ``t``; the piece's length, at most ``h``, up to
-        the next update. Updates are due on a fixed 10 ms grid; one due within 1 µs is taken
-        now rather than cutting a sliver of a piece (callers step on the same grid)."""
-        if self._next_noise_s - t <= 1e-6:
-            self._update_noise()
-            self._noise_index += 1
-            self._next_noise_s = self._noise_index * NOISE_INTERVAL_S
-        due = self._next_noise_s - t
-        return due if due < h else h
+    def _next_noise(self) -> None:
+        """The slip noise's update due now. Updates are due on a fixed 10 ms grid (``_flush``
+        cuts pieces there); one due within 1 µs is taken now rather than cutting a sliver of a
+        piece (callers step on the same grid)."""
+        self._ns, self._nr, self._nw = self._noise()
+        self._noise_index += 1
+        self._next_noise_s = self._noise_index * NOISE_INTERVAL_S
 
     def _angular_cut(self, h: float) -> tuple[float, float, float, float]:
         """The angular DOF's ramp: (the piece's length, at most ``h``; rate; the speed it
@@ -334,12 +330,18 @@ class SimulatedRobot:
     def _turning_piece(self, h: float, remaining: float, c_abs: float) -> float:
         """One piece while turning and translating: the target velocity turns with the
         heading, so the piece is cut to keep the chase's error in bound (module docstring).
-        Returns the piece's length."""
-        h, ang, pw, h_ang = self._angular_cut(h) if self._w != self._cw else (h, 0.0, self._cw, math.inf)
+        Returns the piece's length. (``_angular_cut`` and ``angular_piece`` written out: this
+        runs once or twice a tick.)"""
         w, cw, vx, vy, th = self._w, self._cw, self._vx, self._vy, self._th
         cbx, cby = self._cx, self._cy
         cos_th, sin_th = self._cos_th, self._sin_th
         a_lin, d_lin = self._a_lin, self._d_lin
+        ang = pw = h_ang = 0.0
+        if w != cw:
+            ang, pw = ramp_angular(w, cw, self._a_ang, self._d_ang)
+            h_ang = abs(pw - w) / ang
+            if pw != cw and h_ang < h:
+                h = h_ang
         # The target moves at |c|·ω in velocity space: keep the chase's error (in proportion
         # to that) in bound.
         w_big = abs(w) if abs(w) > abs(cw) else abs(cw)
@@ -347,12 +349,21 @@ class SimulatedRobot:
         if vx != cos_th * cbx - sin_th * cby or vy != sin_th * cbx + cos_th * cby:
             k += c_abs * w_big * (a_lin if a_lin > d_lin else d_lin) / (c_abs + _V_REF)  # still chasing
         h_turn = (12.0 * LOCAL_ERROR_TOL_M / k) ** (1.0 / 3.0)
-        h = min(h, h_turn, MAX_TURNING_PIECE_S)
+        h = h_turn if h_turn < h else h
+        h = MAX_TURNING_PIECE_S if h > MAX_TURNING_PIECE_S else h
         if remaining - h < _SLIVER_S:
             h = remaining  # no sliver of round-off for a piece of its own (_straight_piece)
-        nw, mw = angular_piece(w, pw, ang, h_ang, h)
+        if ang == 0.0:
+            nw = mw = w
+        elif h >= h_ang:
+            nw, mw = pw, pw + (w - pw) * 0.5 * h_ang / h
+        else:
+            nw = w + math.copysign(ang * h, pw - w)
+            mw = 0.5 * (w + nw)
         dth = (1.0 + self._nw) * mw * h
-        c1, s1 = (math.cos(th + dth), math.sin(th + dth)) if dth != 0.0 else (cos_th, sin_th)
+        c1, s1 = cos_th, sin_th
+        if dth != 0.0:
+            c1, s1 = math.cos(th + dth), math.sin(th + dth)
         # Reaching the target is judged against its end-of-piece value; a chase that does not
         # reach it heads for its mid-piece value (the mean direction, so that no velocity error
         # of O(h²) builds up per piece). No braking point: straight at the end target, at
@@ -374,18 +385,9 @@ class SimulatedRobot:
                 nvx, nvy = tx, ty
                 mx = (vx + rx) * f + (rx + tx) * (0.5 - f)
                 my = (vy + ry) * f + (ry + ty) * (0.5 - f)
-            else:
-                # Still catching up: the direction from the mid-piece velocity to the
-                # mid-piece target (a midpoint step, second order).
-                cm, sm = mid = bisector(cos_th, sin_th, c1, s1)
-                qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
-                d0 = math.hypot(qx - vx, qy - vy)
-                f = min(1.0, 0.5 * lin * h / d0) if d0 > 0.0 else 0.0
-                hx, hy = vx + (qx - vx) * f, vy + (qy - vy) * f
-                d1 = math.hypot(qx - hx, qy - hy)
-                f = lin * h / d1 if d1 > 0.0 else 0.0
-                nvx, nvy = vx + (qx - hx) * f, vy + (qy - hy) * f
-                mx, my = 0.5 * (vx + nvx), 0.5 * (vy + nvy)
+            else:  # still catching up
+                mid = bisector(cos_th, sin_th, c1, s1)
+                nvx, nvy, mx, my = chase_midpoint(vx, vy, cbx, cby, mid[0], mid[1], lin, h)
         self._integrate(h, mx, my, mw, dth, c1, s1, cos_th, sin_th, mid)
         self._vx, self._vy, self._w = nvx, nvy, nw
         return h

@@ -1,12 +1,15 @@
 """The closed-form pieces :class:`omniball.drivers.sim.plant.SimulatedRobot` integrates with:
 each DOF's ramp towards its command at the true accel/decel limits, the yaw rate over a
-piece, and the half-angle direction of a turning piece. Pure functions of floats (SI units:
-m/s, rad/s, s), no state.
+piece, the half-angle direction of a turning piece and the midpoint chase of a turning target.
+Pure functions of floats (SI units: m/s, rad/s, s), no state; and the slip noise's seeded
+stream.
 """
 
 from __future__ import annotations
 
 import math
+import random
+from collections.abc import Iterator
 
 import numpy as np
 from omniball.drivers.sim.truth import TruthParams
@@ -89,3 +92,48 @@ def ramp_angular(w: float, c: float, accel: float, decel: float) -> tuple[float,
     if w * (c - w) >= 0.0 and abs(c) > abs(w):
         return accel, c
     return decel, (0.0 if w * c < 0.0 else c)
+
+
+def chase_midpoint(
+    vx: float, vy: float, cbx: float, cby: float, cm: float, sm: float, rate: float, h: float
+) -> tuple[float, float, float, float]:
+    """A turning piece of ``h`` s whose chase does not reach the target: the world velocity
+    (vx, vy) heads from its mid-piece value for the mid-piece target, the body command (cbx,
+    cby) at the heading of cosine ``cm`` and sine ``sm``, at ``rate`` (a midpoint step, second
+    order). Returns the end velocity and the piece's mean velocity (m/s)."""
+    qx, qy = cm * cbx - sm * cby, sm * cbx + cm * cby
+    d0 = math.hypot(qx - vx, qy - vy)
+    f = min(1.0, 0.5 * rate * h / d0) if d0 > 0.0 else 0.0
+    hx, hy = vx + (qx - vx) * f, vy + (qy - vy) * f
+    d1 = math.hypot(qx - hx, qy - hy)
+    f = rate * h / d1 if d1 > 0.0 else 0.0
+    nvx, nvy = vx + (qx - hx) * f, vy + (qy - hy) * f
+    return nvx, nvy, 0.5 * (vx + nvx), 0.5 * (vy + nvy)
+
+
+def slip_noise(seed: int, sigma: float, phi: float, q: float) -> Iterator[tuple[float, float, float]]:
+    """The slip noise (speed scale, direction turn, yaw-rate scale), one triple per update:
+    first a draw of the stationary distribution (σ = ``sigma``), then the Gauss-Markov update
+    ``n ← phi · n + q · z``. The standard normals z are ``random.Random(seed).gauss``'s, drawn
+    as it draws them (Box-Muller, in pairs) without its call per draw: the same numbers."""
+    rnd = random.Random(seed).random
+    cos, sin, log, sqrt, two_pi = math.cos, math.sin, math.log, math.sqrt, 2.0 * math.pi
+
+    def pair() -> tuple[float, float]:
+        x2pi = rnd() * two_pi
+        g2rad = sqrt(-2.0 * log(1.0 - rnd()))
+        return cos(x2pi) * g2rad, sin(x2pi) * g2rad
+
+    # gauss(mu, sigma) returns mu + z·sigma: 0.0 + z·1.0 (z + 0.0, the same float) for an update.
+    z1, z2 = pair()
+    z3, carry = pair()
+    ns, nr, nw = 0.0 + z1 * sigma, 0.0 + z2 * sigma, 0.0 + z3 * sigma
+    yield ns, nr, nw
+    while True:  # two updates use three pairs; the last draw carries over, as gauss keeps it
+        a, b = pair()
+        ns, nr, nw = phi * ns + q * (carry + 0.0), phi * nr + q * (a + 0.0), phi * nw + q * (b + 0.0)
+        yield ns, nr, nw
+        a, b = pair()
+        c, carry = pair()
+        ns, nr, nw = phi * ns + q * (a + 0.0), phi * nr + q * (b + 0.0), phi * nw + q * (c + 0.0)
+        yield ns, nr, nw

@@ -92,3 +92,22 @@ def test_a_virtual_run_is_stored_with_the_recorders_rows_and_metrics(tmp_path: P
     log = log_from_samples(table)
     assert np.array_equal(log.t_meas_s, out.log.t_meas_s)
     assert np.array_equal(log.duty, out.log.duty)
+
+
+def test_the_collector_is_off_only_while_a_run_streams() -> None:
+    import gc
+
+    from omniball.server.lab.virtual_clock import gc_paused
+
+    assert gc.isenabled()
+    with pytest.raises(RuntimeError), gc_paused():
+        assert not gc.isenabled()
+        raise RuntimeError("a run that fails")
+    assert gc.isenabled()  # back on, after an error too
+    gc.disable()
+    try:
+        with gc_paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # left off by whoever turned it off
+    finally:
+        gc.enable()

@@ -16,7 +16,10 @@ probes of ``omniball.planner.calibrate_update``).
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -111,20 +114,21 @@ def stream(
     frames: list[PoseSample] = []
     sent: list[SourceStep] = []
     append = sent.append
-    for k in range(steps):
-        t = k * dt_s
-        out = step(t, dt_s, latest(), t0)
-        send(out.duty)
-        advance(dt_s)
-        new = drain()
-        append(out)
-        pose = None
-        if new:
-            frames += new
-            # Only a frame captured after the start counts: one at t0 may predate the reset.
-            pose = new[-1] if new[-1].t_s > t0 else None
-        if record is not None and status is not None:
-            record(t, out.planned, out.command, out.duty, pose, status(), t0)
+    with gc_paused():
+        for k in range(steps):
+            t = k * dt_s
+            out = step(t, dt_s, latest(), t0)
+            send(out.duty)
+            advance(dt_s)
+            new = drain()
+            append(out)
+            pose = None
+            if new:
+                frames += new
+                # Only a frame captured after the start counts: one at t0 may predate the reset.
+                pose = new[-1] if new[-1].t_s > t0 else None
+            if record is not None and status is not None:
+                record(t, out.planned, out.command, out.duty, pose, status(), t0)
     link.disarm()
     tm, mx, my, mth = _meas(frames, t0)
     tw = np.array([(o.command.vx_m_s, o.command.vy_m_s, o.command.wz_rad_s) for o in sent])
@@ -134,6 +138,23 @@ def stream(
     )  # fmt: skip
     limited = sum(o.limited for o in sent)
     return VirtualRun(log, link.now_s - t0, link.setpoints_sent - sent0, limited)
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector off while a run streams (as it was, after): every tick
+    keeps a few small objects until the run ends (its step, the recorder's row), and the
+    collector's passes over them cost 10-20 % of a virtual run's CPU (20 runs of lpath, with
+    and without, in one session). A run makes no reference cycles to wait for; any garbage
+    is collected once the collector is back on."""
+    if not gc.isenabled():
+        yield
+        return
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
 
 
 def _meas(samples: list[PoseSample], t0: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:

@@ -163,7 +163,16 @@ class MixTable:
     @staticmethod
     def of(geometry: DriveGeometry) -> MixTable:
         """The table of ``geometry`` (cached: geometries are immutable and hashable)."""
-        return _mix_table(geometry)
+        last, table = _LAST_MIX_TABLE[0]
+        if last is geometry:  # the common case, without hashing every ball
+            return table
+        table = _mix_table(geometry)
+        _LAST_MIX_TABLE[0] = (geometry, table)  # one tuple: threads see a matching pair
+        return table
+
+
+#: The last (geometry, table) pair :meth:`MixTable.of` returned.
+_LAST_MIX_TABLE: list[tuple[object, MixTable]] = [(None, None)]  # type: ignore[list-item]
 
 
 @functools.lru_cache(maxsize=64)
@@ -220,8 +229,31 @@ def mix_into(
     The plan calls this block by block so the temporaries stay in cache.
     """
     if vx.shape[0] <= _SMALL:
-        _mix_small(table, vx, vy, wz, duty, saturated, scale)
-        return
+        _mix_small(table, np.stack((vx, vy, wz)), duty, saturated, scale)
+    else:
+        _mix_columns(table, vx, vy, wz, duty, saturated, scale)
+
+
+def mix_twist_into(
+    table: MixTable, twist: FloatArray, duty: FloatArray, saturated: BoolArray, scale: FloatArray
+) -> None:
+    """:func:`mix_into` of body twists held as the rows (3, m) of ``twist``: vx, vy (m/s), wz (rad/s)."""
+    if twist.shape[1] <= _SMALL:
+        _mix_small(table, twist, duty, saturated, scale)
+    else:
+        _mix_columns(table, twist[0], twist[1], twist[2], duty, saturated, scale)
+
+
+def _mix_columns(
+    table: MixTable,
+    vx: FloatArray,
+    vy: FloatArray,
+    wz: FloatArray,
+    duty: FloatArray,
+    saturated: BoolArray,
+    scale: FloatArray,
+) -> None:
+    """:func:`mix_into` for many samples, motor by motor."""
     n_motors = table.duty_matrix.shape[0]
     lin = np.empty((n_motors, vx.shape[0]), dtype=np.float64)
     tmp = np.empty(vx.shape[0], dtype=np.float64)
@@ -276,31 +308,35 @@ _SMALL = 160
 
 
 def _mix_small(
-    table: MixTable,
-    vx: FloatArray,
-    vy: FloatArray,
-    wz: FloatArray,
-    duty: FloatArray,
-    saturated: BoolArray,
-    scale: FloatArray,
+    table: MixTable, twist: FloatArray, duty: FloatArray, saturated: BoolArray, scale: FloatArray
 ) -> None:
-    """:func:`mix_into` for a few samples: the same rules in a dozen numpy calls, motor by
-    row (a reduction over 4 contiguous rows is 3x faster than one along rows of 4)."""
-    lin = table.duty_matrix @ np.stack((vx, vy, wz))
+    """:func:`mix_into` for a few samples (``twist`` rows vx, vy, wz): the same rules in about
+    ten numpy calls, motor by row (a reduction over 4 contiguous rows is 3x faster than one
+    along rows of 4)."""
+    lin = table.duty_matrix @ twist
     need = np.abs(lin)
-    need *= table.inv_headroom[:, None]
-    need = need.max(axis=0, initial=0.0)
+    if table.has_deadband:
+        need *= table.inv_headroom[:, None]  # 1 for every motor without a deadband
+    need = np.maximum.reduce(need, axis=0)
     np.greater(need, 1.0 + SATURATION_TOLERANCE, out=saturated)
-    np.maximum(need, 1.0, out=need)
-    np.divide(1.0, need, out=scale)
-    lin *= scale
+    over = need.shape[0] > 0 and np.maximum.reduce(need) > 1.0
+    if over:
+        np.maximum(need, 1.0, out=need)
+        np.divide(1.0, need, out=scale)
+        lin *= scale
+    else:
+        scale.fill(1.0)  # and nothing to scale: |duty| <= need <= 1
     if table.has_deadband:
         dead = table.deadband[:, None]
         lin = np.where(np.abs(lin) > 1e-9, lin + np.copysign(dead, lin), 0.0)
-    # clip(lin, -1, 1) into the (samples, motors) output; np.clip's wrapper costs 3 µs more.
+    # Into the (samples, motors) output, clipped to ±1 when scaled or offset duty may round a
+    # hair past it (np.clip's wrapper costs 3 µs more than the two calls).
     out = duty.T
-    np.maximum(lin, -1.0, out=out)
-    np.minimum(out, 1.0, out=out)
+    if over or table.has_deadband:
+        np.maximum(lin, -1.0, out=out)
+        np.minimum(out, 1.0, out=out)
+    else:
+        out[...] = lin
 
 
 def unmix(geometry: DriveGeometry, duty: FloatArray) -> FloatArray:

@@ -30,7 +30,7 @@ from omniball.planner.profile import (
     time_grid,
 )
 from omniball.planner.sampler import PathSegments, Samples, piece_table, sample
-from omniball.planner.single_move import single_move
+from omniball.planner.single_move import single_move_of
 from omniball.planner.waypoints import Waypoint
 
 FloatArray = npt.NDArray[np.float64]
@@ -151,6 +151,34 @@ def _waypoint_array(waypoints: Sequence[Waypoint]) -> FloatArray:
     return wp
 
 
+def _two_waypoints(waypoints: Sequence[Waypoint]) -> tuple[float, float, float, float, float, float] | None:
+    """The six floats of exactly two waypoints holding finite floats, else None (then
+    :func:`_waypoint_array` converts, or names what is wrong)."""
+    if len(waypoints) != 2:
+        return None
+    a, b = waypoints
+    try:
+        v = (a.x_m, a.y_m, a.heading_rad, b.x_m, b.y_m, b.heading_rad)
+    except AttributeError:
+        return None
+    for x in v:
+        if type(x) is not float or not math.isfinite(x):
+            # ints, numpy scalars, non-finite or non-numbers: the general conversion decides.
+            return _as_floats(_waypoint_array(waypoints))
+    return v
+
+
+def _as_floats(wp: FloatArray) -> tuple[float, float, float, float, float, float]:
+    (x0, y0, h0), (x1, y1, h1) = wp.tolist()
+    return x0, y0, h0, x1, y1, h1
+
+
+#: ``SegmentTable.blended`` of a single move (read-only, shared).
+_NO_BLEND = np.zeros(1, dtype=np.bool_)
+_NO_BLEND.setflags(write=False)
+_NO_ARRAY = np.empty((0, 3))
+
+
 @functools.lru_cache(maxsize=64)
 def _limit_columns(params: MotionParams) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Max speed, accel and decel as columns (2, 1): row 0 linear, row 1 angular."""
@@ -255,21 +283,25 @@ def plan_path(
     ``max_samples`` (at most MAX_SAMPLES) samples (field ``dt_s``). Both are refused from the
     segment profiles' closed-form durations, before any sample array is allocated.
     """
-    wp = _waypoint_array(waypoints)
+    two = _two_waypoints(waypoints)
+    wp = _waypoint_array(waypoints) if two is None else _NO_ARRAY
     dt = _check_dt(dt_s)
     mode = _check_mode(mode)
     pieces: tuple[FloatArray, FloatArray] | None = None
     with np.errstate(over="ignore"):
         # Absurdly small limits overflow durations to inf: refused just below, not warned.
-        if wp.shape[0] == 2:
-            path, *one = single_move(wp, params)
+        if two is not None:
+            # One move: plain floats, no blending (no corner), no fixed numpy cost.
+            path, *one = single_move_of(*two, params)
             pieces = (one[0], one[1])
+            total = float(path.ends[0])
+            blended = _NO_BLEND
         else:
             path = build_segments(wp, params, mode)
-        blended = np.zeros(path.starts.shape[0], dtype=np.bool_)
-        if mode is WaypointMode.BLEND and path.starts.shape[0] > 1 and math.isfinite(path.total):
-            path, blended, pieces = _safe_blend(wp, params, path)
-    total = path.total
+            blended = np.zeros(path.starts.shape[0], dtype=np.bool_)
+            if mode is WaypointMode.BLEND and path.starts.shape[0] > 1 and math.isfinite(path.total):
+                path, blended, pieces = _safe_blend(wp, params, path)
+            total = path.total
     if math.isfinite(total) and total > max_duration_s:
         raise InvalidParameter(
             "duration_s", total, f"the plan lasts {total:.6g} s, longer than {max_duration_s:g} s (the cap)"

@@ -11,6 +11,7 @@ is :mod:`omniball.planner.profile`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, TypeVar, cast
@@ -297,7 +298,7 @@ def evaluate(
 
 def time_grid(duration: float, dt: float) -> FloatArray:
     """``0, dt, 2dt, …`` below ``duration``, then ``duration`` itself (one sample if 0)."""
-    n = int(np.floor(duration / dt * (1.0 + 1e-12)))
+    n = math.floor(duration / dt * (1.0 + 1e-12))
     extra = 1 if duration - n * dt > 1e-9 * dt else 0
     t = np.arange(n + 1 + extra, dtype=np.float64)
     t *= dt

@@ -18,7 +18,7 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 from omniball.planner.fastmath import sincos
-from omniball.planner.geometry import MixTable, mix_into
+from omniball.planner.geometry import MixTable, mix_twist_into
 from omniball.planner.profile import ProfileArrays, evaluate
 from omniball.planner.state import Pose2D
 
@@ -284,11 +284,11 @@ def sample(
     falls in the last piece: the last waypoint at rest."""
     starts, state = piece_table(path) if pieces is None else pieces
     n = t.shape[0]
-    piece = np.searchsorted(starts[1:], t, side="right")
+    piece = starts[1:].searchsorted(t, side="right")
     if path.starts.shape[0] == 1:
         segment_index = np.zeros(n, dtype=np.int64)
     else:
-        seg_of_piece = np.searchsorted(path.starts, starts, side="right") - 1
+        seg_of_piece = path.starts.searchsorted(starts, side="right") - 1
         if seg_of_piece.shape[0] > 1:
             # The end belongs to the segment of the piece before it (the end of that segment).
             seg_of_piece[-1] = seg_of_piece[-2]
@@ -298,44 +298,16 @@ def sample(
     # then the second rates of x, y, θ, then the body twist. It is made read-only before the
     # row views are taken, so the views are read-only too (one flag instead of sixteen).
     out = np.empty((16, n))
-    pos, vel, acc, body = out[0:5], out[5:10], out[10:13], out[13:16]
-    scratch = np.empty((5, min(BLOCK, n)))
     duty = np.empty((n, table.duty_matrix.shape[0]))
     saturated = np.empty(n, dtype=np.bool_)
-    for i0 in range(0, n, BLOCK):
-        i1 = min(n, i0 + BLOCK)
-        m = i1 - i0
-        p = piece[i0:i1]
-        tau, c, s, scale = scratch[0, :m], scratch[1, :m], scratch[2, :m], scratch[3, :m]
-        np.take(starts, p, out=tau)
-        np.subtract(t[i0:i1], tau, out=tau)
-        # take(axis=1) keeps the rows contiguous: gathering (m, 15) rows and transposing is 4x
-        # faster to gather but the strided arithmetic after it costs more (measured 1.15-1.3x).
-        g = state.take(p, axis=1)
-        v0, r0, a0 = g[0::3], g[1::3], g[2::3]
-        # value = v0 + τ·(r0 + ½·a0·τ); rate = r0 + a0·τ
-        h = a0 * tau
-        np.add(r0, h, out=vel[:, i0:i1])
-        h *= 0.5
-        h += r0
-        h *= tau
-        np.add(v0, h, out=pos[:, i0:i1])
-        acc[:, i0:i1] = a0[:3]
-        # World velocity → body twist at the planned heading, then mix to duty.
-        th = pos[2, i0:i1]
-        if m <= NUMPY_SINCOS_MAX:
-            np.sin(th, out=s)
-            np.cos(th, out=c)
-        else:
-            sincos(th, s, c)
-        # (vx, vy)_body = c·(vx, vy)_world + s·(vy, −vx)_world
-        vb, vw, swap = body[0:2, i0:i1], vel[0:2, i0:i1], h[:2]
-        np.multiply(vw, c, out=vb)
-        np.multiply(vw[::-1], s, out=swap)
-        vb[0] += swap[0]
-        vb[1] -= swap[1]
-        mix_into(table, vb[0], vb[1], vel[2, i0:i1], duty[i0:i1], saturated[i0:i1], scale)
-    body[2] = vel[2]
+    scratch = np.empty((4, min(BLOCK, n)))
+    if n <= BLOCK:  # one block: no slicing
+        _expand(starts, state, t, piece, out, duty, saturated, scratch, table)
+    else:
+        for i0 in range(0, n, BLOCK):
+            i1 = min(n, i0 + BLOCK)
+            part = (out[:, i0:i1], duty[i0:i1], saturated[i0:i1], scratch[:, : i1 - i0])
+            _expand(starts, state, t[i0:i1], piece[i0:i1], *part, table)
     for a in (out, t, duty, saturated, segment_index):
         a.setflags(write=False)
     return Samples(
@@ -357,3 +329,49 @@ def sample(
         saturated=saturated,
         segment_index=segment_index,
     )
+
+
+def _expand(
+    starts: FloatArray,
+    state: FloatArray,
+    t: FloatArray,
+    p: IntArray,
+    out: FloatArray,
+    duty: FloatArray,
+    saturated: BoolArray,
+    scratch: FloatArray,
+    table: MixTable,
+) -> None:
+    """One block of :func:`sample`: the samples at times ``t`` in pieces ``p`` into ``out``
+    (16 rows, see there), ``duty`` and ``saturated``; ``scratch`` is (4, len(t))."""
+    tau, c, s, scale = scratch
+    starts.take(p, out=tau)
+    np.subtract(t, tau, out=tau)
+    # take(axis=1) keeps the rows contiguous: gathering (m, 15) rows and transposing is 4x
+    # faster to gather but the strided arithmetic after it costs more (measured 1.15-1.3x).
+    g = state.take(p, axis=1)
+    v0, r0, a0 = g[0::3], g[1::3], g[2::3]
+    # value = v0 + τ·(r0 + ½·a0·τ); rate = r0 + a0·τ
+    h = a0 * tau
+    vel = out[5:10]
+    np.add(r0, h, out=vel)
+    h *= 0.5
+    h += r0
+    h *= tau
+    np.add(v0, h, out=out[0:5])
+    out[10:13] = a0[:3]
+    # World velocity → body twist at the planned heading, then mix to duty.
+    th = out[2]
+    if t.shape[0] <= NUMPY_SINCOS_MAX:
+        np.sin(th, out=s)
+        np.cos(th, out=c)
+    else:
+        sincos(th, s, c)
+    # (vx, vy)_body = c·(vx, vy)_world + s·(vy, −vx)_world
+    vb, vw, swap = out[13:15], vel[0:2], h[:2]
+    np.multiply(vw, c, out=vb)
+    np.multiply(vw[::-1], s, out=swap)
+    vb[0] += swap[0]
+    vb[1] -= swap[1]
+    out[15] = vel[2]
+    mix_twist_into(table, out[13:16], duty, saturated, scale)

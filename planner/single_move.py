@@ -11,6 +11,7 @@ numpy its two 1-element DOF profiles and its piece table cost about 100 small ar
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 
 import numpy as np
 import numpy.typing as npt
@@ -19,6 +20,9 @@ from omniball.planner.profile_solver import EPS, ProfileArrays
 from omniball.planner.sampler import PathSegments
 
 FloatArray = npt.NDArray[np.float64]
+
+#: piece_table's snapping tolerance per unit of plan duration.
+_EPS8 = 8.0 * float(np.finfo(np.float64).eps)
 
 #: One DOF's profile: distance, v_peak, t1, t2, t3 (s), a1, moving.
 _Prof = tuple[float, float, float, float, float, float, bool]
@@ -63,6 +67,14 @@ def single_move(wp: FloatArray, params: MotionParams) -> tuple[PathSegments, Flo
     ``build_segments(wp, params, mode)`` and ``piece_table`` give them (either mode: one
     segment has no corner to blend)."""
     (x0, y0, h0), (x1, y1, h1) = wp.tolist()
+    return single_move_of(x0, y0, h0, x1, y1, h1, params)
+
+
+def single_move_of(
+    x0: float, y0: float, h0: float, x1: float, y1: float, h1: float, params: MotionParams
+) -> tuple[PathSegments, FloatArray, FloatArray]:
+    """:func:`single_move` of the waypoints (x0, y0, h0) → (x1, y1, h1) (m, rad), given as
+    finite floats (``plan_path`` checks them)."""
     dx, dy = x1 - x0, y1 - y0
     length = float(np.hypot(dx, dy))
     ux, uy = (dx / length, dy / length) if length > 0.0 else (0.0, 0.0)
@@ -73,20 +85,21 @@ def single_move(wp: FloatArray, params: MotionParams) -> tuple[PathSegments, Flo
     lin_p, ang_p = _rest_to_rest(length, lim), _rest_to_rest(angle, ang)
     T = max(lin_p[2] + lin_p[3] + lin_p[4], ang_p[2] + ang_p[3] + ang_p[4])
     lin_p, ang_p = _stretch(lin_p, T, lim), _stretch(ang_p, T, ang)
-    a3 = [-lim.decel if lin_p[6] else -0.0, -ang.decel if ang_p[6] else -0.0]
-    # One array holds every float of the path; the fields are views of it.
+    la3 = -lim.decel if lin_p[6] else -0.0
+    aa3 = -ang.decel if ang_p[6] else -0.0
+    h_end = h0 + dth
+    # One array holds every float of the path; the fields are views of it. Per DOF: distance,
+    # v0, v_peak, v_final, a1, a3, t1, t2, t3 (ProfileArrays' order).
     f = np.array(
         [
-            *(x0, y0, h0, x1, y1, h0 + dth, ux, uy, turn, length, angle, 0.0, length, 0.0, angle, 0.0, T),
-            *(lin_p[0], ang_p[0], lin_p[1], ang_p[1], lin_p[5], ang_p[5], *a3),
-            *(lin_p[2], ang_p[2], lin_p[3], ang_p[3], lin_p[4], ang_p[4], 0.0, 0.0),
+            *(x0, y0, h0, x1, y1, h_end, ux, uy, turn, length, angle, 0.0, length, 0.0, angle, 0.0, T),
+            *(lin_p[0], 0.0, lin_p[1], 0.0, lin_p[5], la3, lin_p[2], lin_p[3], lin_p[4]),
+            *(ang_p[0], 0.0, ang_p[1], 0.0, ang_p[5], aa3, ang_p[2], ang_p[3], ang_p[4]),
         ]
     )
-    dof = f[17:].reshape(8, 2)  # distance, v_peak, a1, a3, t1, t2, t3, zeros (v0, v_final)
-    flags = np.array([[True, True], [lin_p[6], ang_p[6]], [False, False]])
-    both = ProfileArrays(
-        dof[0], dof[7], dof[1], dof[7], dof[2], dof[3], dof[4], dof[5], dof[6], flags[0], flags[1], flags[2]
-    )
+    dof = f[17:].reshape(2, 9, 1)
+    # final_speed_reached, moving, braked
+    flags = np.array([[[True], [lin_p[6]], [False]], [[True], [ang_p[6]], [False]]])
     path = PathSegments(
         wp=f[0:6].reshape(2, 3),
         u=f[6:8].reshape(1, 2),
@@ -98,55 +111,45 @@ def single_move(wp: FloatArray, params: MotionParams) -> tuple[PathSegments, Flo
         starts=f[15:16],
         ends=f[16:17],
         durations=f[16:17],
-        lin=_column(both, 0),
-        ang=_column(both, 1),
+        lin=ProfileArrays(*dof[0], *flags[0]),
+        ang=ProfileArrays(*dof[1], *flags[1]),
         blend=False,
     )
-    start, end = (x0, y0, h0, ux, uy, turn), (x1, y1, h0 + dth, length, angle)
-    return path, *_pieces(T, lin_p, ang_p, a3, start, end)
-
-
-def _column(p: ProfileArrays, i: int) -> ProfileArrays:
-    """DOF ``i`` of profiles held as (k, 2) columns, as 1-element views."""
-    j = slice(i, i + 1)
-    return ProfileArrays(
-        p.distance[j], p.v0[j], p.v_peak[j], p.v_final[j], p.a1[j], p.a3[j], p.t1[j], p.t2[j], p.t3[j],
-        p.final_speed_reached[j], p.moving[j], p.braked[j],
-    )  # fmt: skip
+    start, end = (x0, y0, h0, ux, uy, turn), (x1, y1, h_end, length, angle)
+    return path, *_pieces(T, lin_p, ang_p, (la3, aa3), start, end)
 
 
 def _pieces(
     T: float,
     lin_p: _Prof,
     ang_p: _Prof,
-    a3: list[float],
+    a3: tuple[float, float],
     start: tuple[float, float, float, float, float, float],
     end: tuple[float, float, float, float, float],
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`omniball.planner.sampler.piece_table` of the one segment: each DOF's
     acceleration changes (snapped and clipped as there), integrated piece by piece."""
-    tol = 8.0 * np.finfo(np.float64).eps * max(1.0, T)
-    events: list[tuple[float, int, float]] = []
-    for dof, p in ((0, lin_p), (1, ang_p)):
-        _, _, t1, t2, t3, a1, _ = p
-        t12 = t1 + t2
-        for rel, jump in ((0.0, a1), (t1, -a1), (t12, a3[dof]), (t12 + t3, -a3[dof])):
-            rel = T if abs(rel - T) <= tol else min(max(rel, 0.0), T)
-            events.append((rel, dof, jump))
-    events.sort(key=lambda e: e[0])
-    times: list[float] = []
+    tol = _EPS8 * max(1.0, T)
+    # Per DOF: its four change times and the running sum of the changes (+a1, −a1, +a3, −a3)
+    # after each, in that order (the sums piece_table forms).
+    ev: list[tuple[list[float], tuple[float, float, float, float]]] = []
+    for p, a3_dof in ((lin_p, a3[0]), (ang_p, a3[1])):
+        t1, t12, a1 = p[2], p[2] + p[3], p[5]
+        rel = [0.0, t1, t12, t12 + p[4]]
+        for i, r in enumerate(rel):
+            rel[i] = T if abs(r - T) <= tol else min(max(r, 0.0), T)
+        c0 = 0.0 + a1
+        c1 = c0 + -a1
+        c2 = c1 + a3_dof
+        ev.append((rel, (c0, c1, c2, c2 + -a3_dof)))
+    (rel_l, sum_l), (rel_a, sum_a) = ev
+    times = sorted({*rel_l, *rel_a})
     acc_l: list[float] = []
     acc_a: list[float] = []
-    al = aa = 0.0
-    for i, (time, dof, jump) in enumerate(events):
-        if dof == 0:
-            al += jump
-        else:
-            aa += jump
-        if i + 1 == len(events) or events[i + 1][0] != time:
-            times.append(time)
-            acc_l.append(al)
-            acc_a.append(aa)
+    for time in times:
+        i, j = bisect_right(rel_l, time), bisect_right(rel_a, time)
+        acc_l.append(sum_l[i - 1] if i else 0.0)
+        acc_a.append(sum_a[j - 1] if j else 0.0)
     acc_l[-1] = acc_a[-1] = 0.0
     # Linear (s, ds) and angular (r, dr) travel at each piece start, exactly integrated.
     s, ds, r, dr = [0.0], [0.0], [0.0], [0.0]
@@ -164,8 +167,9 @@ def _pieces(
         [h0 + turn * v for v in r], [turn * v for v in dr], [turn * v for v in acc_a],
         s, ds, acc_l, r, dr, acc_a,
     ]  # fmt: skip
-    state = np.array(rows)
     # The end: the last waypoint exactly, at rest (as piece_table sets it).
-    state[0::3, -1] = end
-    state[1::3, -1] = 0.0
-    return np.array(times), state
+    for row, value in zip(rows[0::3], end, strict=True):
+        row[-1] = value
+    for row in rows[1::3]:
+        row[-1] = 0.0
+    return np.array(times), np.array(rows)

@@ -136,8 +136,8 @@ def _pieces(
     for p, a3_dof in ((lin_p, a3[0]), (ang_p, a3[1])):
         t1, t12, a1 = p[2], p[2] + p[3], p[5]
         rel = [0.0, t1, t12, t12 + p[4]]
-        for i, r in enumerate(rel):
-            rel[i] = T if abs(r - T) <= tol else min(max(r, 0.0), T)
+        for i, e in enumerate(rel):
+            rel[i] = T if abs(e - T) <= tol else min(max(e, 0.0), T)
         c0 = 0.0 + a1
         c1 = c0 + -a1
         c2 = c1 + a3_dof
@@ -161,7 +161,7 @@ def _pieces(
         r.append(r[-1] + (dr[-1] + 0.5 * a_a * h) * h)
         dr.append(dr[-1] + a_a * h)
     x0, y0, h0, ux, uy, turn = start
-    rows = [
+    rows: list[list[float]] = [
         [x0 + ux * v for v in s], [ux * v for v in ds], [ux * v for v in acc_l],
         [y0 + uy * v for v in s], [uy * v for v in ds], [uy * v for v in acc_l],
         [h0 + turn * v for v in r], [turn * v for v in dr], [turn * v for v in acc_a],

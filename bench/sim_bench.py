@@ -118,7 +118,7 @@ def _print_layers(us: dict[str, float]) -> None:
     print("  " + "  ".join(f"{k} {us[k]:.1f}" for k in LAYERS))
     layers = sum(us[k] for k in LAYERS)
     print(
-        f"  layers {layers:.1f} + rest (event loops, run source, bookkeeping) {us['rest']:.1f} = "
+        f"  layers {layers:.1f} + rest (event loops, output queue, bookkeeping) {us['rest']:.1f} = "
         f"whole {us['whole']:.1f}; the layers alone would run at {1e4 / layers:.0f}x real time, "
         f"{TARGET_LOCKSTEP_X:.0f}x needs {1e4 / TARGET_LOCKSTEP_X:.0f} µs a tick in all"
     )

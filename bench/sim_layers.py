@@ -13,11 +13,12 @@ and the camera's calls. Each layer is then replayed alone on them, with the othe
   ``true_pose``, ``reset``);
 * ``telemetry_encode``: the emulator packing a TELEMETRY frame from its state and counts;
 * ``host_decode``: a host ``FrameReader`` on the emulator's output;
-* ``camera``: ``SimulatedCamera`` on its recorded calls over a robot stub.
+* ``camera``: ``SimulatedCamera`` on its recorded calls over a robot stub;
+* ``run_source``: the host's open-loop run source (``omniball.server.control.sources``, not
+  part of the simulator) stepped once per tick.
 
-``rest`` is the whole path's per-tick cost (``lockstep_speed``'s loop) less those: the
-emulator's and the link's event loops, the output queue, the run source and the open-loop
-bookkeeping around them.
+``rest`` is the whole path's per-tick cost (``execute_open_loop`` of the plans) less those:
+the emulator's and the link's event loops, the output queue and the open-loop bookkeeping.
 """
 
 from __future__ import annotations
@@ -35,9 +36,12 @@ from omniball.drivers.sim.plant import SimulatedRobot
 from omniball.drivers.sim.truth import CameraSpec, TruthParams
 from omniball.planner.plan import Plan
 from omniball.planner.state import Pose2D
+from omniball.server.control.sources import PlanRun, make_source
 from omniball.server.lab.virtual_clock import execute_open_loop
 
-LAYERS = ("host_encode", "emulator_receive", "plant", "telemetry_encode", "host_decode", "camera")
+LAYERS = (
+    "host_encode", "emulator_receive", "plant", "telemetry_encode", "host_decode", "camera", "run_source",
+)  # fmt: skip
 
 
 class _Recording:
@@ -51,6 +55,7 @@ class _Recording:
         self.output: list[bytes] = []
         self.camera_calls: list[tuple[Any, ...]] = []
         self.ticks = 0
+        self.plan_ticks: list[int] = []
 
 
 def _recorded_classes(rec: _Recording) -> dict[str, type]:
@@ -127,7 +132,9 @@ def record(truth: TruthParams, plans: list[Plan]) -> _Recording:
 
     def run() -> None:
         for plan in plans:
+            before = rec.ticks
             execute_open_loop(plan, Link(truth))
+            rec.plan_ticks.append(rec.ticks - before)
 
     _patched(_recorded_classes(rec), run)
     return rec
@@ -259,6 +266,18 @@ def _camera(truth: TruthParams, rec: _Recording) -> float:
     return _cpu_s(run)
 
 
+def _run_source(plans: list[Plan], rec: _Recording, dt_s: float = 0.01) -> float:
+    sources = [make_source(PlanRun(plan, None, 1.0), plan.geometry.motor_count) for plan in plans]
+
+    def run() -> None:
+        for source, ticks in zip(sources, rec.plan_ticks, strict=True):
+            step = source.step
+            for k in range(ticks):
+                step(k * dt_s, dt_s, None, 0.0)
+
+    return _cpu_s(run)
+
+
 def _whole(truth: TruthParams, plans: list[Plan]) -> float:
     def run() -> None:
         for plan in plans:
@@ -279,6 +298,7 @@ def layer_costs_us(truth: TruthParams, plans: list[Plan], rounds: int) -> dict[s
         "telemetry_encode": lambda: _telemetry_encode(truth, rec),
         "host_decode": lambda: _host_decode(rec),
         "camera": lambda: _camera(truth, rec),
+        "run_source": lambda: _run_source(plans, rec),
     }
     out = {k: statistics.median(t() for _ in range(rounds)) / rec.ticks * 1e6 for k, t in timers.items()}
     out["rest"] = out["whole"] - sum(out[k] for k in LAYERS)

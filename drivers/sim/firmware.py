@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, fields
+from operator import sub as _sub
 
 from omniball.drivers.protocol import (
     DUTY_FULL_SCALE,
@@ -331,14 +332,13 @@ class FirmwareEmulator(FaultCommands):
     def _telemetry_frame(self) -> bytes:
         """This tick's TELEMETRY frame, packed straight from the state (valid by construction:
         no Telemetry message is built per tick)."""
-        off = self._encoder_offset
-        counts = self._plant.encoder_counts()
+        enc = tuple(map(_sub, self._plant.encoder_counts(), self._encoder_offset))
+        if not (min(enc) >= -_I32 and max(enc) < _I32):  # beyond int32: wrap
+            enc = tuple([((e + _I32) & _U32) - _I32 for e in enc])
         return encode_telemetry(
             self._last_seq if self._last_seq is not None else 0,
             round((self._now() - self._boot_s) * 1e6) % (1 << 32),
-            # Wrapped to int32 inline (a helper call per motor is a tenth of the frame's cost);
-            # not strict: a plant's wrong count fails encode_telemetry's pack with duty's n.
-            tuple([((e - o + _I32) & _U32) - _I32 for e, o in zip(counts, off, strict=False)]),
+            enc,  # offsets from the same plant: a count of values but motor_count fails the pack
             self._duty_counts,
             self._faults,
             self._state,

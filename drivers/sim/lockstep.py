@@ -126,10 +126,12 @@ class LockstepLink:
         """Send one SETPOINT with ``duties`` in [-1, 1] (clamped) per motor; returns its seq."""
         self._sp_seq = (self._sp_seq + 1) & 0xFFFF
         total = sum(duties)
-        if total - total == 0.0:  # every duty finite: clamp and round inline, per tick
-            counts = tuple([round((-1.0 if d < -1.0 else 1.0 if d > 1.0 else d) * _FULL) for d in duties])
-        else:  # name the bad value
+        if total - total != 0.0:  # some duty is not finite: name it
             counts = tuple([duty_to_counts(d) for d in duties])
+        elif min(duties, default=0.0) >= -1.0 and max(duties, default=0.0) <= 1.0:  # per tick
+            counts = tuple(map(round, map(_FULL.__rmul__, duties)))  # duty_to_counts, mapped
+        else:  # clamp and round inline
+            counts = tuple([round((-1.0 if d < -1.0 else 1.0 if d > 1.0 else d) * _FULL) for d in duties])
         # encode_setpoint: seq is ours and every count is within ±DUTY_FULL_SCALE.
         frame = encode_setpoint(self._sp_seq, bool(enable), counts)
         self.emulator.receive(frame, self._now)

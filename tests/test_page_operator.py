@@ -396,6 +396,21 @@ def _assert_round(page: Any, what: str) -> dict[str, dict[str, float]]:
     return boxes
 
 
+def _assert_estop_clear_of_pad(page: Any, what: str) -> None:
+    """The pinned E-STOP is on screen and covers no part of the jog pad (sticks and status)."""
+    estop = page.locator("#omniball-estop button").bounding_box()
+    pad = page.locator("iframe[data-omniball-pad]").bounding_box()
+    view = page.viewport_size
+    assert estop is not None and pad is not None, (what, estop, pad)
+    assert estop["x"] >= 0 and estop["x"] + estop["width"] <= view["width"], (what, estop)
+    assert estop["y"] >= 0 and estop["y"] + estop["height"] <= view["height"], (what, estop)
+    apart = (
+        estop["x"] + estop["width"] <= pad["x"] or pad["x"] + pad["width"] <= estop["x"]
+        or estop["y"] + estop["height"] <= pad["y"] or pad["y"] + pad["height"] <= estop["y"]
+    )  # fmt: skip
+    assert apart, (what, "E-STOP over the pad", estop, pad)
+
+
 def test_jog_pad_round_at_any_width_and_two_finger_touch(server: ServerProc, pw: Any, console: Any) -> None:
     _tab(console, "Jog")
     _assert_round(console, "desktop 1280 px")
@@ -404,11 +419,13 @@ def test_jog_pad_round_at_any_width_and_two_finger_touch(server: ServerProc, pw:
         page = phone.open_console(server)
         _tab(page, "Jog")
         _assert_round(page, "phone 390 px")
+        _assert_estop_clear_of_pad(page, "phone 390 px")
         _shot(page, "op-5-phone-pad")
         page.set_viewport_size({"width": 820, "height": 1180})  # a tablet
         page.evaluate(FIVE_FRAMES_JS)
         _tab(page, "Jog")  # viser rebuilds its panel when it leaves the phone layout
         boxes = _assert_round(page, "tablet 820 px")
+        _assert_estop_clear_of_pad(page, "tablet 820 px")
         page.get_by_role("button", name="Take control").click()
         page.get_by_role("button", name="Take over").click()
         page.get_by_role("button", name="Release control").wait_for()

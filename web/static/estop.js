@@ -4,10 +4,11 @@
 // fixed to the viewport, above everything viser draws (panel, tabs, its settings view,
 // tooltips, notifications), so it never scrolls away or hides. It sits at the bottom left,
 // right of viser's orientation axes, where only the 3D canvas is: viser's notifications are
-// at the top left and its panel on the right. A click (or the space bar)
-// POSTs /api/estop straight to the API server; if that fails or takes longer than
-// FALLBACK_MS, it clicks the viser E-STOP button instead, which stops the robot over viser's
-// own websocket. viser's space-bar command stays bound too: either path alone stops the robot.
+// at the top left and its panel on the right (on a phone-wide viewport, smaller, in the
+// canvas strip left of the panel: see place). A click (or the space bar) POSTs /api/estop
+// straight to the API server; if that fails or takes longer than FALLBACK_MS, it clicks the
+// viser E-STOP button instead, which stops the robot over viser's own websocket. viser's
+// space-bar command stays bound too: either path alone stops the robot.
 (function () {
   "use strict";
   const cfg = typeof __OMNIBALL_ESTOP_CFG !== "undefined" ? __OMNIBALL_ESTOP_CFG : {};
@@ -22,9 +23,8 @@
   box.id = ID;
   box.setAttribute("data-omniball-estop", "1");
   box.style.cssText = [
-    "position:fixed", "left:88px", "bottom:16px", "z-index:2147483647", "display:flex",
-    "flex-direction:column-reverse", "align-items:flex-start", "gap:4px", "pointer-events:none",
-    "font-family:system-ui,sans-serif",
+    "position:fixed", "z-index:2147483647", "display:flex", "flex-direction:column-reverse",
+    "align-items:flex-start", "gap:4px", "pointer-events:none", "font-family:system-ui,sans-serif",
   ].join(";");
   const button = document.createElement("button");
   button.type = "button";
@@ -33,18 +33,33 @@
   button.setAttribute("aria-label", "Emergency stop (pinned)");
   button.title = "Stop the robot now (anyone; also the space bar)";
   button.style.cssText = [
-    "pointer-events:auto", "min-width:132px", "height:64px", "padding:0 18px", "border:3px solid #fff",
-    "border-radius:12px", "background:#d7263d", "color:#fff", "font-size:24px", "font-weight:800",
+    "pointer-events:auto", "border:3px solid #fff",
+    "border-radius:12px", "background:#d7263d", "color:#fff", "font-weight:800",
     "letter-spacing:1px", "cursor:pointer", "box-shadow:0 2px 10px rgba(0,0,0,.45)",
   ].join(";");
   const note = document.createElement("div");
   note.setAttribute("role", "status");
   note.style.cssText = [
-    "pointer-events:none", "max-width:260px", "padding:2px 8px", "border-radius:6px", "font-size:12px",
+    "pointer-events:none", "padding:2px 8px", "border-radius:6px", "font-size:12px",
     "background:rgba(0,0,0,.72)", "color:#fff", "display:none",
   ].join(";");
   box.appendChild(button);
   box.appendChild(note);
+  // Below NARROW_PX viser's panel covers the right two thirds of the bottom, jog pad included,
+  // and its notifications the top: there the button, smaller, goes into the strip of 3D canvas
+  // left of the panel, above the orientation axes; wider, to the bottom left as described above.
+  const NARROW_PX = 640;
+  function place() {
+    const narrow = window.innerWidth < NARROW_PX;
+    box.style.left = narrow ? "6px" : "88px";
+    box.style.bottom = narrow ? "64px" : "16px";
+    button.style.minWidth = narrow ? "104px" : "132px";
+    button.style.height = narrow ? "56px" : "64px";
+    button.style.padding = narrow ? "0 8px" : "0 18px";
+    button.style.fontSize = narrow ? "20px" : "24px";
+    note.style.maxWidth = narrow ? "110px" : "260px";
+  }
+  place();
 
   function show(text, ok) {
     note.textContent = text;
@@ -138,6 +153,7 @@
 
   button.addEventListener("click", onClick);
   window.addEventListener("keydown", onKeyDown, true);
+  window.addEventListener("resize", place);
   attach();
   const keeper = setInterval(attach, 1000);
 
@@ -148,6 +164,7 @@
     stop: function () {
       clearInterval(keeper);
       window.removeEventListener("keydown", onKeyDown, true);
+      window.removeEventListener("resize", place);
       box.remove();
     },
   };

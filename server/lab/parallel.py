@@ -14,6 +14,7 @@ for the ones in flight (one per worker).
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import traceback
@@ -82,6 +83,9 @@ def fork_map(fn: Callable[[T], R], items: Sequence[T], jobs: int) -> Iterator[R]
     pool = ProcessPoolExecutor(
         max_workers=workers, mp_context=multiprocessing.get_context("fork"), initializer=_ignore_sigint
     )
+    # What the workers inherit is left out of their collector's passes, so it stays shared
+    # with this process instead of being copied page by page as the passes touch it.
+    gc.freeze()
     try:
         for out in pool.map(_Guarded(fn), items):
             if isinstance(out, _Failed):
@@ -89,3 +93,4 @@ def fork_map(fn: Callable[[T], R], items: Sequence[T], jobs: int) -> Iterator[R]
             yield out
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+        gc.unfreeze()

@@ -4,51 +4,38 @@ One :class:`viser.ViserServer` per page. The scene (robot, ghost, path, trace, w
 handles) is shared by every browser; each browser gets its own GUI (a
 :class:`~web.session.ClientSession`), because ownership, replay and error messages are per
 client. The path being edited (:class:`~web.shared_path.SharedPath`) is shared and only the
-owner may change it. A daemon thread at ~30 Hz reads ``service.status()`` and moves the scene;
-it also replans the preview (throttled) and refreshes the GUI text at ~5 Hz.
+owner may change it (the page's :class:`~web.page_path.PathEditing`). A daemon thread at
+~30 Hz reads ``service.status()`` and moves the scene; it also replans the preview (throttled)
+and refreshes the GUI text at ~5 Hz.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
-import math
 import threading
 import time
-from collections.abc import Callable, Sequence
 
 import numpy as np
 import viser
-from omniball.planner.plan import WaypointMode
 from omniball.planner.state import Pose2D
-from omniball.planner.waypoints import Waypoint
 from omniball.web.chart_export import ChartTable
-from omniball.web.editing import (
-    PRESETS,
-    CameraView,
-    EditRefused,
-    WaypointList,
-    ground_hit,
-    nearest_on_screen,
-    nearest_waypoint,
-    yaw_from_wxyz,
-)
 from omniball.web.floor_plan import FloorPlan
 from omniball.web.footprint import footprint_poses
 from omniball.web.live_run import LiveData, LiveRunFeed
+from omniball.web.page_path import PathEditing
 from omniball.web.safety_feed import SafetyFeed
 from omniball.web.scene import MeasuredTrace, SceneView
 from omniball.web.service import (
     ClientInfo,
     ClientKind,
     ConsoleStatus,
-    PathInfo,
     RobotService,
     RunSummary,
     ServiceError,
 )
 from omniball.web.session import ClientSession
-from omniball.web.shared_path import KEEP, Keep, PathSnapshot, PlanResult, SharedPath
+from omniball.web.shared_path import PlanResult, SharedPath
 from omniball.web.urls import browser_host, remote_address
 
 log = logging.getLogger(__name__)
@@ -66,8 +53,9 @@ LEASE_RENEW_TICKS = 300
 GEOMETRY_CHECK_TICKS = 30
 
 
-class ConsolePage:
-    """The operator page. Thread-safe: viser callbacks run in viser's pool."""
+class ConsolePage(PathEditing):
+    """The operator page. Thread-safe: viser callbacks run in viser's pool. Its path editing
+    (the owner-only edits and the waypoint handles' callbacks) is :class:`PathEditing`."""
 
     def __init__(
         self, service: RobotService, *, host: str, port: int, floor_plan: FloorPlan | None = None
@@ -163,6 +151,10 @@ class ConsolePage:
         with self._lock:
             return list(self._sessions.values())
 
+    def _session(self, client_id: int | None) -> ClientSession | None:
+        with self._lock:
+            return self._sessions.get(client_id) if client_id is not None else None
+
     def _renew_leases(self) -> None:
         """Keep a connected owner's lease alive (the service lets an idle lease lapse). A
         renewal never takes the lease back from a client that took it over meanwhile."""
@@ -172,72 +164,10 @@ class ConsolePage:
             except ServiceError as exc:
                 log.warning("lease renewal: %s", exc)
 
-    # ----- shared path (owner only) → scene + every session
-    def require_owner(self, key: str) -> None:
-        if not self.service.is_owner(key):
-            raise EditRefused("you do not hold control: press “Take control” first")
-
-    def edit(
-        self, key: str, change: Callable[[WaypointList], int | None], *, loaded: PathInfo | Keep | None = KEEP
-    ) -> None:
-        """Apply ``change`` to the shared path (owner only) and redraw the handles."""
-        self.require_owner(key)
-        self._show_path(self.path.edit(change, loaded=loaded), rebuild=True)
-
-    def _show_path(self, snap: PathSnapshot, *, rebuild: bool) -> None:
-        if rebuild and self._scene is not None:
-            with self.server.atomic():
-                self._scene.rebuild_waypoints(
-                    snap.waypoints, snap.selected, self._on_gizmo, self._on_ball_click
-                )
-        for s in self.sessions():
-            s.show_path(snap)
-
-    def select(self, index: int | None) -> None:
-        snap = self.path.select(index)
-        if self._scene is not None:
-            self._scene.select(snap.selected)
-        self._show_path(snap, rebuild=False)
-
-    def set_mode(self, key: str, mode: WaypointMode) -> None:
-        self.require_owner(key)
-        self._show_path(self.path.set_mode(mode), rebuild=False)
-
-    def load_preset(self, key: str, name: str) -> None:
-        if name not in PRESETS:
-            raise EditRefused(f"preset = {name!r}: must be one of {sorted(PRESETS)}")
-        self.replace_path(key, PRESETS[name], f"preset “{name}”")
-
-    def load_saved(self, key: str, path_id: int) -> None:
-        self.require_owner(key)
-        info = self.service.load_path(path_id)
-        self.replace_path(key, info.waypoints, f"saved path “{info.name}” v{info.version}", loaded=info)
-
-    def replace_path(
-        self, key: str, waypoints: Sequence[Waypoint], source: str, *, loaded: PathInfo | None = None
-    ) -> None:
-        """Replace the whole path (one undo step whose line names ``source``)."""
-
-        def load(ed: WaypointList) -> int | None:
-            ed.replace_all(waypoints, source)
-            return None
-
-        self.edit(key, load, loaded=loaded)
-
+    # ----- the robot, runs and settings → every session
     def robot_pose(self) -> Pose2D | None:
         """The robot's pose as the page last read it."""
         return self._robot_pose
-
-    def save_path(self, key: str, name: str) -> PathInfo:
-        self.require_owner(key)
-        snap = self.path.snapshot()
-        # Saving under an existing name stores a new version of that path.
-        path_id = snap.path.path_id if snap.path is not None and snap.path.name == name else None
-        if path_id is None:
-            path_id = next((p.path_id for p in self.service.list_paths() if p.name == name), None)
-        info = self.service.save_path(name, snap.waypoints, key, path_id)
-        self._show_path(self.path.set_loaded(info), rebuild=False)
-        return info
 
     def start_run(self, key: str, closed_loop: bool = False) -> int:
         snap = self.path.snapshot()
@@ -263,71 +193,6 @@ class ConsolePage:
     def saved_paths_changed(self) -> None:
         for s in self.sessions():
             s.path.refresh_saved()
-
-    # ----- scene callbacks
-    def _session(self, client_id: int | None) -> ClientSession | None:
-        with self._lock:
-            return self._sessions.get(client_id) if client_id is not None else None
-
-    def _on_ground_click(self, ev: viser.SceneClickEvent) -> None:
-        """A click on a waypoint (within 20 px of where it is drawn, or PICK_RADIUS_M) selects
-        it; elsewhere it adds one only in add mode or with Shift (else it just gave the view
-        the keys)."""
-        session = self._session(ev.client_id)
-        hit = ground_hit(ev.ray_origin, ev.ray_direction)
-        if session is None or hit is None:
-            return
-        wps = self.path.snapshot().waypoints
-        cam = ev.client.camera
-        view = CameraView.of(cam.position, cam.wxyz, cam.fov, cam.image_width, cam.image_height)
-        near = nearest_on_screen(wps, view, ev.screen_pos)
-        if near is None:  # a far camera: never less than PICK_RADIUS_M on the ground
-            near = nearest_waypoint(wps, hit.x_m, hit.y_m)
-        if near is not None:
-            self.select(near)
-            return
-        if ev.modifier == "shift" or session.path.adding:
-            add = lambda ed: ed.add(hit.x_m, hit.y_m)  # noqa: E731
-            session.guard(lambda: self.edit(session.key, add), "Waypoint refused")
-
-    def _on_ball_click(self, index: int, ev: viser.SceneNodePointerEvent[viser.IcosphereHandle]) -> None:
-        self.select(index)
-
-    def _restore_handle(self, index: int) -> None:
-        wps = self.path.snapshot().waypoints
-        if self._scene is not None and index < len(wps):
-            self._scene.move_waypoint(index, wps[index])
-
-    def _on_gizmo(self, index: int, ev: viser.TransformControlsEvent) -> None:
-        session = self._session(ev.client_id)
-        if session is None:
-            return
-        if not self.service.is_owner(session.key):
-            if ev.phase == "start":
-                session.notify("Read-only", "you do not hold control: press “Take control” first")
-            if ev.phase == "end":
-                self._restore_handle(index)
-            return
-        pos, heading_deg = ev.target.position, math.degrees(yaw_from_wxyz(ev.target.wxyz))
-
-        def change(ed: WaypointList) -> int:
-            if ev.phase == "start":
-                ed.start_drag(index)  # one undo step per drag, named when it ends
-            ed.set(index, float(pos[0]), float(pos[1]), heading_deg, record=False)
-            if ev.phase == "end":
-                ed.end_drag(index)  # "moved waypoint 3: heading 90.0° → 86.7°"
-            return index
-
-        try:
-            snap = self.path.drag(change) if ev.phase == "update" else self.path.edit(change)
-        except EditRefused as exc:
-            session.notify("Waypoint refused", str(exc))
-            self._restore_handle(index)
-            return
-        if ev.phase != "update" and self._scene is not None:
-            self._scene.select(index)
-        for s in self.sessions():
-            s.show_path(snap)
 
     # ----- update loop
     def _status(self) -> ConsoleStatus | None:

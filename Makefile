@@ -3,8 +3,10 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# pytest-xdist workers for `make test` (tests/conftest.py groups what must not run at once).
-PYTEST_WORKERS ?= 2
+# pytest-xdist workers for `make test`; 0 runs in one process. `PYTEST_WORKERS=2` splits the suite
+# over two (tests/conftest.py groups what must not run at once); not the default until a run on a
+# quiet 2-core machine shows the wall-clock-bound tests pass beside a browser test.
+PYTEST_WORKERS ?= 0
 
 .PHONY: run test relink lint typecheck pytest bench fuzz screenshots clean
 

@@ -4,8 +4,8 @@ Hypothesis runs derandomized by default, so `make test` and CI see the same exam
 (a red CI must mean a real regression); `HYPOTHESIS_PROFILE=explore` searches with fresh random
 examples and more of them, to find new failures locally.
 
-`make test` runs pytest on two workers (pytest-xdist; pyproject's addopts choose `--dist
-loadgroup`). A work unit is an ``xdist_group``: by default each module is one, so a module's
+`make test PYTEST_WORKERS=2` runs pytest on two workers (pytest-xdist; pyproject's addopts
+choose `--dist loadgroup`). A work unit is an ``xdist_group``: by default each module is one, so a module's
 module-scoped server and browser are started once and tests that build on each other run in
 file order on one worker. The modules in ``SERIAL`` read the wall clock against a bound (a pty's
 baud pacing, a watchdog, a serial timeout, the e-stop deadline, the writer's commit interval):
